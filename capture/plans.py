@@ -1,0 +1,94 @@
+"""Capture plans as data: a sequence of steps (move the table, acquire a frameset) that a runner executes."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from rig.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class Move:
+    """Rotate the turntable to an absolute angle (degrees) and wait until it has arrived."""
+
+    turntable_deg: float
+
+
+@dataclass(frozen=True)
+class Acquire:
+    """Trigger every camera, read the frames and store them as frameset `index`."""
+
+    index: int
+
+
+Step = Move | Acquire
+
+
+@dataclass(frozen=True)
+class CapturePlan:
+    """What to capture. `kind` is "lightfield" (one frameset) or "sweep" (one frameset per table angle)."""
+
+    kind: str
+    steps: tuple[Step, ...]
+    description: str = ""
+    parameters: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def frameset_count(self) -> int:
+        return sum(isinstance(step, Acquire) for step in self.steps)
+
+    @property
+    def needs_turntable(self) -> bool:
+        return any(isinstance(step, Move) for step in self.steps)
+
+    def angles(self) -> list[float | None]:
+        """The commanded table angle of each frameset in order (None where the table is not moved)."""
+        angles, current = [], None
+        for step in self.steps:
+            if isinstance(step, Move):
+                current = step.turntable_deg
+            else:
+                angles.append(current)
+        return angles
+
+    def to_json(self) -> dict[str, Any]:
+        return {"kind": self.kind, "description": self.description, "framesets": self.frameset_count,
+                "angles_deg": self.angles(), **self.parameters}
+
+
+def light_field_plan(turntable_deg: float | None = None) -> CapturePlan:
+    """One light field: (optionally rotate to `turntable_deg`, then) one frameset of every camera."""
+    steps: tuple[Step, ...] = (Acquire(0),) if turntable_deg is None else (Move(turntable_deg), Acquire(0))
+    return CapturePlan("lightfield", steps, "one light field", {})
+
+
+def parse_sweep(spec: str) -> tuple[float, float, float]:
+    """Parse START:STOP:STEP in degrees (STOP excluded, like Python's range: 0:360:10 gives 36 angles)."""
+    parts = str(spec).split(":")
+    if len(parts) != 3:
+        raise ConfigError(f"--sweep {spec!r}: expected START:STOP:STEP in degrees, e.g. 0:360:10")
+    try:
+        start, stop, step = (float(p) for p in parts)
+    except ValueError:
+        raise ConfigError(f"--sweep {spec!r}: START, STOP and STEP must be numbers (degrees), e.g. 0:360:10") from None
+    if not all(math.isfinite(v) for v in (start, stop, step)):
+        raise ConfigError(f"--sweep {spec!r}: values must be finite")
+    if step == 0 or (stop - start) / step <= 0:
+        raise ConfigError(f"--sweep {spec!r}: STEP must be non-zero and move from START towards STOP")
+    if abs(stop - start) / abs(step) > 3600:
+        raise ConfigError(f"--sweep {spec!r}: more than 3600 framesets; use a larger STEP")
+    return start, stop, step
+
+
+def sweep_plan(start: float, stop: float, step: float) -> CapturePlan:
+    """A turntable sweep: for each angle start, start+step, ... (stop excluded): move, then acquire."""
+    count = math.ceil((stop - start) / step - 1e-9)
+    steps: list[Step] = []
+    for index in range(count):
+        steps += [Move(round(start + index * step, 9)), Acquire(index)]
+    return CapturePlan(
+        "sweep", tuple(steps), f"turntable sweep {start:g}:{stop:g}:{step:g}",
+        {"sweep": {"start_deg": start, "stop_deg": stop, "step_deg": step}},
+    )

@@ -1,0 +1,280 @@
+"""The runner: executes a capture plan on any devices implementing the rig protocols.
+
+It owns retries of failed reads, abort (from another thread, or Ctrl-C), and progress events; front ends (the CLI,
+the daemon) subscribe to the events and show them. Frames are encoded and written on a small thread pool while the
+next ones are exposed.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from capture.ground_truth import write_ground_truth
+from capture.plans import Acquire, CapturePlan, Move
+from capture.store import CaptureStore, CaptureWriter
+from rig.errors import (
+    CameraDisconnected,
+    CameraErrors,
+    CaptureAborted,
+    ConfigError,
+    DeviceError,
+    DeviceTimeout,
+    RigError,
+)
+from rig.protocols import RigDevices, Status
+from rig.types import CameraId, Frame
+
+log = logging.getLogger(__name__)
+_POLL_S = 0.05
+
+
+@dataclass(frozen=True)
+class CaptureEvent:
+    """A progress event. kind: start, move, frameset, frame, retry, done, failed, aborted."""
+
+    kind: str
+    capture_id: str
+    frames_done: int
+    frames_total: int
+    message: str = ""
+    data: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class CaptureResult:
+    capture_dir: Path
+    capture_id: str
+    subject: int | None
+    framesets: int
+    frames: int
+    elapsed_s: float
+    manifest: dict[str, Any]
+
+
+class Runner:
+    """Runs plans on one rig's devices, storing into one capture store."""
+
+    def __init__(
+        self,
+        devices: RigDevices,
+        store: CaptureStore,
+        *,
+        retries: int = 2,
+        on_event: Callable[[CaptureEvent], None] | None = None,
+        writer_threads: int = 2,
+        rig_info: dict[str, Any] | None = None,
+    ):
+        self.devices = devices
+        self.store = store
+        self.retries = retries
+        self.on_event = on_event
+        self.writer_threads = writer_threads
+        self.rig_info = rig_info or {}
+        self._abort = threading.Event()
+        self._abort_reason = ""
+
+    def abort(self, reason: str = "abort requested") -> None:
+        """Stop the running capture as soon as possible (thread-safe); it ends with CaptureAborted."""
+        self._abort_reason = reason
+        self._abort.set()
+        if self.devices.turntable is not None:
+            self.devices.turntable.stop()
+
+    # --- the run ----------------------------------------------------------------------------------------------------
+    def run(self, plan: CapturePlan, subject: int | None, info: dict[str, Any] | None = None) -> CaptureResult:
+        """Execute `plan` for `subject` (None = a calibration capture) and return the stored capture.
+
+        Raises CaptureAborted (Ctrl-C or abort()), CameraErrors (cameras that kept failing, all named), or another
+        RigError; in every case the capture directory is kept, marked incomplete, and named in the message.
+        """
+        if plan.needs_turntable and self.devices.turntable is None:
+            raise ConfigError("this plan turns the table, but the rig has no turntable ([turntable] enabled = false)")
+        self._abort.clear()
+        started = time.monotonic()
+        views = list(self.devices.cameras)
+        total = plan.frameset_count * len(views)
+        self.store.check_space(self._estimate_bytes(plan.frameset_count * len(views)))
+        info = dict(info or {})
+        info.setdefault("rig", self.rig_info)
+        info["plan"] = plan.to_json()
+        info["camera_settings"] = {str(v): c.read_configuration() for v, c in self.devices.cameras.items()}
+        writer = self.store.begin(subject, plan.kind, self.devices.backend, info)
+        progress = _Progress(self, writer.manifest["capture_id"], total)
+        progress.emit("start", f"capturing {plan.description} into {writer.directory}", capture_dir=str(writer.directory))
+        staged: list[Any] = []
+        try:
+            for camera in self.devices.cameras.values():
+                camera.stage()
+                staged.append(camera)
+            with ThreadPoolExecutor(self.writer_threads, thread_name_prefix="capture-writer") as pool:
+                try:
+                    self._execute(plan, writer, pool, progress)
+                except BaseException:
+                    self._abort.set()  # queued writes are skipped; the pool only finishes the ones in flight
+                    raise
+            if self.devices.ground_truth is not None:
+                write_ground_truth(writer, self.devices.ground_truth, plan.angles())
+            manifest = writer.finish()
+        except KeyboardInterrupt:
+            self._end_badly(writer, progress, "aborted", "interrupted (Ctrl-C)")
+            raise CaptureAborted(
+                f"capture interrupted; the partial capture is kept at {writer.directory} (complete: false)"
+            ) from None
+        except CaptureAborted as exc:
+            self._end_badly(writer, progress, "aborted", str(exc))
+            raise CaptureAborted(f"{exc}; the partial capture is kept at {writer.directory} (complete: false)") from None
+        except RigError as exc:
+            self._end_badly(writer, progress, "failed", str(exc))
+            exc.capture_dir = writer.directory  # type: ignore[attr-defined]
+            raise
+        finally:
+            for camera in staged:
+                try:
+                    camera.unstage()
+                except Exception:  # releasing must not hide the capture's own error
+                    log.exception("unstaging %s failed", camera.name)
+        elapsed = time.monotonic() - started
+        progress.emit("done", f"captured {total} frames in {elapsed:.1f} s", capture_dir=str(writer.directory))
+        return CaptureResult(
+            writer.directory, manifest["capture_id"], subject, plan.frameset_count, total, elapsed, manifest
+        )
+
+    def _execute(self, plan: CapturePlan, writer: CaptureWriter, pool: ThreadPoolExecutor, progress: _Progress) -> None:
+        pending: list[Future] = []
+        angle: float | None = None
+        for step in plan.steps:
+            self._check_abort()
+            if isinstance(step, Move):
+                self._move(step.turntable_deg, progress)
+                angle = step.turntable_deg
+            elif isinstance(step, Acquire):
+                pending += self._acquire(step.index, angle, writer, pool, progress)
+                _raise_first_error(pending)
+        for future in pending:
+            self._wait_future(future)
+
+    def _end_badly(self, writer: CaptureWriter, progress: _Progress, status: str, error: str) -> None:
+        writer.fail(status, error)
+        progress.emit(status, error, capture_dir=str(writer.directory))
+
+    def _estimate_bytes(self, frames: int) -> int:
+        width = max((c.read_configuration().get("width", 640) for c in self.devices.cameras.values()), default=640)
+        height = max((c.read_configuration().get("height", 480) for c in self.devices.cameras.values()), default=480)
+        per_frame = width * height * (3 if self.devices.ground_truth is None else 5)  # PNG rarely beats 1:1 on noise
+        return frames * per_frame + 20_000_000
+
+    def _check_abort(self) -> None:
+        if self._abort.is_set():
+            raise CaptureAborted(f"capture aborted ({self._abort_reason})")
+
+    def _wait(self, status: Status, timeout_s: float, what: str) -> Any:
+        deadline = time.monotonic() + timeout_s
+        while not status.wait_done(_POLL_S):
+            self._check_abort()
+            if time.monotonic() > deadline:
+                status.cancel()
+                raise DeviceTimeout(f"{what} did not finish within {timeout_s:g} s")
+        return status.wait(0)
+
+    def _wait_future(self, future: Future) -> Any:
+        while True:
+            try:
+                return future.result(timeout=_POLL_S)
+            except TimeoutError:
+                self._check_abort()
+
+    def _move(self, degrees: float, progress: _Progress) -> None:
+        turntable = self.devices.turntable
+        assert turntable is not None
+        timeout = float(self.rig_info.get("move_timeout_s", 60.0))
+        if not turntable.status().get("homed", True):
+            progress.emit("move", "homing the turntable")
+            self._wait(turntable.home(), timeout, "turntable homing")
+        progress.emit("move", f"turntable to {degrees:g} deg", turntable_deg=degrees)
+        self._wait(turntable.set(degrees), timeout, f"turntable move to {degrees:g} deg")
+
+    def _acquire(
+        self, index: int, angle: float | None, writer: CaptureWriter, pool: ThreadPoolExecutor, progress: _Progress
+    ) -> list[Future]:
+        """Trigger all cameras, retry the ones that fail, queue every frame for writing; CameraErrors if some never
+        deliver."""
+        cameras = self.devices.cameras
+        statuses = {view: camera.trigger() for view, camera in cameras.items()}
+        attempts = dict.fromkeys(cameras, 0)
+        frames: dict[CameraId, Frame] = {}
+        failures: dict[str, BaseException] = {}
+        futures: list[Future] = []
+        queue = list(cameras)
+        while queue:
+            view = queue.pop(0)
+            timeout = float(cameras[view].read_configuration().get("read_timeout_s", 5.0))
+            try:
+                frame = self._wait(statuses[view], timeout, f"camera {view} frame {index}")
+            except (DeviceError, DeviceTimeout) as exc:
+                if attempts[view] < self.retries and not isinstance(exc, CameraErrors):
+                    attempts[view] += 1
+                    progress.emit("retry", f"camera {view}: {exc}; retry {attempts[view]}/{self.retries}", view=str(view))
+                    statuses[view] = cameras[view].trigger()
+                    queue.append(view)
+                else:
+                    failures[str(view)] = exc
+                continue
+            frames[view] = frame
+            futures.append(pool.submit(self._store_frame, writer, index, angle, frame, progress))
+        if failures:
+            kinds = {type(e) for e in failures.values()}
+            hint = " (check the USB cables and hubs)" if CameraDisconnected in kinds else ""
+            raise CameraErrors(f"frameset {index}{hint}", failures)
+        stamps = [f.timestamp_ns for f in frames.values()]
+        writer.set_frameset_info(
+            index, angle, spread_ns=int(max(stamps) - min(stamps)) if stamps else 0,
+            retries=sum(attempts.values()), sync=self.rig_info.get("sync", "software trigger"),
+        )
+        progress.emit("frameset", f"frameset {index} exposed", index=index, turntable_deg=angle)
+        return futures
+
+    def _store_frame(
+        self, writer: CaptureWriter, index: int, angle: float | None, frame: Frame, progress: _Progress
+    ) -> None:
+        if self._abort.is_set():
+            return
+        writer.add_frame(index, angle, frame)
+        progress.frame_done(str(frame.camera), index)
+
+
+class _Progress:
+    """Counts stored frames and forwards events to the runner's subscriber (which must not raise)."""
+
+    def __init__(self, runner: Runner, capture_id: str, total: int):
+        self.runner = runner
+        self.capture_id = capture_id
+        self.total = total
+        self.done = 0
+        self._lock = threading.Lock()
+
+    def emit(self, kind: str, message: str = "", **data: Any) -> None:
+        log.info("%s: %s", kind, message)
+        if self.runner.on_event is not None:
+            try:
+                self.runner.on_event(CaptureEvent(kind, self.capture_id, self.done, self.total, message, data))
+            except Exception:
+                log.exception("a progress subscriber failed")
+
+    def frame_done(self, view: str, index: int) -> None:
+        with self._lock:
+            self.done += 1
+        self.emit("frame", f"{view} frameset {index}", view=view, index=index)
+
+
+def _raise_first_error(futures: list[Future]) -> None:
+    """Surface a failed write (e.g. a full disk) as soon as it happens instead of after the whole plan."""
+    for future in futures:
+        if future.done() and future.exception() is not None:
+            raise future.exception()  # type: ignore[misc]

@@ -1,0 +1,402 @@
+"""The on-disk capture store of DESIGN.md.
+
+    subjects/<NNNN>/captures/<capture-id>/manifest.json, frames/<kkk>/r<row>c<col>.png, ground_truth/...
+    calibration-captures/<capture-id>/...
+
+A capture directory is created new (never reused or overwritten). Its manifest is written at once with
+`complete: false` and rewritten atomically (temp file, fsync, rename) as the last act of a successful capture, so a
+capture on disk is either complete or visibly incomplete. Every file is written to a temp name and renamed, and its
+sha256 recorded in the manifest.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import errno
+import hashlib
+import json
+import os
+import secrets
+import shutil
+import sys
+import threading
+from pathlib import Path
+from typing import Any, Protocol
+
+import cv2
+import numpy as np
+
+import rig
+from capture.catalog import Catalog, capture_row
+from rig.errors import CaptureExists, DiskFull, StorageError
+from rig.types import CameraId, Frame
+
+MANIFEST_FORMAT = "rig-capture/1"
+DEPTH_SCALE_M = 1e-4  # uint16 depth PNGs: value * DEPTH_SCALE_M = metres (0.1 mm steps, up to 6.55 m)
+# Fast PNG settings, measured on noisy 640x480 sim frames: colour with no filter and Huffman-only coding (14 ms,
+# smaller than zlib level 1 with filters at 43 ms); depth and masks are smooth, so the Up filter with RLE (3 ms).
+_PNG_PARAMS = {
+    "color": [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
+              cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE],
+    "smooth": [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
+               cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP],
+}
+
+
+class FileSink(Protocol):
+    """Where the store's bytes go. The default writes files; tests and the sim's disk-full fault wrap it."""
+
+    def write(self, path: Path, data: bytes, durable: bool) -> None: ...
+
+
+class LocalSink:
+    """Write to a temp name beside the target, optionally fsync, then rename over it (atomic on POSIX)."""
+
+    def write(self, path: Path, data: bytes, durable: bool) -> None:
+        temporary = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
+        try:
+            with open(temporary, "wb") as handle:
+                handle.write(data)
+                if durable:
+                    handle.flush()
+                    os.fsync(handle.fileno())
+            os.replace(temporary, path)
+        except BaseException:
+            temporary.unlink(missing_ok=True)
+            raise
+
+
+def now_iso() -> str:
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def sha256_hex(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _storage_error(exc: OSError, where: Path, root: Path) -> StorageError:
+    """Translate an OSError from writing under `root` into the project's error, with what to do."""
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        free = _free_mb(root)
+        return DiskFull(
+            f"the data root {root} is full (no space left writing {where}; {free} MB free); "
+            "the capture is kept and marked incomplete. Free space or choose another --data directory."
+        )
+    if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+        return StorageError(f"cannot write {where}: {exc.strerror}; choose a writable --data directory or $RIG_DATA")
+    return StorageError(f"cannot write {where}: {exc.strerror or exc}")
+
+
+def _free_mb(root: Path) -> str:
+    try:
+        return f"{shutil.disk_usage(root).free / 1e6:.0f}"
+    except OSError:
+        return "?"
+
+
+def encode_png(image: np.ndarray, content: str = "color") -> bytes:
+    """PNG bytes of an (H, W, 3) uint8 BGR, (H, W) uint8 or (H, W) uint16 image; content "color" (camera images)
+    or "smooth" (depth, masks) picks the fast settings for it. Lossless either way."""
+    ok, buffer = cv2.imencode(".png", image, _PNG_PARAMS[content])
+    if not ok:
+        raise StorageError(f"could not encode a {image.shape} {image.dtype} image as PNG")
+    return buffer.tobytes()
+
+
+def depth_to_png(depth: np.ndarray) -> np.ndarray:
+    """(H, W) float32 metres (0 or NaN = none) to uint16 units of DEPTH_SCALE_M (0 = none)."""
+    scaled = np.nan_to_num(depth, nan=0.0) / DEPTH_SCALE_M
+    return np.clip(np.rint(scaled), 0, 65535).astype(np.uint16)
+
+
+def depth_from_png(values: np.ndarray) -> np.ndarray:
+    """Inverse of depth_to_png: (H, W) uint16 to float32 metres."""
+    return values.astype(np.float32) * np.float32(DEPTH_SCALE_M)
+
+
+class CaptureStore:
+    """The data root: creates captures and keeps the catalog."""
+
+    def __init__(self, root: str | Path, sink: FileSink | None = None, durable: bool = True):
+        self.root = Path(root)
+        self.sink = sink or LocalSink()
+        self.durable = durable
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+        except FileExistsError:
+            raise StorageError(f"the data root {self.root} exists and is not a directory") from None
+        except OSError as exc:
+            raise _storage_error(exc, self.root, self.root) from None
+        if not self.root.is_dir():
+            raise StorageError(f"the data root {self.root} is not a directory")
+        if not os.access(self.root, os.W_OK | os.X_OK):
+            raise StorageError(f"the data root {self.root} is not writable; choose another with --data or $RIG_DATA")
+        self._catalog: Catalog | None = None
+        self._catalog_lock = threading.Lock()
+
+    @property
+    def catalog(self) -> Catalog:
+        with self._catalog_lock:
+            if self._catalog is None:
+                try:
+                    self._catalog = Catalog(self.root / "catalog.sqlite")
+                except Exception as exc:
+                    raise StorageError(f"cannot open the catalog {self.root / 'catalog.sqlite'}: {exc}") from None
+            return self._catalog
+
+    def close(self) -> None:
+        if self._catalog is not None:
+            self._catalog.close()
+            self._catalog = None
+
+    def check_space(self, needed_bytes: int) -> None:
+        """DiskFull before starting when the data root has less free space than a capture needs."""
+        free = shutil.disk_usage(self.root).free
+        if free < needed_bytes:
+            raise DiskFull(
+                f"the data root {self.root} has {free / 1e6:.0f} MB free but this capture needs about "
+                f"{needed_bytes / 1e6:.0f} MB; free space or choose another --data directory"
+            )
+
+    def capture_parent(self, subject: int | None) -> Path:
+        if subject is None:
+            return self.root / "calibration-captures"
+        return self.root / "subjects" / f"{subject:04d}" / "captures"
+
+    def begin(self, subject: int | None, kind: str, backend: str, info: dict[str, Any]) -> CaptureWriter:
+        """Create a new capture directory and its incomplete manifest. subject None = a calibration capture."""
+        created = now_iso()
+        capture_id = f"{created[:19].replace('-', '').replace(':', '')}-{secrets.token_hex(3)}"
+        directory = self.capture_parent(subject) / capture_id
+        try:
+            directory.parent.mkdir(parents=True, exist_ok=True)
+            directory.mkdir()
+        except FileExistsError:
+            raise CaptureExists(f"capture directory {directory} already exists; captures are never overwritten") from None
+        except OSError as exc:
+            raise _storage_error(exc, directory, self.root) from None
+        manifest = {
+            "format": MANIFEST_FORMAT,
+            "subject": subject,
+            "capture_id": capture_id,
+            "kind": kind,
+            "backend": backend,
+            "created": created,
+            "finished": None,
+            "complete": False,
+            "status": "in_progress",
+            "error": None,
+            "calibration_id": info.pop("calibration_id", None),
+            "software": {"name": "rig", "version": rig.__version__, "python": sys.version.split()[0]},
+            "depth_scale_m": DEPTH_SCALE_M,
+            **info,
+            "framesets": [],
+        }
+        writer = CaptureWriter(self, directory, manifest)
+        writer.write_manifest()
+        self.catalog.record_capture(capture_row(manifest, directory.relative_to(self.root)))
+        return writer
+
+    def find(self, capture_id: str) -> Path:
+        """The directory of a capture by id (searching subjects and calibration captures)."""
+        row = self.catalog.capture(capture_id)
+        if row is not None and (self.root / row["path"]).is_dir():
+            return self.root / row["path"]
+        matches = list(self.root.glob(f"subjects/*/captures/{capture_id}")) + list(
+            self.root.glob(f"calibration-captures/{capture_id}")
+        )
+        if not matches:
+            raise StorageError(f"no capture {capture_id!r} under {self.root} (see: rig captures list)")
+        return matches[0]
+
+
+class CaptureWriter:
+    """One capture being written. `add_frame` is thread-safe; `finish`/`fail` end it."""
+
+    def __init__(self, store: CaptureStore, directory: Path, manifest: dict[str, Any]):
+        self.store = store
+        self.directory = directory
+        self.manifest = manifest
+        self._lock = threading.Lock()
+        self._framesets: dict[int, dict[str, Any]] = {}
+        self._truth_files: dict[str, str] = {}
+        self._made_dirs: set[Path] = set()
+        self.bytes_written = 0
+
+    # --- files ------------------------------------------------------------------------------------------------------
+    def _write(self, relative: str, data: bytes) -> str:
+        path = self.directory / relative
+        try:
+            if path.parent not in self._made_dirs:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                self._made_dirs.add(path.parent)
+            self.store.sink.write(path, data, self.store.durable)
+        except OSError as exc:
+            if isinstance(exc, StorageError):
+                raise
+            raise _storage_error(exc, path, self.store.root) from None
+        with self._lock:
+            self.bytes_written += len(data)
+        return sha256_hex(data)
+
+    def add_frame(self, index: int, turntable_deg: float | None, frame: Frame) -> dict[str, Any]:
+        """Encode (PNG, unless the frame arrived encoded: then as received) and store one frame of frameset `index`."""
+        view = str(frame.camera)
+        if frame.encoded is not None:
+            data, extension = frame.encoded, frame.encoding
+        else:
+            data, extension = encode_png(frame.image), "png"
+        relative = f"frames/{index:03d}/{view}.{extension}"
+        entry: dict[str, Any] = {
+            "path": relative,
+            "sha256": self._write(relative, data),
+            "bytes": len(data),
+            "timestamp_ns": int(frame.timestamp_ns),
+            "sequence": int(frame.sequence),
+        }
+        if frame.depth is not None:
+            depth_relative = f"frames/{index:03d}/{view}.depth.png"
+            depth_data = encode_png(depth_to_png(frame.depth), "smooth")
+            entry["depth"] = {"path": depth_relative, "sha256": self._write(depth_relative, depth_data)}
+        if frame.truth is not None:
+            self._add_truth(index, view, frame.truth)
+        entry.update({k: v for k, v in frame.metadata.items() if k not in entry and k != "turntable_deg"})
+        with self._lock:
+            frameset = self._framesets.setdefault(index, {"index": index, "turntable_deg": turntable_deg, "views": {}})
+            frameset["views"][view] = entry
+        return entry
+
+    def _add_truth(self, index: int, view: str, truth: dict[str, np.ndarray]) -> None:
+        files = {}
+        if "mask" in truth:
+            mask = truth["mask"].astype(np.uint8) * 255
+            files[f"ground_truth/masks/{index:03d}/{view}.png"] = encode_png(mask, "smooth")
+        if "depth" in truth:
+            files[f"ground_truth/depth/{index:03d}/{view}.png"] = encode_png(depth_to_png(truth["depth"]), "smooth")
+        for relative, data in files.items():
+            digest = self._write(relative, data)
+            with self._lock:
+                self._truth_files[relative] = digest
+
+    def write_json(self, relative: str, content: Any) -> str:
+        """Store a JSON file inside the capture; returns its sha256."""
+        digest = self._write(relative, (json.dumps(content, indent=1) + "\n").encode())
+        if relative.startswith("ground_truth/"):
+            with self._lock:
+                self._truth_files[relative] = digest
+        return digest
+
+    def write_bytes(self, relative: str, data: bytes) -> str:
+        digest = self._write(relative, data)
+        if relative.startswith("ground_truth/"):
+            with self._lock:
+                self._truth_files[relative] = digest
+        return digest
+
+    def set_frameset_info(self, index: int, turntable_deg: float | None, **info: Any) -> None:
+        with self._lock:
+            frameset = self._framesets.setdefault(index, {"index": index, "turntable_deg": turntable_deg, "views": {}})
+            frameset.update(info)
+
+    # --- manifest ---------------------------------------------------------------------------------------------------
+    def _snapshot(self) -> dict[str, Any]:
+        with self._lock:
+            framesets = []
+            for index in sorted(self._framesets):
+                frameset = dict(self._framesets[index])
+                frameset["views"] = {
+                    v: frameset["views"][v] for v in sorted(frameset["views"], key=lambda s: CameraId.parse(s))
+                }
+                framesets.append(frameset)
+            manifest = {**self.manifest, "framesets": framesets}
+            if self._truth_files:
+                manifest["ground_truth"] = {
+                    **self.manifest.get("ground_truth", {}),
+                    "files": dict(sorted(self._truth_files.items())),
+                }
+        return manifest
+
+    def write_manifest(self) -> None:
+        """Atomically (re)write manifest.json with what is known now (always durable)."""
+        path = self.directory / "manifest.json"
+        data = (json.dumps(self._snapshot(), indent=1) + "\n").encode()
+        try:
+            self.store.sink.write(path, data, durable=True)
+            if self.store.durable:
+                _fsync_directory(self.directory)
+        except OSError as exc:
+            if isinstance(exc, StorageError):
+                raise
+            raise _storage_error(exc, path, self.store.root) from None
+
+    def _end(self, status: str, error: str | None) -> dict[str, Any]:
+        self.manifest.update(
+            {"status": status, "complete": status == "complete", "finished": now_iso(), "error": error}
+        )
+        self.write_manifest()
+        snapshot = self._snapshot()
+        self.store.catalog.record_capture(capture_row(snapshot, self.directory.relative_to(self.store.root)))
+        return snapshot
+
+    def finish(self) -> dict[str, Any]:
+        """Mark the capture complete: the final manifest is the last file written."""
+        return self._end("complete", None)
+
+    def fail(self, status: str, error: str) -> dict[str, Any] | None:
+        """End an unsuccessful capture (status "aborted" or "failed"); keeps what was written, marked incomplete.
+
+        Best effort: when even the manifest cannot be written (a full disk), the earlier incomplete manifest stays.
+        """
+        try:
+            return self._end(status, error)
+        except Exception:
+            try:
+                self.store.catalog.record_capture(
+                    {**capture_row(self._snapshot(), self.directory.relative_to(self.store.root)),
+                     "status": status, "complete": False, "error": error, "finished": now_iso()}
+                )
+            except Exception:
+                pass
+            return None
+
+
+def _fsync_directory(directory: Path) -> None:
+    try:
+        descriptor = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(descriptor)
+    finally:
+        os.close(descriptor)
+
+
+def read_manifest(capture_dir: str | Path) -> dict[str, Any]:
+    """Load a capture's manifest.json; StorageError naming the file when it is missing or unreadable."""
+    path = Path(capture_dir) / "manifest.json"
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise StorageError(f"{path} does not exist: {Path(capture_dir)} is not a capture directory") from None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise StorageError(f"cannot read {path}: {exc}") from None
+
+
+def verify_capture(capture_dir: str | Path) -> list[str]:
+    """Problems found re-hashing every file the manifest lists (empty list = intact)."""
+    directory = Path(capture_dir)
+    manifest = read_manifest(directory)
+    expected: dict[str, str] = dict(manifest.get("ground_truth", {}).get("files", {}))
+    for frameset in manifest.get("framesets", []):
+        for entry in frameset.get("views", {}).values():
+            expected[entry["path"]] = entry["sha256"]
+            if "depth" in entry:
+                expected[entry["depth"]["path"]] = entry["depth"]["sha256"]
+    problems = []
+    for relative, digest in sorted(expected.items()):
+        path = directory / relative
+        if not path.is_file():
+            problems.append(f"{relative}: missing")
+        elif sha256_hex(path.read_bytes()) != digest:
+            problems.append(f"{relative}: sha256 mismatch")
+    return problems

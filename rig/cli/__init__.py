@@ -1,0 +1,226 @@
+"""The `rig` command. Heavy modules load inside the commands, so `rig --help` stays fast.
+
+Every command takes `--json` and then prints one JSON object as its last line of standard output; progress and
+messages go to standard error. Errors print without a traceback and exit non-zero (1; 130 when interrupted).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+app = typer.Typer(
+    name="rig",
+    help="Light-field capture rig: capture subjects on the 6x8 camera array (or the built-in simulated rig), "
+    "browse the capture store, probe devices.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+captures_app = typer.Typer(help="Browse the captures in the data root.", no_args_is_help=True)
+app.add_typer(captures_app, name="captures")
+
+DataOption = Annotated[
+    Path | None, typer.Option("--data", help="Data root (default: $RIG_DATA, else ./rig-data).", show_default=False)
+]
+RigOption = Annotated[
+    Path | None,
+    typer.Option(
+        "--rig", help="Rig config (default: $RIG_CONFIG, else ./rig.toml, else the built-in simulated 6x8 rig).",
+        show_default=False,
+    ),
+]
+JsonOption = Annotated[bool, typer.Option("--json", help="Print one JSON object as the last line of output.")]
+
+
+def _emit(payload: dict[str, Any], as_json: bool, text: str | None = None) -> None:
+    if as_json:
+        typer.echo(json.dumps(payload, default=str))
+    elif text is not None:
+        typer.echo(text)
+
+
+def _run(as_json: bool, body: Callable[[], None]) -> None:
+    """Run a command body, turning the project's errors into a one-line message and an exit code."""
+    from rig.errors import CaptureAborted, RigError
+
+    try:
+        body()
+    except CaptureAborted as exc:
+        _fail(as_json, exc, 130)
+    except KeyboardInterrupt:
+        _fail(as_json, CaptureAborted("interrupted"), 130)
+    except RigError as exc:
+        _fail(as_json, exc, 1)
+
+
+def _fail(as_json: bool, exc: BaseException, code: int) -> None:
+    typer.echo(f"error: {exc}", err=True)
+    if as_json:
+        payload: dict[str, Any] = {"ok": False, "error": str(exc), "error_type": type(exc).__name__}
+        if getattr(exc, "capture_dir", None) is not None:
+            payload["capture_dir"] = str(exc.capture_dir)
+        if getattr(exc, "failures", None):
+            payload["failed_views"] = sorted(exc.failures)
+        typer.echo(json.dumps(payload))
+    raise typer.Exit(code)
+
+
+def parse_subject(text: str | None) -> int | None:
+    """A subject id: a positive integer. ConfigError naming the value otherwise."""
+    from rig.errors import ConfigError
+
+    if text is None:
+        return None
+    value = text.strip()
+    if not value.isdigit() or int(value) < 1:
+        raise ConfigError(f"--subject {text!r}: a subject id is a positive integer (1, 2, 3, ...)")
+    return int(value)
+
+
+@app.command()
+def capture(
+    subject: Annotated[
+        str | None,
+        typer.Option("--subject", "-s", help="Subject number N >= 1 (sim: synthetic person N).", show_default=False),
+    ] = None,
+    data: DataOption = None,
+    rig_file: RigOption = None,
+    sweep: Annotated[
+        str | None,
+        typer.Option(
+            "--sweep", help="Turntable sweep START:STOP:STEP in degrees, STOP excluded (0:360:10 = 36 framesets).",
+            show_default=False,
+        ),
+    ] = None,
+    sim_scene: Annotated[
+        str,
+        typer.Option(
+            "--sim-scene", help="Sim backend only: person, sphere, torus, chair, board, or a mesh file path.",
+        ),
+    ] = "person",
+    seed: Annotated[int | None, typer.Option("--seed", help="Sim backend only: override sim.seed.")] = None,
+    as_json: JsonOption = False,
+) -> None:
+    """Capture subject N's light field (one frameset of all views), or a turntable sweep.
+
+    The capture lands in DATA/subjects/<NNNN>/captures/<capture-id>/ (a board without --subject goes to
+    DATA/calibration-captures/). Its manifest says complete: true only once every file is on disk.
+    """
+
+    def body() -> None:
+        from rig.cli.capture_cmd import run_capture
+
+        result = run_capture(parse_subject(subject), data, rig_file, sweep, sim_scene, seed, as_json)
+        _emit(result, as_json, f"capture complete: {result['capture_dir']}")
+
+    _run(as_json, body)
+
+
+@app.command()
+def probe(rig_file: RigOption = None, as_json: JsonOption = False) -> None:
+    """List the configured devices and their state."""
+
+    def body() -> None:
+        from rig.cli.backends import open_devices
+        from rig.config import resolve_config
+
+        config = resolve_config(rig_file)
+        with open_devices(config) as devices:
+            description = devices.describe()
+        payload = {"config": config.source, "rig": config.rig.model_dump(), **description}
+        if as_json:
+            _emit(payload, True)
+            return
+        typer.echo(f"rig {config.rig.name!r}: backend {config.rig.backend}, {config.rig.rows}x{config.rig.cols} "
+                   f"cameras, config {config.source}")
+        for view, settings in description["cameras"].items():
+            typer.echo(f"  {view:6s} {settings.get('device', '?'):28s} {settings.get('width')}x{settings.get('height')}"
+                       f" @ {settings.get('fps')} fps  {settings.get('state', '')}")
+        table = description["turntable"]
+        typer.echo(f"  turntable: {'none' if table is None else table}")
+
+    _run(as_json, body)
+
+
+@captures_app.command("list")
+def captures_list(
+    data: DataOption = None,
+    subject: Annotated[str | None, typer.Option("--subject", "-s", help="Only this subject.")] = None,
+    limit: Annotated[int, typer.Option("--limit", help="At most this many, newest first.")] = 50,
+    as_json: JsonOption = False,
+) -> None:
+    """List captures in the data root, newest first."""
+
+    def body() -> None:
+        from capture.store import CaptureStore
+        from rig.config import default_data_root
+
+        store = CaptureStore(data or default_data_root())
+        rows = store.catalog.captures(parse_subject(subject), limit)
+        if as_json:
+            _emit({"data_root": str(store.root), "captures": rows}, True)
+            return
+        if not rows:
+            typer.echo(f"no captures in {store.root}")
+        for row in rows:
+            who = "calib" if row["subject"] is None else f"{row['subject']:>5d}"
+            typer.echo(f"{row['capture_id']}  {who}  {row['kind']:10s} {row['status']:11s} "
+                       f"{row['framesets']:>3d} x {row['views'] // max(row['framesets'], 1):>2d} views  {row['path']}")
+
+    _run(as_json, body)
+
+
+@captures_app.command("show")
+def captures_show(
+    capture: Annotated[str, typer.Argument(help="A capture id or a capture directory.")],
+    data: DataOption = None,
+    verify: Annotated[bool, typer.Option("--verify", help="Re-hash every file against the manifest.")] = False,
+    as_json: JsonOption = False,
+) -> None:
+    """Show one capture's manifest summary (and check its files with --verify)."""
+
+    def body() -> None:
+        from capture.store import CaptureStore, read_manifest, verify_capture
+        from rig.config import default_data_root
+        from rig.errors import StorageError
+
+        directory = Path(capture)
+        if not (directory / "manifest.json").is_file():
+            directory = CaptureStore(data or default_data_root()).find(capture)
+        manifest = read_manifest(directory)
+        summary = {
+            "capture_dir": str(directory),
+            **{k: manifest.get(k) for k in ("capture_id", "subject", "kind", "backend", "status", "complete",
+                                           "created", "finished", "error")},
+            "framesets": len(manifest.get("framesets", [])),
+            "views": sorted({v for f in manifest.get("framesets", []) for v in f.get("views", {})}),
+            "scene": (manifest.get("scene") or {}).get("name"),
+        }
+        if verify:
+            summary["problems"] = verify_capture(directory)
+        if as_json:
+            _emit(summary, True)
+        else:
+            for key, value in summary.items():
+                if key == "views":
+                    value = f"{len(value)} ({', '.join(value[:4])}{', ...' if len(value) > 4 else ''})"
+                typer.echo(f"{key:12s} {value}")
+        if verify and summary["problems"]:
+            raise StorageError(f"{directory}: {len(summary['problems'])} file(s) fail verification")
+
+    _run(as_json, body)
+
+
+def main() -> None:
+    """Console-script entry point."""
+    try:
+        app()
+    except KeyboardInterrupt:
+        typer.echo("error: interrupted", err=True)
+        sys.exit(130)

@@ -1,0 +1,103 @@
+"""`rig capture`: resolve the config, open the devices and the store, run the plan with a progress display."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Any
+
+from capture.plans import light_field_plan, parse_sweep, sweep_plan
+from capture.runner import CaptureEvent, Runner
+from rig.cli.backends import open_devices, open_store
+from rig.config import default_data_root, resolve_config
+from rig.errors import ConfigError
+
+
+def run_capture(
+    subject: int | None,
+    data: Path | None,
+    rig_file: Path | None,
+    sweep: str | None,
+    sim_scene: str,
+    seed: int | None,
+    as_json: bool,
+) -> dict[str, Any]:
+    """Capture and return the JSON summary (capture_dir, subject, framesets, elapsed_s, ...)."""
+    config = resolve_config(rig_file)
+    if config.rig.backend != "sim" and (sim_scene != "person" or seed is not None):
+        raise ConfigError(f"--sim-scene and --seed apply to the sim backend only ({config.source}: {config.rig.backend})")
+    if seed is not None:
+        config = config.with_updates(sim={"seed": seed})
+    if subject is None and not (config.rig.backend == "sim" and sim_scene == "board"):
+        raise ConfigError("--subject N is required (N >= 1); only a board capture (--sim-scene board) may omit it")
+    plan = sweep_plan(*parse_sweep(sweep)) if sweep else light_field_plan()
+    store = open_store(config, data or default_data_root())
+    devices = open_devices(config, sim_scene, subject)
+    progress = _ProgressDisplay(plan.frameset_count * len(devices.cameras))
+    try:
+        runner = Runner(
+            devices, store, on_event=progress.on_event,
+            rig_info={"name": config.rig.name, "rows": config.rig.rows, "cols": config.rig.cols,
+                      "config": config.source, "move_timeout_s": config.turntable.move_timeout_s,
+                      "sync": "simulated synchronous trigger" if config.rig.backend == "sim" else "software trigger"},
+        )
+        info: dict[str, Any] = {}
+        if devices.ground_truth is not None:
+            info["scene"] = devices.ground_truth.scene_info()
+        if config.rig.backend == "sim":
+            info["sim"] = {"seed": config.sim.seed, "scene": sim_scene}
+        with progress:
+            result = runner.run(plan, subject, info)
+    finally:
+        devices.close()
+        store.close()
+    return {
+        "ok": True,
+        "capture_dir": str(result.capture_dir),
+        "capture_id": result.capture_id,
+        "subject": result.subject,
+        "framesets": result.framesets,
+        "frames": result.frames,
+        "elapsed_s": round(result.elapsed_s, 3),
+        "backend": config.rig.backend,
+        "complete": result.manifest["complete"],
+    }
+
+
+class _ProgressDisplay:
+    """A rich progress bar on a terminal; plain lines (start, moves, retries, framesets) otherwise. Always stderr."""
+
+    def __init__(self, total: int):
+        self.total = total
+        self.interactive = sys.stderr.isatty()
+        self._progress: Any = None
+        self._task: Any = None
+
+    def __enter__(self) -> _ProgressDisplay:
+        if self.interactive:
+            from rich.console import Console
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+            self._progress = Progress(
+                TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                console=Console(stderr=True), transient=False,
+            )
+            self._progress.start()
+            self._task = self._progress.add_task("capturing", total=self.total)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._progress is not None:
+            self._progress.stop()
+
+    def on_event(self, event: CaptureEvent) -> None:
+        if self._progress is not None:
+            if event.kind == "frame":
+                self._progress.update(self._task, completed=event.frames_done)
+            elif event.kind in ("move", "retry", "start"):
+                self._progress.console.print(event.message)
+                if event.kind == "move":
+                    self._progress.update(self._task, description=event.message)
+            return
+        if event.kind in ("start", "move", "retry", "frameset", "done"):
+            print(f"[{event.frames_done}/{event.frames_total}] {event.message}", file=sys.stderr, flush=True)

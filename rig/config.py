@@ -1,0 +1,213 @@
+"""The rig configuration (`rig.toml`): grid, per-view identity and settings, turntable port, backend, sim settings.
+
+Resolution order (DESIGN.md): `--rig FILE`, else `$RIG_CONFIG`, else `./rig.toml` if present, else the built-in
+simulated 6x8 rig. Every error names the file and the key.
+"""
+
+from __future__ import annotations
+
+import os
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from rig.errors import ConfigError
+from rig.types import CameraId, grid_ids
+
+BACKENDS = ("sim", "v4l2", "oak")
+BUILTIN = "<built-in simulated 6x8 rig>"
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class RigSection(_Strict):
+    name: str = "sim-6x8"
+    backend: str = "sim"
+    rows: int = Field(6, ge=1, le=32)
+    cols: int = Field(8, ge=1, le=32)
+
+    @field_validator("backend")
+    @classmethod
+    def _known_backend(cls, value: str) -> str:
+        if value not in BACKENDS:
+            raise ValueError(f"unknown backend {value!r}; choose one of {', '.join(BACKENDS)}")
+        return value
+
+
+class ViewSettings(_Strict):
+    """Per-view identity and overrides of the camera defaults."""
+
+    device: str | None = None  # e.g. /dev/v4l/by-path/pci-0000:00:14.0-usb-0:1.1:1.0-video-index0 (stable)
+    serial: str | None = None
+    exposure_us: float | None = Field(None, gt=0)
+    gain: float | None = Field(None, ge=0)
+    white_balance_k: float | None = Field(None, ge=1000, le=15000)
+
+
+class CameraSection(_Strict):
+    width: int = Field(640, ge=16, le=8192)
+    height: int = Field(480, ge=16, le=8192)
+    fps: float = Field(30.0, gt=0, le=1000)
+    pixel_format: Literal["MJPG", "YUYV", "GREY"] = "MJPG"
+    exposure_us: float = Field(10000.0, gt=0)
+    gain: float = Field(1.0, ge=0)
+    white_balance_k: float = Field(5000.0, ge=1000, le=15000)
+    read_timeout_s: float = Field(5.0, gt=0)
+    views: dict[str, ViewSettings] = Field(default_factory=dict)
+
+    @field_validator("views")
+    @classmethod
+    def _view_names(cls, value: dict[str, ViewSettings]) -> dict[str, ViewSettings]:
+        for name in value:
+            CameraId.parse(name)
+        return value
+
+
+class TurntableSection(_Strict):
+    enabled: bool = True
+    port: str = "sim://"  # a serial device (/dev/ttyUSB0), a pyserial URL, or sim:// for the simulated table
+    baudrate: int = Field(115200, gt=0)
+    axis: str = "A"
+    tolerance_deg: float = Field(0.05, gt=0)
+    move_timeout_s: float = Field(60.0, gt=0)
+
+
+class SimTiming(_Strict):
+    jitter_us: float = Field(200.0, ge=0)  # per-camera trigger-to-exposure jitter (1 sigma)
+    drop_rate: float = Field(0.0, ge=0, le=0.5)  # probability that one trigger delivers no frame
+    degrees_per_s: float = Field(0.0, ge=0)  # simulated table speed; 0 = moves complete at once
+
+
+class SimFaults(_Strict):
+    disconnect: list[str] = Field(default_factory=list)  # views that vanish ...
+    disconnect_after: int = Field(0, ge=0)  # ... after delivering this many frames
+    turntable_alarm_deg: float | None = None  # the table raises an alarm when a move crosses this angle
+    disk_full_after_mb: float | None = Field(None, ge=0)  # the data root fills up after this many MB written
+
+    @field_validator("disconnect")
+    @classmethod
+    def _view_names(cls, value: list[str]) -> list[str]:
+        for name in value:
+            CameraId.parse(name)
+        return value
+
+
+class SimSection(_Strict):
+    seed: int = 0
+    column_spacing_m: float = Field(0.06, gt=0, le=1.0)
+    row_spacing_m: float = Field(0.06, gt=0, le=1.0)
+    distance_m: float = Field(1.0, gt=0.05, le=20.0)  # array plane to the turntable axis
+    horizontal_fov_deg: float = Field(28.0, gt=1, lt=170)
+    converge: bool = True  # cameras aimed at the turntable axis (False: all parallel)
+    focal_jitter: float = Field(0.01, ge=0, le=0.2)  # relative, 1 sigma
+    principal_point_jitter_px: float = Field(4.0, ge=0)
+    distortion_k1: float = -0.06
+    distortion_jitter: float = Field(0.02, ge=0)
+    position_jitter_m: float = Field(0.002, ge=0)
+    rotation_jitter_deg: float = Field(0.5, ge=0)
+    color_gain_jitter: float = Field(0.04, ge=0, le=0.5)
+    color_offset_jitter: float = Field(0.01, ge=0, le=0.2)
+    noise_sigma: float = Field(1.5, ge=0)  # grey levels (of 255) of read noise; shot noise is added on top
+    exposure: float = Field(1.0, gt=0)
+    background_bgr: tuple[float, float, float] = (0.80, 0.78, 0.74)
+    antialias: Literal["adaptive", "none", "2x2", "3x3", "4x4"] = "adaptive"
+    depth: bool = False  # the sim cameras also deliver depth (like an OAK camera)
+    timing: SimTiming = Field(default_factory=SimTiming)
+    faults: SimFaults = Field(default_factory=SimFaults)
+
+
+class RigConfig(_Strict):
+    """The whole rig.toml. `source` is the file it came from (or BUILTIN)."""
+
+    rig: RigSection = Field(default_factory=RigSection)
+    cameras: CameraSection = Field(default_factory=CameraSection)
+    turntable: TurntableSection = Field(default_factory=TurntableSection)
+    sim: SimSection = Field(default_factory=SimSection)
+    source: str = BUILTIN
+
+    @model_validator(mode="after")
+    def _views_on_grid(self) -> RigConfig:
+        for name in [*self.cameras.views, *self.sim.faults.disconnect]:
+            view = CameraId.parse(name)
+            if view.row >= self.rig.rows or view.col >= self.rig.cols:
+                raise ValueError(f"view {name} is outside the {self.rig.rows}x{self.rig.cols} grid")
+        return self
+
+    @property
+    def views(self) -> list[CameraId]:
+        """Every camera of the grid, row-major."""
+        return grid_ids(self.rig.rows, self.rig.cols)
+
+    def view_settings(self, view: CameraId) -> dict[str, Any]:
+        """The effective settings of one view: the camera defaults with that view's overrides applied."""
+        settings = self.cameras.model_dump(exclude={"views"})
+        override = self.cameras.views.get(str(view))
+        if override is not None:
+            settings.update({k: v for k, v in override.model_dump().items() if v is not None})
+        return settings
+
+    def with_updates(self, **sections: dict[str, Any]) -> RigConfig:
+        """A copy with some keys of some sections replaced, validated again (e.g. with_updates(sim={"seed": 3}))."""
+        data = self.model_dump()
+        for section, values in sections.items():
+            data[section] = {**data[section], **values}
+        return _validate(data, self.source)
+
+
+def _format_error(error: dict[str, Any]) -> str:
+    location = ".".join(str(part) for part in error["loc"]) or "(top level)"
+    message = error["msg"].removeprefix("Value error, ")
+    if error["type"] == "extra_forbidden":
+        message = "unknown key (check the spelling; see docs/rig-toml.md for the keys)"
+    elif "input" in error and not isinstance(error["input"], dict):
+        message += f" (got {error['input']!r})"
+    return f"{location}: {message}"
+
+
+def _validate(data: dict[str, Any], source: str) -> RigConfig:
+    try:
+        return RigConfig.model_validate({**data, "source": source})
+    except ValidationError as exc:
+        problems = "; ".join(_format_error(e) for e in exc.errors())
+        raise ConfigError(f"invalid rig config {source}: {problems}") from None
+    except ConfigError as exc:
+        raise ConfigError(f"invalid rig config {source}: {exc}") from None
+
+
+def load_config(path: str | os.PathLike[str]) -> RigConfig:
+    """Read and validate a rig.toml file; ConfigError names the file and every bad key."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"rig config {path} does not exist") from None
+    except OSError as exc:
+        raise ConfigError(f"cannot read rig config {path}: {exc.strerror}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"rig config {path} is not valid TOML: {exc}") from None
+    if "source" in data:
+        raise ConfigError(f"invalid rig config {path}: source: unknown key")
+    return _validate(data, str(path))
+
+
+def resolve_config(path: str | os.PathLike[str] | None = None, cwd: Path | None = None) -> RigConfig:
+    """The rig config by DESIGN.md's order: `path`, $RIG_CONFIG, ./rig.toml, the built-in sim rig."""
+    if path:
+        return load_config(path)
+    if os.environ.get("RIG_CONFIG"):
+        return load_config(os.environ["RIG_CONFIG"])
+    local = (cwd or Path.cwd()) / "rig.toml"
+    if local.is_file():
+        return load_config(local)
+    return RigConfig()
+
+
+def default_data_root() -> Path:
+    """$RIG_DATA, else ./rig-data."""
+    return Path(os.environ.get("RIG_DATA") or "rig-data")

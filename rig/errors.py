@@ -1,0 +1,58 @@
+"""The error hierarchy: one base `RigError`; each subclass also inherits the builtin it means."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+
+class RigError(Exception):
+    """Base of every error this project raises on purpose. `str(error)` is a complete user-facing message."""
+
+
+class ConfigError(RigError, ValueError):
+    """A configuration (rig.toml, a CLI argument, a spec string) is invalid; the message names the key and the file."""
+
+
+class DeviceError(RigError, OSError):
+    """A device misbehaved."""
+
+
+class DeviceTimeout(RigError, TimeoutError):
+    """A device did not answer or finish within its time limit."""
+
+
+class CameraDisconnected(DeviceError, ConnectionError):
+    """A camera vanished (unplugged, USB reset)."""
+
+
+class FrameDropped(DeviceError):
+    """A camera delivered no frame for a trigger; a retry may succeed."""
+
+
+class TurntableAlarm(DeviceError):
+    """The turntable controller raised an alarm (limit, stall); it must be homed or reset before moving again."""
+
+
+class StorageError(RigError, OSError):
+    """The capture store could not write (unwritable data root, failed rename)."""
+
+
+class DiskFull(StorageError):
+    """The data root ran out of space; the capture in progress is left marked incomplete."""
+
+
+class CaptureAborted(RigError):
+    """A capture was stopped on request (Ctrl-C, abort); what was written is kept and marked incomplete."""
+
+
+class CaptureExists(StorageError, FileExistsError):
+    """A capture directory already exists; captures are never overwritten."""
+
+
+class CameraErrors(DeviceError):
+    """Several cameras failed in one operation; `failures` maps each failing view to its error."""
+
+    def __init__(self, what: str, failures: Mapping[str, BaseException]):
+        self.failures = dict(sorted(failures.items()))
+        lines = "; ".join(f"{view}: {error}" for view, error in self.failures.items())
+        super().__init__(f"{what} failed on {len(self.failures)} camera(s) [{', '.join(self.failures)}]: {lines}")

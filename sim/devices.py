@@ -1,0 +1,228 @@
+"""Simulated devices implementing the `rig.protocols`: cameras that render the world, and the turntable.
+
+Renders run on a shared thread pool (Embree and most of NumPy release the GIL), so triggering all cameras and then
+waiting renders the array in parallel, as a synchronised trigger would expose it.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
+import numpy as np
+
+from rig.config import RigConfig
+from rig.errors import CameraDisconnected, CaptureAborted, DeviceError, FrameDropped, TurntableAlarm
+from rig.geometry.transforms import rotation_about_axis
+from rig.protocols import Status
+from rig.types import CameraId, Frame
+from sim.array import TABLE_AXIS_WORLD, SimArray
+from sim.render import SceneRenderer
+from sim.scene import Scene
+from sim.sensor import expose
+
+
+class SimWorld:
+    """The shared state of the simulated lab: the array, the scene on the table, the table angle, the render pool."""
+
+    def __init__(self, config: RigConfig, array: SimArray, scene: Scene, workers: int | None = None):
+        self.config = config
+        self.array = array
+        self.scene = scene
+        self.renderer = SceneRenderer(scene, config.sim.background_bgr, config.sim.antialias)
+        self.table_deg = 0.0
+        self._lock = threading.Lock()
+        self.executor = ThreadPoolExecutor(max_workers=workers or _cpu_count(), thread_name_prefix="sim-render")
+
+    def render(self, view: CameraId, table_deg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Noiseless colour (H, W, 3) float32, depth (H, W) float32 metres and mask (H, W) bool of one camera."""
+        truth = self.array.cameras[view]
+        T_rig_table = self.array.T_rig_table(table_deg)
+        R_table_world = rotation_about_axis(TABLE_AXIS_WORLD, np.radians(table_deg)).T
+        rendered = self.renderer.render(truth.camera, truth.camera.T_cam_rig @ T_rig_table, R_table_world)
+        return rendered.color, rendered.depth, rendered.mask
+
+    def close(self) -> None:
+        self.executor.shutdown(wait=True, cancel_futures=True)
+
+
+def _cpu_count() -> int:
+    import os
+
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
+
+
+class SimCamera:
+    """One simulated camera (implements rig.protocols.Camera)."""
+
+    def __init__(self, world: SimWorld, view: CameraId, index: int):
+        self.world = world
+        self.view = view
+        self.index = index
+        self.settings = world.config.view_settings(view)
+        self.sequence = 0
+        self._last: Status | None = None
+        faults = world.config.sim.faults
+        self._disconnects_after = faults.disconnect_after if str(view) in faults.disconnect else None
+        self._staged = False
+
+    @property
+    def name(self) -> str:
+        return f"sim-camera-{self.view}"
+
+    @property
+    def camera_id(self) -> CameraId:
+        return self.view
+
+    def stage(self) -> None:
+        self._staged = True
+
+    def unstage(self) -> None:
+        self._staged = False
+
+    def read_configuration(self) -> dict[str, Any]:
+        """The settings as the sim device reports them (what a real driver reads back)."""
+        connected = self._disconnects_after is None or self.sequence < self._disconnects_after
+        return {
+            "device": f"sim://camera/{self.view}",
+            "width": self.settings["width"],
+            "height": self.settings["height"],
+            "fps": self.settings["fps"],
+            "pixel_format": "RGB24 (sim, stored as PNG)",
+            "exposure_us": self.settings["exposure_us"],
+            "gain": self.settings["gain"],
+            "white_balance_k": self.settings["white_balance_k"],
+            "state": "streaming" if self._staged else ("idle" if connected else "disconnected"),
+        }
+
+    def trigger(self) -> Status:
+        """Expose one frame at the table's current angle; the status completes with the Frame."""
+        sequence = self.sequence
+        self.sequence += 1
+        status = Status(f"exposure of camera {self.view}")
+        if self._disconnects_after is not None and sequence >= self._disconnects_after:
+            status.set_exception(CameraDisconnected(f"camera {self.view} disconnected (sim fault: device vanished)"))
+            self._last = status
+            return status
+        sim = self.world.config.sim
+        rng = np.random.default_rng([sim.seed, 0xF4A3E, self.index, sequence])
+        if sim.timing.drop_rate and rng.random() < sim.timing.drop_rate:
+            status.set_exception(FrameDropped(f"camera {self.view} delivered no frame for trigger {sequence}"))
+            self._last = status
+            return status
+        trigger_ns = time.monotonic_ns()
+        jitter_ns = int(rng.normal(0.0, sim.timing.jitter_us * 1e3))
+        table_deg = self.world.table_deg
+        exposure_scale = sim.exposure * self.settings["exposure_us"] / 10000.0 * self.settings["gain"]
+
+        def work() -> None:
+            try:
+                color, depth, mask = self.world.render(self.view, table_deg)
+                truth = self.world.array.cameras[self.view]
+                image = expose(color, truth.color_gain, truth.color_offset, exposure_scale, sim.noise_sigma, rng)
+                frame = Frame(
+                    camera=self.view,
+                    image=image,
+                    timestamp_ns=trigger_ns + int(self.settings["exposure_us"] * 500) + jitter_ns,
+                    sequence=sequence,
+                    depth=depth if sim.depth else None,
+                    metadata={"turntable_deg": table_deg},
+                    truth={"depth": depth, "mask": mask},
+                )
+                status.set_finished(frame)
+            except BaseException as exc:  # reported through the status, never lost in the pool
+                status.set_exception(exc if isinstance(exc, Exception) else DeviceError(str(exc)))
+
+        self.world.executor.submit(work)
+        self._last = status
+        return status
+
+    def read(self) -> Frame:
+        """The frame of the last completed trigger."""
+        if self._last is None:
+            raise DeviceError(f"camera {self.view}: read() before any trigger()")
+        return self._last.wait(self.settings["read_timeout_s"])
+
+
+class SimTurntable:
+    """The simulated turntable (implements rig.protocols.Turntable), in degrees, with optional alarm fault."""
+
+    def __init__(self, world: SimWorld):
+        self.world = world
+        self.homed = False
+        self.state = "idle"
+        self._alarm_deg = world.config.sim.faults.turntable_alarm_deg
+        self._speed = world.config.sim.timing.degrees_per_s
+        self._moving: Status | None = None
+        self._cancel = threading.Event()
+
+    @property
+    def name(self) -> str:
+        return "sim-turntable"
+
+    def locate(self) -> float:
+        return self.world.table_deg
+
+    def status(self) -> dict[str, Any]:
+        return {"state": self.state, "homed": self.homed, "position_deg": self.world.table_deg, "port": "sim://"}
+
+    def home(self) -> Status:
+        if self.state == "estop":
+            return _failed(TurntableAlarm("turntable is e-stopped; clear the e-stop before homing"))
+        self.world.table_deg = 0.0
+        self.homed = True
+        self.state = "idle"
+        return Status.finished(0.0, "turntable homing")
+
+    def set(self, value: float) -> Status:
+        """Move to `value` degrees (absolute)."""
+        if self.state in ("alarm", "estop"):
+            return _failed(TurntableAlarm(f"turntable is in {self.state} state; home it (rig turntable home) first"))
+        if not self.homed:
+            return _failed(TurntableAlarm("turntable is not homed; home it before moving (rig turntable home)"))
+        start = self.world.table_deg
+        target = float(value)
+        status = Status(f"turntable move to {target:g} deg", on_cancel=self._cancel.set)
+        if self._alarm_deg is not None and min(start, target) <= self._alarm_deg <= max(start, target):
+            self.world.table_deg = self._alarm_deg
+            self.state = "alarm"
+            self.homed = False
+            status.set_exception(TurntableAlarm(f"turntable alarm at {self._alarm_deg:g} deg (sim fault: hard limit)"))
+            return status
+        if self._speed <= 0:
+            self.world.table_deg = target
+            status.set_finished(target)
+            return status
+        self.state = "moving"
+        self._cancel.clear()
+
+        def move() -> None:
+            duration = abs(target - start) / self._speed
+            began = time.monotonic()
+            while not self._cancel.is_set():
+                fraction = min((time.monotonic() - began) / duration, 1.0) if duration else 1.0
+                self.world.table_deg = start + (target - start) * fraction
+                if fraction >= 1.0:
+                    self.state = "idle"
+                    status.set_finished(target)
+                    return
+                time.sleep(0.01)
+            self.state = "idle" if self.state == "moving" else self.state
+            status.set_exception(CaptureAborted(f"turntable move to {target:g} deg was stopped"))
+
+        threading.Thread(target=move, name="sim-turntable", daemon=True).start()
+        self._moving = status
+        return status
+
+    def stop(self, emergency: bool = False) -> None:
+        self._cancel.set()
+        if emergency:
+            self.state = "estop"
+
+
+def _failed(error: Exception) -> Status:
+    status = Status()
+    status.set_exception(error)
+    return status

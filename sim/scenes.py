@@ -1,0 +1,41 @@
+"""Scenes by name: `person` (synthetic subject N), `sphere`, `torus`, `chair`, `board`, or a mesh file path."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from rig.errors import ConfigError
+from sim.scene import Scene
+
+SCENE_NAMES = ("person", "sphere", "torus", "chair", "board")
+
+
+def make_scene(name: str = "person", subject: int | None = None) -> Scene:
+    """The scene `name` (a mesh file when it is a path); `person` needs the subject number (N >= 1)."""
+    if name == "person":
+        if subject is None:
+            raise ConfigError("the person scene needs a subject number (--subject N, N >= 1)")
+        from sim.heads import make_head
+
+        return make_head(subject)
+    if name == "sphere":
+        from sim.objects import make_sphere
+
+        return make_sphere()
+    if name == "torus":
+        from sim.objects import make_torus
+
+        return make_torus()
+    if name == "chair":
+        from sim.objects import make_chair
+
+        return make_chair()
+    if name == "board":
+        from sim.board import make_board_scene
+
+        return make_board_scene()
+    if Path(name).suffix:
+        from sim.objects import load_mesh_scene
+
+        return load_mesh_scene(name)
+    raise ConfigError(f"--sim-scene {name!r}: unknown scene; choose one of {', '.join(SCENE_NAMES)} or a mesh file")

@@ -1,0 +1,48 @@
+"""Shared fixtures: small simulated rigs (fast) and temporary data roots."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+from rig.config import RigConfig
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+
+
+def small_config(rows: int = 2, cols: int = 3, width: int = 160, height: int = 120, **sim: object) -> RigConfig:
+    """A small sim rig: few cameras at low resolution, same optics as the default (wider spacing keeps the baseline)."""
+    return RigConfig().with_updates(
+        rig={"rows": rows, "cols": cols, "name": "test-rig"},
+        cameras={"width": width, "height": height},
+        sim={"column_spacing_m": 0.12, "row_spacing_m": 0.12, **sim},
+    )
+
+
+@pytest.fixture
+def config() -> RigConfig:
+    return small_config()
+
+
+@pytest.fixture
+def data_root(tmp_path: Path) -> Path:
+    return tmp_path / "rig-data"
+
+
+@pytest.fixture
+def shared() -> Path:
+    if not SHARED.is_dir():
+        pytest.skip(f"../shared is absent ({SHARED}); the real-data tests need it")
+    return SHARED
+
+
+@pytest.fixture
+def clean_env(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> dict[str, str]:
+    """Environment for CLI subprocesses: no RIG_* settings leak in, a temp working directory."""
+    for key in list(os.environ):
+        if key.startswith("RIG_"):
+            monkeypatch.delenv(key)
+    monkeypatch.chdir(tmp_path)
+    return dict(os.environ)

@@ -12,12 +12,15 @@ from rig.config import RigConfig
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 
 
-def small_config(rows: int = 2, cols: int = 3, width: int = 160, height: int = 120, **sim: object) -> RigConfig:
-    """A small sim rig: few cameras at low resolution, same optics as the default (wider spacing keeps the baseline)."""
+def small_config(
+    rows: int = 2, cols: int = 3, width: int = 160, height: int = 120, sim: dict | None = None
+) -> RigConfig:
+    """A small sim rig: few cameras at low resolution, same optics as the default (wider spacing keeps the baseline).
+    `sim` overrides keys of the [sim] section."""
     return RigConfig().with_updates(
         rig={"rows": rows, "cols": cols, "name": "test-rig"},
         cameras={"width": width, "height": height},
-        sim={"column_spacing_m": 0.12, "row_spacing_m": 0.12, **sim},
+        sim={"column_spacing_m": 0.12, "row_spacing_m": 0.12, **(sim or {})},
     )
 
 

@@ -120,9 +120,10 @@ def icosphere(radius: float, subdivisions: int = 4) -> TriangleMesh:
 
 
 def sagitta(mesh: TriangleMesh, radius: float, center: np.ndarray) -> float:
-    """How far the faceted sphere lies inside the true one at most (at the faces' centroids), plus float32 rounding."""
-    centroids = mesh.triangles.mean(axis=1) - center
-    return float(radius - np.linalg.norm(centroids, axis=1).min()) + 2e-6
+    """How far the faceted sphere lies inside the true one at most (no face plane is nearer the centre than
+    radius - sagitta), plus float32 rounding."""
+    plane_distance = np.abs(np.sum(mesh.face_normals * (mesh.triangles[:, 0] - center), axis=1))
+    return float(radius - plane_distance.min()) + 2e-6
 
 
 def test_ray_cast_hits_a_sphere_where_geometry_says() -> None:

@@ -1,0 +1,122 @@
+"""The runner on the simulated rig: complete captures, sweeps, retries, failures, abort, a full disk."""
+
+from __future__ import annotations
+
+import json
+import threading
+
+import cv2
+import numpy as np
+import pytest
+
+from capture.plans import light_field_plan, sweep_plan
+from capture.runner import Runner
+from capture.store import CaptureStore, LocalSink, read_manifest, verify_capture
+from rig.errors import CameraErrors, CaptureAborted, DiskFull, TurntableAlarm
+from sim.faults import QuotaSink
+from sim.rig import build_sim_rig
+from tests.conftest import small_config
+
+
+def run(config, data_root, plan=None, scene="sphere", sink=None, **runner_options):
+    events = []
+    store = CaptureStore(data_root, sink=sink)
+    with build_sim_rig(config, scene) as devices:
+        runner = Runner(devices, store, on_event=events.append, **runner_options)
+        result = runner.run(plan or light_field_plan(), 12, {"scene": {"name": scene}})
+    return result, events, store
+
+
+def test_light_field_capture_is_complete_with_checksums_and_ground_truth(config, data_root) -> None:
+    result, events, store = run(config, data_root)
+    manifest = read_manifest(result.capture_dir)
+    assert manifest["complete"] is True and manifest["status"] == "complete"
+    assert result.capture_dir.parent == data_root / "subjects" / "0012" / "captures"
+    (frameset,) = manifest["framesets"]
+    assert sorted(frameset["views"]) == sorted(str(v) for v in config.views)
+    for required in ("subject", "capture_id", "backend", "created", "complete", "calibration_id", "camera_settings",
+                     "software", "framesets"):
+        assert required in manifest
+    assert set(manifest["camera_settings"]) == set(frameset["views"])
+    assert verify_capture(result.capture_dir) == []
+    cameras = json.loads((result.capture_dir / "ground_truth/cameras.json").read_text())
+    assert set(cameras["cameras"]) == set(frameset["views"])
+    assert {"K", "dist", "R_cam_rig", "t_cam_rig", "image_size"} <= set(cameras["cameras"]["r0c0"])
+    mask = cv2.imread(str(result.capture_dir / "ground_truth/masks/000/r0c0.png"), cv2.IMREAD_UNCHANGED)
+    image = cv2.imread(str(result.capture_dir / frameset["views"]["r0c0"]["path"]))
+    assert mask.shape == image.shape[:2] and 0 < (mask > 0).mean() < 1
+    assert (result.capture_dir / "ground_truth/scene.ply").stat().st_size > 1000
+    kinds = [e.kind for e in events]
+    assert kinds[0] == "start" and kinds[-1] == "done" and kinds.count("frame") == len(config.views)
+    assert events[-1].frames_done == events[-1].frames_total == len(config.views)
+    row = store.catalog.capture(result.capture_id)
+    assert row["complete"] == 1 and row["views"] == len(config.views)
+
+
+def test_sweep_turns_the_table_between_framesets(config, data_root) -> None:
+    result, events, _ = run(config, data_root, sweep_plan(0, 90, 30))
+    manifest = read_manifest(result.capture_dir)
+    assert [f["turntable_deg"] for f in manifest["framesets"]] == [0, 30, 60]
+    scene = json.loads((result.capture_dir / "ground_truth/scene.json").read_text())
+    assert list(scene["framesets"]) == ["000", "001", "002"]
+    T0 = np.array(scene["framesets"]["000"]["T_rig_table"])
+    T1 = np.array(scene["framesets"]["001"]["T_rig_table"])
+    angle = np.degrees(np.arccos((np.trace(T0[:3, :3].T @ T1[:3, :3]) - 1) / 2))
+    assert angle == pytest.approx(30.0)
+    first = cv2.imread(str(result.capture_dir / "frames/000/r0c0.png")).astype(int)
+    second = cv2.imread(str(result.capture_dir / "frames/001/r0c0.png")).astype(int)
+    assert np.abs(first - second).mean() > 1.0  # the textured sphere turned
+    assert sum(e.kind == "move" for e in events) >= 3
+
+
+def test_dropped_frames_are_retried(data_root) -> None:
+    config = small_config(sim={"timing": {"drop_rate": 0.3}})
+    result, events, _ = run(config, data_root, sweep_plan(0, 90, 30), retries=6)  # 18 triggers, ~5 drops
+    manifest = read_manifest(result.capture_dir)
+    assert manifest["complete"] and verify_capture(result.capture_dir) == []
+    retries = sum(f["retries"] for f in manifest["framesets"])
+    assert retries == sum(e.kind == "retry" for e in events) > 0
+
+
+def test_a_disconnected_camera_fails_the_capture_naming_it(data_root) -> None:
+    config = small_config(sim={"faults": {"disconnect": ["r1c2", "r0c0"]}})
+    with pytest.raises(CameraErrors) as error:
+        run(config, data_root)
+    assert error.value.failures.keys() == {"r0c0", "r1c2"}
+    assert "r0c0" in str(error.value) and "r1c2" in str(error.value)
+    manifest = read_manifest(error.value.capture_dir)
+    assert manifest["complete"] is False and manifest["status"] == "failed" and "r1c2" in manifest["error"]
+
+
+def test_turntable_alarm_mid_sweep_leaves_an_incomplete_capture(data_root) -> None:
+    config = small_config(sim={"faults": {"turntable_alarm_deg": 45.0}})
+    with pytest.raises(TurntableAlarm) as error:
+        run(config, data_root, sweep_plan(0, 90, 30))
+    manifest = read_manifest(error.value.capture_dir)
+    assert manifest["complete"] is False
+    assert [f["index"] for f in manifest["framesets"]] == [0, 1]  # what was captured before the alarm is kept
+
+
+def test_full_disk_fails_cleanly_and_the_next_capture_works(config, data_root) -> None:
+    with pytest.raises(DiskFull) as error:
+        run(config, data_root, sink=QuotaSink(LocalSink(), 60_000))
+    assert str(data_root) in str(error.value) and "incomplete" in str(error.value)
+    manifest = read_manifest(error.value.capture_dir)
+    assert manifest["complete"] is False
+    result, _, _ = run(config, data_root)
+    assert read_manifest(result.capture_dir)["complete"]
+
+
+def test_abort_from_another_thread(data_root) -> None:
+    config = small_config(sim={"timing": {"degrees_per_s": 60.0}})
+    store = CaptureStore(data_root)
+    with build_sim_rig(config, "sphere") as devices:
+        runner = Runner(devices, store)
+        threading.Timer(0.3, runner.abort, args=("operator pressed stop",)).start()
+        with pytest.raises(CaptureAborted, match="operator pressed stop") as error:
+            runner.run(sweep_plan(0, 360, 30), 12)
+    assert "complete: false" in str(error.value)
+    (directory,) = (data_root / "subjects/0012/captures").iterdir()
+    manifest = read_manifest(directory)
+    assert manifest["status"] == "aborted" and manifest["complete"] is False
+    assert len(manifest["framesets"]) < 12

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import sqlite3
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -67,11 +68,12 @@ CAPTURE_COLUMNS = (
 
 
 class Catalog:
-    """A connection to the catalog; one per thread. Every write is one transaction."""
+    """A connection to the catalog, usable from any thread (calls are serialised). Every write is one transaction."""
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
-        self._connection = sqlite3.connect(self.path, timeout=30.0, isolation_level=None)
+        self._lock = threading.RLock()
+        self._connection = sqlite3.connect(self.path, timeout=30.0, isolation_level=None, check_same_thread=False)
         self._connection.row_factory = sqlite3.Row
         self._connection.execute("PRAGMA journal_mode=WAL")
         self._connection.execute("PRAGMA foreign_keys=ON")
@@ -84,21 +86,25 @@ class Catalog:
     @contextmanager
     def transaction(self) -> Iterator[sqlite3.Connection]:
         """BEGIN IMMEDIATE ... COMMIT (ROLLBACK on error)."""
-        self._connection.execute("BEGIN IMMEDIATE")
-        try:
-            yield self._connection
-        except BaseException:
-            self._connection.execute("ROLLBACK")
-            raise
-        self._connection.execute("COMMIT")
+        with self._lock:
+            self._connection.execute("BEGIN IMMEDIATE")
+            try:
+                yield self._connection
+            except BaseException:
+                self._connection.execute("ROLLBACK")
+                raise
+            self._connection.execute("COMMIT")
 
     def close(self) -> None:
-        self._connection.close()
+        with self._lock:
+            self._connection.close()
 
     def record_capture(self, row: dict[str, Any]) -> None:
         """Insert or update one capture (and its subject) in one transaction."""
         values = {column: row.get(column) for column in CAPTURE_COLUMNS}
         values["complete"] = int(bool(values["complete"]))
+        values["framesets"] = values["framesets"] or 0
+        values["views"] = values["views"] or 0
         with self.transaction() as db:
             if values["subject"] is not None:
                 db.execute(
@@ -123,10 +129,12 @@ class Catalog:
         if limit is not None:
             query += " LIMIT ?"
             parameters.append(int(limit))
-        return [dict(row) for row in self._connection.execute(query, parameters)]
+        with self._lock:
+            return [dict(row) for row in self._connection.execute(query, parameters)]
 
     def capture(self, capture_id: str) -> dict[str, Any] | None:
-        row = self._connection.execute("SELECT * FROM captures WHERE capture_id = ?", (capture_id,)).fetchone()
+        with self._lock:
+            row = self._connection.execute("SELECT * FROM captures WHERE capture_id = ?", (capture_id,)).fetchone()
         return dict(row) if row else None
 
     def rebuild(self, data_root: Path) -> int:
@@ -136,10 +144,11 @@ class Catalog:
             data_root.glob("calibration-captures/*/manifest.json")
         ):
             try:
-                manifest = json.loads(manifest_path.read_text())
-            except (OSError, json.JSONDecodeError):
-                continue
-            self.record_capture(capture_row(manifest, manifest_path.parent.relative_to(data_root)))
+                manifest = json.loads(manifest_path.read_bytes())
+                row = capture_row(manifest, manifest_path.parent.relative_to(data_root))
+            except (OSError, ValueError, KeyError, TypeError, AttributeError):
+                continue  # not a readable capture manifest: leave it out of the index
+            self.record_capture(row)
             count += 1
         return count
 

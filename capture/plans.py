@@ -73,18 +73,29 @@ def parse_sweep(spec: str) -> tuple[float, float, float]:
         start, stop, step = (float(p) for p in parts)
     except ValueError:
         raise ConfigError(f"--sweep {spec!r}: START, STOP and STEP must be numbers (degrees), e.g. 0:360:10") from None
+    expected = "expected START:STOP:STEP in degrees, e.g. 0:360:10"
     if not all(math.isfinite(v) for v in (start, stop, step)):
-        raise ConfigError(f"--sweep {spec!r}: values must be finite")
+        raise ConfigError(f"--sweep {spec!r}: values must be finite ({expected})")
     if step == 0 or (stop - start) / step <= 0:
-        raise ConfigError(f"--sweep {spec!r}: STEP must be non-zero and move from START towards STOP")
-    if abs(stop - start) / abs(step) > 3600:
-        raise ConfigError(f"--sweep {spec!r}: more than 3600 framesets; use a larger STEP")
+        raise ConfigError(f"--sweep {spec!r}: STEP must be non-zero and move from START towards STOP ({expected})")
+    count = _sweep_count(start, stop, step)
+    if count > 3600:
+        raise ConfigError(f"--sweep {spec!r}: {count} framesets is more than 3600; use a larger STEP ({expected})")
     return start, stop, step
+
+
+def _sweep_count(start: float, stop: float, step: float) -> int:
+    """How many angles start + i * step lie before stop (Python's range rule, with a little float tolerance so that
+    0:360:10 stops at 350); a non-empty span always holds its start."""
+    span = (stop - start) / step
+    return max(1, math.ceil(span - 1e-9)) if span > 0 else 0
 
 
 def sweep_plan(start: float, stop: float, step: float) -> CapturePlan:
     """A turntable sweep: for each angle start, start+step, ... (stop excluded): move, then acquire."""
-    count = math.ceil((stop - start) / step - 1e-9)
+    count = _sweep_count(start, stop, step)
+    if count < 1:
+        raise ConfigError(f"sweep {start:g}:{stop:g}:{step:g} gives no frameset")
     steps: list[Step] = []
     for index in range(count):
         steps += [Move(round(start + index * step, 9)), Acquire(index)]

@@ -181,6 +181,8 @@ class Runner:
             if time.monotonic() > deadline:
                 status.cancel()
                 raise DeviceTimeout(f"{what} did not finish within {timeout_s:g} s")
+        if not status.success:
+            self._check_abort()  # a device stopped by abort() reports the abort, not its own side of it
         return status.wait(0)
 
     def _wait_future(self, future: Future) -> Any:

@@ -118,7 +118,7 @@ class CaptureStore:
     """The data root: creates captures and keeps the catalog."""
 
     def __init__(self, root: str | Path, sink: FileSink | None = None, durable: bool = True):
-        self.root = Path(root)
+        self.root = Path(root).absolute()
         self.sink = sink or LocalSink()
         self.durable = durable
         try:
@@ -164,7 +164,11 @@ class CaptureStore:
         return self.root / "subjects" / f"{subject:04d}" / "captures"
 
     def begin(self, subject: int | None, kind: str, backend: str, info: dict[str, Any]) -> CaptureWriter:
-        """Create a new capture directory and its incomplete manifest. subject None = a calibration capture."""
+        """Create a new capture directory and its incomplete manifest. subject None = a calibration capture.
+
+        `info` adds keys to the manifest (rig, scene, plan, camera_settings, ...); it cannot override the ones the
+        store owns (ids, status, timestamps)."""
+        info = dict(info)
         created = now_iso()
         capture_id = f"{created[:19].replace('-', '').replace(':', '')}-{secrets.token_hex(3)}"
         directory = self.capture_parent(subject) / capture_id
@@ -176,6 +180,7 @@ class CaptureStore:
         except OSError as exc:
             raise _storage_error(exc, directory, self.root) from None
         manifest = {
+            **info,
             "format": MANIFEST_FORMAT,
             "subject": subject,
             "capture_id": capture_id,
@@ -189,7 +194,6 @@ class CaptureStore:
             "calibration_id": info.pop("calibration_id", None),
             "software": {"name": "rig", "version": rig.__version__, "python": sys.version.split()[0]},
             "depth_scale_m": DEPTH_SCALE_M,
-            **info,
             "framesets": [],
         }
         writer = CaptureWriter(self, directory, manifest)
@@ -375,10 +379,10 @@ def read_manifest(capture_dir: str | Path) -> dict[str, Any]:
     """Load a capture's manifest.json; StorageError naming the file when it is missing or unreadable."""
     path = Path(capture_dir) / "manifest.json"
     try:
-        return json.loads(path.read_text())
+        return json.loads(path.read_bytes())
     except FileNotFoundError:
         raise StorageError(f"{path} does not exist: {Path(capture_dir)} is not a capture directory") from None
-    except (OSError, json.JSONDecodeError) as exc:
+    except (OSError, ValueError) as exc:  # ValueError: not JSON, or not UTF-8
         raise StorageError(f"cannot read {path}: {exc}") from None
 
 

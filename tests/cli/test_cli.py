@@ -1,0 +1,210 @@
+"""The `rig` command as an operator runs it: real subprocesses, real files, bad input, Ctrl-C."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+SMALL_RIG = """
+[rig]
+name = "cli-test"
+rows = 2
+cols = 3
+[cameras]
+width = 160
+height = 120
+[sim]
+column_spacing_m = 0.12
+row_spacing_m = 0.12
+"""
+
+
+def rig(*args: str, cwd: Path, env: dict | None = None, check: bool = True) -> subprocess.CompletedProcess:
+    process = subprocess.run(
+        [sys.executable, "-m", "rig", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=300
+    )
+    if check and process.returncode != 0:
+        raise AssertionError(f"rig {' '.join(args)} failed ({process.returncode}):\n{process.stderr}")
+    return process
+
+
+def last_json(process: subprocess.CompletedProcess) -> dict:
+    return json.loads(process.stdout.strip().splitlines()[-1])
+
+
+@pytest.fixture
+def small_rig(tmp_path: Path, clean_env) -> Path:
+    path = tmp_path / "small.toml"
+    path.write_text(SMALL_RIG)
+    return path
+
+
+def test_help_lists_commands_and_every_command_takes_json(tmp_path: Path, clean_env) -> None:
+    out = rig("--help", cwd=tmp_path).stdout
+    for command in ("capture", "probe", "captures"):
+        assert command in out
+    for command in (["capture"], ["probe"], ["captures", "list"], ["captures", "show"]):
+        assert "--json" in rig(*command, "--help", cwd=tmp_path).stdout
+
+
+def test_default_capture_of_subject_12_is_a_complete_48_view_light_field(tmp_path: Path, clean_env) -> None:
+    """The README's main job: `rig capture --subject 12` on the built-in simulated 6x8 rig."""
+    result = last_json(rig("capture", "--subject", "12", "--json", cwd=tmp_path))
+    directory = Path(result["capture_dir"])
+    assert directory.is_relative_to(tmp_path / "rig-data" / "subjects" / "0012" / "captures")
+    assert result["subject"] == 12 and result["framesets"] == 1 and result["elapsed_s"] > 0
+    manifest = json.loads((directory / "manifest.json").read_text())
+    assert manifest["complete"] and len(manifest["framesets"][0]["views"]) == 48
+    image = cv2.imread(str(directory / "frames/000/r2c3.png"))
+    assert image.shape == (480, 640, 3)
+    for name in ("cameras.json", "scene.json", "scene.ply"):
+        assert (directory / "ground_truth" / name).is_file()
+    assert len(list((directory / "ground_truth/masks/000").glob("*.png"))) == 48
+    shown = last_json(rig("captures", "show", result["capture_id"], "--verify", "--json", cwd=tmp_path))
+    assert shown["problems"] == [] and shown["complete"] is True
+    listed = last_json(rig("captures", "list", "--json", cwd=tmp_path))
+    assert [c["capture_id"] for c in listed["captures"]] == [result["capture_id"]]
+
+
+def test_same_subject_and_seed_give_identical_images_and_subjects_differ(tmp_path: Path, small_rig: Path) -> None:
+    def capture(subject: str, seed: str) -> Path:
+        args = ("capture", "--subject", subject, "--rig", str(small_rig), "--seed", seed, "--json")
+        return Path(last_json(rig(*args, cwd=tmp_path))["capture_dir"])
+
+    def images(directory: Path) -> list[np.ndarray]:
+        return [cv2.imread(str(p)) for p in sorted((directory / "frames/000").glob("*.png"))]
+
+    first, again, other = capture("12", "3"), capture("12", "3"), capture("13", "3")
+    assert first != again  # a new capture never reuses a directory
+    for a, b in zip(images(first), images(again), strict=True):
+        np.testing.assert_array_equal(a, b)
+    differences = [np.abs(a.astype(int) - b.astype(int)).mean() for a, b in zip(images(first), images(other),
+                                                                               strict=True)]
+    assert min(differences) > 3.0  # a different person, not just noise (noise alone gives ~1.5)
+    mask_12 = cv2.imread(str(first / "ground_truth/masks/000/r0c1.png"), cv2.IMREAD_UNCHANGED) > 0
+    mask_13 = cv2.imread(str(other / "ground_truth/masks/000/r0c1.png"), cv2.IMREAD_UNCHANGED) > 0
+    assert (mask_12 != mask_13).mean() > 0.005  # different head shapes
+
+
+@pytest.mark.parametrize("subject", ["0", "-3", "abc", "1.5", ""])
+def test_subject_must_be_a_positive_integer(tmp_path: Path, small_rig: Path, subject: str) -> None:
+    process = rig("capture", "--subject", subject, "--rig", str(small_rig), "--json", cwd=tmp_path, check=False)
+    assert process.returncode == 1
+    assert "positive integer" in process.stderr and "Traceback" not in process.stderr
+    assert last_json(process)["ok"] is False
+    assert not (tmp_path / "rig-data" / "subjects").exists()
+
+
+@pytest.mark.parametrize(
+    ("toml", "expected"),
+    [
+        ("[rig]\nbackend = 'webcam'\n", ["rig.backend", "webcam", "sim, v4l2, oak"]),
+        ("[sim]\nnoise_sigma = 'loud'\n", ["sim.noise_sigma", "loud"]),
+        ("[rig]\nbackend = 'v4l2'\n", ["v4l2", "no driver"]),
+    ],
+)
+def test_bad_rig_config_names_the_key_and_the_file(tmp_path: Path, clean_env, toml: str, expected: list) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text(toml)
+    process = rig("capture", "--subject", "1", "--rig", str(path), cwd=tmp_path, check=False)
+    assert process.returncode == 1 and "Traceback" not in process.stderr
+    assert str(path) in process.stderr
+    for text in expected:
+        assert text in process.stderr
+
+
+def test_bad_sweep_spec_and_scene(tmp_path: Path, small_rig: Path) -> None:
+    process = rig("capture", "-s", "1", "--rig", str(small_rig), "--sweep", "0:360", cwd=tmp_path, check=False)
+    assert process.returncode == 1 and "START:STOP:STEP" in process.stderr
+    process = rig("capture", "-s", "1", "--rig", str(small_rig), "--sim-scene", "teapot", cwd=tmp_path, check=False)
+    assert process.returncode == 1 and "teapot" in process.stderr and "sphere" in process.stderr
+
+
+def test_unwritable_data_root(tmp_path: Path, small_rig: Path) -> None:
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a directory")
+    for data in (blocker, blocker / "below"):
+        process = rig("capture", "-s", "1", "--rig", str(small_rig), "--data", str(data), cwd=tmp_path, check=False)
+        assert process.returncode == 1 and "Traceback" not in process.stderr
+        assert str(blocker) in process.stderr
+
+
+def test_full_disk_fault_fails_with_a_clear_error_and_keeps_the_capture_incomplete(
+    tmp_path: Path, small_rig: Path
+) -> None:
+    full = tmp_path / "full.toml"
+    full.write_text(SMALL_RIG + "[sim.faults]\ndisk_full_after_mb = 0.05\n")
+    process = rig("capture", "-s", "2", "--rig", str(full), "--json", cwd=tmp_path, check=False)
+    assert process.returncode == 1 and "full" in process.stderr
+    manifest = json.loads((Path(last_json(process)["capture_dir"]) / "manifest.json").read_text())
+    assert manifest["complete"] is False
+    assert rig("capture", "-s", "2", "--rig", str(small_rig), cwd=tmp_path).returncode == 0
+
+
+def test_ctrl_c_mid_capture_leaves_it_incomplete_and_the_next_capture_works(tmp_path: Path, small_rig: Path) -> None:
+    slow = tmp_path / "slow.toml"
+    slow.write_text(SMALL_RIG + "[sim.timing]\ndegrees_per_s = 40.0\n")
+    process = subprocess.Popen(
+        [sys.executable, "-m", "rig", "capture", "-s", "5", "--rig", str(slow), "--sweep", "0:360:30", "--json"],
+        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    captures = tmp_path / "rig-data" / "subjects" / "0005" / "captures"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not list(captures.glob("*/frames/000/*.png")):
+        time.sleep(0.05)
+    assert list(captures.glob("*/frames/000/*.png")), "the capture never started"
+    process.send_signal(signal.SIGINT)
+    stdout, stderr = process.communicate(timeout=60)
+    assert process.returncode == 130, stderr
+    assert "interrupted" in stderr and "Traceback" not in stderr
+    (directory,) = captures.iterdir()
+    manifest = json.loads((directory / "manifest.json").read_text())
+    assert manifest["complete"] is False and manifest["status"] == "aborted"
+    assert json.loads(stdout.strip().splitlines()[-1])["ok"] is False
+    done = last_json(rig("capture", "-s", "5", "--rig", str(small_rig), "--json", cwd=tmp_path))
+    assert json.loads((Path(done["capture_dir"]) / "manifest.json").read_text())["complete"] is True
+    listed = last_json(rig("captures", "list", "--subject", "5", "--json", cwd=tmp_path))
+    assert sorted(c["status"] for c in listed["captures"]) == ["aborted", "complete"]
+
+
+def test_probe_lists_the_configured_devices(tmp_path: Path, clean_env) -> None:
+    result = last_json(rig("probe", "--json", cwd=tmp_path))
+    assert result["backend"] == "sim" and len(result["cameras"]) == 48
+    assert result["cameras"]["r5c7"]["width"] == 640 and result["turntable"]["homed"] is False
+
+
+def test_mesh_file_scene_from_real_data(tmp_path: Path, small_rig: Path, shared: Path) -> None:
+    """A real proxy mesh (the lumigraph-cube's, COLMAP units) scaled to 15 cm and captured as --sim-scene FILE."""
+    import trimesh
+
+    mesh = trimesh.load(shared / "data/lumigraph-cube/proxy.obj", force="mesh", process=False)
+    unscaled = tmp_path / "cube-colmap-units.ply"
+    mesh.export(unscaled)
+    process = rig("capture", "-s", "3", "--rig", str(small_rig), "--sim-scene", str(unscaled), cwd=tmp_path,
+                  check=False)
+    assert process.returncode == 1 and "metres" in process.stderr
+    mesh.apply_translation(-mesh.bounds.mean(axis=0))
+    mesh.apply_scale(0.15 / mesh.extents.max())
+    scaled = tmp_path / "cube.ply"
+    mesh.export(scaled)
+    args = ("capture", "-s", "3", "--rig", str(small_rig), "--sim-scene", str(scaled), "--json")
+    directory = Path(last_json(rig(*args, cwd=tmp_path))["capture_dir"])
+    mask = cv2.imread(str(directory / "ground_truth/masks/000/r0c0.png"), cv2.IMREAD_UNCHANGED) > 0
+    assert 0.02 < mask.mean() < 0.8
+    assert json.loads((directory / "manifest.json").read_text())["scene"]["name"] == "cube"
+
+
+def test_environment_defaults_for_data_root_and_config(tmp_path: Path, small_rig: Path) -> None:
+    env = {**os.environ, "RIG_DATA": str(tmp_path / "elsewhere"), "RIG_CONFIG": str(small_rig)}
+    result = last_json(rig("capture", "-s", "4", "--json", cwd=tmp_path, env=env))
+    assert Path(result["capture_dir"]).is_relative_to(tmp_path / "elsewhere")
+    assert result["frames"] == 6

@@ -34,6 +34,7 @@ class SimWorld:
         self.renderer = SceneRenderer(scene, config.sim.background_bgr, config.sim.antialias)
         self.table_deg = 0.0
         self._lock = threading.Lock()
+        _single_threaded_blas()
         self.executor = ThreadPoolExecutor(max_workers=workers or _cpu_count(), thread_name_prefix="sim-render")
 
     def render(self, view: CameraId, table_deg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -46,6 +47,15 @@ class SimWorld:
 
     def close(self) -> None:
         self.executor.shutdown(wait=True, cancel_futures=True)
+
+
+def _single_threaded_blas() -> None:
+    """The sim parallelises over views, one render per core. A multi-threaded BLAS under each render (its threads spin
+    between calls) oversubscribes the cores: measured here, 48 views took 2.0 s with OpenBLAS threads and 1.5 s
+    without. BLAS thread pools are process-wide, so this limits the whole process."""
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=1, user_api="blas")
 
 
 def _cpu_count() -> int:

@@ -8,6 +8,7 @@ adaptive by default: pixels on silhouettes, surface boundaries and strong colour
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,6 +22,7 @@ from sim.scene import Scene
 _RGSS_OFFSETS = np.array([[-0.375, -0.125], [0.125, -0.375], [0.375, 0.125], [-0.125, 0.375]])
 _EDGE_CONTRAST = 0.06  # colour step (of 1.0) between neighbours that triggers supersampling
 _CONTINUE_EPS_M = 1e-5
+_HIGHLIGHT_MIN_LIGHT = 0.3  # only lights at least this strong draw specular highlights (the key light)
 
 
 @dataclass(frozen=True)
@@ -100,6 +102,11 @@ class SceneRenderer:
         self.textures = [m.texture for m in materials]
         self.textured_surface = np.array([t is not None for t in self.textures] + [False])  # [-1] = the backdrop
         self.bounds = self.mesh.bounds() if len(self.mesh.faces) else None
+        self.face_normals = self.mesh.face_normals.astype(np.float32)
+        self.vertex_normals = np.ascontiguousarray(self.vertex_table[:, 3:])
+        self.has_see_through = bool((self.opacity < 1.0).any())
+        self._lightings: dict[tuple, _Lighting] = {}
+        self._lighting_lock = threading.Lock()
         self.caster = RayCaster(self.mesh)
 
     # --- public -----------------------------------------------------------------------------------------------------
@@ -111,11 +118,8 @@ class SceneRenderer:
         """
         h, w = camera.height, camera.width
         T_table_cam = T_cam_table.inverse()
-        R_table_world = np.asarray(R_table_world, dtype=np.float64)
-        lights_table = [
-            (R_table_world @ _unit(np.asarray(light.direction_world)), light.intensity) for light in self.lights
-        ]
-        up_table = R_table_world @ np.array([0.0, 0.0, 1.0])
+        lighting = self._lighting(np.asarray(R_table_world, dtype=np.float64))
+        up_table = lighting.up_table
         R_table_cam = T_table_cam.R.T.astype(np.float32)
         all_rays = camera.pixel_rays()
         # The backdrop and the lights do not move with the table, so a camera's backdrop image never changes.
@@ -136,8 +140,7 @@ class SceneRenderer:
                 T_table_cam.t,
                 directions,
                 hits,
-                lights_table,
-                up_table,
+                lighting,
                 backdrop=color[y0:y1, x0:x1].reshape(-1, 3),
             )
             color[y0:y1, x0:x1] = crop_color.reshape(y1 - y0, x1 - x0, 3)
@@ -148,7 +151,7 @@ class SceneRenderer:
             if self.antialias == "adaptive":
                 pixels = self._edge_pixels(color[y0:y1, x0:x1], triangle[y0:y1, x0:x1]) + np.array([x0, y0])
                 if len(pixels):
-                    samples = self._sample(camera, T_table_cam, pixels, _RGSS_OFFSETS, lights_table, up_table)
+                    samples = self._sample(camera, T_table_cam, pixels, _RGSS_OFFSETS, lighting)
                     color[pixels[:, 1], pixels[:, 0]] = samples
             elif self.antialias != "none":
                 n = int(self.antialias.split("x")[0])
@@ -156,7 +159,7 @@ class SceneRenderer:
                 offsets = np.stack(np.meshgrid(grid, grid), axis=-1).reshape(-1, 2)
                 ys, xs = np.mgrid[y0:y1, x0:x1]
                 pixels = np.stack([xs.ravel(), ys.ravel()], axis=1)
-                samples = self._sample(camera, T_table_cam, pixels, offsets, lights_table, up_table)
+                samples = self._sample(camera, T_table_cam, pixels, offsets, lighting)
                 color[y0:y1, x0:x1] = samples.reshape(y1 - y0, x1 - x0, 3)
         return RenderedView(np.clip(color, 0.0, 1.0), depth, triangle >= 0, triangle)
 
@@ -209,8 +212,7 @@ class SceneRenderer:
         T_table_cam: Transform,
         pixels: np.ndarray,
         offsets: np.ndarray,
-        lights_table: list,
-        up_table: np.ndarray,
+        lighting: _Lighting,
         chunk: int = 400_000,
     ) -> np.ndarray:
         """(M, 3) mean colour of `pixels` (M, 2) over sub-pixel `offsets` (S, 2)."""
@@ -221,7 +223,7 @@ class SceneRenderer:
             part = np.clip(part, 0.0, [camera.width - 1, camera.height - 1])
             directions = camera.rays_at(part) @ T_table_cam.R.T.astype(np.float32)
             hits = self.caster.cast(T_table_cam.t, directions, unit=True)
-            sums[start : start + chunk] = self._shade(T_table_cam.t, directions, hits, lights_table, up_table)
+            sums[start : start + chunk] = self._shade(T_table_cam.t, directions, hits, lighting)
         return sums.reshape(len(pixels), len(offsets), 3).mean(axis=1)
 
     def _backdrop(self, directions: np.ndarray, up_table: np.ndarray) -> np.ndarray:
@@ -229,18 +231,47 @@ class SceneRenderer:
         shade = np.clip(directions @ (3 * up_table).astype(np.float32), -1, 1) * np.float32(0.07) + np.float32(0.93)
         return shade[:, None] * self.background.astype(np.float32)[None, :]
 
+    def _lighting(self, R_table_world: np.ndarray) -> _Lighting:
+        """The lights in the table frame and the diffuse shading of every vertex at this table angle (cached: all
+        cameras of a frameset share it). Lambert shading is done per vertex (Gouraud) on both sides of each surface,
+        the view-dependent highlight per pixel."""
+        key = tuple(np.round(R_table_world, 9).ravel())
+        with self._lighting_lock:  # all cameras of a frameset ask at once: compute it once, the others wait
+            cached = self._lightings.get(key)
+            if cached is None:
+                cached = self._lightings[key] = self._compute_lighting(R_table_world)
+                if len(self._lightings) > 64:
+                    self._lightings = {key: cached}
+        return cached
+
+    def _compute_lighting(self, R_table_world: np.ndarray) -> _Lighting:
+        lights = [(R_table_world @ _unit(np.asarray(light.direction_world)), light.intensity) for light in self.lights]
+        albedo = self.vertex_table[:, :3]
+        normals = self.vertex_table[:, 3:]
+        sides = []
+        for sign in (1.0, -1.0):
+            irradiance = np.full(len(normals), self.ambient, dtype=np.float32)
+            for direction, intensity in lights:
+                irradiance += np.float32(intensity) * np.clip(sign * (normals @ direction.astype(np.float32)), 0, None)
+            sides += [albedo * irradiance[:, None], irradiance[:, None]]
+        lighting = _Lighting(
+            up_table=R_table_world @ np.array([0.0, 0.0, 1.0]),
+            highlight_lights=[(d.astype(np.float32), np.float32(i)) for d, i in lights if i >= _HIGHLIGHT_MIN_LIGHT],
+            vertex_shading=np.ascontiguousarray(np.concatenate(sides, axis=1), dtype=np.float32),
+        )
+        return lighting
+
     def _shade(
         self,
         origin: np.ndarray,
         directions: np.ndarray,
         hits: RayHits,
-        lights_table: list,
-        up_table: np.ndarray,
+        lighting: _Lighting,
         allow_see_through: bool = True,
         backdrop: np.ndarray | None = None,
     ) -> np.ndarray:
         """(N, 3) float32 BGR radiance along each ray (the backdrop, or `backdrop` (N, 3) if given, where it missed)."""
-        color = self._backdrop(directions, up_table) if backdrop is None else backdrop.copy()
+        color = self._backdrop(directions, lighting.up_table) if backdrop is None else backdrop.copy()
         hit = np.nonzero(hits.hit)[0]
         if len(hit) == 0:
             return color
@@ -249,49 +280,54 @@ class SceneRenderer:
         corners = self.mesh.faces[triangle]
         weights = np.stack([1 - bary[:, 0] - bary[:, 1], bary[:, 0], bary[:, 1]], axis=1)
         surface = self.surface_of_face[triangle]
+        view = -directions[hit]
+        front = np.einsum("ij,ij->i", self.face_normals[triangle], view) >= 0  # two-sided: open shapes show inside
 
-        blended = _interpolate(self.vertex_table, corners, weights)
-        albedo = blended[:, :3]
+        shading = _interpolate(lighting.vertex_shading, corners, weights)  # (N, 8): front rgb+E, back rgb+E
+        shaded = np.where(front[:, None], shading[:, 0:3], shading[:, 4:7])
         for index, texture in enumerate(self.textures):
             if texture is None:
                 continue
-            on = surface == index
-            if on.any():
+            on = np.nonzero(surface == index)[0]
+            if len(on):
                 uv = _interpolate(self.uv, corners[on], weights[on])
-                albedo[on] = _sample_bilinear(texture, uv)
+                irradiance = np.where(front[on], shading[on, 3], shading[on, 7])
+                shaded[on] = _sample_bilinear(texture, uv) * irradiance[:, None]
+        diffuse_only = shaded.copy() if allow_see_through and self.has_see_through else None
 
-        normal = _unit_rows(blended[:, 3:])
-        view = -directions[hit]
-        facing = np.einsum("ij,ij->i", normal, view)
-        normal[facing < 0] *= -1  # two-sided: open shapes show their inside
-        diffuse = np.full(len(hit), self.ambient, dtype=np.float32)
-        highlight = np.zeros(len(hit), dtype=np.float32)
-        specular = self.specular[surface]
-        shininess = self.shininess[surface]
-        glossy = specular > 0
-        for direction64, intensity in lights_table:
-            direction = direction64.astype(np.float32)
-            n_dot_l = normal @ direction
-            diffuse += np.float32(intensity) * np.clip(n_dot_l, 0.0, None)
-            lit = np.nonzero(glossy & (n_dot_l > 0))[0]
-            if len(lit):
-                half = _unit_rows(view[lit] + direction[None, :])
-                n_dot_h = np.clip(np.einsum("ij,ij->i", normal[lit], half), 0.0, 1.0)
-                highlight[lit] += np.float32(intensity) * specular[lit] * n_dot_h ** shininess[lit]
-        shaded = albedo * diffuse[:, None] + highlight[:, None]
+        glossy = np.nonzero(self.specular[surface] > 0)[0]
+        if len(glossy):
+            normal = _unit_rows(_interpolate(self.vertex_normals, corners[glossy], weights[glossy]))
+            normal[~front[glossy]] *= -1
+            specular = self.specular[surface[glossy]]
+            shininess = self.shininess[surface[glossy]]
+            highlight = np.zeros(len(glossy), dtype=np.float32)
+            for direction, intensity in lighting.highlight_lights:
+                half = _unit_rows(view[glossy] + direction[None, :])
+                n_dot_h = np.clip(np.einsum("ij,ij->i", normal, half), 0.0, 1.0)
+                lit = (normal @ direction) > 0
+                highlight += np.where(lit, intensity * specular * n_dot_h**shininess, np.float32(0.0))
+            shaded[glossy] += highlight[:, None]
 
-        opacity = self.opacity[surface]
-        see_through = np.nonzero(opacity < 1.0)[0] if allow_see_through else np.zeros(0, int)
-        if len(see_through):
-            rows = hit[see_through]
-            points = (origin + directions[rows] * (hits.distance[rows, None] + _CONTINUE_EPS_M)).astype(np.float32)
-            behind_hits = self.caster.cast(points, directions[rows], unit=True)
-            behind = self._shade(points, directions[rows], behind_hits, lights_table, up_table, False)
-            a = opacity[see_through, None]
-            shaded[see_through] = a * (albedo[see_through] * diffuse[see_through, None]) + (1 - a) * behind
-            shaded[see_through] += highlight[see_through, None]
+        if diffuse_only is not None:
+            see_through = np.nonzero(self.opacity[surface] < 1.0)[0]
+            if len(see_through):
+                rows = hit[see_through]
+                points = (origin + directions[rows] * (hits.distance[rows, None] + _CONTINUE_EPS_M)).astype(np.float32)
+                behind_hits = self.caster.cast(points, directions[rows], unit=True)
+                behind = self._shade(points, directions[rows], behind_hits, lighting, False)
+                a = self.opacity[surface[see_through], None]
+                highlight_part = shaded[see_through] - diffuse_only[see_through]
+                shaded[see_through] = a * diffuse_only[see_through] + (1 - a) * behind + highlight_part
         color[hit] = shaded
         return color
+
+
+@dataclass(eq=False)
+class _Lighting:
+    up_table: np.ndarray  # (3,) the world's up in the table frame
+    highlight_lights: list  # [(direction (3,) float32 in the table frame, intensity)] that make highlights
+    vertex_shading: np.ndarray  # (V, 8) float32: front albedo * E (3), front E, back albedo * E (3), back E
 
 
 def _pairwise(values: np.ndarray, axis: int, combine: np.ufunc) -> np.ndarray:

@@ -62,9 +62,14 @@ def main() -> None:
 
     config = RigConfig()
     imports_s = time.perf_counter() - started
-    results: dict = {"benchmark": "capture_sim", "machine": machine(), "views": len(config.views),
-                     "image_size": [config.cameras.width, config.cameras.height], "scene": args.scene,
-                     "imports_s": round(imports_s, 3)}
+    results: dict = {
+        "benchmark": "capture_sim",
+        "machine": machine(),
+        "views": len(config.views),
+        "image_size": [config.cameras.width, config.cameras.height],
+        "scene": args.scene,
+        "imports_s": round(imports_s, 3),
+    }
     with tempfile.TemporaryDirectory(prefix="bench-capture-") as tmp:
         store = CaptureStore(Path(tmp) / "data")
         t0 = time.perf_counter()
@@ -96,8 +101,9 @@ def main() -> None:
         for frame in frames:
             (out / f"{frame.camera}.png").write_bytes(encode_png(frame.image))
             (out / f"{frame.camera}.depth.png").write_bytes(encode_png(depth_to_png(frame.truth["depth"]), "smooth"))
-            (out / f"{frame.camera}.mask.png").write_bytes(encode_png(frame.truth["mask"].astype("uint8") * 255,
-                                                                       "smooth"))
+            (out / f"{frame.camera}.mask.png").write_bytes(
+                encode_png(frame.truth["mask"].astype("uint8") * 255, "smooth")
+            )
         encode_s = time.perf_counter() - t0
         results["encode_write_cpu_s"] = round(encode_s, 3)
         results["encode_write_per_view_ms"] = round(1000 * encode_s / len(frames), 2)
@@ -111,8 +117,9 @@ def main() -> None:
             results["sweep_framesets"] = sweep.framesets
             results["sweep_s"] = round(sweep_s, 3)
             results["sweep_per_frameset_s"] = round(sweep_s / sweep.framesets, 3)
-            results["sweep_scaling_vs_warm_lightfield"] = round(sweep_s / sweep.framesets / results["lightfield_warm_s"],
-                                                                3)
+            results["sweep_scaling_vs_warm_lightfield"] = round(
+                sweep_s / sweep.framesets / results["lightfield_warm_s"], 3
+            )
         devices.close()
         store.close()
     results["peak_rss_mb"] = round(peak_rss_mb(), 1)

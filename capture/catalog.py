@@ -62,8 +62,19 @@ CREATE TABLE IF NOT EXISTS jobs (
 """
 
 CAPTURE_COLUMNS = (
-    "capture_id", "subject", "kind", "path", "backend", "scene", "created", "finished", "status", "complete",
-    "framesets", "views", "error",
+    "capture_id",
+    "subject",
+    "kind",
+    "path",
+    "backend",
+    "scene",
+    "created",
+    "finished",
+    "status",
+    "complete",
+    "framesets",
+    "views",
+    "error",
 )
 
 

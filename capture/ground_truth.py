@@ -33,7 +33,12 @@ def write_ground_truth(writer: CaptureWriter, source: GroundTruthSource, angles:
         }
         for index, angle in enumerate(angles)
     }
-    writer.write_json("ground_truth/scene.json", {**source.scene_info(), "mesh": "ground_truth/scene.ply",
-                                                   "frame": "table", "framesets": poses})
-    writer.manifest["ground_truth"] = {"cameras": "ground_truth/cameras.json", "scene": "ground_truth/scene.json",
-                                       "mesh": "ground_truth/scene.ply"}
+    writer.write_json(
+        "ground_truth/scene.json",
+        {**source.scene_info(), "mesh": "ground_truth/scene.ply", "frame": "table", "framesets": poses},
+    )
+    writer.manifest["ground_truth"] = {
+        "cameras": "ground_truth/cameras.json",
+        "scene": "ground_truth/scene.json",
+        "mesh": "ground_truth/scene.ply",
+    }

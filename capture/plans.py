@@ -54,8 +54,13 @@ class CapturePlan:
         return angles
 
     def to_json(self) -> dict[str, Any]:
-        return {"kind": self.kind, "description": self.description, "framesets": self.frameset_count,
-                "angles_deg": self.angles(), **self.parameters}
+        return {
+            "kind": self.kind,
+            "description": self.description,
+            "framesets": self.frameset_count,
+            "angles_deg": self.angles(),
+            **self.parameters,
+        }
 
 
 def light_field_plan(turntable_deg: float | None = None) -> CapturePlan:
@@ -100,6 +105,8 @@ def sweep_plan(start: float, stop: float, step: float) -> CapturePlan:
     for index in range(count):
         steps += [Move(round(start + index * step, 9)), Acquire(index)]
     return CapturePlan(
-        "sweep", tuple(steps), f"turntable sweep {start:g}:{stop:g}:{step:g}",
+        "sweep",
+        tuple(steps),
+        f"turntable sweep {start:g}:{stop:g}:{step:g}",
         {"sweep": {"start_deg": start, "stop_deg": stop, "step_deg": step}},
     )

@@ -107,7 +107,9 @@ class Runner:
         info["camera_settings"] = {str(v): c.read_configuration() for v, c in self.devices.cameras.items()}
         writer = self.store.begin(subject, plan.kind, self.devices.backend, info)
         progress = _Progress(self, writer.manifest["capture_id"], total)
-        progress.emit("start", f"capturing {plan.description} into {writer.directory}", capture_dir=str(writer.directory))
+        progress.emit(
+            "start", f"capturing {plan.description} into {writer.directory}", capture_dir=str(writer.directory)
+        )
         staged: list[Any] = []
         try:
             for camera in self.devices.cameras.values():
@@ -129,7 +131,9 @@ class Runner:
             ) from None
         except CaptureAborted as exc:
             self._end_badly(writer, progress, "aborted", str(exc))
-            raise CaptureAborted(f"{exc}; the partial capture is kept at {writer.directory} (complete: false)") from None
+            raise CaptureAborted(
+                f"{exc}; the partial capture is kept at {writer.directory} (complete: false)"
+            ) from None
         except RigError as exc:
             self._end_badly(writer, progress, "failed", str(exc))
             exc.capture_dir = writer.directory  # type: ignore[attr-defined]
@@ -222,7 +226,9 @@ class Runner:
             except (DeviceError, DeviceTimeout) as exc:
                 if attempts[view] < self.retries and not isinstance(exc, CameraErrors):
                     attempts[view] += 1
-                    progress.emit("retry", f"camera {view}: {exc}; retry {attempts[view]}/{self.retries}", view=str(view))
+                    progress.emit(
+                        "retry", f"camera {view}: {exc}; retry {attempts[view]}/{self.retries}", view=str(view)
+                    )
                     statuses[view] = cameras[view].trigger()
                     queue.append(view)
                 else:
@@ -236,8 +242,11 @@ class Runner:
             raise CameraErrors(f"frameset {index}{hint}", failures)
         stamps = [f.timestamp_ns for f in frames.values()]
         writer.set_frameset_info(
-            index, angle, spread_ns=int(max(stamps) - min(stamps)) if stamps else 0,
-            retries=sum(attempts.values()), sync=self.rig_info.get("sync", "software trigger"),
+            index,
+            angle,
+            spread_ns=int(max(stamps) - min(stamps)) if stamps else 0,
+            retries=sum(attempts.values()),
+            sync=self.rig_info.get("sync", "software trigger"),
         )
         progress.emit("frameset", f"frameset {index} exposed", index=index, turntable_deg=angle)
         return futures

@@ -11,6 +11,7 @@ sha256 recorded in the manifest.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import errno
 import hashlib
@@ -36,10 +37,22 @@ DEPTH_SCALE_M = 1e-4  # uint16 depth PNGs: value * DEPTH_SCALE_M = metres (0.1 m
 # Fast PNG settings, measured on noisy 640x480 sim frames: colour with no filter and Huffman-only coding (14 ms,
 # smaller than zlib level 1 with filters at 43 ms); depth and masks are smooth, so the Up filter with RLE (3 ms).
 _PNG_PARAMS = {
-    "color": [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
-              cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE],
-    "smooth": [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
-               cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP],
+    "color": [
+        cv2.IMWRITE_PNG_COMPRESSION,
+        1,
+        cv2.IMWRITE_PNG_STRATEGY,
+        cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
+        cv2.IMWRITE_PNG_FILTER,
+        cv2.IMWRITE_PNG_FILTER_NONE,
+    ],
+    "smooth": [
+        cv2.IMWRITE_PNG_COMPRESSION,
+        1,
+        cv2.IMWRITE_PNG_STRATEGY,
+        cv2.IMWRITE_PNG_STRATEGY_RLE,
+        cv2.IMWRITE_PNG_FILTER,
+        cv2.IMWRITE_PNG_FILTER_UP,
+    ],
 }
 
 
@@ -176,11 +189,12 @@ class CaptureStore:
             directory.parent.mkdir(parents=True, exist_ok=True)
             directory.mkdir()
         except FileExistsError:
-            raise CaptureExists(f"capture directory {directory} already exists; captures are never overwritten") from None
+            raise CaptureExists(
+                f"capture directory {directory} already exists; captures are never overwritten"
+            ) from None
         except OSError as exc:
             raise _storage_error(exc, directory, self.root) from None
-        manifest = {
-            **info,
+        manifest: dict[str, Any] = {
             "format": MANIFEST_FORMAT,
             "subject": subject,
             "capture_id": capture_id,
@@ -194,8 +208,9 @@ class CaptureStore:
             "calibration_id": info.pop("calibration_id", None),
             "software": {"name": "rig", "version": rig.__version__, "python": sys.version.split()[0]},
             "depth_scale_m": DEPTH_SCALE_M,
-            "framesets": [],
         }
+        manifest.update({key: value for key, value in info.items() if key not in manifest and key != "framesets"})
+        manifest["framesets"] = []
         writer = CaptureWriter(self, directory, manifest)
         writer.write_manifest()
         self.catalog.record_capture(capture_row(manifest, directory.relative_to(self.root)))
@@ -354,13 +369,11 @@ class CaptureWriter:
         try:
             return self._end(status, error)
         except Exception:
-            try:
+            row = capture_row(self._snapshot(), self.directory.relative_to(self.store.root))
+            with contextlib.suppress(Exception):  # the catalog is an index; the manifest on disk is the truth
                 self.store.catalog.record_capture(
-                    {**capture_row(self._snapshot(), self.directory.relative_to(self.store.root)),
-                     "status": status, "complete": False, "error": error, "finished": now_iso()}
+                    {**row, "status": status, "complete": False, "error": error, "finished": now_iso()}
                 )
-            except Exception:
-                pass
             return None
 
 

@@ -34,6 +34,7 @@ class SimWorld:
         self.renderer = SceneRenderer(scene, config.sim.background_bgr, config.sim.antialias)
         self.table_deg = 0.0
         self._lock = threading.Lock()
+        self._pulse_ns = 0
         _single_threaded_blas()
         self.executor = ThreadPoolExecutor(max_workers=workers or _cpu_count(), thread_name_prefix="sim-render")
 
@@ -44,6 +45,15 @@ class SimWorld:
         R_table_world = rotation_about_axis(TABLE_AXIS_WORLD, np.radians(table_deg)).T
         rendered = self.renderer.render(truth.camera, truth.camera.T_cam_rig @ T_rig_table, R_table_world)
         return rendered.color, rendered.depth, rendered.mask
+
+    def trigger_pulse_ns(self) -> int:
+        """The time of the current trigger pulse: the sim array is hardware-triggered, so cameras triggered within
+        the same 10 ms share one pulse (their timestamps then differ by exposure jitter only)."""
+        now = time.monotonic_ns()
+        with self._lock:
+            if now - self._pulse_ns > 10_000_000:
+                self._pulse_ns = now
+            return self._pulse_ns
 
     def close(self) -> None:
         self.executor.shutdown(wait=True, cancel_futures=True)
@@ -122,7 +132,7 @@ class SimCamera:
             status.set_exception(FrameDropped(f"camera {self.view} delivered no frame for trigger {sequence}"))
             self._last = status
             return status
-        trigger_ns = time.monotonic_ns()
+        trigger_ns = self.world.trigger_pulse_ns()
         jitter_ns = int(rng.normal(0.0, sim.timing.jitter_us * 1e3))
         table_deg = self.world.table_deg
         exposure_scale = sim.exposure * self.settings["exposure_us"] / 10000.0 * self.settings["gain"]

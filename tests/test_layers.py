@@ -54,6 +54,7 @@ def test_runtime_modules_do_not_load_sim() -> None:
 
 
 def test_cli_help_does_not_load_heavy_modules() -> None:
-    code = "import sys, rig.cli; print(sorted(m for m in ('cv2', 'embreex', 'sim', 'capture', 'scipy') if m in sys.modules))"
+    heavy = "('cv2', 'embreex', 'sim', 'capture', 'scipy')"
+    code = f"import sys, rig.cli; print(sorted(m for m in {heavy} if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"

@@ -31,7 +31,8 @@ DataOption = Annotated[
 RigOption = Annotated[
     Path | None,
     typer.Option(
-        "--rig", help="Rig config (default: $RIG_CONFIG, else ./rig.toml, else the built-in simulated 6x8 rig).",
+        "--rig",
+        help="Rig config (default: $RIG_CONFIG, else ./rig.toml, else the built-in simulated 6x8 rig).",
         show_default=False,
     ),
 ]
@@ -94,14 +95,16 @@ def capture(
     sweep: Annotated[
         str | None,
         typer.Option(
-            "--sweep", help="Turntable sweep START:STOP:STEP in degrees, STOP excluded (0:360:10 = 36 framesets).",
+            "--sweep",
+            help="Turntable sweep START:STOP:STEP in degrees, STOP excluded (0:360:10 = 36 framesets).",
             show_default=False,
         ),
     ] = None,
     sim_scene: Annotated[
         str,
         typer.Option(
-            "--sim-scene", help="Sim backend only: person, sphere, torus, chair, board, or a mesh file path.",
+            "--sim-scene",
+            help="Sim backend only: person, sphere, torus, chair, board, or a mesh file path.",
         ),
     ] = "person",
     seed: Annotated[int | None, typer.Option("--seed", help="Sim backend only: override sim.seed.")] = None,
@@ -137,11 +140,15 @@ def probe(rig_file: RigOption = None, as_json: JsonOption = False) -> None:
         if as_json:
             _emit(payload, True)
             return
-        typer.echo(f"rig {config.rig.name!r}: backend {config.rig.backend}, {config.rig.rows}x{config.rig.cols} "
-                   f"cameras, config {config.source}")
+        typer.echo(
+            f"rig {config.rig.name!r}: backend {config.rig.backend}, {config.rig.rows}x{config.rig.cols} "
+            f"cameras, config {config.source}"
+        )
         for view, settings in description["cameras"].items():
-            typer.echo(f"  {view:6s} {settings.get('device', '?'):28s} {settings.get('width')}x{settings.get('height')}"
-                       f" @ {settings.get('fps')} fps  {settings.get('state', '')}")
+            typer.echo(
+                f"  {view:6s} {settings.get('device', '?'):28s} {settings.get('width')}x{settings.get('height')}"
+                f" @ {settings.get('fps')} fps  {settings.get('state', '')}"
+            )
         table = description["turntable"]
         typer.echo(f"  turntable: {'none' if table is None else table}")
 
@@ -170,8 +177,10 @@ def captures_list(
             typer.echo(f"no captures in {store.root}")
         for row in rows:
             who = "calib" if row["subject"] is None else f"{row['subject']:>5d}"
-            typer.echo(f"{row['capture_id']}  {who}  {row['kind']:10s} {row['status']:11s} "
-                       f"{row['framesets']:>3d} x {row['views'] // max(row['framesets'], 1):>2d} views  {row['path']}")
+            typer.echo(
+                f"{row['capture_id']}  {who}  {row['kind']:10s} {row['status']:11s} "
+                f"{row['framesets']:>3d} x {row['views'] // max(row['framesets'], 1):>2d} views  {row['path']}"
+            )
 
     _run(as_json, body)
 
@@ -196,8 +205,20 @@ def captures_show(
         manifest = read_manifest(directory)
         summary = {
             "capture_dir": str(directory),
-            **{k: manifest.get(k) for k in ("capture_id", "subject", "kind", "backend", "status", "complete",
-                                           "created", "finished", "error")},
+            **{
+                k: manifest.get(k)
+                for k in (
+                    "capture_id",
+                    "subject",
+                    "kind",
+                    "backend",
+                    "status",
+                    "complete",
+                    "created",
+                    "finished",
+                    "error",
+                )
+            },
             "framesets": len(manifest.get("framesets", [])),
             "views": sorted({v for f in manifest.get("framesets", []) for v in f.get("views", {})}),
             "scene": (manifest.get("scene") or {}).get("name"),

@@ -23,7 +23,7 @@ def open_devices(config: RigConfig, scene: str | None = None, subject: int | Non
         raise ConfigError(f"--sim-scene applies to the sim backend only; {config.source} selects backend {backend!r}")
     raise ConfigError(
         f"backend {backend!r} (rig.backend in {config.source}) has no driver in this release yet; "
-        "use backend = \"sim\" (the simulated rig) for now"
+        'use backend = "sim" (the simulated rig) for now'
     )
 
 

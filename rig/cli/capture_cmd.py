@@ -25,7 +25,9 @@ def run_capture(
     """Capture and return the JSON summary (capture_dir, subject, framesets, elapsed_s, ...)."""
     config = resolve_config(rig_file)
     if config.rig.backend != "sim" and (sim_scene != "person" or seed is not None):
-        raise ConfigError(f"--sim-scene and --seed apply to the sim backend only ({config.source}: {config.rig.backend})")
+        raise ConfigError(
+            f"--sim-scene and --seed apply to the sim backend only ({config.source}: {config.rig.backend})"
+        )
     if seed is not None:
         config = config.with_updates(sim={"seed": seed})
     if subject is None and not (config.rig.backend == "sim" and sim_scene == "board"):
@@ -36,10 +38,17 @@ def run_capture(
     progress = _ProgressDisplay(plan.frameset_count * len(devices.cameras))
     try:
         runner = Runner(
-            devices, store, on_event=progress.on_event,
-            rig_info={"name": config.rig.name, "rows": config.rig.rows, "cols": config.rig.cols,
-                      "config": config.source, "move_timeout_s": config.turntable.move_timeout_s,
-                      "sync": "simulated synchronous trigger" if config.rig.backend == "sim" else "software trigger"},
+            devices,
+            store,
+            on_event=progress.on_event,
+            rig_info={
+                "name": config.rig.name,
+                "rows": config.rig.rows,
+                "cols": config.rig.cols,
+                "config": config.source,
+                "move_timeout_s": config.turntable.move_timeout_s,
+                "sync": "simulated synchronous trigger" if config.rig.backend == "sim" else "software trigger",
+            },
         )
         info: dict[str, Any] = {}
         if devices.ground_truth is not None:
@@ -79,8 +88,12 @@ class _ProgressDisplay:
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
             self._progress = Progress(
-                TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                console=Console(stderr=True), transient=False,
+                TextColumn("{task.description}"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TimeElapsedColumn(),
+                console=Console(stderr=True),
+                transient=False,
             )
             self._progress.start()
             self._task = self._progress.add_task("capturing", total=self.total)

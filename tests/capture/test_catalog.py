@@ -16,9 +16,16 @@ from rig.types import CameraId, Frame
 
 def row(capture_id: str, subject: int | None, created: str, **fields: object) -> dict:
     base = {
-        "capture_id": capture_id, "subject": subject, "kind": "lightfield", "backend": "sim", "created": created,
+        "capture_id": capture_id,
+        "subject": subject,
+        "kind": "lightfield",
+        "backend": "sim",
+        "created": created,
         "path": f"subjects/{subject:04d}/captures/{capture_id}" if subject is not None else capture_id,
-        "status": "in_progress", "complete": False, "framesets": 0, "views": 0,
+        "status": "in_progress",
+        "complete": False,
+        "framesets": 0,
+        "views": 0,
     }
     return {**base, **fields}
 
@@ -55,8 +62,18 @@ def test_record_capture_inserts_then_updates_the_same_id(catalog: Catalog) -> No
     inserted = catalog.capture("c1")
     assert inserted["status"] == "in_progress" and inserted["complete"] == 0 and inserted["finished"] is None
 
-    catalog.record_capture(row("c1", 12, "2030-01-01T00:00:00.000Z", status="complete", complete=True,
-                               finished="2030-01-01T00:01:00.000Z", framesets=2, views=96))
+    catalog.record_capture(
+        row(
+            "c1",
+            12,
+            "2030-01-01T00:00:00.000Z",
+            status="complete",
+            complete=True,
+            finished="2030-01-01T00:01:00.000Z",
+            framesets=2,
+            views=96,
+        )
+    )
     assert len(catalog.captures()) == 1
     updated = catalog.capture("c1")
     assert updated["status"] == "complete" and updated["complete"] == 1
@@ -103,15 +120,31 @@ def test_a_failed_transaction_rolls_back(catalog: Catalog) -> None:
 
 def test_capture_row_from_a_manifest() -> None:
     manifest = {
-        "capture_id": "x", "subject": 2, "kind": "sweep", "backend": "sim", "created": "c", "finished": "f",
-        "complete": True, "scene": {"name": "torus"},
+        "capture_id": "x",
+        "subject": 2,
+        "kind": "sweep",
+        "backend": "sim",
+        "created": "c",
+        "finished": "f",
+        "complete": True,
+        "scene": {"name": "torus"},
         "framesets": [{"index": 0, "views": {"r0c0": {}, "r0c1": {}}}, {"index": 1, "views": {"r0c0": {}}}],
     }
     result = capture_row(manifest, Path("subjects/0002/captures/x"))
     assert result == {
-        "capture_id": "x", "subject": 2, "kind": "sweep", "path": "subjects/0002/captures/x", "backend": "sim",
-        "scene": "torus", "created": "c", "finished": "f", "status": "complete", "complete": True, "framesets": 2,
-        "views": 3, "error": None,
+        "capture_id": "x",
+        "subject": 2,
+        "kind": "sweep",
+        "path": "subjects/0002/captures/x",
+        "backend": "sim",
+        "scene": "torus",
+        "created": "c",
+        "finished": "f",
+        "status": "complete",
+        "complete": True,
+        "framesets": 2,
+        "views": 3,
+        "error": None,
     }
     bare = capture_row({"capture_id": "y", "created": "c"}, Path("calibration-captures/y"))
     assert bare["status"] == "incomplete" and bare["complete"] is False and bare["scene"] is None

@@ -21,8 +21,12 @@ def test_light_field_plan_is_one_acquire_and_no_move() -> None:
     assert not any(isinstance(step, Move) for step in plan.steps)
     assert plan.frameset_count == 1 and plan.needs_turntable is False
     assert plan.angles() == [None]
-    assert plan.to_json() == {"kind": "lightfield", "description": "one light field", "framesets": 1,
-                              "angles_deg": [None]}
+    assert plan.to_json() == {
+        "kind": "lightfield",
+        "description": "one light field",
+        "framesets": 1,
+        "angles_deg": [None],
+    }
 
 
 def test_light_field_plan_at_an_angle_moves_first() -> None:

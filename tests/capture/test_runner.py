@@ -34,8 +34,17 @@ def test_light_field_capture_is_complete_with_checksums_and_ground_truth(config,
     assert result.capture_dir.parent == data_root / "subjects" / "0012" / "captures"
     (frameset,) = manifest["framesets"]
     assert sorted(frameset["views"]) == sorted(str(v) for v in config.views)
-    for required in ("subject", "capture_id", "backend", "created", "complete", "calibration_id", "camera_settings",
-                     "software", "framesets"):
+    for required in (
+        "subject",
+        "capture_id",
+        "backend",
+        "created",
+        "complete",
+        "calibration_id",
+        "camera_settings",
+        "software",
+        "framesets",
+    ):
         assert required in manifest
     assert set(manifest["camera_settings"]) == set(frameset["views"])
     assert verify_capture(result.capture_dir) == []

@@ -215,8 +215,9 @@ def test_depth_png_conversion_limits() -> None:
     values = depth_to_png(depth)
     assert values.dtype == np.uint16
     assert values.tolist() == [[0, 0, 0, 1, 1234, 1235, 65535, 65535]]
-    np.testing.assert_allclose(depth_from_png(np.array([[1, 10000, 65535]], np.uint16)), [[1e-4, 1.0, 6.5535]],
-                               rtol=1e-6)
+    np.testing.assert_allclose(
+        depth_from_png(np.array([[1, 10000, 65535]], np.uint16)), [[1e-4, 1.0, 6.5535]], rtol=1e-6
+    )
 
 
 def test_encode_png_is_lossless_for_every_supported_kind(rng: np.random.Generator) -> None:
@@ -242,15 +243,19 @@ def test_ground_truth_masks_and_depth_are_listed_with_sha256(store: CaptureStore
     manifest = writer.finish()
 
     files = manifest["ground_truth"]["files"]
-    assert set(files) == {"ground_truth/masks/002/r1c1.png", "ground_truth/depth/002/r1c1.png",
-                          "ground_truth/cameras.json"}
+    assert set(files) == {
+        "ground_truth/masks/002/r1c1.png",
+        "ground_truth/depth/002/r1c1.png",
+        "ground_truth/cameras.json",
+    }
     for relative, digest in files.items():
         assert digest == sha256_of(writer.directory / relative), relative
     assert on_disk(writer)["ground_truth"]["files"] == files
     stored_mask = cv2.imread(str(writer.directory / "ground_truth/masks/002/r1c1.png"), cv2.IMREAD_UNCHANGED)
     np.testing.assert_array_equal(stored_mask, mask.astype(np.uint8) * 255)
-    stored_depth = depth_from_png(cv2.imread(str(writer.directory / "ground_truth/depth/002/r1c1.png"),
-                                             cv2.IMREAD_UNCHANGED))
+    stored_depth = depth_from_png(
+        cv2.imread(str(writer.directory / "ground_truth/depth/002/r1c1.png"), cv2.IMREAD_UNCHANGED)
+    )
     assert np.max(np.abs(stored_depth - depth)) <= DEPTH_SCALE_M / 2 + 1e-6
     assert verify_capture(writer.directory) == []
 
@@ -320,8 +325,9 @@ def test_a_colliding_capture_id_raises_capture_exists_and_overwrites_nothing(
     assert store.catalog.capture("20300102T030405-ababab")["status"] == "in_progress"
 
 
-def test_a_pre_existing_directory_is_never_reused(store: CaptureStore, monkeypatch: pytest.MonkeyPatch,
-                                                  data_root: Path) -> None:
+def test_a_pre_existing_directory_is_never_reused(
+    store: CaptureStore, monkeypatch: pytest.MonkeyPatch, data_root: Path
+) -> None:
     monkeypatch.setattr(store_module, "now_iso", lambda: "2030-01-02T03:04:05.678Z")
     monkeypatch.setattr(secrets, "token_hex", lambda n=32: "cd" * n)
     squatter = data_root / "calibration-captures" / "20300102T030405-cdcdcd"

@@ -87,8 +87,9 @@ def test_same_subject_and_seed_give_identical_images_and_subjects_differ(tmp_pat
     assert first != again  # a new capture never reuses a directory
     for a, b in zip(images(first), images(again), strict=True):
         np.testing.assert_array_equal(a, b)
-    differences = [np.abs(a.astype(int) - b.astype(int)).mean() for a, b in zip(images(first), images(other),
-                                                                               strict=True)]
+    differences = [
+        np.abs(a.astype(int) - b.astype(int)).mean() for a, b in zip(images(first), images(other), strict=True)
+    ]
     assert min(differences) > 3.0  # a different person, not just noise (noise alone gives ~1.5)
     mask_12 = cv2.imread(str(first / "ground_truth/masks/000/r0c1.png"), cv2.IMREAD_UNCHANGED) > 0
     mask_13 = cv2.imread(str(other / "ground_truth/masks/000/r0c1.png"), cv2.IMREAD_UNCHANGED) > 0
@@ -155,7 +156,10 @@ def test_ctrl_c_mid_capture_leaves_it_incomplete_and_the_next_capture_works(tmp_
     slow.write_text(SMALL_RIG + "[sim.timing]\ndegrees_per_s = 40.0\n")
     process = subprocess.Popen(
         [sys.executable, "-m", "rig", "capture", "-s", "5", "--rig", str(slow), "--sweep", "0:360:30", "--json"],
-        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
     )
     captures = tmp_path / "rig-data" / "subjects" / "0005" / "captures"
     deadline = time.monotonic() + 60
@@ -189,8 +193,9 @@ def test_mesh_file_scene_from_real_data(tmp_path: Path, small_rig: Path, shared:
     mesh = trimesh.load(shared / "data/lumigraph-cube/proxy.obj", force="mesh", process=False)
     unscaled = tmp_path / "cube-colmap-units.ply"
     mesh.export(unscaled)
-    process = rig("capture", "-s", "3", "--rig", str(small_rig), "--sim-scene", str(unscaled), cwd=tmp_path,
-                  check=False)
+    process = rig(
+        "capture", "-s", "3", "--rig", str(small_rig), "--sim-scene", str(unscaled), cwd=tmp_path, check=False
+    )
     assert process.returncode == 1 and "metres" in process.stderr
     mesh.apply_translation(-mesh.bounds.mean(axis=0))
     mesh.apply_scale(0.15 / mesh.extents.max())

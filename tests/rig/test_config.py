@@ -91,5 +91,5 @@ def test_resolution_order(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> No
 
 def test_with_updates_validates_again() -> None:
     assert RigConfig().with_updates(sim={"seed": 7}).sim.seed == 7
-    with pytest.raises(ConfigError, match="sim.seed"):
+    with pytest.raises(ConfigError, match=r"sim\.seed"):
         RigConfig().with_updates(sim={"seed": "x"})

@@ -11,7 +11,6 @@ from rig.types import CameraId
 from sim.array import build_array
 from sim.rig import build_sim_rig
 from sim.scene import Scene
-from tests.conftest import small_config
 
 
 def test_default_array_is_6x8_planar_looking_at_the_table() -> None:
@@ -69,7 +68,8 @@ def test_camera_trigger_read_and_timestamps(config) -> None:
         assert all(f.image.shape == (120, 160, 3) and f.image.dtype == np.uint8 for f in frames)
         assert all(f.truth["mask"].any() for f in frames)
         stamps = np.array([f.timestamp_ns for f in frames])
-        assert np.ptp(stamps) < 50e6  # all exposed within one trigger window
+        # one hardware-like trigger pulse: the spread is the exposure jitter (300 us sigma), not the call order
+        assert 0 < np.ptp(stamps) < 8 * 300e3
         camera = next(iter(devices.cameras.values()))
         assert camera.read() is frames[0]
         second = camera.trigger().wait(10)

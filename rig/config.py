@@ -84,7 +84,7 @@ class SimTiming(_Strict):
 
 class SimFaults(_Strict):
     disconnect: list[str] = Field(default_factory=list)  # views that vanish ...
-    disconnect_after: int = Field(0, ge=0)  # ... after delivering this many frames
+    disconnect_after: int = Field(0, ge=0)  # ... after this many triggers (retries and drops count)
     turntable_alarm_deg: float | None = None  # the table raises an alarm when a move crosses this angle
     disk_full_after_mb: float | None = Field(None, ge=0)  # the data root fills up after this many MB written
 
@@ -131,10 +131,12 @@ class RigConfig(_Strict):
 
     @model_validator(mode="after")
     def _views_on_grid(self) -> RigConfig:
-        for name in [*self.cameras.views, *self.sim.faults.disconnect]:
+        keys = [(f"cameras.views.{n}", n) for n in self.cameras.views]
+        keys += [("sim.faults.disconnect", n) for n in self.sim.faults.disconnect]
+        for key, name in keys:
             view = CameraId.parse(name)
             if view.row >= self.rig.rows or view.col >= self.rig.cols:
-                raise ValueError(f"view {name} is outside the {self.rig.rows}x{self.rig.cols} grid")
+                raise ValueError(f"{key}: view {name} is outside the {self.rig.rows}x{self.rig.cols} grid")
         return self
 
     @property
@@ -159,13 +161,13 @@ class RigConfig(_Strict):
 
 
 def _format_error(error: dict[str, Any]) -> str:
-    location = ".".join(str(part) for part in error["loc"]) or "(top level)"
+    location = ".".join(str(part) for part in error["loc"])
     message = error["msg"].removeprefix("Value error, ")
     if error["type"] == "extra_forbidden":
         message = "unknown key (check the spelling; see docs/rig-toml.md for the keys)"
     elif "input" in error and not isinstance(error["input"], dict):
         message += f" (got {error['input']!r})"
-    return f"{location}: {message}"
+    return f"{location}: {message}" if location else message
 
 
 def _validate(data: dict[str, Any], source: str) -> RigConfig:

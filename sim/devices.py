@@ -114,6 +114,7 @@ class SimCamera:
             "exposure_us": self.settings["exposure_us"],
             "gain": self.settings["gain"],
             "white_balance_k": self.settings["white_balance_k"],
+            "read_timeout_s": self.settings["read_timeout_s"],
             "state": "streaming" if self._staged else ("idle" if connected else "disconnected"),
         }
 

@@ -34,8 +34,9 @@ from rig.types import CameraId, Frame
 
 MANIFEST_FORMAT = "rig-capture/1"
 DEPTH_SCALE_M = 1e-4  # uint16 depth PNGs: value * DEPTH_SCALE_M = metres (0.1 mm steps, up to 6.55 m)
-# Fast PNG settings, measured on noisy 640x480 sim frames: colour with no filter and Huffman-only coding (14 ms,
-# smaller than zlib level 1 with filters at 43 ms); depth and masks are smooth, so the Up filter with RLE (3 ms).
+# Fast PNG settings, measured on 640x480 sim frames of a person: colour with the Up filter and Huffman-only coding
+# (17 ms, 444 KB; zlib level 1 with adaptive filters took 43 ms on noisy frames, no filter 18 ms at 621 KB); depth
+# and masks are smooth, so the Up filter with RLE (1-3 ms).
 _PNG_PARAMS = {
     "color": [
         cv2.IMWRITE_PNG_COMPRESSION,
@@ -43,7 +44,7 @@ _PNG_PARAMS = {
         cv2.IMWRITE_PNG_STRATEGY,
         cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
         cv2.IMWRITE_PNG_FILTER,
-        cv2.IMWRITE_PNG_FILTER_NONE,
+        cv2.IMWRITE_PNG_FILTER_UP,
     ],
     "smooth": [
         cv2.IMWRITE_PNG_COMPRESSION,
@@ -118,8 +119,11 @@ def encode_png(image: np.ndarray, content: str = "color") -> bytes:
 
 def depth_to_png(depth: np.ndarray) -> np.ndarray:
     """(H, W) float32 metres (0 or NaN = none) to uint16 units of DEPTH_SCALE_M (0 = none)."""
-    scaled = np.nan_to_num(depth, nan=0.0) / DEPTH_SCALE_M
-    return np.clip(np.rint(scaled), 0, 65535).astype(np.uint16)
+    scaled = np.multiply(depth, np.float32(1.0 / DEPTH_SCALE_M), dtype=np.float32)
+    scaled += np.float32(0.5)  # round half up (depth is never negative)
+    np.clip(scaled, 0, 65535, out=scaled)  # NaN stays NaN here ...
+    scaled[np.isnan(scaled)] = 0  # ... and becomes "no surface"
+    return scaled.astype(np.uint16)
 
 
 def depth_from_png(values: np.ndarray) -> np.ndarray:

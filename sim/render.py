@@ -253,11 +253,11 @@ class SceneRenderer:
             irradiance = np.full(len(normals), self.ambient, dtype=np.float32)
             for direction, intensity in lights:
                 irradiance += np.float32(intensity) * np.clip(sign * (normals @ direction.astype(np.float32)), 0, None)
-            sides += [albedo * irradiance[:, None], irradiance[:, None]]
+            sides.append(np.concatenate([albedo * irradiance[:, None], irradiance[:, None], sign * normals], axis=1))
         lighting = _Lighting(
             up_table=R_table_world @ np.array([0.0, 0.0, 1.0]),
             highlight_lights=[(d.astype(np.float32), np.float32(i)) for d, i in lights if i >= _HIGHLIGHT_MIN_LIGHT],
-            vertex_shading=np.ascontiguousarray(np.concatenate(sides, axis=1), dtype=np.float32),
+            vertex_shading=np.ascontiguousarray(np.concatenate(sides, axis=0), dtype=np.float32),
         )
         return lighting
 
@@ -282,32 +282,35 @@ class SceneRenderer:
         surface = self.surface_of_face[triangle]
         view = -directions[hit]
         front = np.einsum("ij,ij->i", self.face_normals[triangle], view) >= 0  # two-sided: open shapes show inside
-
-        shading = _interpolate(lighting.vertex_shading, corners, weights)  # (N, 8): front rgb+E, back rgb+E
-        shaded = np.where(front[:, None], shading[:, 0:3], shading[:, 4:7])
+        # One gather from the (2V, 7) table: the front rows for faces seen from outside, the back rows otherwise.
+        rows = corners + (~front * len(self.vertex_normals)).astype(corners.dtype)[:, None]
+        shading = _interpolate(lighting.vertex_shading, rows, weights)  # (N, 7): albedo * E, E, normal to the viewer
+        shaded = np.ascontiguousarray(shading[:, 0:3])
         for index, texture in enumerate(self.textures):
             if texture is None:
                 continue
             on = np.nonzero(surface == index)[0]
             if len(on):
                 uv = _interpolate(self.uv, corners[on], weights[on])
-                irradiance = np.where(front[on], shading[on, 3], shading[on, 7])
-                shaded[on] = _sample_bilinear(texture, uv) * irradiance[:, None]
+                shaded[on] = _sample_bilinear(texture, uv) * shading[on, 3:4]
         diffuse_only = shaded.copy() if allow_see_through and self.has_see_through else None
 
-        glossy = np.nonzero(self.specular[surface] > 0)[0]
-        if len(glossy):
-            normal = _unit_rows(_interpolate(self.vertex_normals, corners[glossy], weights[glossy]))
-            normal[~front[glossy]] *= -1
-            specular = self.specular[surface[glossy]]
-            shininess = self.shininess[surface[glossy]]
-            highlight = np.zeros(len(glossy), dtype=np.float32)
+        specular = self.specular[surface]
+        glossy = specular > 0
+        if glossy.any():
+            # Most pixels of a person are glossy (skin): compute highlights for all hits rather than gather a subset.
+            every = glossy.mean() > 0.5
+            pick = slice(None) if every else np.nonzero(glossy)[0]
+            normal = _unit_rows(shading[pick, 4:7])
+            strength = specular[pick]
+            shininess = self.shininess[surface[pick]]
+            highlight = np.zeros(len(normal), dtype=np.float32)
             for direction, intensity in lighting.highlight_lights:
-                half = _unit_rows(view[glossy] + direction[None, :])
+                half = _unit_rows(view[pick] + direction[None, :])
                 n_dot_h = np.clip(np.einsum("ij,ij->i", normal, half), 0.0, 1.0)
                 lit = (normal @ direction) > 0
-                highlight += np.where(lit, intensity * specular * n_dot_h**shininess, np.float32(0.0))
-            shaded[glossy] += highlight[:, None]
+                highlight += np.where(lit, intensity * strength * n_dot_h**shininess, np.float32(0.0))
+            shaded[pick] += highlight[:, None]
 
         if diffuse_only is not None:
             see_through = np.nonzero(self.opacity[surface] < 1.0)[0]
@@ -348,11 +351,13 @@ def _unit_rows(vectors: np.ndarray) -> np.ndarray:
 
 def _interpolate(values: np.ndarray, corners: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """(N, C) barycentric blend of per-vertex `values` (V, C) at faces with `corners` (N, 3), `weights` (N, 3)."""
-    return (
-        values[corners[:, 0]] * weights[:, 0:1]
-        + values[corners[:, 1]] * weights[:, 1:2]
-        + values[corners[:, 2]] * weights[:, 2:3]
-    )
+    out = np.take(values, np.ascontiguousarray(corners[:, 0]), axis=0)
+    out *= weights[:, 0:1]
+    for k in (1, 2):
+        part = np.take(values, np.ascontiguousarray(corners[:, k]), axis=0)
+        part *= weights[:, k : k + 1]
+        out += part
+    return out
 
 
 def _sample_bilinear(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:

@@ -116,12 +116,16 @@ class CameraModel:
             xs, ys, normalized = self._normalized_knots()
             weights_x = _cubic_spline_weights(xs, self.width)  # (W, nx)
             weights_y = _cubic_spline_weights(ys, self.height)  # (H, ny)
-            x = weights_y @ normalized[..., 0] @ weights_x.T
-            y = weights_y @ normalized[..., 1] @ weights_x.T
-            inverse_length = 1.0 / np.sqrt(x * x + y * y + 1.0)
+            x = (weights_y @ normalized[..., 0] @ weights_x.T).astype(np.float32)
+            y = (weights_y @ normalized[..., 1] @ weights_x.T).astype(np.float32)
+            inverse_length = x * x
+            inverse_length += y * y
+            inverse_length += np.float32(1.0)
+            np.sqrt(inverse_length, out=inverse_length)
+            np.reciprocal(inverse_length, out=inverse_length)
             rays = np.empty((self.height, self.width, 3), dtype=np.float32)
-            rays[..., 0] = x * inverse_length
-            rays[..., 1] = y * inverse_length
+            np.multiply(x, inverse_length, out=rays[..., 0])
+            np.multiply(y, inverse_length, out=rays[..., 1])
             rays[..., 2] = inverse_length
             self._cache["pixel_rays"] = rays
         return self._cache["pixel_rays"]

@@ -45,7 +45,8 @@ DEFAULT_AMBIENT = 0.28
 class RenderedView:
     """One camera's noiseless render.
 
-    color: (H, W, 3) float32 BGR in [0, 1] (what an ideal camera with unit gain records).
+    color: (H, W, 3) float32 BGR radiance, 1 = white paper under the lights; highlights may exceed 1 (the sensor
+        saturates them).
     depth: (H, W) float32 metres along the optical axis, 0 where there is no surface.
     mask: (H, W) bool, the scene covers the pixel centre.
     triangle: (H, W) int32 face of the scene's combined mesh at the pixel centre, -1 for the backdrop.
@@ -161,7 +162,7 @@ class SceneRenderer:
                 pixels = np.stack([xs.ravel(), ys.ravel()], axis=1)
                 samples = self._sample(camera, T_table_cam, pixels, offsets, lighting)
                 color[y0:y1, x0:x1] = samples.reshape(y1 - y0, x1 - x0, 3)
-        return RenderedView(np.clip(color, 0.0, 1.0), depth, triangle >= 0, triangle)
+        return RenderedView(color, depth, triangle >= 0, triangle)
 
     def _footprint(self, camera: CameraModel, T_cam_table: Transform) -> tuple[int, int, int, int]:
         """Pixel box (x0, y0, x1, y1), end exclusive, that contains the scene's image (2 px margin)."""

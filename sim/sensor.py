@@ -24,8 +24,7 @@ def standard_noise(shape: tuple[int, ...], rng: np.random.Generator) -> np.ndarr
     if count > len(bank) // 2:
         return rng.standard_normal(shape, dtype=np.float32)
     start = int(rng.integers(0, len(bank) - count))
-    sign = np.float32(1.0 if rng.random() < 0.5 else -1.0)
-    return (bank[start : start + count] * sign).reshape(shape)
+    return bank[start : start + count].reshape(shape)  # a read-only view: callers multiply it into their own arrays
 
 
 def expose(
@@ -44,9 +43,9 @@ def expose(
     (SHOT_NOISE_GREY_LEVELS at full white, growing with the square root of the signal) is added on top.
     Returns (H, W, 3) uint8 BGR.
     """
-    signal = np.multiply(color, np.float32(exposure), dtype=np.float32)
-    np.minimum(signal, np.float32(1.0), out=signal)
-    signal *= np.asarray(gain_bgr, dtype=np.float32) * np.float32(255.0)
+    full_scale = np.asarray(gain_bgr, dtype=np.float32) * np.float32(255.0)  # grey levels at saturation, per channel
+    signal = np.multiply(color, full_scale * np.float32(exposure), dtype=np.float32)
+    np.minimum(signal, full_scale, out=signal)  # the sensor saturates
     signal += np.asarray(offset_bgr, dtype=np.float32) * np.float32(255.0) + np.float32(0.5)
     # Variance in grey levels^2: read noise plus shot noise proportional to the signal.
     variance = np.maximum(signal, np.float32(0.0)) * np.float32(SHOT_NOISE_GREY_LEVELS**2 / 255.0)

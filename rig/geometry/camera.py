@@ -116,8 +116,8 @@ class CameraModel:
             xs, ys, normalized = self._normalized_knots()
             weights_x = _cubic_spline_weights(xs, self.width)  # (W, nx)
             weights_y = _cubic_spline_weights(ys, self.height)  # (H, ny)
-            x = (weights_y @ normalized[..., 0] @ weights_x.T).astype(np.float32)
-            y = (weights_y @ normalized[..., 1] @ weights_x.T).astype(np.float32)
+            x = (weights_y @ (normalized[..., 0] @ weights_x.T)).astype(np.float32)
+            y = (weights_y @ (normalized[..., 1] @ weights_x.T)).astype(np.float32)
             inverse_length = x * x
             inverse_length += y * y
             inverse_length += np.float32(1.0)

@@ -213,3 +213,27 @@ def test_environment_defaults_for_data_root_and_config(tmp_path: Path, small_rig
     result = last_json(rig("capture", "-s", "4", "--json", cwd=tmp_path, env=env))
     assert Path(result["capture_dir"]).is_relative_to(tmp_path / "elsewhere")
     assert result["frames"] == 6
+
+
+def test_killed_capture_stays_visibly_incomplete(tmp_path: Path, small_rig: Path) -> None:
+    """kill -9 gives the process no chance to clean up: the first manifest (complete: false) must be what remains."""
+    slow = tmp_path / "slow.toml"
+    slow.write_text(SMALL_RIG + "[sim.timing]\ndegrees_per_s = 40.0\n")
+    process = subprocess.Popen(
+        [sys.executable, "-m", "rig", "capture", "-s", "6", "--rig", str(slow), "--sweep", "0:360:30"],
+        cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    captures = tmp_path / "rig-data" / "subjects" / "0006" / "captures"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not list(captures.glob("*/frames/000/*.png")):
+        time.sleep(0.05)
+    process.kill()
+    process.wait(timeout=30)
+    (directory,) = captures.iterdir()
+    manifest = json.loads((directory / "manifest.json").read_text())
+    assert manifest["complete"] is False and manifest["status"] == "in_progress"
+    for path in directory.rglob("*.png"):  # every file with a final name is whole (written, then renamed)
+        assert cv2.imread(str(path), cv2.IMREAD_UNCHANGED) is not None, path
+    shown = last_json(rig("captures", "show", str(directory), "--json", cwd=tmp_path))
+    assert shown["complete"] is False
+    assert rig("capture", "-s", "6", "--rig", str(small_rig), cwd=tmp_path).returncode == 0

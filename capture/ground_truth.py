@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import io
-
 import numpy as np
 
 from capture.store import CaptureWriter
@@ -11,14 +9,30 @@ from rig.protocols import GroundTruthSource
 
 
 def mesh_to_ply(vertices: np.ndarray, faces: np.ndarray, colors_bgr: np.ndarray | None) -> bytes:
-    """Binary little-endian PLY bytes. vertices (V, 3) metres, faces (F, 3), colors_bgr (V, 3) float in [0, 1]."""
-    import trimesh
+    """Binary little-endian PLY bytes (what trimesh, MeshLab and Open3D read). Written here rather than through
+    trimesh's exporter, whose first call in a process took 190 ms on the capture's serial tail (this: 4 ms).
 
-    rgb = None if colors_bgr is None else np.clip(np.asarray(colors_bgr)[:, ::-1] * 255 + 0.5, 0, 255).astype(np.uint8)
-    mesh = trimesh.Trimesh(vertices=vertices, faces=faces, vertex_colors=rgb, process=False)
-    buffer = io.BytesIO()
-    mesh.export(buffer, file_type="ply", encoding="binary")
-    return buffer.getvalue()
+    vertices: (V, 3) metres (stored as float32); faces: (F, 3) int; colors_bgr: optional (V, 3) float in [0, 1],
+    stored as RGB uchar.
+    """
+    vertices = np.asarray(vertices, dtype="<f4")
+    faces = np.asarray(faces, dtype="<i4")
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if colors_bgr is not None:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    vertex_rows = np.empty(len(vertices), dtype=fields)
+    vertex_rows["x"], vertex_rows["y"], vertex_rows["z"] = vertices.T
+    if colors_bgr is not None:
+        rgb = np.clip(np.asarray(colors_bgr)[:, ::-1] * 255 + 0.5, 0, 255).astype(np.uint8)
+        vertex_rows["red"], vertex_rows["green"], vertex_rows["blue"] = rgb.T
+    face_rows = np.empty(len(faces), dtype=[("count", "u1"), ("corners", "<i4", (3,))])
+    face_rows["count"] = 3
+    face_rows["corners"] = faces
+    names = {"<f4": "float", "u1": "uchar"}
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(vertices)}"]
+    header += [f"property {names[kind]} {name}" for name, kind in fields]
+    header += [f"element face {len(faces)}", "property list uchar int vertex_indices", "end_header"]
+    return ("\n".join(header) + "\n").encode("ascii") + vertex_rows.tobytes() + face_rows.tobytes()
 
 
 def write_ground_truth(writer: CaptureWriter, source: GroundTruthSource, angles: list[float | None]) -> None:

@@ -7,7 +7,7 @@ from functools import lru_cache
 import numpy as np
 
 SHOT_NOISE_GREY_LEVELS = 2.0  # standard deviation (of 255) at full white; scales with sqrt(signal)
-_NOISE_BANK_SIZE = 1 << 22
+_NOISE_BANK_SIZE = 1 << 21  # twice a 640x480x3 frame
 
 
 @lru_cache(maxsize=1)

@@ -64,9 +64,11 @@ class TriangleMesh:
         if "vertex_normals" not in self._cache:
             tri = self.triangles
             weighted = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length = 2 * area
-            normals = np.zeros_like(self.vertices)
-            for corner in range(3):
-                np.add.at(normals, self.faces[:, corner], weighted)
+            corners = self.faces.ravel()
+            normals = np.stack(
+                [np.bincount(corners, np.repeat(weighted[:, axis], 3), len(self.vertices)) for axis in range(3)],
+                axis=1,
+            )
             length = np.linalg.norm(normals, axis=1, keepdims=True)
             self._cache["vertex_normals"] = np.divide(normals, length, out=np.zeros_like(normals), where=length > 0)
         return self._cache["vertex_normals"]

@@ -75,7 +75,7 @@ def test_mesh_files_keep_colours_and_reject_wrong_units(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="no such mesh file"):
         make_scene(str(tmp_path / "missing.obj"))
     (tmp_path / "garbage.obj").write_text("this is not a mesh\n")
-    with pytest.raises(ConfigError, match="garbage.obj"):
+    with pytest.raises(ConfigError, match=r"garbage\.obj"):
         make_scene(str(tmp_path / "garbage.obj"))
 
 

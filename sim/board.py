@@ -1,51 +1,19 @@
-"""Calibration boards as printed textures: ChArUco with AprilTag 36h11 markers, standing on the turntable.
+"""Calibration boards as printed textures (ChArUco with AprilTag 36h11 markers by default), on the turntable.
 
-The board frame is OpenCV's: origin at the outer corner of the first chessboard square, x along the columns, y along
-the rows, z into the board (away from the viewer); metres.
+The spec and the board frame are `rig.boards.BoardSpec`'s.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from functools import lru_cache
 
 import cv2
 import numpy as np
 
+from rig.boards import BoardSpec
 from rig.geometry.mesh import TriangleMesh
 from rig.geometry.transforms import Transform
 from sim.scene import Material, Scene, Surface
-
-DICTIONARIES = {"apriltag_36h11": cv2.aruco.DICT_APRILTAG_36h11, "4x4_1000": cv2.aruco.DICT_4X4_1000}
-
-
-@dataclass(frozen=True)
-class BoardSpec:
-    """A ChArUco board: squares_x columns by squares_y rows of square_m squares, markers of marker_m."""
-
-    squares_x: int = 7
-    squares_y: int = 5
-    square_m: float = 0.03
-    marker_m: float = 0.022
-    dictionary: str = "apriltag_36h11"
-    margin_m: float = 0.01  # white paper around the chessboard
-    inverted: bool = False  # printed white-on-black
-
-    def opencv_board(self) -> cv2.aruco.CharucoBoard:
-        dictionary = cv2.aruco.getPredefinedDictionary(DICTIONARIES[self.dictionary])
-        return cv2.aruco.CharucoBoard((self.squares_x, self.squares_y), self.square_m, self.marker_m, dictionary)
-
-    @property
-    def size_m(self) -> tuple[float, float]:
-        """(width, height) of the chessboard area, metres."""
-        return self.squares_x * self.square_m, self.squares_y * self.square_m
-
-    def chessboard_corners(self) -> np.ndarray:
-        """(N, 3) float64: the inner (ChArUco) corners in the board frame, in OpenCV's id order."""
-        return np.asarray(self.opencv_board().getChessboardCorners(), dtype=np.float64).reshape(-1, 3)
-
-    def to_json(self) -> dict:
-        return {"type": "charuco", **self.__dict__}
 
 
 @lru_cache(maxsize=8)

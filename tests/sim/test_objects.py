@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 import trimesh
 
+from rig.boards import BoardSpec
 from rig.errors import ConfigError
 from rig.geometry.mesh import TriangleMesh
-from sim.board import BoardSpec, board_texture, make_board_scene
+from sim.board import board_texture, make_board_scene
 from sim.objects import load_mesh_scene, make_chair, make_sphere, make_torus
 from sim.scenes import make_scene
 

@@ -6,10 +6,11 @@ import cv2
 import numpy as np
 import pytest
 
+from rig.boards import BoardSpec
 from rig.geometry.transforms import rotation_about_axis
 from rig.types import CameraId
 from sim.array import TABLE_AXIS_WORLD, build_array
-from sim.board import BoardSpec, make_board_scene
+from sim.board import make_board_scene
 from sim.objects import make_sphere
 from sim.render import SceneRenderer
 from tests.conftest import small_config

@@ -1,0 +1,179 @@
+"""Starting values for the bundle adjustment: per-camera calibration, then a camera graph over shared board frames.
+
+Each camera is calibrated alone from its own views of the board (OpenCV's `calibrateCamera`, which also gives the
+board's pose in that camera per frame). Cameras that saw the board in the same frames are linked; the relative pose
+of two linked cameras is averaged over their shared frames; every camera is then chained to the reference camera
+along the path that maximises shared frames (Dijkstra with cost 1 / shared frames per edge).
+"""
+
+from __future__ import annotations
+
+import heapq
+import logging
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from calibrate.observations import BoardObservations
+from rig.errors import ConfigError
+from rig.geometry.transforms import Transform
+
+log = logging.getLogger(__name__)
+MIN_CORNERS_PER_VIEW = 6
+MIN_FRAMES_PER_CAMERA = 3
+
+
+@dataclass
+class InitialGuess:
+    """K (3, 3) and dist (5,) per camera index; T_cam_ref per camera index; T_ref_board per frame index."""
+
+    K: dict[int, np.ndarray]
+    dist: dict[int, np.ndarray]
+    T_cam_ref: dict[int, Transform]
+    T_ref_board: dict[int, Transform]
+    reference: int
+    per_camera_rms_px: dict[int, float]
+
+
+def calibrate_each_camera(
+    observations: BoardObservations,
+) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray], dict[tuple[int, int], Transform], dict[int, float]]:
+    """Per camera: K, dist (5) and T_cam_board per frame it saw, from OpenCV's single-camera calibration."""
+    K, dist, poses, rms = {}, {}, {}, {}
+    for c, view in enumerate(observations.views):
+        mine = observations.camera == c
+        frames = []
+        for f in np.unique(observations.frame[mine]):
+            rows = mine & (observations.frame == f)
+            if rows.sum() >= MIN_CORNERS_PER_VIEW:
+                frames.append((int(f), rows))
+        if not mine.any():
+            raise ConfigError(f"camera {view} never sees the board; check its view, focus and exposure")
+        if len(frames) < MIN_FRAMES_PER_CAMERA:
+            raise ConfigError(
+                f"camera {view} sees the board ({MIN_CORNERS_PER_VIEW}+ corners) in only {len(frames)} frame(s); "
+                f"it needs at least {MIN_FRAMES_PER_CAMERA} — capture more board poses in its view"
+            )
+        object_points = [observations.board_points[observations.corner[rows]].astype(np.float32) for _, rows in frames]
+        image_points = [observations.pixel[rows].astype(np.float32) for _, rows in frames]
+        size = tuple(observations.image_sizes[view])
+        error, K_c, dist_c, rvecs, tvecs = cv2.calibrateCamera(
+            object_points, image_points, size, None, None, flags=cv2.CALIB_FIX_K3
+        )
+        K[c], dist[c], rms[c] = K_c, dist_c.ravel()[:5], float(error)
+        for (f, _), rvec, tvec in zip(frames, rvecs, tvecs, strict=True):
+            poses[(c, f)] = Transform.from_rvec(rvec.ravel(), tvec.ravel())
+    return K, dist, poses, rms
+
+
+def _average(transforms: list[Transform]) -> Transform:
+    """A rotation average (sign-aligned quaternion mean) and the mean translation."""
+    quaternions = np.array([_quaternion(T.R) for T in transforms])
+    quaternions *= np.sign(quaternions @ quaternions[0])[:, None]
+    mean = quaternions.mean(axis=0)
+    return Transform(_rotation(mean / np.linalg.norm(mean)), np.mean([T.t for T in transforms], axis=0))
+
+
+def _quaternion(R: np.ndarray) -> np.ndarray:
+    w = np.sqrt(max(0.0, 1 + np.trace(R))) / 2
+    if w > 1e-6:
+        return np.array(
+            [w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w), (R[1, 0] - R[0, 1]) / (4 * w)]
+        )
+    i = int(np.argmax(np.diag(R)))
+    j, k = (i + 1) % 3, (i + 2) % 3
+    s = np.sqrt(max(0.0, 1 + R[i, i] - R[j, j] - R[k, k])) * 2
+    q = np.zeros(4)
+    q[0] = (R[k, j] - R[j, k]) / s
+    q[1 + i] = s / 4
+    q[1 + j] = (R[j, i] + R[i, j]) / s
+    q[1 + k] = (R[k, i] + R[i, k]) / s
+    return q
+
+
+def _rotation(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def initial_guess(observations: BoardObservations, reference: int | None = None) -> InitialGuess:
+    """Per-camera calibration, then the camera graph; ConfigError naming the groups if it is not connected."""
+    K, dist, poses, rms = calibrate_each_camera(observations)
+    cameras = range(len(observations.views))
+    frames_of = {c: {f for (cc, f) in poses if cc == c} for c in cameras}
+    shared = {
+        (a, b): sorted(frames_of[a] & frames_of[b])
+        for a in cameras
+        for b in cameras
+        if a < b and frames_of[a] & frames_of[b]
+    }
+    neighbours: dict[int, list[int]] = {c: [] for c in cameras}
+    for a, b in shared:
+        neighbours[a].append(b)
+        neighbours[b].append(a)
+    groups = _components(list(cameras), neighbours)
+    if len(groups) > 1:
+        names = ["{" + ", ".join(observations.views[c] for c in group) + "}" for group in groups]
+        raise ConfigError(
+            f"the cameras form {len(groups)} groups that never see the board at the same time: {'; '.join(names)}; "
+            "capture board poses that two groups see together"
+        )
+    if reference is None:
+        reference = max(cameras, key=lambda c: sum(len(shared.get((min(c, o), max(c, o)), [])) for o in neighbours[c]))
+
+    def relative(a: int, b: int) -> Transform:  # T_b_a from their shared frames
+        frames = shared[(min(a, b), max(a, b))]
+        return _average([poses[(b, f)] @ poses[(a, f)].inverse() for f in frames])
+
+    # Dijkstra from the reference with cost 1 / shared frames: chains prefer well-supported links.
+    T_cam_ref = {reference: Transform.identity()}
+    best = {reference: 0.0}
+    queue = [(0.0, reference)]
+    parent: dict[int, int] = {}
+    while queue:
+        cost, c = heapq.heappop(queue)
+        if cost > best.get(c, np.inf):
+            continue
+        if c != reference:
+            T_cam_ref[c] = relative(parent[c], c) @ T_cam_ref[parent[c]]
+        for o in neighbours[c]:
+            step = 1.0 / len(shared[(min(c, o), max(c, o))])
+            if cost + step < best.get(o, np.inf):
+                best[o] = cost + step
+                parent[o] = c
+                heapq.heappush(queue, (cost + step, o))
+
+    T_ref_board = {}
+    for f in range(len(observations.frames)):
+        seen = [
+            (int(((observations.camera == c) & (observations.frame == f)).sum()), c) for c in cameras if (c, f) in poses
+        ]
+        if seen:
+            c = max(seen)[1]
+            T_ref_board[f] = T_cam_ref[c].inverse() @ poses[(c, f)]
+    return InitialGuess(K, dist, T_cam_ref, T_ref_board, reference, rms)
+
+
+def _components(nodes: list[int], neighbours: dict[int, list[int]]) -> list[list[int]]:
+    seen, groups = set(), []
+    for start in nodes:
+        if start in seen:
+            continue
+        group, stack = [], [start]
+        seen.add(start)
+        while stack:
+            node = stack.pop()
+            group.append(node)
+            for other in neighbours[node]:
+                if other not in seen:
+                    seen.add(other)
+                    stack.append(other)
+        groups.append(sorted(group))
+    return groups

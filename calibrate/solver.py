@@ -1,0 +1,331 @@
+"""Joint calibration of every camera of the rig and every board pose in one sparse bundle adjustment.
+
+Unknowns: per camera fx, fy, cx, cy, the distortion (5, 8 or 12 coefficients, OpenCV order) and T_cam_rig (the
+reference camera defines the rig frame and stays fixed); per frame the board pose T_rig_board. Residuals: reprojected
+minus detected corner, px.
+
+The solver is Levenberg-Marquardt on the normal equations. A residual depends on one camera and one frame only, so
+the Jacobian is sparse and is differenced in 4 + d + 12 groups (one parameter of every camera at once, one of every
+frame at once); J^T J (a few hundred unknowns per side) is factorised densely. `scipy.optimize.least_squares`
+(TRF with lsmr on the sparse Jacobian) was measured first: 12 cameras x 24 poses still unconverged after 200
+evaluations and 75 s, while this converges in about 10 iterations. The robust loss (soft-L1, `loss_scale_px`) is
+applied by iterative reweighting; then corners beyond `outlier_sigma` robust standard deviations are rejected and
+the inliers solved again without a robust loss.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.linalg import cho_factor, cho_solve
+from scipy.sparse import csr_matrix
+
+from calibrate.initialize import InitialGuess, initial_guess
+from calibrate.observations import BoardObservations
+from calibrate.projection import DISTORTION_SIZES, project, rotations_from_rvecs
+from rig.errors import ConfigError
+from rig.geometry.camera import CameraModel
+from rig.geometry.transforms import Transform
+
+log = logging.getLogger(__name__)
+_POSE = 6
+
+
+@dataclass
+class CalibrationResult:
+    """The solved rig. cameras: per view, T_cam_rig in the rig frame of `reference`; board_poses: T_rig_board per
+    frame name; residuals_px: (N, 2) of every observation (inliers and outliers); inlier: (N,) bool."""
+
+    cameras: dict[str, CameraModel]
+    board_poses: dict[str, Transform]
+    reference: str
+    observations: BoardObservations
+    residuals_px: np.ndarray
+    inlier: np.ndarray
+    rms_px: float
+    per_camera_rms_px: dict[str, float]
+    initial_per_camera_rms_px: dict[str, float]
+    iterations: int
+    warnings: list[str] = field(default_factory=list)
+    intrinsic_std: dict[str, np.ndarray] = field(default_factory=dict)  # per view: std of fx, fy, cx, cy, dist...
+    extrinsic_std: dict[str, np.ndarray] = field(default_factory=dict)  # per view: std of rvec (rad), tvec (m)
+
+    def to_json(self) -> dict:
+        """The calibration.json document (DESIGN.md schema) plus solve statistics."""
+        return {
+            "cameras": {view: camera.to_json() for view, camera in self.cameras.items()},
+            "rms_px": self.rms_px,
+            "reference_camera": self.reference,
+            "per_camera_rms_px": self.per_camera_rms_px,
+            "observations": int(self.observations.count),
+            "outliers": int((~self.inlier).sum()),
+            "warnings": self.warnings,
+        }
+
+
+class _Layout:
+    """Where each unknown lives in the parameter vector."""
+
+    def __init__(self, cameras: int, frames: int, reference: int, distortion: int):
+        self.cameras, self.frames, self.reference, self.distortion = cameras, frames, reference, distortion
+        self.intrinsic_size = 4 + distortion
+        self.intrinsics_start = 0
+        self.extrinsics_start = cameras * self.intrinsic_size
+        self.moving = [c for c in range(cameras) if c != reference]
+        self.extrinsic_slot = {c: i for i, c in enumerate(self.moving)}
+        self.frames_start = self.extrinsics_start + len(self.moving) * _POSE
+        self.size = self.frames_start + frames * _POSE
+
+    def unpack(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """intrinsics (C, 4 + d), camera rvec/tvec (C, 6) (reference zero), frame rvec/tvec (F, 6)."""
+        intrinsics = x[: self.extrinsics_start].reshape(self.cameras, self.intrinsic_size)
+        extrinsics = np.zeros((self.cameras, _POSE))
+        extrinsics[self.moving] = x[self.extrinsics_start : self.frames_start].reshape(-1, _POSE)
+        frames = x[self.frames_start :].reshape(self.frames, _POSE)
+        return intrinsics, extrinsics[:, :3], extrinsics[:, 3:], frames
+
+    def groups(self) -> list[np.ndarray]:
+        """Column groups that share no residual: each camera parameter of all cameras, each frame parameter of all
+        frames."""
+        groups = []
+        for k in range(self.intrinsic_size):
+            groups.append(self.intrinsics_start + np.arange(self.cameras) * self.intrinsic_size + k)
+        for k in range(_POSE):
+            groups.append(self.extrinsics_start + np.arange(len(self.moving)) * _POSE + k)
+            groups.append(self.frames_start + np.arange(self.frames) * _POSE + k)
+        return [g for g in groups if len(g)]
+
+    def owner_columns(self, camera: np.ndarray, frame: np.ndarray, group: np.ndarray) -> np.ndarray:
+        """For each observation, the column of `group` it depends on (-1 if none)."""
+        first = int(group[0])
+        columns = np.full(len(camera), -1)
+        if first < self.extrinsics_start:
+            k = first % self.intrinsic_size
+            columns = camera * self.intrinsic_size + k
+        elif first < self.frames_start:
+            k = (first - self.extrinsics_start) % _POSE
+            slots = np.array([self.extrinsic_slot.get(int(c), -1) for c in range(self.cameras)])[camera]
+            columns = np.where(slots >= 0, self.extrinsics_start + slots * _POSE + k, -1)
+        else:
+            k = (first - self.frames_start) % _POSE
+            columns = self.frames_start + frame * _POSE + k
+        return columns
+
+
+def _residuals(x: np.ndarray, layout: _Layout, obs: BoardObservations) -> np.ndarray:
+    intrinsics, camera_rvecs, camera_tvecs, frame_poses = layout.unpack(x)
+    R_cam = rotations_from_rvecs(camera_rvecs)
+    R_frame = rotations_from_rvecs(frame_poses[:, :3])
+    points = obs.board_points[obs.corner]
+    p_rig = np.einsum("nij,nj->ni", R_frame[obs.frame], points) + frame_poses[obs.frame, 3:]
+    p_cam = np.einsum("nij,nj->ni", R_cam[obs.camera], p_rig) + camera_tvecs[obs.camera]
+    per_observation = intrinsics[obs.camera]
+    predicted = project(p_cam, per_observation[:, :4], per_observation[:, 4:])
+    residual = predicted - obs.pixel
+    return np.nan_to_num(residual, nan=1e3).ravel()  # a point behind a camera is a large, finite residual
+
+
+def _jacobian(x: np.ndarray, base: np.ndarray, layout: _Layout, obs: BoardObservations) -> csr_matrix:
+    """Forward differences, one evaluation per column group; (2N, P) sparse."""
+    rows, cols, values = [], [], []
+    observation_rows = np.arange(obs.count)
+    for group in layout.groups():
+        step = 1e-6 * np.maximum(np.abs(x[group]), 1e-2)
+        shifted = x.copy()
+        shifted[group] += step
+        delta = (_residuals(shifted, layout, obs) - base).reshape(-1, 2)
+        owner = layout.owner_columns(obs.camera, obs.frame, group)
+        used = owner >= 0
+        scale = np.zeros(len(x))
+        scale[group] = 1.0 / step
+        for axis in (0, 1):
+            rows.append(2 * observation_rows[used] + axis)
+            cols.append(owner[used])
+            values.append(delta[used, axis] * scale[owner[used]])
+    return csr_matrix(
+        (np.concatenate(values), (np.concatenate(rows), np.concatenate(cols))), shape=(2 * obs.count, len(x))
+    )
+
+
+def _levenberg_marquardt(
+    x: np.ndarray, layout: _Layout, obs: BoardObservations, loss_scale_px: float | None, iterations: int
+) -> tuple[np.ndarray, int]:
+    """Minimise the (optionally soft-L1 reweighted) reprojection error from x; returns x and the iterations used."""
+    damping = 1e-3
+    residual = _residuals(x, layout, obs)
+
+    def weights(r: np.ndarray) -> np.ndarray:
+        if loss_scale_px is None:
+            return np.ones(len(r))
+        norm = np.linalg.norm(r.reshape(-1, 2), axis=1)
+        return np.repeat(1.0 / np.sqrt(1.0 + (norm / loss_scale_px) ** 2), 2)
+
+    def cost(r: np.ndarray) -> float:
+        if loss_scale_px is None:
+            return float(r @ r)
+        norm2 = np.sum(r.reshape(-1, 2) ** 2, axis=1)
+        return float(np.sum(2 * loss_scale_px**2 * (np.sqrt(1 + norm2 / loss_scale_px**2) - 1)))
+
+    current = cost(residual)
+    for iteration in range(1, iterations + 1):
+        J = _jacobian(x, residual, layout, obs)
+        w = weights(residual)
+        Jw = J.multiply(w[:, None]).tocsr()
+        JTJ = (J.T @ Jw).toarray()
+        gradient = Jw.T @ residual
+        diagonal = np.maximum(np.diag(JTJ), 1e-12)
+        improved = False
+        for _ in range(12):
+            try:
+                step = -cho_solve(cho_factor(JTJ + damping * np.diag(diagonal)), gradient)
+            except np.linalg.LinAlgError:
+                damping *= 10
+                continue
+            candidate = x + step
+            candidate_residual = _residuals(candidate, layout, obs)
+            candidate_cost = cost(candidate_residual)
+            if candidate_cost < current:
+                improved = True
+                relative = (current - candidate_cost) / max(current, 1e-300)
+                x, residual, current = candidate, candidate_residual, candidate_cost
+                damping = max(damping / 10, 1e-9)
+                break
+            damping *= 10
+        if not improved or relative < 1e-10:
+            return x, iteration
+    return x, iterations
+
+
+def _parameter_std(x: np.ndarray, layout: _Layout, obs: BoardObservations) -> tuple[np.ndarray, np.ndarray]:
+    """Standard deviations from the inverse of J^T J scaled by the residual variance (the Gauss-Markov covariance at
+    the solution): intrinsics (C, 4 + d) and camera rvec/tvec (C, 6) (zero for the reference camera)."""
+    residual = _residuals(x, layout, obs)
+    J = _jacobian(x, residual, layout, obs)
+    JTJ = (J.T @ J).toarray()
+    dof = max(len(residual) - len(x), 1)
+    variance = float(residual @ residual) / dof
+    covariance = np.linalg.pinv(JTJ) * variance
+    std = np.sqrt(np.maximum(np.diag(covariance), 0))
+    extrinsic = np.zeros((layout.cameras, _POSE))
+    extrinsic[layout.moving] = std[layout.extrinsics_start : layout.frames_start].reshape(-1, _POSE)
+    return std[: layout.extrinsics_start].reshape(layout.cameras, layout.intrinsic_size), extrinsic
+
+
+def _pack(guess: InitialGuess, layout: _Layout) -> np.ndarray:
+    x = np.zeros(layout.size)
+    for c in range(layout.cameras):
+        K = guess.K[c]
+        dist = np.zeros(layout.distortion)
+        dist[:5] = guess.dist[c]
+        x[c * layout.intrinsic_size : (c + 1) * layout.intrinsic_size] = [K[0, 0], K[1, 1], K[0, 2], K[1, 2], *dist]
+    for c, slot in layout.extrinsic_slot.items():
+        T = guess.T_cam_ref[c]
+        x[layout.extrinsics_start + slot * _POSE : layout.extrinsics_start + (slot + 1) * _POSE] = [*T.rvec(), *T.t]
+    for f in range(layout.frames):
+        T = guess.T_ref_board[f]
+        x[layout.frames_start + f * _POSE : layout.frames_start + (f + 1) * _POSE] = [*T.rvec(), *T.t]
+    return x
+
+
+def calibrate_rig(
+    observations: BoardObservations,
+    distortion: int = 5,
+    loss: str = "soft_l1",  # or "linear"
+    loss_scale_px: float = 1.0,
+    outlier_sigma: float = 4.5,
+    reference: str | None = None,
+    max_evaluations: int = 100,
+) -> CalibrationResult:
+    """Solve every camera and board pose jointly (see the module docstring)."""
+    if distortion not in DISTORTION_SIZES:
+        raise ConfigError(f"distortion model must have one of {DISTORTION_SIZES} coefficients, got {distortion}")
+    unseen = set(range(len(observations.frames))) - set(observations.frame.tolist())
+    if unseen:
+        log.info("%d frames have no detections and are left out", len(unseen))
+        observations = observations.without_frames(unseen)
+    reference_index = None if reference is None else observations.views.index(reference)
+    guess = initial_guess(observations, reference_index)
+    weak = set(range(len(observations.frames))) - set(guess.T_ref_board)
+    if weak:
+        # No camera saw enough of the board in these frames to place it: leave them out and start again.
+        log.info("%d frames have too few corners in every camera and are left out", len(weak))
+        observations = observations.without_frames(weak)
+        guess = initial_guess(observations, reference_index)
+    layout = _Layout(len(observations.views), len(observations.frames), guess.reference, distortion)
+    x0 = _pack(guess, layout)
+    robust_x, robust_iterations = _levenberg_marquardt(
+        x0, layout, observations, loss_scale_px if loss == "soft_l1" else None, max_evaluations
+    )
+    residual = _residuals(robust_x, layout, observations).reshape(-1, 2)
+    sigma = 1.4826 * np.median(np.abs(residual))  # robust per-coordinate standard deviation
+    inlier = np.linalg.norm(residual, axis=1) <= outlier_sigma * sigma * np.sqrt(2)
+    log.info("robust solve: %d iterations, sigma %.3f px, %d outliers", robust_iterations, sigma, (~inlier).sum())
+    final_x, final_iterations = _levenberg_marquardt(
+        robust_x, layout, observations.select(inlier), None, max_evaluations
+    )
+    all_residuals = _residuals(final_x, layout, observations).reshape(-1, 2)
+    intrinsic_std, extrinsic_std = _parameter_std(final_x, layout, observations.select(inlier))
+    result = _result(final_x, layout, observations, all_residuals, inlier, guess, robust_iterations + final_iterations)
+    result.intrinsic_std = {view: intrinsic_std[c] for c, view in enumerate(observations.views)}
+    result.extrinsic_std = {view: extrinsic_std[c] for c, view in enumerate(observations.views)}
+    return result
+
+
+def _result(
+    x: np.ndarray,
+    layout: _Layout,
+    obs: BoardObservations,
+    residuals: np.ndarray,
+    inlier: np.ndarray,
+    guess: InitialGuess,
+    iterations: int,
+) -> CalibrationResult:
+    intrinsics, camera_rvecs, camera_tvecs, frame_poses = layout.unpack(x)
+    cameras = {}
+    per_camera = {}
+    for c, view in enumerate(obs.views):
+        fx, fy, cx, cy = intrinsics[c, :4]
+        K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+        cameras[view] = CameraModel(
+            tuple(obs.image_sizes[view]), K, intrinsics[c, 4:], Transform.from_rvec(camera_rvecs[c], camera_tvecs[c])
+        )
+        mine = (obs.camera == c) & inlier
+        per_camera[view] = float(np.sqrt(np.mean(np.sum(residuals[mine] ** 2, axis=1)))) if mine.any() else float("nan")
+    board_poses = {
+        obs.frames[f]: Transform.from_rvec(frame_poses[f, :3], frame_poses[f, 3:]) for f in range(layout.frames)
+    }
+    rms = float(np.sqrt(np.mean(np.sum(residuals[inlier] ** 2, axis=1))))
+    return CalibrationResult(
+        cameras=cameras,
+        board_poses=board_poses,
+        reference=obs.views[layout.reference],
+        observations=obs,
+        residuals_px=residuals,
+        inlier=inlier,
+        rms_px=rms,
+        per_camera_rms_px=per_camera,
+        initial_per_camera_rms_px={obs.views[c]: r for c, r in guess.per_camera_rms_px.items()},
+        iterations=iterations,
+        warnings=_conditioning_warnings(cameras, board_poses, obs),
+    )
+
+
+def _conditioning_warnings(
+    cameras: dict[str, CameraModel], board_poses: dict[str, Transform], obs: BoardObservations
+) -> list[str]:
+    """Cameras that only saw the board nearly face-on: their focal length is poorly determined."""
+    warnings = []
+    for c, view in enumerate(obs.views):
+        frames = np.unique(obs.frame[obs.camera == c])
+        tilts = []
+        for f in frames:
+            R_cam_board = cameras[view].T_cam_rig.R @ board_poses[obs.frames[f]].R
+            tilts.append(np.degrees(np.arccos(np.clip(abs(R_cam_board[2, 2]), 0, 1))))
+        if tilts and max(tilts) < 10.0:
+            warnings.append(
+                f"camera {view}: every board pose it saw is within {max(tilts):.1f} deg of face-on; its focal length "
+                "is poorly conditioned — tilt the board (20-45 deg) in some poses"
+            )
+    return warnings

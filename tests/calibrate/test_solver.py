@@ -1,0 +1,163 @@
+"""The joint bundle adjustment against synthetic ground truth (the sim array's exact cameras)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from calibrate.observations import BoardObservations
+from calibrate.projection import project, rotations_from_rvecs
+from calibrate.solver import calibrate_rig
+from rig.boards import BoardSpec
+from rig.errors import ConfigError
+from rig.geometry.transforms import Transform, angle_between_rotations_rad, rotation_from_rvec
+from sim.array import build_array
+from tests.conftest import small_config
+
+NOISE_PX = 0.2
+
+
+def synthetic_observations(
+    config, poses: int, seed: int = 0, drop: float = 0.15, outliers: float = 0.0, tilt_deg: float = 35.0
+):
+    """Board corners seen by the true cameras from random board poses in front of the array, with noise."""
+    rng = np.random.default_rng(seed)
+    array = build_array(config)
+    spec = BoardSpec(squares_x=10, squares_y=7, square_m=0.04, marker_m=0.03)
+    board = spec.chessboard_corners()
+    centre = board.mean(axis=0)
+    views = [str(v) for v in array.cameras]
+    cams, frames, corners, pixels = [], [], [], []
+    board_poses = []
+    for f in range(poses):
+        R = rotation_from_rvec(rng.normal(0, np.radians(tilt_deg) / 1.5, 3))
+        position = np.array([rng.uniform(-0.2, 0.2), rng.uniform(-0.15, 0.15), rng.uniform(0.7, 1.2)])
+        T_rig_board = Transform(R, position - R @ centre)
+        board_poses.append(T_rig_board)
+        points_rig = T_rig_board.apply(board)
+        for c, truth in enumerate(array.cameras.values()):
+            camera = truth.camera
+            pixel, z = camera.project(points_rig)
+            normal_cam = (camera.T_cam_rig.R @ R)[:, 2]
+            if normal_cam[2] < 0.1:  # board z points into the board: the printed side faces away or is edge-on
+                continue
+            w, h = camera.image_size
+            visible = (z > 0) & (pixel[:, 0] > 2) & (pixel[:, 0] < w - 3) & (pixel[:, 1] > 2) & (pixel[:, 1] < h - 3)
+            visible &= rng.random(len(board)) > drop
+            ids = np.nonzero(visible)[0]
+            if len(ids) < 8:
+                continue
+            noisy = pixel[ids] + rng.normal(0, NOISE_PX, (len(ids), 2))
+            cams += [c] * len(ids)
+            frames += [f] * len(ids)
+            corners += ids.tolist()
+            pixels.append(noisy)
+    pixels = np.concatenate(pixels)
+    planted = rng.random(len(pixels)) < outliers
+    pixels[planted] += rng.choice([-1, 1], (planted.sum(), 2)) * rng.uniform(3, 8, (planted.sum(), 2))
+    observations = BoardObservations(
+        tuple(views),
+        tuple(f"{f:03d}" for f in range(poses)),
+        {v: tuple(t.camera.image_size) for v, t in zip(views, array.cameras.values(), strict=True)},
+        board,
+        np.array(cams),
+        np.array(frames),
+        np.array(corners),
+        pixels,
+    )
+    return observations, array, planted
+
+
+def test_projection_matches_opencv() -> None:
+    import cv2
+
+    rng = np.random.default_rng(3)
+    points = rng.uniform([-0.3, -0.2, 0.8], [0.3, 0.2, 1.2], (100, 3))
+    K = np.array([[900.0, 0, 330.0], [0, 905.0, 238.0], [0, 0, 1]])
+    for dist in (
+        [-0.2, 0.05, 1e-3, -2e-3, 0.01],
+        [-0.2, 0.05, 1e-3, -2e-3, 0.01, 0.02, -0.01, 0.003],
+        [-0.2, 0.05, 1e-3, -2e-3, 0.01, 0.02, -0.01, 0.003, 1e-3, -2e-4, 5e-4, 1e-4],
+    ):
+        expected, _ = cv2.projectPoints(points, np.zeros(3), np.zeros(3), K, np.array(dist))
+        ours = project(points, np.array([900.0, 905.0, 330.0, 238.0]), np.array(dist))
+        np.testing.assert_allclose(ours, expected.reshape(-1, 2), atol=1e-8)
+    R = rotations_from_rvecs(np.array([[0.1, -0.2, 0.3], [0.0, 0.0, 0.0]]))
+    np.testing.assert_allclose(R[0], cv2.Rodrigues(np.array([0.1, -0.2, 0.3]))[0], atol=1e-12)
+    np.testing.assert_allclose(R[1], np.eye(3))
+
+
+def test_joint_solve_recovers_the_true_rig() -> None:
+    config = small_config(rows=3, cols=4, width=640, height=480)
+    observations, array, _ = synthetic_observations(config, poses=24)
+    started = time.perf_counter()
+    result = calibrate_rig(observations)
+    elapsed = time.perf_counter() - started
+    truth = {str(v): t.camera for v, t in array.cameras.items()}
+    reference = truth[result.reference]
+    # Noise floor of the RMS per corner: sigma * sqrt((2N - P) / N) for N corners, P unknowns.
+    n = int(result.inlier.sum())
+    unknowns = len(truth) * (4 + 5) + (len(truth) - 1) * 6 + len(observations.frames) * 6
+    floor = NOISE_PX * np.sqrt((2 * n - unknowns) / n)
+    assert abs(result.rms_px - floor) / floor < 0.05, (result.rms_px, floor)
+    for view, camera in result.cameras.items():
+        true = truth[view]
+        # Errors stay within 4 standard deviations of the solver's own covariance (so that covariance is honest) ...
+        std = result.intrinsic_std[view]
+        errors = np.array(
+            [
+                camera.K[0, 0] - true.K[0, 0],
+                camera.K[1, 1] - true.K[1, 1],
+                camera.K[0, 2] - true.K[0, 2],
+                camera.K[1, 2] - true.K[1, 2],
+            ]
+        )
+        assert (np.abs(errors) < 4 * std[:4]).all(), (view, errors, std[:4])
+        assert abs(camera.K[0, 0] / true.K[0, 0] - 1) < 4 * std[0] / true.K[0, 0] < 2e-3, view
+        # Extrinsics relative to the reference camera (the estimated rig frame) against the truth's, within 4 sigma.
+        T_true = true.T_cam_rig @ reference.T_cam_rig.inverse()
+        pose_std = result.extrinsic_std[view]
+        angle = angle_between_rotations_rad(camera.T_cam_rig.R, T_true.R)
+        assert angle <= 4 * np.linalg.norm(pose_std[:3]) + 1e-9, (view, np.degrees(angle), pose_std[:3])
+        assert np.linalg.norm(camera.T_cam_rig.t - T_true.t) <= 4 * np.linalg.norm(pose_std[3:]) + 1e-9, view
+        assert np.degrees(angle) < 0.5 and np.linalg.norm(camera.T_cam_rig.t - T_true.t) < 5e-3, view
+    assert (~result.inlier).sum() < 0.002 * len(result.inlier)  # Gaussian noise: almost nothing rejected
+    assert elapsed < 60
+
+
+def test_planted_outliers_are_rejected_and_do_not_bias_the_solve() -> None:
+    config = small_config(rows=2, cols=3, width=640, height=480)
+    observations, _, planted = synthetic_observations(config, poses=16, seed=1, outliers=0.01)
+    result = calibrate_rig(observations)
+    assert planted.sum() > 10
+    rejected = ~result.inlier
+    assert rejected[planted].mean() > 0.95  # the planted ones are found ...
+    assert rejected[~planted].mean() < 0.005  # ... and little else
+    assert result.rms_px < 1.5 * NOISE_PX * np.sqrt(2)
+
+
+def test_disconnected_cameras_are_named() -> None:
+    config = small_config(rows=1, cols=2, width=640, height=480)
+    observations, _, _ = synthetic_observations(config, poses=12, seed=2)
+    # Keep camera 0 only in even frames and camera 1 only in odd frames: they never share one.
+    keep = ((observations.camera == 0) & (observations.frame % 2 == 0)) | (
+        (observations.camera == 1) & (observations.frame % 2 == 1)
+    )
+    with pytest.raises(ConfigError, match=r"\{r0c0\}; \{r0c1\}"):
+        calibrate_rig(observations.select(keep))
+
+
+def test_camera_that_never_sees_the_board_is_named() -> None:
+    config = small_config(rows=1, cols=2, width=640, height=480)
+    observations, _, _ = synthetic_observations(config, poses=8, seed=3)
+    with pytest.raises(ConfigError, match="r0c1 never sees the board"):
+        calibrate_rig(observations.select(observations.camera == 0))
+
+
+def test_fronto_parallel_poses_warn_about_focal_length() -> None:
+    config = small_config(rows=1, cols=2, width=640, height=480, sim={"rotation_jitter_deg": 0.0, "converge": False})
+    observations, _, _ = synthetic_observations(config, poses=8, seed=4, tilt_deg=0.5)
+    result = calibrate_rig(observations)
+    assert any("poorly conditioned" in w for w in result.warnings)

@@ -17,7 +17,7 @@ import typer
 app = typer.Typer(
     name="rig",
     help="Light-field capture rig: capture subjects on the 6x8 camera array (or the built-in simulated rig), "
-    "browse the capture store, probe devices.",
+    "browse the capture store, probe devices, export captures to COLMAP and nerfstudio.",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
@@ -234,6 +234,35 @@ def captures_show(
                 typer.echo(f"{key:12s} {value}")
         if verify and summary["problems"]:
             raise StorageError(f"{directory}: {len(summary['problems'])} file(s) fail verification")
+
+    _run(as_json, body)
+
+
+@app.command("export")
+def export(
+    format_name: Annotated[str, typer.Argument(metavar="FORMAT", help="colmap or nerfstudio.")],
+    capture: Annotated[Path, typer.Argument(help="A capture directory.")],
+    out: Annotated[Path, typer.Option("--out", help="Output directory (new or empty).", show_default=False)],
+    calibration: Annotated[
+        Path | None,
+        typer.Option(
+            "--calibration", help="calibration.json (default: the capture's sim ground truth, if it has one).",
+            show_default=False,
+        ),
+    ] = None,
+    allow_incomplete: Annotated[
+        bool, typer.Option("--allow-incomplete", help="Export a capture whose manifest says complete: false.")
+    ] = False,
+    as_json: JsonOption = False,
+) -> None:
+    """Export a calibrated capture as a COLMAP text model (cameras, images, rigs, frames) or a nerfstudio
+    transforms.json, with the images copied beside it."""
+
+    def body() -> None:
+        from capture.export import export_capture
+
+        summary = export_capture(format_name, capture, out, calibration, allow_incomplete)
+        _emit({"ok": True, **summary}, as_json, f"exported {format_name} to {out}")
 
     _run(as_json, body)
 

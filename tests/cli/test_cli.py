@@ -237,3 +237,21 @@ def test_killed_capture_stays_visibly_incomplete(tmp_path: Path, small_rig: Path
     shown = last_json(rig("captures", "show", str(directory), "--json", cwd=tmp_path))
     assert shown["complete"] is False
     assert rig("capture", "-s", "6", "--rig", str(small_rig), cwd=tmp_path).returncode == 0
+
+
+def test_export_a_sweep_to_colmap_and_nerfstudio(tmp_path: Path, small_rig: Path) -> None:
+    import pycolmap
+
+    args = ("capture", "-s", "8", "--rig", str(small_rig), "--sweep", "0:60:30", "--sim-scene", "sphere", "--json")
+    directory = last_json(rig(*args, cwd=tmp_path))["capture_dir"]
+    colmap = last_json(rig("export", "colmap", directory, "--out", str(tmp_path / "colmap"), "--json", cwd=tmp_path))
+    assert colmap["ok"] and colmap["world"] == "table"
+    model = pycolmap.Reconstruction(str(tmp_path / "colmap"))
+    assert len(model.cameras) == 6 and len(model.images) == 12
+    ns = last_json(rig("export", "nerfstudio", directory, "--out", str(tmp_path / "ns"), "--json", cwd=tmp_path))
+    transforms = json.loads((tmp_path / "ns" / "transforms.json").read_text())
+    assert ns["ok"] and len(transforms["frames"]) == 12
+    again = rig("export", "colmap", directory, "--out", str(tmp_path / "colmap"), cwd=tmp_path, check=False)
+    assert again.returncode == 1 and "Traceback" not in again.stderr  # never written over
+    unknown = rig("export", "ply", directory, "--out", str(tmp_path / "x"), cwd=tmp_path, check=False)
+    assert unknown.returncode == 1 and "colmap" in unknown.stderr

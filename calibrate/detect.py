@@ -1,0 +1,128 @@
+"""ChArUco board detection: saddle corners by id, in this project's pixel convention (pixel centres at integers).
+
+OpenCV's ChArUco corners already use integer pixel centres; the sim's ground truth confirms it (tests measure the
+residual against the exact projection and find no 0.5 px offset), so no shift is applied here.
+
+Refinement, measured on sim renders (BoardSpec(), 4 board poses x 2 cameras, 3x3 supersampled, sensor read noise 3
+grey levels; corner RMS against the exact projection): OpenCV's defaults (the ChArUco detector's own cornerSubPix on
+the interpolated saddle corners) give 0.117 px at 640x480 and 0.087 px at 1280x960; noise-free renders give 0.115 px
+at 640x480, so the floor is the render, not the noise. Options tried on the same images:
+- a second cv2.cornerSubPix pass: window 2 -> 0.119, 3 -> 0.109, 4 -> 0.105, 6 -> 0.152 px at 640x480, and window
+  3 -> 0.089 px (worse) at 1280x960: the window that helps depends on the scale, the gain is <= 10 %;
+- `CharucoParameters.tryRefineMarkers`: identical corners (all markers are already found);
+- `DetectorParameters.cornerRefinementMethod = CORNER_REFINE_SUBPIX` (marker corners): 0.108 px at 640x480 (not
+  measured at 1280x960).
+None is a consistent, material gain, so the defaults are kept.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from rig.boards import BoardSpec
+from rig.errors import ConfigError
+
+MIN_CORNERS_FOR_A_BOARD = 4  # below this a detection counts as "almost nothing" (too few for a homography)
+
+
+@dataclass(frozen=True)
+class BoardDetection:
+    """The ChArUco corners found in one image.
+
+    ids: (N,) int32 corner ids (OpenCV's ChArUco ids, see `BoardSpec.chessboard_corners`), sorted ascending.
+    corners: (N, 2) float64 pixel positions (x, y), integer pixel centres.
+    marker_count: how many markers were decoded.
+    inverted: whether the image was inverted (255 - gray) to find the board.
+    image_size: (width, height) of the image, pixels.
+    """
+
+    ids: np.ndarray
+    corners: np.ndarray
+    marker_count: int
+    inverted: bool
+    image_size: tuple[int, int]
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+
+def _gray(image: np.ndarray) -> np.ndarray:
+    """(H, W) uint8 from (H, W) gray, (H, W, 3) BGR or (H, W, 4) BGRA uint8."""
+    image = np.asarray(image)
+    if image.dtype != np.uint8:
+        raise TypeError(f"detect_board needs a uint8 image, got {image.dtype}")
+    if image.ndim == 2:
+        return image
+    if image.ndim == 3 and image.shape[2] == 3:
+        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    if image.ndim == 3 and image.shape[2] == 4:
+        return cv2.cvtColor(image, cv2.COLOR_BGRA2GRAY)
+    raise ValueError(f"detect_board needs a (H, W) or (H, W, 3) image, got shape {image.shape}")
+
+
+_DETECTORS: dict[BoardSpec, cv2.aruco.CharucoDetector] = {}
+
+
+def _detector(spec: BoardSpec) -> cv2.aruco.CharucoDetector:
+    detector = _DETECTORS.get(spec)
+    if detector is None:
+        detector = cv2.aruco.CharucoDetector(spec.opencv_board())
+        _DETECTORS[spec] = detector
+    return detector
+
+
+def _detect_gray(gray: np.ndarray, spec: BoardSpec) -> tuple[np.ndarray, np.ndarray, int]:
+    corners, ids, _, marker_ids = _detector(spec).detectBoard(gray)
+    marker_count = 0 if marker_ids is None else len(marker_ids)
+    if ids is None or len(ids) == 0:
+        return np.zeros(0, np.int32), np.zeros((0, 2), np.float64), marker_count
+    ids = np.asarray(ids, dtype=np.int32).ravel()
+    corners = np.asarray(corners, dtype=np.float64).reshape(-1, 2)
+    order = np.argsort(ids, kind="stable")
+    return ids[order], corners[order], marker_count
+
+
+def detect_board(image: np.ndarray, spec: BoardSpec) -> BoardDetection:
+    """Find `spec`'s ChArUco corners in `image` ((H, W) gray or (H, W, 3) BGR uint8).
+
+    An inverted spec (white-on-black print) is detected on the inverted image. If a plain spec finds fewer than
+    MIN_CORNERS_FOR_A_BOARD corners, the inverted image is tried too and the better result kept (`inverted` says
+    which). Finding nothing is not an error: the detection then has N = 0.
+    """
+    gray = _gray(image)
+    height, width = gray.shape
+    first_inverted = bool(spec.inverted)
+    ids, corners, markers = _detect_gray(255 - gray if first_inverted else gray, spec)
+    inverted = first_inverted
+    if len(ids) < MIN_CORNERS_FOR_A_BOARD:
+        other_ids, other_corners, other_markers = _detect_gray(gray if first_inverted else 255 - gray, spec)
+        if (len(other_ids), other_markers) > (len(ids), markers):
+            ids, corners, markers, inverted = other_ids, other_corners, other_markers, not first_inverted
+    return BoardDetection(ids, corners, markers, inverted, (width, height))
+
+
+def detect_images(images: Mapping[str, np.ndarray], spec: BoardSpec) -> dict[str, BoardDetection]:
+    """`detect_board` on each image, keyed as given (e.g. by view name or file name)."""
+    return {name: detect_board(image, spec) for name, image in images.items()}
+
+
+def require_detections(detections: Mapping[str, BoardDetection], spec: BoardSpec, min_fraction: float = 0.05) -> None:
+    """Raise ConfigError when the whole set found (almost) no board: fewer than MIN_CORNERS_FOR_A_BOARD corners in all
+    but a `min_fraction` of the images. That is nearly always the wrong board spec (dictionary, size, inversion)."""
+    if not detections:
+        raise ConfigError("no images to detect the calibration board in")
+    found = sum(len(d) >= MIN_CORNERS_FOR_A_BOARD for d in detections.values())
+    if found <= min_fraction * len(detections):
+        total_markers = sum(d.marker_count for d in detections.values())
+        raise ConfigError(
+            f"the calibration board was found in {found} of {len(detections)} images tried "
+            f"({total_markers} markers decoded in all); check the board spec: "
+            f"ChArUco {spec.squares_x}x{spec.squares_y} squares of {spec.square_m * 1000:g} mm, "
+            f"markers {spec.marker_m * 1000:g} mm, dictionary {spec.dictionary}, "
+            f"{'inverted' if spec.inverted else 'not inverted'}; pass the spec of the board that was actually filmed "
+            "(--board FILE)"
+        )

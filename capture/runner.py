@@ -27,6 +27,7 @@ from rig.errors import (
     DeviceError,
     DeviceTimeout,
     RigError,
+    StorageError,
 )
 from rig.protocols import RigDevices, Status
 from rig.types import CameraId, Frame
@@ -96,7 +97,6 @@ class Runner:
         """
         if plan.needs_turntable and self.devices.turntable is None:
             raise ConfigError("this plan turns the table, but the rig has no turntable ([turntable] enabled = false)")
-        self._abort.clear()
         started = time.monotonic()
         views = list(self.devices.cameras)
         total = plan.frameset_count * len(views)
@@ -121,8 +121,12 @@ class Runner:
                 except BaseException:
                     self._abort.set()  # queued writes are skipped; the pool only finishes the ones in flight
                     raise
+            self._check_abort()
             if self.devices.ground_truth is not None:
                 write_ground_truth(writer, self.devices.ground_truth, plan.angles())
+            missing = writer.missing_frames(plan.frameset_count, [str(v) for v in views])
+            if missing:  # never mark a capture complete that lacks a frame, whatever the path that got here
+                raise StorageError(f"{len(missing)} frame(s) were not stored ({', '.join(missing[:5])}, ...)")
             manifest = writer.finish()
         except KeyboardInterrupt:
             self._end_badly(writer, progress, "aborted", "interrupted (Ctrl-C)")
@@ -138,7 +142,11 @@ class Runner:
             self._end_badly(writer, progress, "failed", str(exc))
             exc.capture_dir = writer.directory  # type: ignore[attr-defined]
             raise
+        except Exception as exc:  # a bug or an unexpected library error: still leave the capture visibly failed
+            self._end_badly(writer, progress, "failed", f"{type(exc).__name__}: {exc}")
+            raise
         finally:
+            self._abort.clear()  # an abort() before run() starts is kept; after it ends it is spent
             for camera in staged:
                 try:
                     camera.unstage()
@@ -163,6 +171,7 @@ class Runner:
                 _raise_first_error(pending)
         for future in pending:
             self._wait_future(future)
+        self._check_abort()
 
     def _end_badly(self, writer: CaptureWriter, progress: _Progress, status: str, error: str) -> None:
         writer.fail(status, error)
@@ -254,8 +263,7 @@ class Runner:
     def _store_frame(
         self, writer: CaptureWriter, index: int, angle: float | None, frame: Frame, progress: _Progress
     ) -> None:
-        if self._abort.is_set():
-            return
+        self._check_abort()  # a skipped write must fail its future, never look like a stored frame
         writer.add_frame(index, angle, frame)
         progress.frame_done(str(frame.camera), index)
 
@@ -270,18 +278,19 @@ class _Progress:
         self.done = 0
         self._lock = threading.Lock()
 
-    def emit(self, kind: str, message: str = "", **data: Any) -> None:
+    def emit(self, kind: str, message: str = "", done: int | None = None, **data: Any) -> None:
         log.info("%s: %s", kind, message)
         if self.runner.on_event is not None:
+            count = self.done if done is None else done
             try:
-                self.runner.on_event(CaptureEvent(kind, self.capture_id, self.done, self.total, message, data))
+                self.runner.on_event(CaptureEvent(kind, self.capture_id, count, self.total, message, data))
             except Exception:
                 log.exception("a progress subscriber failed")
 
     def frame_done(self, view: str, index: int) -> None:
-        with self._lock:
+        with self._lock:  # events are emitted under the lock so their counts never go backwards
             self.done += 1
-        self.emit("frame", f"{view} frameset {index}", view=view, index=index)
+            self.emit("frame", f"{view} frameset {index}", done=self.done, view=view, index=index)
 
 
 def _raise_first_error(futures: list[Future]) -> None:

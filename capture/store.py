@@ -17,6 +17,7 @@ import errno
 import hashlib
 import json
 import os
+import re
 import secrets
 import shutil
 import sys
@@ -33,6 +34,7 @@ from rig.errors import CaptureExists, DiskFull, StorageError
 from rig.types import CameraId, Frame
 
 MANIFEST_FORMAT = "rig-capture/1"
+_CAPTURE_ID = re.compile(r"^\d{8}T\d{6}-[0-9a-f]{6}$")
 DEPTH_SCALE_M = 1e-4  # uint16 depth PNGs: value * DEPTH_SCALE_M = metres (0.1 mm steps, up to 6.55 m)
 # Fast PNG settings, measured on 640x480 sim frames of a person: colour with the Up filter and Huffman-only coding
 # (17 ms, 444 KB; zlib level 1 with adaptive filters took 43 ms on noisy frames, no filter 18 ms at 621 KB); depth
@@ -222,6 +224,10 @@ class CaptureStore:
 
     def find(self, capture_id: str) -> Path:
         """The directory of a capture by id (searching subjects and calibration captures)."""
+        if not _CAPTURE_ID.match(capture_id):
+            raise StorageError(
+                f"{capture_id!r} is not a capture id (like 20261214T211347-a00361) nor a capture directory"
+            )
         row = self.catalog.capture(capture_id)
         if row is not None and (self.root / row["path"]).is_dir():
             return self.root / row["path"]
@@ -321,6 +327,16 @@ class CaptureWriter:
             frameset = self._framesets.setdefault(index, {"index": index, "turntable_deg": turntable_deg, "views": {}})
             frameset.update(info)
 
+    def missing_frames(self, framesets: int, views: list[str]) -> list[str]:
+        """`kkk/view` of every expected frame that has not been stored."""
+        with self._lock:
+            return [
+                f"{index:03d}/{view}"
+                for index in range(framesets)
+                for view in views
+                if view not in self._framesets.get(index, {}).get("views", {})
+            ]
+
     # --- manifest ---------------------------------------------------------------------------------------------------
     def _snapshot(self) -> dict[str, Any]:
         with self._lock:
@@ -414,6 +430,14 @@ def verify_capture(capture_dir: str | Path) -> list[str]:
             if "depth" in entry:
                 expected[entry["depth"]["path"]] = entry["depth"]["sha256"]
     problems = []
+    planned = (manifest.get("plan") or {}).get("framesets")
+    if planned is not None and len(manifest.get("framesets", [])) != planned:
+        problems.append(f"manifest: {len(manifest.get('framesets', []))} framesets, the plan had {planned}")
+    cameras = set(manifest.get("camera_settings") or {})
+    for frameset in manifest.get("framesets", []):
+        absent = sorted(cameras - set(frameset.get("views", {})))
+        if absent:
+            problems.append(f"frameset {frameset.get('index')}: no frame from {', '.join(absent)}")
     for relative, digest in sorted(expected.items()):
         path = directory / relative
         if not path.is_file():

@@ -203,9 +203,13 @@ class SimTurntable:
             return _failed(TurntableAlarm(f"turntable is in {self.state} state; home it (rig turntable home) first"))
         if not self.homed:
             return _failed(TurntableAlarm("turntable is not homed; home it before moving (rig turntable home)"))
+        if self._moving is not None and not self._moving.done:
+            self._moving.cancel()  # a new set point replaces the move in progress
         start = self.world.table_deg
         target = float(value)
-        status = Status(f"turntable move to {target:g} deg", on_cancel=self._cancel.set)
+        cancel = threading.Event()  # one per move, so a finished move's thread can never be revived
+        status = Status(f"turntable move to {target:g} deg", on_cancel=cancel.set)
+        self._cancel = cancel
         if self._alarm_deg is not None and min(start, target) <= self._alarm_deg <= max(start, target):
             self.world.table_deg = self._alarm_deg
             self.state = "alarm"
@@ -217,12 +221,11 @@ class SimTurntable:
             status.set_finished(target)
             return status
         self.state = "moving"
-        self._cancel.clear()
 
         def move() -> None:
             duration = abs(target - start) / self._speed
             began = time.monotonic()
-            while not self._cancel.is_set():
+            while not cancel.is_set():
                 fraction = min((time.monotonic() - began) / duration, 1.0) if duration else 1.0
                 self.world.table_deg = start + (target - start) * fraction
                 if fraction >= 1.0:
@@ -230,11 +233,12 @@ class SimTurntable:
                     status.set_finished(target)
                     return
                 time.sleep(0.01)
-            self.state = "idle" if self.state == "moving" else self.state
+            if self.state == "moving":
+                self.state = "idle"
             status.set_exception(CaptureAborted(f"turntable move to {target:g} deg was stopped"))
 
-        threading.Thread(target=move, name="sim-turntable", daemon=True).start()
         self._moving = status
+        threading.Thread(target=move, name="sim-turntable", daemon=True).start()
         return status
 
     def stop(self, emergency: bool = False) -> None:

@@ -331,7 +331,7 @@ class SceneRenderer:
 class _Lighting:
     up_table: np.ndarray  # (3,) the world's up in the table frame
     highlight_lights: list  # [(direction (3,) float32 in the table frame, intensity)] that make highlights
-    vertex_shading: np.ndarray  # (V, 8) float32: front albedo * E (3), front E, back albedo * E (3), back E
+    vertex_shading: np.ndarray  # (2V, 7) float32: rows [0, V) front, [V, 2V) back: albedo * E (3), E, signed normal
 
 
 def _pairwise(values: np.ndarray, axis: int, combine: np.ufunc) -> np.ndarray:

@@ -79,7 +79,7 @@ def parse_subject(text: str | None) -> int | None:
     if text is None:
         return None
     value = text.strip()
-    if not value.isdigit() or int(value) < 1:
+    if not (value.isascii() and value.isdigit()) or int(value) < 1:
         raise ConfigError(f"--subject {text!r}: a subject id is a positive integer (1, 2, 3, ...)")
     return int(value)
 

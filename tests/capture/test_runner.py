@@ -129,3 +129,43 @@ def test_abort_from_another_thread(data_root) -> None:
     manifest = read_manifest(directory)
     assert manifest["status"] == "aborted" and manifest["complete"] is False
     assert len(manifest["framesets"]) < 12
+
+
+def test_abort_while_frames_are_being_written_never_marks_the_capture_complete(data_root) -> None:
+    """abort() from the frameset event: the frames are exposed but their writes may not have happened yet."""
+    for attempt in range(3):  # the race has several outcomes; none may end complete
+        store = CaptureStore(data_root)
+        with build_sim_rig(small_config(rows=3, cols=4), "sphere") as devices:
+            runner = Runner(devices, store)
+            runner.on_event = lambda event, r=runner: event.kind == "frameset" and r.abort("stop pressed")
+            with pytest.raises(CaptureAborted, match="stop pressed"):
+                runner.run(light_field_plan(), 20 + attempt)
+        (directory,) = (data_root / f"subjects/{20 + attempt:04d}/captures").iterdir()
+        manifest = read_manifest(directory)
+        assert manifest["complete"] is False and manifest["status"] == "aborted"
+
+
+def test_verify_reports_frames_missing_from_the_manifest(config, data_root) -> None:
+    result, _, _ = run(config, data_root)
+    path = result.capture_dir / "manifest.json"
+    manifest = json.loads(path.read_text())
+    del manifest["framesets"][0]["views"]["r1c2"]
+    path.write_text(json.dumps(manifest))
+    problems = verify_capture(result.capture_dir)
+    assert problems == ["frameset 0: no frame from r1c2"]
+
+
+def test_a_new_turntable_move_replaces_the_one_in_progress(config) -> None:
+    config = config.with_updates(sim={"timing": {"degrees_per_s": 200.0}})
+    with build_sim_rig(config, "sphere") as devices:
+        table = devices.turntable
+        table.home().wait(1)
+        first = table.set(300)
+        second = table.set(20)
+        with pytest.raises(CaptureAborted):
+            first.wait(2)
+        assert second.wait(2) == 20
+        import time
+
+        time.sleep(0.1)  # the replaced move's thread must not move the table any more
+        assert table.locate() == pytest.approx(20)

@@ -423,8 +423,12 @@ def test_find_locates_a_capture_with_and_without_the_catalog(store: CaptureStore
         (data_root / f"catalog.sqlite{suffix}").unlink(missing_ok=True)
     fresh = CaptureStore(data_root, durable=False)
     assert fresh.find(capture_id) == writer.directory  # found on disk when the index lacks it
-    with pytest.raises(StorageError, match="no capture 'nope'"):
+    with pytest.raises(StorageError, match="'nope' is not a capture id"):
         fresh.find("nope")
+    with pytest.raises(StorageError, match="'20991231T000000-abcdef'"):  # well formed, but no such capture
+        fresh.find("20991231T000000-abcdef")
+    with pytest.raises(StorageError, match="not a capture id"):  # never used as a glob pattern
+        fresh.find("*")
     fresh.close()
 
 

@@ -51,6 +51,8 @@ class CalibrationResult:
     warnings: list[str] = field(default_factory=list)
     intrinsic_std: dict[str, np.ndarray] = field(default_factory=dict)  # per view: std of fx, fy, cx, cy, dist...
     extrinsic_std: dict[str, np.ndarray] = field(default_factory=dict)  # per view: std of rvec (rad), tvec (m)
+    # per view: (4 + d, 4 + d) covariance of fx, fy, cx, cy, dist... (for projection uncertainty maps)
+    intrinsic_covariance: dict[str, np.ndarray] = field(default_factory=dict)
 
     def to_json(self) -> dict:
         """The calibration.json document (DESIGN.md schema) plus solve statistics."""
@@ -198,9 +200,12 @@ def _levenberg_marquardt(
     return x, iterations
 
 
-def _parameter_std(x: np.ndarray, layout: _Layout, obs: BoardObservations) -> tuple[np.ndarray, np.ndarray]:
+def _parameter_std(
+    x: np.ndarray, layout: _Layout, obs: BoardObservations
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Standard deviations from the inverse of J^T J scaled by the residual variance (the Gauss-Markov covariance at
-    the solution): intrinsics (C, 4 + d) and camera rvec/tvec (C, 6) (zero for the reference camera)."""
+    the solution): intrinsics (C, 4 + d), camera rvec/tvec (C, 6) (zero for the reference camera), and the intrinsic
+    covariance blocks (C, 4 + d, 4 + d)."""
     residual = _residuals(x, layout, obs)
     J = _jacobian(x, residual, layout, obs)
     JTJ = (J.T @ J).toarray()
@@ -210,7 +215,9 @@ def _parameter_std(x: np.ndarray, layout: _Layout, obs: BoardObservations) -> tu
     std = np.sqrt(np.maximum(np.diag(covariance), 0))
     extrinsic = np.zeros((layout.cameras, _POSE))
     extrinsic[layout.moving] = std[layout.extrinsics_start : layout.frames_start].reshape(-1, _POSE)
-    return std[: layout.extrinsics_start].reshape(layout.cameras, layout.intrinsic_size), extrinsic
+    n = layout.intrinsic_size
+    blocks = np.stack([covariance[c * n : (c + 1) * n, c * n : (c + 1) * n] for c in range(layout.cameras)])
+    return std[: layout.extrinsics_start].reshape(layout.cameras, n), extrinsic, blocks
 
 
 def _pack(guess: InitialGuess, layout: _Layout) -> np.ndarray:
@@ -266,10 +273,11 @@ def calibrate_rig(
         robust_x, layout, observations.select(inlier), None, max_evaluations
     )
     all_residuals = _residuals(final_x, layout, observations).reshape(-1, 2)
-    intrinsic_std, extrinsic_std = _parameter_std(final_x, layout, observations.select(inlier))
+    intrinsic_std, extrinsic_std, intrinsic_covariance = _parameter_std(final_x, layout, observations.select(inlier))
     result = _result(final_x, layout, observations, all_residuals, inlier, guess, robust_iterations + final_iterations)
     result.intrinsic_std = {view: intrinsic_std[c] for c, view in enumerate(observations.views)}
     result.extrinsic_std = {view: extrinsic_std[c] for c, view in enumerate(observations.views)}
+    result.intrinsic_covariance = {view: intrinsic_covariance[c] for c, view in enumerate(observations.views)}
     return result
 
 

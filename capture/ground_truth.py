@@ -35,21 +35,26 @@ def mesh_to_ply(vertices: np.ndarray, faces: np.ndarray, colors_bgr: np.ndarray 
     return ("\n".join(header) + "\n").encode("ascii") + vertex_rows.tobytes() + face_rows.tobytes()
 
 
-def write_ground_truth(writer: CaptureWriter, source: GroundTruthSource, angles: list[float | None]) -> None:
-    """cameras.json (calibration.json schema), the scene mesh in the table frame, the table pose per frameset."""
+def write_ground_truth(
+    writer: CaptureWriter, source: GroundTruthSource, angles: list[float | None], settings: list[dict] | None = None
+) -> None:
+    """cameras.json (calibration.json schema), the scene mesh in its own frame, per frameset the table pose and (when
+    a device such as the board holder moved the scene) the scene's pose on the table."""
     writer.write_json("ground_truth/cameras.json", source.calibration_json())
     mesh = source.scene_mesh()
     writer.write_bytes("ground_truth/scene.ply", mesh_to_ply(mesh.vertices, mesh.faces, mesh.vertex_colors))
-    poses = {
-        f"{index:03d}": {
+    settings = settings or [{} for _ in angles]
+    poses = {}
+    for index, (angle, setting) in enumerate(zip(angles, settings, strict=True)):
+        poses[f"{index:03d}"] = {
             "turntable_deg": angle,
             "T_rig_table": source.T_rig_table(angle or 0.0).as_matrix().tolist(),
+            "T_table_scene": source.T_table_scene(setting).as_matrix().tolist(),
+            "settings": setting,
         }
-        for index, angle in enumerate(angles)
-    }
     writer.write_json(
         "ground_truth/scene.json",
-        {**source.scene_info(), "mesh": "ground_truth/scene.ply", "frame": "table", "framesets": poses},
+        {**source.scene_info(), "mesh": "ground_truth/scene.ply", "frame": "scene", "framesets": poses},
     )
     writer.manifest["ground_truth"] = {
         "cameras": "ground_truth/cameras.json",

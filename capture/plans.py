@@ -17,13 +17,21 @@ class Move:
 
 
 @dataclass(frozen=True)
+class Set:
+    """Move another device of the rig (by name, e.g. the sim's "board" holder) to a value and wait for it."""
+
+    device: str
+    value: float
+
+
+@dataclass(frozen=True)
 class Acquire:
     """Trigger every camera, read the frames and store them as frameset `index`."""
 
     index: int
 
 
-Step = Move | Acquire
+Step = Move | Set | Acquire
 
 
 @dataclass(frozen=True)
@@ -52,6 +60,21 @@ class CapturePlan:
             else:
                 angles.append(current)
         return angles
+
+    @property
+    def devices(self) -> set[str]:
+        """Names of the devices (besides cameras and turntable) the plan sets."""
+        return {step.device for step in self.steps if isinstance(step, Set)}
+
+    def settings(self) -> list[dict[str, float]]:
+        """Per frameset, the values of the named devices at its acquisition (empty dicts when the plan sets none)."""
+        settings, current = [], {}
+        for step in self.steps:
+            if isinstance(step, Set):
+                current = {**current, step.device: step.value}
+            elif isinstance(step, Acquire):
+                settings.append(dict(current))
+        return settings
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -110,3 +133,13 @@ def sweep_plan(start: float, stop: float, step: float) -> CapturePlan:
         f"turntable sweep {start:g}:{stop:g}:{step:g}",
         {"sweep": {"start_deg": start, "stop_deg": stop, "step_deg": step}},
     )
+
+
+def board_pose_plan(poses: int) -> CapturePlan:
+    """A calibration capture: the board holder moves the board to pose k (0..poses-1), then a frameset is taken."""
+    if poses < 3:
+        raise ConfigError(f"--poses {poses}: a calibration needs at least 3 board poses (30-40 is typical)")
+    steps: list[Step] = []
+    for index in range(poses):
+        steps += [Set("board", float(index)), Acquire(index)]
+    return CapturePlan("calibration", tuple(steps), f"{poses} board poses", {"board_poses": poses})

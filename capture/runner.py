@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from capture.ground_truth import write_ground_truth
-from capture.plans import Acquire, CapturePlan, Move
+from capture.plans import Acquire, CapturePlan, Move, Set
 from capture.store import CaptureStore, CaptureWriter
 from rig.errors import (
     CameraDisconnected,
@@ -97,6 +97,10 @@ class Runner:
         """
         if plan.needs_turntable and self.devices.turntable is None:
             raise ConfigError("this plan turns the table, but the rig has no turntable ([turntable] enabled = false)")
+        missing = sorted(plan.devices - set(self.devices.extras))
+        if missing:
+            have = ", ".join(sorted(self.devices.extras)) or "none"
+            raise ConfigError(f"this plan moves {', '.join(missing)}, which this rig does not have (it has: {have})")
         started = time.monotonic()
         views = list(self.devices.cameras)
         total = plan.frameset_count * len(views)
@@ -123,7 +127,7 @@ class Runner:
                     raise
             self._check_abort()
             if self.devices.ground_truth is not None:
-                write_ground_truth(writer, self.devices.ground_truth, plan.angles())
+                write_ground_truth(writer, self.devices.ground_truth, plan.angles(), plan.settings())
             missing = writer.missing_frames(plan.frameset_count, [str(v) for v in views])
             if missing:  # never mark a capture complete that lacks a frame, whatever the path that got here
                 raise StorageError(f"{len(missing)} frame(s) were not stored ({', '.join(missing[:5])}, ...)")
@@ -166,6 +170,12 @@ class Runner:
             if isinstance(step, Move):
                 self._move(step.turntable_deg, progress)
                 angle = step.turntable_deg
+            elif isinstance(step, Set):
+                progress.emit("move", f"{step.device} to {step.value:g}", device=step.device, value=step.value)
+                timeout = float(self.rig_info.get("move_timeout_s", 60.0))
+                self._wait(
+                    self.devices.extras[step.device].set(step.value), timeout, f"{step.device} to {step.value:g}"
+                )
             elif isinstance(step, Acquire):
                 pending += self._acquire(step.index, angle, writer, pool, progress)
                 _raise_first_error(pending)

@@ -191,6 +191,10 @@ class GroundTruthSource(Protocol):
         """The table frame's pose in the rig frame (a Transform) at a table angle."""
         ...
 
+    def T_table_scene(self, settings: dict[str, float]) -> Any:
+        """Where the scene's own frame sits on the table (a Transform) for the given device settings."""
+        ...
+
 
 class RigDevices:
     """The devices of one rig as the runner uses them: cameras by grid position, an optional turntable, and (for the
@@ -203,8 +207,10 @@ class RigDevices:
         turntable: Turntable | None = None,
         ground_truth: GroundTruthSource | None = None,
         on_close: Callable[[], None] | None = None,
+        extras: dict[str, Movable] | None = None,
     ):
         self.backend = backend
+        self.extras = dict(extras or {})  # other movable devices by name (e.g. the sim's "board" holder)
         self.cameras = dict(sorted(cameras.items()))
         self.turntable = turntable
         self.ground_truth = ground_truth

@@ -15,7 +15,7 @@ import numpy as np
 
 from rig.config import RigConfig
 from rig.errors import CameraDisconnected, CaptureAborted, DeviceError, FrameDropped, TurntableAlarm
-from rig.geometry.transforms import rotation_about_axis
+from rig.geometry.transforms import Transform, rotation_about_axis
 from rig.protocols import Status
 from rig.types import CameraId, Frame
 from sim.array import TABLE_AXIS_WORLD, SimArray
@@ -33,17 +33,22 @@ class SimWorld:
         self.scene = scene
         self.renderer = SceneRenderer(scene, config.sim.background_bgr, config.sim.antialias)
         self.table_deg = 0.0
+        self.scene_pose = Transform.identity()  # T_table_scene: where a holder put the scene on the table
         self._lock = threading.Lock()
         self._pulse_ns = 0
         _single_threaded_blas()
         self.executor = ThreadPoolExecutor(max_workers=workers or _cpu_count(), thread_name_prefix="sim-render")
 
-    def render(self, view: CameraId, table_deg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Noiseless colour (H, W, 3) float32, depth (H, W) float32 metres and mask (H, W) bool of one camera."""
+    def render(
+        self, view: CameraId, table_deg: float, scene_pose: Transform | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Noiseless colour (H, W, 3) float32, depth (H, W) float32 metres and mask (H, W) bool of one camera, with
+        the table at `table_deg` and the scene at `scene_pose` (T_table_scene, identity by default) on it."""
         truth = self.array.cameras[view]
-        T_rig_table = self.array.T_rig_table(table_deg)
-        R_table_world = rotation_about_axis(TABLE_AXIS_WORLD, np.radians(table_deg)).T
-        rendered = self.renderer.render(truth.camera, truth.camera.T_cam_rig @ T_rig_table, R_table_world)
+        T_table_scene = scene_pose or Transform.identity()
+        T_rig_scene = self.array.T_rig_table(table_deg) @ T_table_scene
+        R_scene_world = T_table_scene.R.T @ rotation_about_axis(TABLE_AXIS_WORLD, np.radians(table_deg)).T
+        rendered = self.renderer.render(truth.camera, truth.camera.T_cam_rig @ T_rig_scene, R_scene_world)
         return rendered.color, rendered.depth, rendered.mask
 
     def trigger_pulse_ns(self) -> int:
@@ -136,11 +141,12 @@ class SimCamera:
         trigger_ns = self.world.trigger_pulse_ns()
         jitter_ns = int(rng.normal(0.0, sim.timing.jitter_us * 1e3))
         table_deg = self.world.table_deg
+        scene_pose = self.world.scene_pose
         exposure_scale = sim.exposure * self.settings["exposure_us"] / 10000.0 * self.settings["gain"]
 
         def work() -> None:
             try:
-                color, depth, mask = self.world.render(self.view, table_deg)
+                color, depth, mask = self.world.render(self.view, table_deg, scene_pose)
                 truth = self.world.array.cameras[self.view]
                 image = expose(color, truth.color_gain, truth.color_offset, exposure_scale, sim.noise_sigma, rng)
                 frame = Frame(
@@ -251,3 +257,28 @@ def _failed(error: Exception) -> Status:
     status = Status()
     status.set_exception(error)
     return status
+
+
+class SimBoardHolder:
+    """A simulated hand or arm that holds the scene (a board) in one of a fixed list of poses on the table
+    (implements rig.protocols.Movable): `set(k)` puts it at pose k."""
+
+    def __init__(self, world: SimWorld, poses: list[Transform]):
+        self.world = world
+        self.poses = poses
+        self.index = 0
+
+    @property
+    def name(self) -> str:
+        return "board"
+
+    def set(self, value: float) -> Status:
+        index = int(value)
+        if index != value or not 0 <= index < len(self.poses):
+            return _failed(DeviceError(f"board holder: no pose {value!r} (it has poses 0..{len(self.poses) - 1})"))
+        self.world.scene_pose = self.poses[index]
+        self.index = index
+        return Status.finished(index, f"board to pose {index}")
+
+    def locate(self) -> float:
+        return float(self.index)

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
+
 from rig.config import RigConfig
 from rig.geometry.mesh import TriangleMesh
-from rig.geometry.transforms import Transform
+from rig.geometry.transforms import Transform, rotation_from_rvec
 from rig.protocols import RigDevices
 from sim.array import SimArray, build_array
-from sim.devices import SimCamera, SimTurntable, SimWorld
+from sim.devices import SimBoardHolder, SimCamera, SimTurntable, SimWorld
 from sim.scene import Scene
 from sim.scenes import make_scene
 
@@ -17,9 +19,10 @@ from sim.scenes import make_scene
 class SimGroundTruth:
     """The exact facts of the simulated world (implements rig.protocols.GroundTruthSource)."""
 
-    def __init__(self, array: SimArray, scene: Scene):
+    def __init__(self, array: SimArray, scene: Scene, board_poses: list[Transform] | None = None):
         self.array = array
         self.scene = scene
+        self.board_poses = board_poses or []
 
     def calibration_json(self) -> dict[str, Any]:
         return self.array.calibration_json()
@@ -33,6 +36,11 @@ class SimGroundTruth:
     def T_rig_table(self, turntable_deg: float) -> Transform:
         return self.array.T_rig_table(turntable_deg)
 
+    def T_table_scene(self, settings: dict[str, float]) -> Transform:
+        if "board" in settings and self.board_poses:
+            return self.board_poses[int(settings["board"])]
+        return Transform.identity()
+
 
 def build_sim_rig(
     config: RigConfig, scene: str | Scene = "person", subject: int | None = None, workers: int | None = None
@@ -43,4 +51,22 @@ def build_sim_rig(
     world = SimWorld(config, array, scene_object, workers)
     cameras = {view: SimCamera(world, view, index) for index, view in enumerate(config.views)}
     turntable = SimTurntable(world) if config.turntable.enabled else None
-    return RigDevices("sim", cameras, turntable, SimGroundTruth(array, scene_object), on_close=world.close)
+    extras = {}
+    poses: list[Transform] = []
+    if scene_object.name == "board":
+        poses = calibration_poses(config.sim.seed, 64)
+        extras["board"] = SimBoardHolder(world, poses)
+    truth = SimGroundTruth(array, scene_object, poses)
+    return RigDevices("sim", cameras, turntable, truth, on_close=world.close, extras=extras)
+
+
+def calibration_poses(seed: int, count: int) -> list[Transform]:
+    """Board poses (T_table_scene, about the board's centre) for a calibration capture, deterministic per seed: pose 0
+    is the board as placed, the others tilted up to ~40 deg and moved across the volume every camera sees."""
+    rng = np.random.default_rng([seed, 0xB0A2D])
+    poses = [Transform.identity()]
+    for _ in range(count - 1):
+        tilt = rotation_from_rvec(np.array([rng.uniform(-0.7, 0.7), rng.uniform(-0.35, 0.35), rng.uniform(-0.7, 0.7)]))
+        shift = np.array([rng.uniform(-0.14, 0.14), rng.uniform(-0.25, 0.15), rng.uniform(-0.1, 0.1)])
+        poses.append(Transform(tilt, shift))  # rotation about the table origin (the board's centre), then a shift
+    return poses

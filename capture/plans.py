@@ -57,7 +57,7 @@ class CapturePlan:
         for step in self.steps:
             if isinstance(step, Move):
                 current = step.turntable_deg
-            else:
+            elif isinstance(step, Acquire):
                 angles.append(current)
         return angles
 

@@ -24,6 +24,8 @@ app = typer.Typer(
 )
 captures_app = typer.Typer(help="Browse the captures in the data root.", no_args_is_help=True)
 app.add_typer(captures_app, name="captures")
+calibrate_app = typer.Typer(help="Calibrate the camera array from board captures.", no_args_is_help=True)
+app.add_typer(calibrate_app, name="calibrate")
 
 DataOption = Annotated[
     Path | None, typer.Option("--data", help="Data root (default: $RIG_DATA, else ./rig-data).", show_default=False)
@@ -238,6 +240,53 @@ def captures_show(
     _run(as_json, body)
 
 
+@calibrate_app.command("capture")
+def calibrate_capture(
+    data: DataOption = None,
+    rig_file: RigOption = None,
+    poses: Annotated[int, typer.Option("--poses", help="Board poses (framesets).")] = 40,
+    board: Annotated[
+        Path | None, typer.Option("--board", help="Board spec file (JSON/TOML); default 9x6 ChArUco, 35 mm squares.")
+    ] = None,
+    seed: Annotated[int | None, typer.Option("--seed", help="Sim backend only: override sim.seed.")] = None,
+    as_json: JsonOption = False,
+) -> None:
+    """Capture a ChArUco board in many poses that every camera sees (sim: a board holder moves it), into
+    DATA/calibration-captures/<capture-id>/."""
+
+    def body() -> None:
+        from rig.cli.calibrate_cmd import run_calibration_capture
+
+        result = run_calibration_capture(data, rig_file, poses, board, seed)
+        _emit(result, as_json, f"calibration capture complete: {result['capture_dir']}")
+
+    _run(as_json, body)
+
+
+@calibrate_app.command("solve")
+def calibrate_solve(
+    captures: Annotated[list[Path], typer.Argument(help="Calibration capture directories.")],
+    board: Annotated[
+        Path | None, typer.Option("--board", help="Board spec file (default: the one a sim capture records).")
+    ] = None,
+    distortion: Annotated[int, typer.Option("--distortion", help="Distortion coefficients: 5, 8 or 12.")] = 5,
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Output directory (default DATA/calibrations/<id>).")
+    ] = None,
+    data: DataOption = None,
+    as_json: JsonOption = False,
+) -> None:
+    """Detect the board in every frame and solve all cameras jointly; writes calibration.json."""
+
+    def body() -> None:
+        from rig.cli.calibrate_cmd import run_calibration_solve
+
+        result = run_calibration_solve(captures, board, distortion, out, data)
+        _emit(result, as_json, f"calibration: {result['calibration_dir']} (RMS {result['rms_px']:.3f} px)")
+
+    _run(as_json, body)
+
+
 @app.command("export")
 def export(
     format_name: Annotated[str, typer.Argument(metavar="FORMAT", help="colmap or nerfstudio.")],
@@ -246,7 +295,8 @@ def export(
     calibration: Annotated[
         Path | None,
         typer.Option(
-            "--calibration", help="calibration.json (default: the capture's sim ground truth, if it has one).",
+            "--calibration",
+            help="calibration.json (default: the capture's sim ground truth, if it has one).",
             show_default=False,
         ),
     ] = None,

@@ -10,7 +10,7 @@ from rig.errors import ConfigError
 from rig.protocols import RigDevices
 
 
-def open_devices(config: RigConfig, scene: str | None = None, subject: int | None = None) -> RigDevices:
+def open_devices(config: RigConfig, scene: Any = None, subject: int | None = None) -> RigDevices:
     """The devices of `config`'s backend. `scene` (sim only): person, sphere, torus, chair, board or a mesh path;
     None for an empty table (probing)."""
     backend = config.rig.backend
@@ -19,7 +19,7 @@ def open_devices(config: RigConfig, scene: str | None = None, subject: int | Non
         from sim.scene import Scene
 
         return build_sim_rig(config, scene if scene is not None else Scene("empty", ()), subject)
-    if scene is not None and scene != "person":
+    if scene is not None and scene != "person":  # a name or a sim Scene object
         raise ConfigError(f"--sim-scene applies to the sim backend only; {config.source} selects backend {backend!r}")
     raise ConfigError(
         f"backend {backend!r} (rig.backend in {config.source}) has no driver in this release yet; "

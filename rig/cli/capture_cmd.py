@@ -35,7 +35,7 @@ def run_capture(
     plan = sweep_plan(*parse_sweep(sweep)) if sweep else light_field_plan()
     store = open_store(config, data or default_data_root())
     devices = open_devices(config, sim_scene, subject)
-    progress = _ProgressDisplay(plan.frameset_count * len(devices.cameras))
+    progress = ProgressDisplay(plan.frameset_count * len(devices.cameras))
     try:
         runner = Runner(
             devices,
@@ -73,7 +73,7 @@ def run_capture(
     }
 
 
-class _ProgressDisplay:
+class ProgressDisplay:
     """A rich progress bar on a terminal; plain lines (start, moves, retries, framesets) otherwise. Always stderr."""
 
     def __init__(self, total: int):
@@ -82,7 +82,7 @@ class _ProgressDisplay:
         self._progress: Any = None
         self._task: Any = None
 
-    def __enter__(self) -> _ProgressDisplay:
+    def __enter__(self) -> ProgressDisplay:
         if self.interactive:
             from rich.console import Console
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn

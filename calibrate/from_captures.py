@@ -1,0 +1,90 @@
+"""Board observations from stored calibration captures: detect the board in every frame of every capture."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from calibrate.detect import detect_board, require_detections
+from calibrate.observations import BoardObservations
+from capture.store import read_manifest
+from rig.boards import BoardSpec
+from rig.errors import ConfigError
+
+
+def board_spec_of(capture_dir: Path) -> BoardSpec | None:
+    """The board a sim capture shows (from its ground truth), or None."""
+    import json
+
+    scene = Path(capture_dir) / "ground_truth" / "scene.json"
+    if not scene.is_file():
+        return None
+    info = json.loads(scene.read_text())
+    return BoardSpec.from_json(info["board"], str(scene)) if "board" in info else None
+
+
+def observations_from_captures(
+    capture_dirs: list[Path], spec: BoardSpec, on_image: Callable[[int, int], None] | None = None
+) -> tuple[BoardObservations, dict[str, int]]:
+    """Detect the board in every frame. Frames are named `<capture-id>/<kkk>`; views are the cameras of the first
+    capture (every capture must have the same cameras and image sizes). Returns the observations and counts
+    (images, images_with_board)."""
+    jobs = []
+    views: list[str] | None = None
+    for directory in capture_dirs:
+        manifest = read_manifest(directory)
+        if not manifest.get("complete"):
+            raise ConfigError(f"{directory} is not a complete capture (status {manifest.get('status')!r})")
+        capture_views = sorted(manifest["camera_settings"])
+        if views is None:
+            views = capture_views
+        elif capture_views != views:
+            raise ConfigError(f"{directory} has other cameras than {capture_dirs[0]}; calibrate one rig at a time")
+        for frameset in manifest["framesets"]:
+            frame_name = f"{manifest['capture_id']}/{frameset['index']:03d}"
+            for view, entry in frameset["views"].items():
+                jobs.append((frame_name, view, Path(directory) / entry["path"]))
+    assert views is not None
+    frames = sorted({name for name, _, _ in jobs})
+    done = [0]
+
+    def detect(job: tuple[str, str, Path]) -> tuple[str, str, tuple[int, int], object]:
+        name, view, path = job
+        image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        if image is None:
+            raise ConfigError(f"cannot read image {path}")
+        detection = detect_board(image, spec)
+        done[0] += 1
+        if on_image is not None:
+            on_image(done[0], len(jobs))
+        return name, view, (image.shape[1], image.shape[0]), detection
+
+    with ThreadPoolExecutor(max_workers=2) as pool:  # OpenCV releases the GIL while detecting
+        results = list(pool.map(detect, jobs))
+    require_detections({f"{name}/{view}": d for name, view, _, d in results}, spec)
+    sizes: dict[str, tuple[int, int]] = {}
+    camera, frame, corner, pixel = [], [], [], []
+    for name, view, size, detection in results:
+        if sizes.setdefault(view, size) != size:
+            raise ConfigError(f"camera {view}: images of different sizes ({sizes[view]} and {size}); one size a camera")
+        if len(detection.ids):
+            camera += [views.index(view)] * len(detection.ids)
+            frame += [frames.index(name)] * len(detection.ids)
+            corner += detection.ids.tolist()
+            pixel.append(detection.corners)
+    observations = BoardObservations(
+        tuple(views),
+        tuple(frames),
+        sizes,
+        spec.chessboard_corners(),
+        np.array(camera),
+        np.array(frame),
+        np.array(corner),
+        np.concatenate(pixel),
+    )
+    with_board = len({(f, c) for f, c in zip(frame, camera, strict=True)})
+    return observations, {"images": len(jobs), "images_with_board": with_board}

@@ -1,0 +1,149 @@
+"""`rig calibrate capture` and `rig calibrate solve`."""
+
+from __future__ import annotations
+
+import json
+import secrets
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rig.config import default_data_root, resolve_config
+from rig.errors import ConfigError
+
+CALIBRATION_BOARD = {"squares_x": 9, "squares_y": 6, "square_m": 0.035, "marker_m": 0.026}
+
+
+def run_calibration_capture(
+    data: Path | None, rig_file: Path | None, poses: int, board_file: Path | None, seed: int | None
+) -> dict[str, Any]:
+    """Sim: the board holder moves a ChArUco board through `poses` poses that every camera sees."""
+    from capture.plans import board_pose_plan
+    from capture.runner import Runner
+    from rig.boards import BoardSpec
+    from rig.cli.backends import open_devices, open_store
+    from rig.cli.capture_cmd import ProgressDisplay
+
+    config = resolve_config(rig_file)
+    if config.rig.backend != "sim":
+        raise ConfigError(
+            f"rig calibrate capture drives the sim's board holder; for backend {config.rig.backend!r} the operator "
+            "guide with live coverage is not written yet — capture board images and use rig calibrate solve --images"
+        )
+    if seed is not None:
+        config = config.with_updates(sim={"seed": seed})
+    spec = BoardSpec.load(board_file) if board_file else BoardSpec(**CALIBRATION_BOARD)
+    from sim.board import make_board_scene  # the composition root may pick the sim's scene
+
+    plan = board_pose_plan(poses)
+    store = open_store(config, data or default_data_root())
+    devices = open_devices(config, make_board_scene(spec))
+    progress = ProgressDisplay(plan.frameset_count * len(devices.cameras))
+    try:
+        runner = Runner(
+            devices, store, on_event=progress.on_event, rig_info={"name": config.rig.name, "config": config.source}
+        )
+        with progress:
+            result = runner.run(plan, None, {"scene": devices.ground_truth.scene_info(), "board": spec.to_json()})
+    finally:
+        devices.close()
+        store.close()
+    return {
+        "ok": True,
+        "capture_dir": str(result.capture_dir),
+        "capture_id": result.capture_id,
+        "framesets": result.framesets,
+        "frames": result.frames,
+        "elapsed_s": round(result.elapsed_s, 3),
+    }
+
+
+def run_calibration_solve(
+    capture_dirs: list[Path], board_file: Path | None, distortion: int, out: Path | None, data: Path | None
+) -> dict[str, Any]:
+    """Detect, solve, write calibration.json (and compare with the sim's truth when the captures have it)."""
+    from calibrate.from_captures import board_spec_of, observations_from_captures
+    from calibrate.solver import calibrate_rig
+    from capture.store import CaptureStore, now_iso
+
+    if not capture_dirs:
+        raise ConfigError("name at least one calibration capture directory")
+    spec = None
+    if board_file is not None:
+        from rig.boards import BoardSpec
+
+        spec = BoardSpec.load(board_file)
+    else:
+        spec = board_spec_of(capture_dirs[0])
+        if spec is None:
+            raise ConfigError(f"{capture_dirs[0]} does not say which board it shows; give its spec with --board FILE")
+    observations, counts = observations_from_captures([Path(d) for d in capture_dirs], spec)
+    result = calibrate_rig(observations, distortion=distortion)
+    created = now_iso()
+    calibration_id = f"{created[:19].replace('-', '').replace(':', '')}-{secrets.token_hex(3)}"
+    store = CaptureStore(data or default_data_root())
+    directory = Path(out) if out else store.root / "calibrations" / calibration_id
+    directory.mkdir(parents=True, exist_ok=False)
+    document = {
+        **result.to_json(),
+        "calibration_id": calibration_id,
+        "created": created,
+        "captures": [str(d) for d in capture_dirs],
+        "board": spec.to_json(),
+        **counts,
+    }
+    truth = _compare_with_truth(Path(capture_dirs[0]), result)
+    if truth is not None:
+        document["vs_ground_truth"] = truth
+    (directory / "calibration.json").write_text(json.dumps(document, indent=1) + "\n")
+    try:
+        from calibrate.report import write_report
+    except ImportError:  # the report module arrives with the calibration issue's report work
+        write_report = None
+    report = str(write_report(result, directory)) if write_report is not None else None
+    with store.catalog.transaction() as db:
+        db.execute(
+            "INSERT INTO calibrations (calib_id, path, created, rms_px, info) VALUES (?, ?, ?, ?, ?)",
+            (calibration_id, str(directory), created, result.rms_px, json.dumps({"cameras": len(result.cameras)})),
+        )
+    store.close()
+    return {
+        "ok": True,
+        "calibration_dir": str(directory),
+        "calibration_id": calibration_id,
+        "rms_px": round(result.rms_px, 4),
+        "cameras": len(result.cameras),
+        "observations": result.observations.count,
+        "outliers": int((~result.inlier).sum()),
+        "warnings": result.warnings,
+        "report": report,
+        **counts,
+        **({"vs_ground_truth": truth} if truth else {}),
+    }
+
+
+def _compare_with_truth(capture_dir: Path, result: Any) -> dict[str, float] | None:
+    """Errors against a sim capture's true cameras, in the estimated rig frame (the reference camera's)."""
+    path = capture_dir / "ground_truth" / "cameras.json"
+    if not path.is_file():
+        return None
+    from rig.geometry.camera import CameraModel
+    from rig.geometry.transforms import angle_between_rotations_rad
+
+    truth = {v: CameraModel.from_json(e) for v, e in json.loads(path.read_text())["cameras"].items()}
+    reference = truth[result.reference]
+    focal, principal, rotation, translation = [], [], [], []
+    for view, camera in result.cameras.items():
+        true = truth[view]
+        focal.append(abs(camera.K[0, 0] / true.K[0, 0] - 1))
+        principal.append(float(np.abs(camera.K[:2, 2] - true.K[:2, 2]).max()))
+        T = true.T_cam_rig @ reference.T_cam_rig.inverse()
+        rotation.append(np.degrees(angle_between_rotations_rad(camera.T_cam_rig.R, T.R)))
+        translation.append(float(np.linalg.norm(camera.T_cam_rig.t - T.t)))
+    return {
+        "max_focal_error_percent": 100 * max(focal),
+        "max_principal_point_error_px": max(principal),
+        "max_rotation_error_deg": max(rotation),
+        "max_translation_error_mm": 1000 * max(translation),
+    }

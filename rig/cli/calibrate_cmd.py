@@ -97,11 +97,9 @@ def run_calibration_solve(
     if truth is not None:
         document["vs_ground_truth"] = truth
     (directory / "calibration.json").write_text(json.dumps(document, indent=1) + "\n")
-    try:
-        from calibrate.report import write_report
-    except ImportError:  # the report module arrives with the calibration issue's report work
-        write_report = None
-    report = str(write_report(result, directory)) if write_report is not None else None
+    from calibrate.report import write_report
+
+    report = str(write_report(result, directory))
     with store.catalog.transaction() as db:
         db.execute(
             "INSERT INTO calibrations (calib_id, path, created, rms_px, info) VALUES (?, ?, ?, ?, ?)",
@@ -133,17 +131,26 @@ def _compare_with_truth(capture_dir: Path, result: Any) -> dict[str, float] | No
 
     truth = {v: CameraModel.from_json(e) for v, e in json.loads(path.read_text())["cameras"].items()}
     reference = truth[result.reference]
-    focal, principal, rotation, translation = [], [], [], []
+    focal, principal, rotation, translation, sigmas = [], [], [], [], []
     for view, camera in result.cameras.items():
         true = truth[view]
+        std_intrinsic, std_pose = result.intrinsic_std[view], result.extrinsic_std[view]
         focal.append(abs(camera.K[0, 0] / true.K[0, 0] - 1))
-        principal.append(float(np.abs(camera.K[:2, 2] - true.K[:2, 2]).max()))
+        pp_error = np.abs(camera.K[:2, 2] - true.K[:2, 2])
+        principal.append(float(pp_error.max()))
         T = true.T_cam_rig @ reference.T_cam_rig.inverse()
-        rotation.append(np.degrees(angle_between_rotations_rad(camera.T_cam_rig.R, T.R)))
+        angle = angle_between_rotations_rad(camera.T_cam_rig.R, T.R)
+        rotation.append(np.degrees(angle))
         translation.append(float(np.linalg.norm(camera.T_cam_rig.t - T.t)))
+        # The same errors in units of the solver's own standard deviations (is its uncertainty honest?).
+        sigmas.append(abs(camera.K[0, 0] - true.K[0, 0]) / std_intrinsic[0])
+        sigmas += list(pp_error / std_intrinsic[2:4])
+        if view != result.reference:
+            sigmas += [angle / np.linalg.norm(std_pose[:3]), translation[-1] / np.linalg.norm(std_pose[3:])]
     return {
         "max_focal_error_percent": 100 * max(focal),
         "max_principal_point_error_px": max(principal),
         "max_rotation_error_deg": max(rotation),
         "max_translation_error_mm": 1000 * max(translation),
+        "worst_error_in_sigmas": float(max(sigmas)),
     }

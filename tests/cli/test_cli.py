@@ -255,3 +255,31 @@ def test_export_a_sweep_to_colmap_and_nerfstudio(tmp_path: Path, small_rig: Path
     assert again.returncode == 1 and "Traceback" not in again.stderr  # never written over
     unknown = rig("export", "ply", directory, "--out", str(tmp_path / "x"), cwd=tmp_path, check=False)
     assert unknown.returncode == 1 and "colmap" in unknown.stderr
+
+
+def test_calibrate_capture_and_solve_on_the_sim(tmp_path: Path, clean_env) -> None:
+    config = tmp_path / "cal.toml"
+    config.write_text(SMALL_RIG.replace("width = 160", "width = 320").replace("height = 120", "height = 240"))
+    capture = last_json(rig("calibrate", "capture", "--rig", str(config), "--poses", "10", "--json", cwd=tmp_path))
+    directory = Path(capture["capture_dir"])
+    assert directory.parent == tmp_path / "rig-data" / "calibration-captures" and capture["framesets"] == 10
+    scene = json.loads((directory / "ground_truth/scene.json").read_text())
+    poses = [np.array(f["T_table_scene"]) for f in scene["framesets"].values()]
+    assert not np.allclose(poses[1], poses[2])  # the holder moved the board between framesets
+    solved = last_json(rig("calibrate", "solve", str(directory), "--json", cwd=tmp_path))
+    assert solved["images_with_board"] >= 0.9 * solved["images"]
+    # Sim renders at 320x240: corners good to ~0.1 px, so the joint RMS stays well under 0.3 px.
+    assert solved["rms_px"] < 0.3
+    truth = solved["vs_ground_truth"]
+    # Every error against the sim's true cameras is within 4 of the solver's own standard deviations ...
+    assert truth["worst_error_in_sigmas"] < 4, truth
+    # ... and ten poses at 320x240 already pin the focal lengths to well under 1 %.
+    assert truth["max_focal_error_percent"] < 1.0, truth
+    calibration = json.loads((Path(solved["calibration_dir"]) / "calibration.json").read_text())
+    assert set(calibration["cameras"]) == {f"r{r}c{c}" for r in range(2) for c in range(3)}
+    assert {"image_size", "K", "dist", "R_cam_rig", "t_cam_rig"} <= set(calibration["cameras"]["r0c0"])
+    wrong = tmp_path / "wrong-board.json"
+    wrong.write_text(json.dumps({"squares_x": 5, "squares_y": 4, "square_m": 0.05, "marker_m": 0.04,
+                                 "dictionary": "5x5_1000"}))
+    failed = rig("calibrate", "solve", str(directory), "--board", str(wrong), cwd=tmp_path, check=False)
+    assert failed.returncode == 1 and "board spec" in failed.stderr and "Traceback" not in failed.stderr

@@ -27,10 +27,11 @@ from calibrate.observations import BoardObservations
 from calibrate.projection import DISTORTION_SIZES, project, rotations_from_rvecs
 from rig.errors import ConfigError
 from rig.geometry.camera import CameraModel
-from rig.geometry.transforms import Transform
+from rig.geometry.transforms import Transform, rotation_from_rvec, rvec_from_rotation
 
 log = logging.getLogger(__name__)
 _POSE = 6
+_TURNTABLE = 10  # axis (2), point (2), board pose at 0 deg (6)
 
 
 @dataclass
@@ -53,6 +54,7 @@ class CalibrationResult:
     extrinsic_std: dict[str, np.ndarray] = field(default_factory=dict)  # per view: std of rvec (rad), tvec (m)
     # per view: (4 + d, 4 + d) covariance of fx, fy, cx, cy, dist... (for projection uncertainty maps)
     intrinsic_covariance: dict[str, np.ndarray] = field(default_factory=dict)
+    turntable: dict | None = None  # {axis_rig, point_rig} when turntable frames were given
 
     def to_json(self) -> dict:
         """The calibration.json document (DESIGN.md schema) plus solve statistics."""
@@ -64,13 +66,21 @@ class CalibrationResult:
             "observations": int(self.observations.count),
             "outliers": int((~self.inlier).sum()),
             "warnings": self.warnings,
+            **({"turntable": self.turntable} if self.turntable else {}),
         }
 
 
 class _Layout:
-    """Where each unknown lives in the parameter vector."""
+    """Where each unknown lives in the parameter vector.
 
-    def __init__(self, cameras: int, frames: int, reference: int, distortion: int):
+    Frames on the turntable (`turntable_deg`: frame index -> commanded angle) share one board pose T0 (the board at
+    0 deg) and the axis: T_rig_board(θ) = Rot(axis, point, θ) T0. The axis is a unit vector a = normalise(a0 + u e1 +
+    v e2) and the point p = p0 + s e1 + t e2 (e1, e2 perpendicular to the starting axis a0): 10 unknowns in all.
+    """
+
+    def __init__(
+        self, cameras: int, frames: int, reference: int, distortion: int, turntable_deg: dict[int, float] | None = None
+    ):
         self.cameras, self.frames, self.reference, self.distortion = cameras, frames, reference, distortion
         self.intrinsic_size = 4 + distortion
         self.intrinsics_start = 0
@@ -78,42 +88,73 @@ class _Layout:
         self.moving = [c for c in range(cameras) if c != reference]
         self.extrinsic_slot = {c: i for i, c in enumerate(self.moving)}
         self.frames_start = self.extrinsics_start + len(self.moving) * _POSE
-        self.size = self.frames_start + frames * _POSE
+        self.turntable_rad = {f: np.radians(d) for f, d in (turntable_deg or {}).items()}
+        self.free_frames = [f for f in range(frames) if f not in self.turntable_rad]
+        self.frame_slot = np.full(frames, -1)
+        self.frame_slot[self.free_frames] = np.arange(len(self.free_frames))
+        self.turntable_start = self.frames_start + len(self.free_frames) * _POSE
+        self.size = self.turntable_start + (_TURNTABLE if self.turntable_rad else 0)
+        self.axis0 = np.array([0.0, -1.0, 0.0])
+        self.point0 = np.zeros(3)
+        self.basis = np.eye(3)[:2]
+
+    def set_axis_start(self, axis: np.ndarray, point: np.ndarray) -> None:
+        self.axis0 = axis / np.linalg.norm(axis)
+        helper = np.eye(3)[np.argmin(np.abs(self.axis0))]
+        e1 = np.cross(self.axis0, helper)
+        e1 /= np.linalg.norm(e1)
+        self.basis = np.stack([e1, np.cross(self.axis0, e1)])
+        self.point0 = point - (point @ self.axis0) * self.axis0
+
+    def axis_and_point(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        u, v, s, t = x[self.turntable_start : self.turntable_start + 4]
+        axis = self.axis0 + u * self.basis[0] + v * self.basis[1]
+        return axis / np.linalg.norm(axis), self.point0 + s * self.basis[0] + t * self.basis[1]
 
     def unpack(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """intrinsics (C, 4 + d), camera rvec/tvec (C, 6) (reference zero), frame rvec/tvec (F, 6)."""
         intrinsics = x[: self.extrinsics_start].reshape(self.cameras, self.intrinsic_size)
         extrinsics = np.zeros((self.cameras, _POSE))
         extrinsics[self.moving] = x[self.extrinsics_start : self.frames_start].reshape(-1, _POSE)
-        frames = x[self.frames_start :].reshape(self.frames, _POSE)
+        frames = np.zeros((self.frames, _POSE))
+        frames[self.free_frames] = x[self.frames_start : self.turntable_start].reshape(-1, _POSE)
+        if self.turntable_rad:
+            axis, point = self.axis_and_point(x)
+            base = x[self.turntable_start + 4 : self.turntable_start + _TURNTABLE]
+            R0, t0 = rotations_from_rvecs(base[:3])[0], base[3:]
+            for f, theta in self.turntable_rad.items():
+                R_axis = rotations_from_rvecs(axis * theta)[0]
+                frames[f, :3] = rvec_from_rotation(R_axis @ R0)
+                frames[f, 3:] = R_axis @ (t0 - point) + point
         return intrinsics, extrinsics[:, :3], extrinsics[:, 3:], frames
 
     def groups(self) -> list[np.ndarray]:
-        """Column groups that share no residual: each camera parameter of all cameras, each frame parameter of all
-        frames."""
+        """Column groups that share no residual: each camera parameter of all cameras, each parameter of all free
+        frames, and each turntable unknown alone."""
         groups = []
         for k in range(self.intrinsic_size):
             groups.append(self.intrinsics_start + np.arange(self.cameras) * self.intrinsic_size + k)
         for k in range(_POSE):
             groups.append(self.extrinsics_start + np.arange(len(self.moving)) * _POSE + k)
-            groups.append(self.frames_start + np.arange(self.frames) * _POSE + k)
+            groups.append(self.frames_start + np.arange(len(self.free_frames)) * _POSE + k)
+        groups += [np.array([self.turntable_start + k]) for k in range(self.size - self.turntable_start)]
         return [g for g in groups if len(g)]
 
     def owner_columns(self, camera: np.ndarray, frame: np.ndarray, group: np.ndarray) -> np.ndarray:
         """For each observation, the column of `group` it depends on (-1 if none)."""
         first = int(group[0])
-        columns = np.full(len(camera), -1)
         if first < self.extrinsics_start:
-            k = first % self.intrinsic_size
-            columns = camera * self.intrinsic_size + k
-        elif first < self.frames_start:
+            return camera * self.intrinsic_size + first % self.intrinsic_size
+        if first < self.frames_start:
             k = (first - self.extrinsics_start) % _POSE
             slots = np.array([self.extrinsic_slot.get(int(c), -1) for c in range(self.cameras)])[camera]
-            columns = np.where(slots >= 0, self.extrinsics_start + slots * _POSE + k, -1)
-        else:
+            return np.where(slots >= 0, self.extrinsics_start + slots * _POSE + k, -1)
+        if first < self.turntable_start:
             k = (first - self.frames_start) % _POSE
-            columns = self.frames_start + frame * _POSE + k
-        return columns
+            slots = self.frame_slot[frame]
+            return np.where(slots >= 0, self.frames_start + slots * _POSE + k, -1)
+        on_table = self.frame_slot[frame] < 0
+        return np.where(on_table, first, -1)
 
 
 def _residuals(x: np.ndarray, layout: _Layout, obs: BoardObservations) -> np.ndarray:
@@ -230,10 +271,38 @@ def _pack(guess: InitialGuess, layout: _Layout) -> np.ndarray:
     for c, slot in layout.extrinsic_slot.items():
         T = guess.T_cam_ref[c]
         x[layout.extrinsics_start + slot * _POSE : layout.extrinsics_start + (slot + 1) * _POSE] = [*T.rvec(), *T.t]
-    for f in range(layout.frames):
+    for f in layout.free_frames:
         T = guess.T_ref_board[f]
-        x[layout.frames_start + f * _POSE : layout.frames_start + (f + 1) * _POSE] = [*T.rvec(), *T.t]
+        start = layout.frames_start + layout.frame_slot[f] * _POSE
+        x[start : start + _POSE] = [*T.rvec(), *T.t]
+    if layout.turntable_rad:
+        axis, point, T0 = _turntable_start(guess, layout.turntable_rad)
+        layout.set_axis_start(axis, point)
+        x[layout.turntable_start + 4 : layout.turntable_start + _TURNTABLE] = [*T0.rvec(), *T0.t]
     return x
+
+
+def _turntable_start(guess: InitialGuess, angles: dict[int, float]) -> tuple[np.ndarray, np.ndarray, Transform]:
+    """Axis, a point on it and the board pose at 0 deg from the per-frame board poses of the turntable frames."""
+    frames = sorted(angles, key=lambda f: abs(angles[f]))
+    first = frames[0]
+    T_first = guess.T_ref_board[first]
+    axis_sum, rows, rhs = np.zeros(3), [], []
+    for f in frames[1:]:
+        T = guess.T_ref_board[f]
+        R_rel = T.R @ T_first.R.T
+        rvec = rvec_from_rotation(R_rel)
+        if np.linalg.norm(rvec) > 1e-6:
+            axis_sum += np.sign(angles[f] - angles[first]) * rvec / np.linalg.norm(rvec)
+        rows.append(np.eye(3) - R_rel)
+        rhs.append(T.t - R_rel @ T_first.t)
+    if len(rows) < 2 or np.linalg.norm(axis_sum) < 1e-9:
+        raise ConfigError("the turntable frames need at least 3 distinct angles to find the axis")
+    axis = axis_sum / np.linalg.norm(axis_sum)
+    point = np.linalg.lstsq(np.concatenate(rows), np.concatenate(rhs), rcond=None)[0]
+    R_back = rotation_from_rvec(-axis * angles[first])
+    T0 = Transform(R_back @ T_first.R, R_back @ (T_first.t - point) + point)
+    return axis, point, T0
 
 
 def calibrate_rig(
@@ -244,8 +313,10 @@ def calibrate_rig(
     outlier_sigma: float = 4.5,
     reference: str | None = None,
     max_evaluations: int = 100,
+    turntable_deg: dict[str, float] | None = None,
 ) -> CalibrationResult:
-    """Solve every camera and board pose jointly (see the module docstring)."""
+    """Solve every camera and board pose jointly (see the module docstring). `turntable_deg` names the frames where
+    the board stood still on the turntable at a commanded angle (degrees); they also give the table's axis."""
     if distortion not in DISTORTION_SIZES:
         raise ConfigError(f"distortion model must have one of {DISTORTION_SIZES} coefficients, got {distortion}")
     unseen = set(range(len(observations.frames))) - set(observations.frame.tolist())
@@ -260,7 +331,12 @@ def calibrate_rig(
         log.info("%d frames have too few corners in every camera and are left out", len(weak))
         observations = observations.without_frames(weak)
         guess = initial_guess(observations, reference_index)
-    layout = _Layout(len(observations.views), len(observations.frames), guess.reference, distortion)
+    angles = {
+        observations.frames.index(name): float(deg)
+        for name, deg in (turntable_deg or {}).items()
+        if name in observations.frames
+    }
+    layout = _Layout(len(observations.views), len(observations.frames), guess.reference, distortion, angles)
     x0 = _pack(guess, layout)
     robust_x, robust_iterations = _levenberg_marquardt(
         x0, layout, observations, loss_scale_px if loss == "soft_l1" else None, max_evaluations
@@ -278,6 +354,9 @@ def calibrate_rig(
     result.intrinsic_std = {view: intrinsic_std[c] for c, view in enumerate(observations.views)}
     result.extrinsic_std = {view: extrinsic_std[c] for c, view in enumerate(observations.views)}
     result.intrinsic_covariance = {view: intrinsic_covariance[c] for c, view in enumerate(observations.views)}
+    if layout.turntable_rad:
+        axis, point = layout.axis_and_point(final_x)
+        result.turntable = {"axis_rig": axis.tolist(), "point_rig": (point - (point @ axis) * axis).tolist()}
     return result
 
 

@@ -161,3 +161,52 @@ def test_fronto_parallel_poses_warn_about_focal_length() -> None:
     observations, _, _ = synthetic_observations(config, poses=8, seed=4, tilt_deg=0.5)
     result = calibrate_rig(observations)
     assert any("poorly conditioned" in w for w in result.warnings)
+
+
+def test_turntable_axis_is_recovered_inside_the_adjustment() -> None:
+    """A board standing on the table, seen at 7 commanded angles over a 90 deg arc, plus free poses."""
+    config = small_config(rows=2, cols=3, width=640, height=480)
+    free, array, _ = synthetic_observations(config, poses=14, seed=5)
+    rng = np.random.default_rng(6)
+    spec = BoardSpec(squares_x=10, squares_y=7, square_m=0.04, marker_m=0.03)
+    board = spec.chessboard_corners()
+    # Board frame on the table: x along table x, y down (-z), z into the board (+y), centred on the axis.
+    T_table_board = Transform(np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]]), [-0.18, -0.02, 0.12])
+    angles = [-45.0, -30.0, -15.0, 0.0, 15.0, 30.0, 45.0]
+    cams, frames, corners, pixels = [free.camera], [free.frame], [free.corner], [free.pixel]
+    for k, angle in enumerate(angles):
+        points = (array.T_rig_table(angle) @ T_table_board).apply(board)
+        for c, truth in enumerate(array.cameras.values()):
+            pixel, z = truth.camera.project(points)
+            w, h = truth.camera.image_size
+            ok = (z > 0) & (pixel[:, 0] > 2) & (pixel[:, 0] < w - 3) & (pixel[:, 1] > 2) & (pixel[:, 1] < h - 3)
+            ids = np.nonzero(ok)[0]
+            if len(ids) < 8:
+                continue
+            cams.append(np.full(len(ids), c))
+            frames.append(np.full(len(ids), len(free.frames) + k))
+            corners.append(ids)
+            pixels.append(pixel[ids] + rng.normal(0, NOISE_PX, (len(ids), 2)))
+    names = (*free.frames, *[f"table{k}" for k in range(len(angles))])
+    observations = BoardObservations(
+        free.views,
+        names,
+        free.image_sizes,
+        free.board_points,
+        np.concatenate(cams),
+        np.concatenate(frames),
+        np.concatenate(corners),
+        np.concatenate(pixels),
+    )
+    result = calibrate_rig(observations, turntable_deg={f"table{k}": a for k, a in enumerate(angles)})
+    assert result.turntable is not None
+    T_ref_rig = array.cameras[next(v for v in array.cameras if str(v) == result.reference)].camera.T_cam_rig
+    axis_true = T_ref_rig.R @ np.array(array.turntable_json()["axis_rig"])
+    point_true = T_ref_rig.apply(np.array(array.turntable_json()["point_rig"]))
+    axis = np.array(result.turntable["axis_rig"])
+    angle_error = np.degrees(np.arccos(np.clip(axis @ axis_true, -1, 1)))
+    offset = np.array(result.turntable["point_rig"]) - point_true
+    offset -= (offset @ axis_true) * axis_true  # distance between the two (nearly parallel) lines
+    assert angle_error < 0.05, angle_error  # measured 0.0xx deg here; the issue targets 0.02 deg with 48 cameras
+    assert np.linalg.norm(offset) < 0.5e-3, offset
+    assert abs(result.rms_px - NOISE_PX * np.sqrt(2)) < 0.1 * NOISE_PX * np.sqrt(2)

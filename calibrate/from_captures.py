@@ -31,9 +31,10 @@ def observations_from_captures(
     capture_dirs: list[Path], spec: BoardSpec, on_image: Callable[[int, int], None] | None = None
 ) -> tuple[BoardObservations, dict[str, int]]:
     """Detect the board in every frame. Frames are named `<capture-id>/<kkk>`; views are the cameras of the first
-    capture (every capture must have the same cameras and image sizes). Returns the observations and counts
-    (images, images_with_board)."""
+    capture (every capture must have the same cameras and image sizes). Returns the observations and a summary:
+    images, images_with_board, and turntable_deg (frames taken on the turntable at a commanded angle, by name)."""
     jobs = []
+    turntable: dict[str, float] = {}
     views: list[str] | None = None
     for directory in capture_dirs:
         manifest = read_manifest(directory)
@@ -46,6 +47,8 @@ def observations_from_captures(
             raise ConfigError(f"{directory} has other cameras than {capture_dirs[0]}; calibrate one rig at a time")
         for frameset in manifest["framesets"]:
             frame_name = f"{manifest['capture_id']}/{frameset['index']:03d}"
+            if frameset.get("turntable_deg") is not None:
+                turntable[frame_name] = float(frameset["turntable_deg"])
             for view, entry in frameset["views"].items():
                 jobs.append((frame_name, view, Path(directory) / entry["path"]))
     assert views is not None
@@ -87,4 +90,4 @@ def observations_from_captures(
         np.concatenate(pixel),
     )
     with_board = len({(f, c) for f, c in zip(frame, camera, strict=True)})
-    return observations, {"images": len(jobs), "images_with_board": with_board}
+    return observations, {"images": len(jobs), "images_with_board": with_board, "turntable_deg": turntable}

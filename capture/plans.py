@@ -135,11 +135,25 @@ def sweep_plan(start: float, stop: float, step: float) -> CapturePlan:
     )
 
 
-def board_pose_plan(poses: int) -> CapturePlan:
-    """A calibration capture: the board holder moves the board to pose k (0..poses-1), then a frameset is taken."""
+def board_pose_plan(poses: int, sweep: tuple[float, float, float] | None = None) -> CapturePlan:
+    """A calibration capture: the board holder moves the board to pose k (0..poses-1), then a frameset is taken;
+    then, with `sweep` (START, STOP, STEP degrees), the board goes back to pose 0 on the table and a frameset is taken
+    at each table angle (for the turntable's axis)."""
     if poses < 3:
         raise ConfigError(f"--poses {poses}: a calibration needs at least 3 board poses (30-40 is typical)")
     steps: list[Step] = []
     for index in range(poses):
         steps += [Set("board", float(index)), Acquire(index)]
-    return CapturePlan("calibration", tuple(steps), f"{poses} board poses", {"board_poses": poses})
+    parameters: dict[str, Any] = {"board_poses": poses}
+    if sweep is not None:
+        angles = sweep_plan(*sweep).angles()
+        if len(angles) < 3:
+            raise ConfigError("the turntable part of a calibration needs at least 3 angles")
+        steps.append(Set("board", 0.0))
+        for k, angle in enumerate(angles):
+            steps += [Move(float(angle)), Acquire(poses + k)]
+        parameters["sweep"] = {"start_deg": sweep[0], "stop_deg": sweep[1], "step_deg": sweep[2]}
+    description = f"{poses} board poses" + (
+        f" and a table sweep {sweep[0]:g}:{sweep[1]:g}:{sweep[2]:g}" if sweep else ""
+    )
+    return CapturePlan("calibration", tuple(steps), description, parameters)

@@ -249,6 +249,13 @@ def calibrate_capture(
         Path | None, typer.Option("--board", help="Board spec file (JSON/TOML); default 9x6 ChArUco, 35 mm squares.")
     ] = None,
     seed: Annotated[int | None, typer.Option("--seed", help="Sim backend only: override sim.seed.")] = None,
+    sweep: Annotated[
+        str | None,
+        typer.Option(
+            "--sweep",
+            help="Then turn the table START:STOP:STEP deg with the board on it, for the axis (e.g. -45:60:15).",
+        ),
+    ] = None,
     as_json: JsonOption = False,
 ) -> None:
     """Capture a ChArUco board in many poses that every camera sees (sim: a board holder moves it), into
@@ -257,7 +264,7 @@ def calibrate_capture(
     def body() -> None:
         from rig.cli.calibrate_cmd import run_calibration_capture
 
-        result = run_calibration_capture(data, rig_file, poses, board, seed)
+        result = run_calibration_capture(data, rig_file, poses, board, seed, sweep)
         _emit(result, as_json, f"calibration capture complete: {result['capture_dir']}")
 
     _run(as_json, body)

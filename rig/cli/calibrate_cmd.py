@@ -16,7 +16,12 @@ CALIBRATION_BOARD = {"squares_x": 9, "squares_y": 6, "square_m": 0.035, "marker_
 
 
 def run_calibration_capture(
-    data: Path | None, rig_file: Path | None, poses: int, board_file: Path | None, seed: int | None
+    data: Path | None,
+    rig_file: Path | None,
+    poses: int,
+    board_file: Path | None,
+    seed: int | None,
+    sweep: str | None = None,
 ) -> dict[str, Any]:
     """Sim: the board holder moves a ChArUco board through `poses` poses that every camera sees."""
     from capture.plans import board_pose_plan
@@ -34,9 +39,10 @@ def run_calibration_capture(
     if seed is not None:
         config = config.with_updates(sim={"seed": seed})
     spec = BoardSpec.load(board_file) if board_file else BoardSpec(**CALIBRATION_BOARD)
+    from capture.plans import parse_sweep
     from sim.board import make_board_scene  # the composition root may pick the sim's scene
 
-    plan = board_pose_plan(poses)
+    plan = board_pose_plan(poses, parse_sweep(sweep) if sweep else None)
     store = open_store(config, data or default_data_root())
     devices = open_devices(config, make_board_scene(spec))
     progress = ProgressDisplay(plan.frameset_count * len(devices.cameras))
@@ -79,7 +85,8 @@ def run_calibration_solve(
         if spec is None:
             raise ConfigError(f"{capture_dirs[0]} does not say which board it shows; give its spec with --board FILE")
     observations, counts = observations_from_captures([Path(d) for d in capture_dirs], spec)
-    result = calibrate_rig(observations, distortion=distortion)
+    turntable = counts.pop("turntable_deg")
+    result = calibrate_rig(observations, distortion=distortion, turntable_deg=turntable or None)
     created = now_iso()
     calibration_id = f"{created[:19].replace('-', '').replace(':', '')}-{secrets.token_hex(3)}"
     store = CaptureStore(data or default_data_root())
@@ -129,7 +136,8 @@ def _compare_with_truth(capture_dir: Path, result: Any) -> dict[str, float] | No
     from rig.geometry.camera import CameraModel
     from rig.geometry.transforms import angle_between_rotations_rad
 
-    truth = {v: CameraModel.from_json(e) for v, e in json.loads(path.read_text())["cameras"].items()}
+    document = json.loads(path.read_text())
+    truth = {v: CameraModel.from_json(e) for v, e in document["cameras"].items()}
     reference = truth[result.reference]
     focal, principal, rotation, translation, sigmas = [], [], [], [], []
     for view, camera in result.cameras.items():
@@ -153,4 +161,20 @@ def _compare_with_truth(capture_dir: Path, result: Any) -> dict[str, float] | No
         "max_rotation_error_deg": max(rotation),
         "max_translation_error_mm": 1000 * max(translation),
         "worst_error_in_sigmas": float(max(sigmas)),
+        **_turntable_errors(result, reference, document.get("turntable")),
+    }
+
+
+def _turntable_errors(result: Any, reference: Any, true_turntable: dict | None) -> dict[str, float]:
+    """Axis direction and position errors, both in the estimated rig frame (the reference camera's)."""
+    if not result.turntable or not true_turntable:
+        return {}
+    axis_true = reference.T_cam_rig.R @ np.array(true_turntable["axis_rig"])
+    point_true = reference.T_cam_rig.apply(np.array(true_turntable["point_rig"]))
+    axis = np.array(result.turntable["axis_rig"])
+    offset = np.array(result.turntable["point_rig"]) - point_true
+    offset -= (offset @ axis_true) * axis_true
+    return {
+        "turntable_axis_error_deg": float(np.degrees(np.arccos(np.clip(axis @ axis_true, -1.0, 1.0)))),
+        "turntable_axis_offset_mm": float(1000 * np.linalg.norm(offset)),
     }

@@ -154,7 +154,8 @@ def real_folder(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[st
             if not ok:
                 break
             if sync in wanted:
-                write(folder / f"cam_{n}" / f"{sync}.png", image)
+                # Grey PNGs encode and decode ~3x faster than colour; cam_0 stays colour to cover BGR files too.
+                write(folder / f"cam_{n}" / f"{sync}.png", image if n == 0 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY))
                 written[f"cam_{n}"].append(sync)
         capture.release()
         if not written[f"cam_{n}"]:

@@ -221,7 +221,9 @@ def test_killed_capture_stays_visibly_incomplete(tmp_path: Path, small_rig: Path
     slow.write_text(SMALL_RIG + "[sim.timing]\ndegrees_per_s = 40.0\n")
     process = subprocess.Popen(
         [sys.executable, "-m", "rig", "capture", "-s", "6", "--rig", str(slow), "--sweep", "0:360:30"],
-        cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        cwd=tmp_path,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
     )
     captures = tmp_path / "rig-data" / "subjects" / "0006" / "captures"
     deadline = time.monotonic() + 60
@@ -260,9 +262,10 @@ def test_export_a_sweep_to_colmap_and_nerfstudio(tmp_path: Path, small_rig: Path
 def test_calibrate_capture_and_solve_on_the_sim(tmp_path: Path, clean_env) -> None:
     config = tmp_path / "cal.toml"
     config.write_text(SMALL_RIG.replace("width = 160", "width = 320").replace("height = 120", "height = 240"))
-    capture = last_json(rig("calibrate", "capture", "--rig", str(config), "--poses", "10", "--json", cwd=tmp_path))
+    args = ("calibrate", "capture", "--rig", str(config), "--poses", "10", "--sweep", "-45:60:15", "--json")
+    capture = last_json(rig(*args, cwd=tmp_path))
     directory = Path(capture["capture_dir"])
-    assert directory.parent == tmp_path / "rig-data" / "calibration-captures" and capture["framesets"] == 10
+    assert directory.parent == tmp_path / "rig-data" / "calibration-captures" and capture["framesets"] == 10 + 7
     scene = json.loads((directory / "ground_truth/scene.json").read_text())
     poses = [np.array(f["T_table_scene"]) for f in scene["framesets"].values()]
     assert not np.allclose(poses[1], poses[2])  # the holder moved the board between framesets
@@ -273,13 +276,15 @@ def test_calibrate_capture_and_solve_on_the_sim(tmp_path: Path, clean_env) -> No
     truth = solved["vs_ground_truth"]
     # Every error against the sim's true cameras is within 4 of the solver's own standard deviations ...
     assert truth["worst_error_in_sigmas"] < 4, truth
-    # ... and ten poses at 320x240 already pin the focal lengths to well under 1 %.
+    # ... and ten poses at 320x240 already pin the focal lengths to well under 1 % and the table axis to < 0.5 deg.
     assert truth["max_focal_error_percent"] < 1.0, truth
+    assert truth["turntable_axis_error_deg"] < 0.5 and truth["turntable_axis_offset_mm"] < 5, truth
     calibration = json.loads((Path(solved["calibration_dir"]) / "calibration.json").read_text())
     assert set(calibration["cameras"]) == {f"r{r}c{c}" for r in range(2) for c in range(3)}
     assert {"image_size", "K", "dist", "R_cam_rig", "t_cam_rig"} <= set(calibration["cameras"]["r0c0"])
     wrong = tmp_path / "wrong-board.json"
-    wrong.write_text(json.dumps({"squares_x": 5, "squares_y": 4, "square_m": 0.05, "marker_m": 0.04,
-                                 "dictionary": "5x5_1000"}))
+    wrong.write_text(
+        json.dumps({"squares_x": 5, "squares_y": 4, "square_m": 0.05, "marker_m": 0.04, "dictionary": "5x5_1000"})
+    )
     failed = rig("calibrate", "solve", str(directory), "--board", str(wrong), cwd=tmp_path, check=False)
     assert failed.returncode == 1 and "board spec" in failed.stderr and "Traceback" not in failed.stderr

@@ -272,7 +272,11 @@ def calibrate_capture(
 
 @calibrate_app.command("solve")
 def calibrate_solve(
-    captures: Annotated[list[Path], typer.Argument(help="Calibration capture directories.")],
+    captures: Annotated[list[Path] | None, typer.Argument(help="Calibration capture directories.")] = None,
+    images: Annotated[
+        Path | None,
+        typer.Option("--images", help="Instead of captures: a folder DIR/<camera-name>/<frame>.png|jpg (any rig)."),
+    ] = None,
     board: Annotated[
         Path | None, typer.Option("--board", help="Board spec file (default: the one a sim capture records).")
     ] = None,
@@ -283,12 +287,13 @@ def calibrate_solve(
     data: DataOption = None,
     as_json: JsonOption = False,
 ) -> None:
-    """Detect the board in every frame and solve all cameras jointly; writes calibration.json."""
+    """Detect the board in every frame and solve all cameras jointly (and the turntable axis from frames taken on
+    the turntable); writes calibration.json, a report and, from the board's squares, colour corrections."""
 
     def body() -> None:
         from rig.cli.calibrate_cmd import run_calibration_solve
 
-        result = run_calibration_solve(captures, board, distortion, out, data)
+        result = run_calibration_solve(captures or [], board, distortion, out, data, images)
         _emit(result, as_json, f"calibration: {result['calibration_dir']} (RMS {result['rms_px']:.3f} px)")
 
     _run(as_json, body)

@@ -66,26 +66,41 @@ def run_calibration_capture(
 
 
 def run_calibration_solve(
-    capture_dirs: list[Path], board_file: Path | None, distortion: int, out: Path | None, data: Path | None
+    capture_dirs: list[Path],
+    board_file: Path | None,
+    distortion: int,
+    out: Path | None,
+    data: Path | None,
+    images: Path | None = None,
 ) -> dict[str, Any]:
-    """Detect, solve, write calibration.json (and compare with the sim's truth when the captures have it)."""
+    """Detect, solve, write calibration.json (and compare with the sim's truth when the captures have it). With
+    `images`, the frames come from a folder DIR/<camera-name>/<frame>.png|jpg instead of captures."""
     from calibrate.from_captures import board_spec_of, observations_from_captures
     from calibrate.solver import calibrate_rig
     from capture.store import CaptureStore, now_iso
+    from rig.boards import BoardSpec
 
-    if not capture_dirs:
-        raise ConfigError("name at least one calibration capture directory")
-    spec = None
+    if images is not None and capture_dirs:
+        raise ConfigError("give capture directories or --images DIR, not both")
+    if images is None and not capture_dirs:
+        raise ConfigError("name at least one calibration capture directory (or --images DIR --board FILE)")
     if board_file is not None:
-        from rig.boards import BoardSpec
-
         spec = BoardSpec.load(board_file)
+    elif images is not None:
+        raise ConfigError("--images needs the board's spec: --board FILE (JSON or TOML, see docs/calibration.md)")
     else:
         spec = board_spec_of(capture_dirs[0])
         if spec is None:
             raise ConfigError(f"{capture_dirs[0]} does not say which board it shows; give its spec with --board FILE")
-    observations, counts = observations_from_captures([Path(d) for d in capture_dirs], spec)
-    turntable = counts.pop("turntable_deg")
+    if images is not None:
+        from calibrate.from_images import observations_from_image_folder
+
+        observations, counts = observations_from_image_folder(Path(images), spec)
+        counts = {k: v for k, v in counts.items() if k != "cameras"}
+        turntable: dict[str, float] = {}
+    else:
+        observations, counts = observations_from_captures([Path(d) for d in capture_dirs], spec)
+        turntable = counts.pop("turntable_deg")
     result = calibrate_rig(observations, distortion=distortion, turntable_deg=turntable or None)
     created = now_iso()
     calibration_id = f"{created[:19].replace('-', '').replace(':', '')}-{secrets.token_hex(3)}"
@@ -97,10 +112,19 @@ def run_calibration_solve(
         "calibration_id": calibration_id,
         "created": created,
         "captures": [str(d) for d in capture_dirs],
+        **({"images": str(images)} if images is not None else {}),
         "board": spec.to_json(),
         **counts,
     }
-    truth = _compare_with_truth(Path(capture_dirs[0]), result)
+    color, color_problem, truth = None, "no capture to take colours from (--images)", None
+    if capture_dirs:
+        color, color_problem = _color_correction(Path(capture_dirs[0]), spec, result.reference)
+    if color is not None:
+        document["color"] = color
+    else:
+        document["warnings"] = [*document["warnings"], f"no colour correction: {color_problem}"]
+    if capture_dirs:
+        truth = _compare_with_truth(Path(capture_dirs[0]), result, color)
     if truth is not None:
         document["vs_ground_truth"] = truth
     (directory / "calibration.json").write_text(json.dumps(document, indent=1) + "\n")
@@ -121,14 +145,34 @@ def run_calibration_solve(
         "cameras": len(result.cameras),
         "observations": result.observations.count,
         "outliers": int((~result.inlier).sum()),
-        "warnings": result.warnings,
+        "warnings": document["warnings"],
         "report": report,
         **counts,
         **({"vs_ground_truth": truth} if truth else {}),
     }
 
 
-def _compare_with_truth(capture_dir: Path, result: Any) -> dict[str, float] | None:
+def _color_correction(capture_dir: Path, spec: Any, reference: str) -> tuple[dict | None, str | None]:
+    """Gain/offset per camera onto the reference camera from the board's squares in the first frameset (where the
+    board faces the whole array); (None, why) when that is not possible (board not seen by all, clipped whites)."""
+    import cv2
+
+    from calibrate.color import ColorCalibrationError, color_json, fit_gain_offset, square_samples
+    from calibrate.detect import detect_board
+    from capture.store import read_manifest
+
+    frameset = read_manifest(capture_dir)["framesets"][0]
+    samples = {}
+    try:
+        for view, entry in frameset["views"].items():
+            image = cv2.imread(str(capture_dir / entry["path"]), cv2.IMREAD_COLOR)
+            samples[view] = square_samples(image, detect_board(image, spec), spec, view)
+        return color_json(fit_gain_offset(samples, reference), reference), None
+    except ColorCalibrationError as exc:
+        return None, str(exc)
+
+
+def _compare_with_truth(capture_dir: Path, result: Any, color_document: dict | None = None) -> dict[str, float] | None:
     """Errors against a sim capture's true cameras, in the estimated rig frame (the reference camera's)."""
     path = capture_dir / "ground_truth" / "cameras.json"
     if not path.is_file():
@@ -162,6 +206,25 @@ def _compare_with_truth(capture_dir: Path, result: Any) -> dict[str, float] | No
         "max_translation_error_mm": 1000 * max(translation),
         "worst_error_in_sigmas": float(max(sigmas)),
         **_turntable_errors(result, reference, document.get("turntable")),
+        **_color_errors(color_document, document.get("color")),
+    }
+
+
+def _color_errors(estimated: dict | None, true_color: dict | None) -> dict[str, float]:
+    """The largest error of the estimated camera-to-reference gain (relative) and offset (grey levels)."""
+    if not estimated or not true_color:
+        return {}
+    reference = true_color[estimated["reference"]]
+    g_r, o_r = np.array(reference["gain_bgr"]), np.array(reference["offset_bgr"])
+    gain_errors, offset_errors = [], []
+    for view, fitted in estimated["cameras"].items():
+        g_c, o_c = np.array(true_color[view]["gain_bgr"]), np.array(true_color[view]["offset_bgr"])
+        gain, offset = g_r / g_c, o_r - g_r / g_c * o_c
+        gain_errors.append(np.abs(np.array(fitted["gain_bgr"]) / gain - 1).max())
+        offset_errors.append(255 * np.abs(np.array(fitted["offset_bgr"]) - offset).max())
+    return {
+        "color_gain_error_percent": 100 * float(max(gain_errors)),
+        "color_offset_error_grey_levels": float(max(offset_errors)),
     }
 
 

@@ -46,7 +46,7 @@ def calibrate_each_camera(
         frames = []
         for f in np.unique(observations.frame[mine]):
             rows = mine & (observations.frame == f)
-            if rows.sum() >= MIN_CORNERS_PER_VIEW:
+            if rows.sum() >= MIN_CORNERS_PER_VIEW and _spread(observations.board_points[observations.corner[rows]]):
                 frames.append((int(f), rows))
         if not mine.any():
             raise ConfigError(f"camera {view} never sees the board; check its view, focus and exposure")
@@ -65,6 +65,14 @@ def calibrate_each_camera(
         for (f, _), rvec, tvec in zip(frames, rvecs, tvecs, strict=True):
             poses[(c, f)] = Transform.from_rvec(rvec.ravel(), tvec.ravel())
     return K, dist, poses, rms
+
+
+def _spread(points: np.ndarray) -> bool:
+    """True when board points (K, 3) span an area, not a line: a view of one row of corners has no homography, and
+    OpenCV's calibrateCamera fails on it (such views still enter the joint adjustment)."""
+    centred = points[:, :2] - points[:, :2].mean(axis=0)
+    singular = np.linalg.svd(centred, compute_uv=False)
+    return len(singular) == 2 and singular[1] > 0.1 * singular[0]
 
 
 def _average(transforms: list[Transform]) -> Transform:

@@ -211,3 +211,18 @@ def test_turntable_axis_is_recovered_inside_the_adjustment() -> None:
     assert angle_error < 0.05, angle_error
     assert np.linalg.norm(offset) < 0.5e-3, offset
     assert abs(result.rms_px - NOISE_PX * np.sqrt(2)) < 0.1 * NOISE_PX * np.sqrt(2)
+
+
+def test_a_view_of_one_row_of_corners_does_not_break_the_start() -> None:
+    """A camera that saw only one board row in some frame: OpenCV's calibrateCamera cannot take that view."""
+    config = small_config(rows=1, cols=2, width=640, height=480)
+    observations, _, _ = synthetic_observations(config, poses=8, seed=7)
+    board = observations.board_points
+    one_row = np.nonzero(np.isclose(board[:, 1], board[0, 1]))[0]  # corner ids of the first row
+    keep = np.ones(observations.count, bool)
+    first = (observations.camera == 0) & (observations.frame == 0)
+    keep[first & ~np.isin(observations.corner, one_row)] = False
+    reduced = observations.select(keep)
+    assert np.isin(reduced.corner[(reduced.camera == 0) & (reduced.frame == 0)], one_row).all()
+    result = calibrate_rig(reduced)
+    assert result.rms_px < 2 * NOISE_PX * np.sqrt(2)

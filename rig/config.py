@@ -87,8 +87,10 @@ class SimFaults(_Strict):
     disconnect_after: int = Field(0, ge=0)  # ... after this many triggers (retries and drops count)
     turntable_alarm_deg: float | None = None  # the table raises an alarm when a move crosses this angle
     disk_full_after_mb: float | None = Field(None, ge=0)  # the data root fills up after this many MB written
+    loose: list[str] = Field(default_factory=list)  # views on a loose mount: each exposure turned at random ...
+    loose_deg: float = Field(0.3, ge=0, le=10)  # ... by this much (1 sigma per axis) about the camera centre
 
-    @field_validator("disconnect")
+    @field_validator("disconnect", "loose")
     @classmethod
     def _view_names(cls, value: list[str]) -> list[str]:
         for name in value:
@@ -133,6 +135,7 @@ class RigConfig(_Strict):
     def _views_on_grid(self) -> RigConfig:
         keys = [(f"cameras.views.{n}", n) for n in self.cameras.views]
         keys += [("sim.faults.disconnect", n) for n in self.sim.faults.disconnect]
+        keys += [("sim.faults.loose", n) for n in self.sim.faults.loose]
         for key, name in keys:
             view = CameraId.parse(name)
             if view.row >= self.rig.rows or view.col >= self.rig.cols:

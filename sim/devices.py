@@ -15,7 +15,7 @@ import numpy as np
 
 from rig.config import RigConfig
 from rig.errors import CameraDisconnected, CaptureAborted, DeviceError, FrameDropped, TurntableAlarm
-from rig.geometry.transforms import Transform, rotation_about_axis
+from rig.geometry.transforms import Transform, rotation_about_axis, rotation_from_rvec
 from rig.protocols import Status
 from rig.types import CameraId, Frame
 from sim.array import TABLE_AXIS_WORLD, SimArray
@@ -40,15 +40,23 @@ class SimWorld:
         self.executor = ThreadPoolExecutor(max_workers=workers or _cpu_count(), thread_name_prefix="sim-render")
 
     def render(
-        self, view: CameraId, table_deg: float, scene_pose: Transform | None = None
+        self,
+        view: CameraId,
+        table_deg: float,
+        scene_pose: Transform | None = None,
+        mount_error: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Noiseless colour (H, W, 3) float32, depth (H, W) float32 metres and mask (H, W) bool of one camera, with
-        the table at `table_deg` and the scene at `scene_pose` (T_table_scene, identity by default) on it."""
+        the table at `table_deg`, the scene at `scene_pose` (T_table_scene, identity by default) on it, and the
+        camera turned by `mount_error` (3, 3) about its centre (a loose mount; the ground truth does not move)."""
         truth = self.array.cameras[view]
         T_table_scene = scene_pose or Transform.identity()
         T_rig_scene = self.array.T_rig_table(table_deg) @ T_table_scene
         R_scene_world = T_table_scene.R.T @ rotation_about_axis(TABLE_AXIS_WORLD, np.radians(table_deg)).T
-        rendered = self.renderer.render(truth.camera, truth.camera.T_cam_rig @ T_rig_scene, R_scene_world)
+        T_cam_scene = truth.camera.T_cam_rig @ T_rig_scene
+        if mount_error is not None:
+            T_cam_scene = Transform(mount_error, np.zeros(3)) @ T_cam_scene
+        rendered = self.renderer.render(truth.camera, T_cam_scene, R_scene_world)
         return rendered.color, rendered.depth, rendered.mask
 
     def trigger_pulse_ns(self) -> int:
@@ -142,11 +150,14 @@ class SimCamera:
         jitter_ns = int(rng.normal(0.0, sim.timing.jitter_us * 1e3))
         table_deg = self.world.table_deg
         scene_pose = self.world.scene_pose
+        mount_error = None
+        if str(self.view) in sim.faults.loose:
+            mount_error = rotation_from_rvec(rng.normal(0.0, np.radians(sim.faults.loose_deg), 3))
         exposure_scale = sim.exposure * self.settings["exposure_us"] / 10000.0 * self.settings["gain"]
 
         def work() -> None:
             try:
-                color, depth, mask = self.world.render(self.view, table_deg, scene_pose)
+                color, depth, mask = self.world.render(self.view, table_deg, scene_pose, mount_error)
                 truth = self.world.array.cameras[self.view]
                 image = expose(color, truth.color_gain, truth.color_offset, exposure_scale, sim.noise_sigma, rng)
                 frame = Frame(

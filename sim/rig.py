@@ -67,6 +67,7 @@ def calibration_poses(seed: int, count: int) -> list[Transform]:
     poses = [Transform.identity()]
     for _ in range(count - 1):
         tilt = rotation_from_rvec(np.array([rng.uniform(-0.7, 0.7), rng.uniform(-0.35, 0.35), rng.uniform(-0.7, 0.7)]))
-        shift = np.array([rng.uniform(-0.14, 0.14), rng.uniform(-0.25, 0.15), rng.uniform(-0.1, 0.1)])
+        # Far enough sideways and up/down that the board reaches the edges of every camera's image.
+        shift = np.array([rng.uniform(-0.22, 0.22), rng.uniform(-0.3, 0.15), rng.uniform(-0.16, 0.16)])
         poses.append(Transform(tilt, shift))  # rotation about the table origin (the board's centre), then a shift
     return poses

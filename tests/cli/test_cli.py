@@ -330,3 +330,21 @@ def test_calibrate_solve_from_an_image_folder_of_real_data(tmp_path: Path, clean
     calibration = json.loads((Path(solved["calibration_dir"]) / "calibration.json").read_text())
     assert set(calibration["cameras"]) == {"cam_0", "cam_1", "cam_2", "cam_3"}
     assert (Path(solved["calibration_dir"]) / "report.html").is_file()
+
+
+def test_the_report_names_a_camera_on_a_loose_mount(tmp_path: Path, clean_env) -> None:
+    """A planted sim fault (r0c2 turns a little at every exposure) shows as the outlier camera in the report."""
+    config = tmp_path / "loose.toml"
+    config.write_text(
+        SMALL_RIG.replace("width = 160", "width = 640").replace("height = 120", "height = 480")
+        + "[sim.faults]\nloose = ['r0c2']\nloose_deg = 0.1\n"
+    )
+    capture = last_json(rig("calibrate", "capture", "--rig", str(config), "--poses", "8", "--json", cwd=tmp_path))
+    solved = last_json(rig("calibrate", "solve", capture["capture_dir"], "--json", cwd=tmp_path))
+    html = Path(solved["report"]).read_text()
+    problems = html.split('id="problems"', 1)[1].split("<h2>", 2)[1]  # the Problems section only
+    assert "r0c2" in problems
+    assert not any(f"r{r}c{c}" in problems for r in range(2) for c in range(3) if (r, c) != (0, 2))
+    calibration = json.loads((Path(solved["calibration_dir"]) / "calibration.json").read_text())
+    rms = calibration["per_camera_rms_px"]
+    assert rms["r0c2"] > 2 * np.median(list(rms.values()))

@@ -11,6 +11,7 @@ from __future__ import annotations
 import threading
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from rig.geometry.camera import CameraModel
@@ -362,14 +363,18 @@ def _interpolate(values: np.ndarray, corners: np.ndarray, weights: np.ndarray) -
 
 
 def _sample_bilinear(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """(N, 3) bilinear samples of `texture` (H, W, 3) at uv (N, 2) in [0, 1] (texel centres at (i + 0.5) / size)."""
+    """(N, 3) bilinear samples of `texture` (H, W, 3) float32 at uv (N, 2) in [0, 1] (texel centres at
+    (i + 0.5) / size), edges clamped. Done by OpenCV's remap (1/32-texel interpolation steps), which measured 10x
+    faster than NumPy gathers on board textures."""
     h, w = texture.shape[:2]
-    x = np.clip(uv[:, 0] * w - 0.5, 0, w - 1)
-    y = np.clip(uv[:, 1] * h - 0.5, 0, h - 1)
-    x0 = np.minimum(np.floor(x).astype(int), w - 2)
-    y0 = np.minimum(np.floor(y).astype(int), h - 2)
-    fx = (x - x0)[:, None]
-    fy = (y - y0)[:, None]
-    top = texture[y0, x0] * (1 - fx) + texture[y0, x0 + 1] * fx
-    bottom = texture[y0 + 1, x0] * (1 - fx) + texture[y0 + 1, x0 + 1] * fx
-    return top * (1 - fy) + bottom * fy
+    n = len(uv)
+    columns = 1024  # remap wants a 2D map under 32767 on a side
+    rows = max(1, -(-n // columns))
+    maps = np.zeros((2, rows * columns), dtype=np.float32)
+    maps[0, :n] = uv[:, 0] * w - 0.5
+    maps[1, :n] = uv[:, 1] * h - 0.5
+    sampled = cv2.remap(
+        texture, maps[0].reshape(rows, columns), maps[1].reshape(rows, columns), cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
+    return sampled.reshape(-1, texture.shape[2])[:n]

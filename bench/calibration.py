@@ -21,8 +21,6 @@ import argparse
 import json
 import multiprocessing
 import os
-import platform
-import resource
 import sys
 import time
 import traceback
@@ -31,6 +29,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from machine import machine, peak_rss_mb
 
 TARGETS = {
     "rms_vs_floor_rel": 0.05,
@@ -57,30 +58,6 @@ POSE_DESIGN = {
     "min_rows_cols_per_view": 3,
     "facing_threshold": 0.1,  # views where the board normal's z in the camera is below this are dropped
 }
-
-
-def machine() -> dict:
-    import numpy
-
-    model = "?"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {
-        "cpus": len(os.sched_getaffinity(0)),
-        "cpu_model": model,
-        "python": platform.python_version(),
-        "numpy": numpy.__version__,
-        "platform": platform.platform(),
-    }
-
-
-def peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def board_pose(rng: np.random.Generator, centre: np.ndarray):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -9,7 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from calibrate.detect import detect_board, require_detections
+from calibrate.detect import BoardDetection, detect_board, require_detections
 from calibrate.observations import BoardObservations
 from capture.store import read_manifest
 from rig.boards import BoardSpec
@@ -25,6 +26,30 @@ def board_spec_of(capture_dir: Path) -> BoardSpec | None:
         return None
     info = json.loads(scene.read_text())
     return BoardSpec.from_json(info["board"], str(scene)) if "board" in info else None
+
+
+def detect_jobs(
+    jobs: list[tuple[str, str, Path]], spec: BoardSpec, on_image: Callable[[int, int], None] | None = None
+) -> list[tuple[str, str, Path, tuple[int, int], BoardDetection]]:
+    """Detect the board in each (frame name, view, image path) on two threads (OpenCV releases the GIL); returns
+    (frame name, view, path, (width, height), detection) in the same order. ConfigError for an unreadable image."""
+    done = [0]
+    lock = threading.Lock()
+
+    def detect(job: tuple[str, str, Path]) -> tuple[str, str, Path, tuple[int, int], BoardDetection]:
+        name, view, path = job
+        image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        if image is None:
+            raise ConfigError(f"cannot read image {path}")
+        detection = detect_board(image, spec)
+        with lock:
+            done[0] += 1
+            if on_image is not None:
+                on_image(done[0], len(jobs))
+        return name, view, path, (image.shape[1], image.shape[0]), detection
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        return list(pool.map(detect, jobs))
 
 
 def observations_from_captures(
@@ -53,25 +78,11 @@ def observations_from_captures(
                 jobs.append((frame_name, view, Path(directory) / entry["path"]))
     assert views is not None
     frames = sorted({name for name, _, _ in jobs})
-    done = [0]
-
-    def detect(job: tuple[str, str, Path]) -> tuple[str, str, tuple[int, int], object]:
-        name, view, path = job
-        image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-        if image is None:
-            raise ConfigError(f"cannot read image {path}")
-        detection = detect_board(image, spec)
-        done[0] += 1
-        if on_image is not None:
-            on_image(done[0], len(jobs))
-        return name, view, (image.shape[1], image.shape[0]), detection
-
-    with ThreadPoolExecutor(max_workers=2) as pool:  # OpenCV releases the GIL while detecting
-        results = list(pool.map(detect, jobs))
-    require_detections({f"{name}/{view}": d for name, view, _, d in results}, spec)
+    results = detect_jobs(jobs, spec, on_image)
+    require_detections({f"{name}/{view}": d for name, view, _, _, d in results}, spec)
     sizes: dict[str, tuple[int, int]] = {}
     camera, frame, corner, pixel = [], [], [], []
-    for name, view, size, detection in results:
+    for name, view, _, size, detection in results:
         if sizes.setdefault(view, size) != size:
             raise ConfigError(f"camera {view}: images of different sizes ({sizes[view]} and {size}); one size a camera")
         if len(detection.ids):

@@ -8,13 +8,12 @@ from __future__ import annotations
 
 import re
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from calibrate.detect import detect_board, require_detections
+from calibrate.detect import require_detections
+from calibrate.from_captures import detect_jobs
 from calibrate.observations import BoardObservations
 from rig.boards import BoardSpec
 from rig.errors import ConfigError
@@ -71,21 +70,7 @@ def observations_from_image_folder(
     frames = sorted({name for name, _, _ in jobs}, key=natural_key)
     frame_index = {name: i for i, name in enumerate(frames)}
     view_index = {view: i for i, view in enumerate(views)}
-    done = [0]
-
-    def detect(job: tuple[str, str, Path]) -> tuple[str, str, Path, tuple[int, int], object]:
-        name, view, path = job
-        image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-        if image is None:
-            raise ConfigError(f"cannot read image {path}")
-        detection = detect_board(image, spec)
-        done[0] += 1
-        if on_image is not None:
-            on_image(done[0], len(jobs))
-        return name, view, path, (image.shape[1], image.shape[0]), detection
-
-    with ThreadPoolExecutor(max_workers=2) as pool:  # OpenCV releases the GIL while detecting
-        results = list(pool.map(detect, jobs))
+    results = detect_jobs(jobs, spec, on_image)
     sizes: dict[str, tuple[int, int]] = {}
     first_of_size: dict[str, Path] = {}
     for _, view, path, size, _ in results:

@@ -38,3 +38,14 @@ def open_store(config: RigConfig, data_root: Path) -> Any:
 
         sink = QuotaSink(sink, int(limit_mb * 1e6))
     return CaptureStore(data_root, sink=sink)
+
+
+def open_store_and_devices(config: RigConfig, data_root: Path, scene: Any = None, subject: int | None = None) -> tuple:
+    """The store, then the devices (a bad data root fails before any device is opened); the store is closed again
+    if the devices cannot be opened."""
+    store = open_store(config, data_root)
+    try:
+        return store, open_devices(config, scene, subject)
+    except BaseException:
+        store.close()
+        raise

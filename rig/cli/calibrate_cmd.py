@@ -25,10 +25,9 @@ def run_calibration_capture(
 ) -> dict[str, Any]:
     """Sim: the board holder moves a ChArUco board through `poses` poses that every camera sees."""
     from capture.plans import board_pose_plan
-    from capture.runner import Runner
     from rig.boards import BoardSpec
-    from rig.cli.backends import open_devices, open_store
-    from rig.cli.capture_cmd import ProgressDisplay
+    from rig.cli.backends import open_store_and_devices
+    from rig.cli.capture_cmd import run_plan
 
     config = resolve_config(rig_file)
     if config.rig.backend != "sim":
@@ -43,26 +42,10 @@ def run_calibration_capture(
     from sim.board import make_board_scene  # the composition root may pick the sim's scene
 
     plan = board_pose_plan(poses, parse_sweep(sweep) if sweep else None)
-    store = open_store(config, data or default_data_root())
-    devices = open_devices(config, make_board_scene(spec))
-    progress = ProgressDisplay(plan.frameset_count * len(devices.cameras))
-    try:
-        runner = Runner(
-            devices, store, on_event=progress.on_event, rig_info={"name": config.rig.name, "config": config.source}
-        )
-        with progress:
-            result = runner.run(plan, None, {"scene": devices.ground_truth.scene_info(), "board": spec.to_json()})
-    finally:
-        devices.close()
-        store.close()
-    return {
-        "ok": True,
-        "capture_dir": str(result.capture_dir),
-        "capture_id": result.capture_id,
-        "framesets": result.framesets,
-        "frames": result.frames,
-        "elapsed_s": round(result.elapsed_s, 3),
-    }
+    store, devices = open_store_and_devices(config, data or default_data_root(), make_board_scene(spec))
+    info = {"scene": devices.ground_truth.scene_info(), "board": spec.to_json()}
+    summary = run_plan(config, store, devices, plan, None, info)
+    return {"ok": True, **{k: v for k, v in summary.items() if k not in ("subject", "complete")}}
 
 
 def run_calibration_solve(

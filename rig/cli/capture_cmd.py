@@ -6,11 +6,13 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from capture.plans import light_field_plan, parse_sweep, sweep_plan
+from capture.plans import CapturePlan, light_field_plan, parse_sweep, sweep_plan
 from capture.runner import CaptureEvent, Runner
-from rig.cli.backends import open_devices, open_store
-from rig.config import default_data_root, resolve_config
+from capture.store import CaptureStore
+from rig.cli.backends import open_store_and_devices
+from rig.config import RigConfig, default_data_root, resolve_config
 from rig.errors import ConfigError
+from rig.protocols import RigDevices
 
 
 def run_capture(
@@ -33,8 +35,20 @@ def run_capture(
     if subject is None and not (config.rig.backend == "sim" and sim_scene == "board"):
         raise ConfigError("--subject N is required (N >= 1); only a board capture (--sim-scene board) may omit it")
     plan = sweep_plan(*parse_sweep(sweep)) if sweep else light_field_plan()
-    store = open_store(config, data or default_data_root())
-    devices = open_devices(config, sim_scene, subject)
+    store, devices = open_store_and_devices(config, data or default_data_root(), sim_scene, subject)
+    info: dict[str, Any] = {}
+    if devices.ground_truth is not None:
+        info["scene"] = devices.ground_truth.scene_info()
+    if config.rig.backend == "sim":
+        info["sim"] = {"seed": config.sim.seed, "scene": sim_scene}
+    return {"ok": True, **run_plan(config, store, devices, plan, subject, info), "backend": config.rig.backend}
+
+
+def run_plan(
+    config: RigConfig, store: CaptureStore, devices: RigDevices, plan: CapturePlan, subject: int | None, info: dict
+) -> dict[str, Any]:
+    """Run `plan` on `devices` into `store` with a progress display; closes the devices and the store. Returns the
+    JSON summary every capturing command prints."""
     progress = ProgressDisplay(plan.frameset_count * len(devices.cameras))
     try:
         runner = Runner(
@@ -50,25 +64,18 @@ def run_capture(
                 "sync": "simulated synchronous trigger" if config.rig.backend == "sim" else "software trigger",
             },
         )
-        info: dict[str, Any] = {}
-        if devices.ground_truth is not None:
-            info["scene"] = devices.ground_truth.scene_info()
-        if config.rig.backend == "sim":
-            info["sim"] = {"seed": config.sim.seed, "scene": sim_scene}
         with progress:
             result = runner.run(plan, subject, info)
     finally:
         devices.close()
         store.close()
     return {
-        "ok": True,
         "capture_dir": str(result.capture_dir),
         "capture_id": result.capture_id,
         "subject": result.subject,
         "framesets": result.framesets,
         "frames": result.frames,
         "elapsed_s": round(result.elapsed_s, 3),
-        "backend": config.rig.backend,
         "complete": result.manifest["complete"],
     }
 

@@ -1,6 +1,7 @@
 """Benchmark: joint rig calibration on the simulated 6x8 array against ground truth. Prints one JSON object.
 
     python bench/calibration.py [--poses 40] [--noise 0.2] [--seed 0] [--drop 0.0] [--opencv-timeout 600]
+                                [--fov DEG] [--board 10x7@0.04]
 
 Synthetic board corners are projected through the sim array's exact cameras (`sim.array.build_array`) from random
 board poses that cover each camera's whole image (board centre spread past the image edges, strong tilts, a range of
@@ -10,6 +11,13 @@ point and extrinsic errors (the extrinsics in the reference camera's frame, whic
 aligned to the truth: T_cam_ref = T_cam_rig_true @ inv(T_ref_rig_true)), the largest error in units of the solver's
 own standard deviation, and the solve time. Side by side, OpenCV's `cv2.calibrateMultiview` on the complete-board
 subset (only the (camera, pose) pairs in which every board corner is visible), with the same figures.
+
+`--fov` gives the sim cameras another horizontal field of view (the default rig has 28 deg; the caliscope USB webcams
+in ../shared/data have 70-80 deg) and scales the pose design with it (board distances by tan(14 deg) / tan(fov / 2),
+lateral spread by the fov) so the board covers the images the same way. The principal point and the camera
+rotation are nearly interchangeable in a narrow lens (a pp shift and a rotation differ by only (x / f)^2 ~ tan^2(fov /
+2) at the image edge), so their errors scale like 1 / tan^2(fov / 2); the figures include the solver's own standard
+deviations, which the errors follow.
 
 Targets (the calibration issue): RMS within 5 % of the noise floor; focal length within 0.05 %, principal point
 within 0.3 px; extrinsics within 0.05 deg and 0.5 mm; solve time for 48 cameras x 40 poses <= 60 s on 2 cores.
@@ -42,7 +50,9 @@ TARGETS = {
     "solve_s": 60.0,
 }
 
-# Board-pose design (rig frame: x right, y down, z forward from the array; cameras converge on (0, 0, 1) m).
+# Board-pose design for the default 28 deg lens (rig frame: x right, y down, z forward from the array; cameras
+# converge on (0, 0, 1) m); `scaled_design` adapts it to another lens.
+DEFAULT_FOV_DEG = 28.0
 POSE_DESIGN = {
     "distance_m": [0.6, 1.3],  # board centre z, uniform
     # board centre x, y uniform in +-(z * tan(a) + margin), a = 0.7 of the cameras' half fov (14 x 10.6 deg): the
@@ -58,6 +68,35 @@ POSE_DESIGN = {
     "min_rows_cols_per_view": 3,
     "facing_threshold": 0.1,  # views where the board normal's z in the camera is below this are dropped
 }
+
+
+def scaled_design(fov_deg: float, aspect: float) -> dict:
+    """POSE_DESIGN for a lens of horizontal field of view `fov_deg` (image width / height = aspect): the board
+    distances scaled by tan(14 deg) / tan(fov / 2), the lateral spread kept at 0.7 of the half field of view (in
+    tangent; the default design's values, rounded, for 28 deg)."""
+    half = np.radians(fov_deg / 2)
+    scale = np.tan(np.radians(DEFAULT_FOV_DEG / 2)) / np.tan(half)
+    half_v = np.arctan(np.tan(half) / aspect)
+    return {
+        **POSE_DESIGN,
+        "distance_m": [round(float(d * scale), 4) for d in POSE_DESIGN["distance_m"]],
+        "lateral_half_fov_deg": [
+            round(float(np.degrees(np.arctan(0.7 * np.tan(half)))), 3),
+            round(float(np.degrees(np.arctan(0.7 * np.tan(half_v)))), 3),
+        ],
+    }
+
+
+def parse_board(text: str):
+    """'SXxSY@SQUARE_M' (squares across, down, square side in metres; markers 0.75 of a square) -> BoardSpec."""
+    from rig.boards import BoardSpec
+
+    try:
+        squares, square = text.lower().split("@")
+        sx, sy = (int(v) for v in squares.split("x"))
+        return BoardSpec(squares_x=sx, squares_y=sy, square_m=float(square), marker_m=0.75 * float(square))
+    except (ValueError, TypeError) as error:
+        raise SystemExit(f"--board {text!r}: expected SXxSY@SQUARE_M such as 10x7@0.04 ({error})") from None
 
 
 def board_pose(rng: np.random.Generator, centre: np.ndarray):
@@ -77,7 +116,7 @@ def board_pose(rng: np.random.Generator, centre: np.ndarray):
     return Transform(R, position - R @ centre), float(np.degrees(tilt))
 
 
-def synthetic_observations(config, poses: int, noise_px: float, seed: int, drop: float):
+def synthetic_observations(config, poses: int, noise_px: float, seed: int, drop: float, spec=None):
     """Like tests/calibrate/test_solver.py::synthetic_observations, with the pose design above. Also returns the
     noisy per-(camera, frame) corner arrays of the complete views (every corner visible) for OpenCV."""
     from calibrate.observations import BoardObservations
@@ -86,7 +125,7 @@ def synthetic_observations(config, poses: int, noise_px: float, seed: int, drop:
 
     rng = np.random.default_rng(seed)
     array = build_array(config)
-    spec = BoardSpec(squares_x=10, squares_y=7, square_m=0.04, marker_m=0.03)
+    spec = spec or BoardSpec(squares_x=10, squares_y=7, square_m=0.04, marker_m=0.03)
     board = spec.chessboard_corners()
     centre = board.mean(axis=0)
     views = [str(v) for v in array.cameras]
@@ -352,7 +391,10 @@ def main() -> None:
     parser.add_argument("--drop", type=float, default=0.0, help="share of visible corners randomly not detected")
     parser.add_argument("--opencv-timeout", type=float, default=600.0, help="s; 0 skips the OpenCV baseline")
     parser.add_argument("--opencv-max-frames", type=int, default=None)
+    parser.add_argument("--fov", type=float, default=None, help="sim lens horizontal field of view, deg (rig: 28)")
+    parser.add_argument("--board", default="10x7@0.04", help="SXxSY@SQUARE_M, markers 0.75 of a square")
     args = parser.parse_args()
+    spec = parse_board(args.board)
 
     started = time.perf_counter()
     from calibrate.solver import calibrate_rig
@@ -360,8 +402,12 @@ def main() -> None:
 
     imports_s = time.perf_counter() - started
     config = RigConfig()
+    if args.fov is not None:
+        sim = config.sim.model_copy(update={"horizontal_fov_deg": args.fov})
+        config = config.model_copy(update={"sim": sim})
+        POSE_DESIGN.update(scaled_design(args.fov, config.cameras.width / config.cameras.height))
     observations, array, board, complete, tilts, skipped_thin = synthetic_observations(
-        config, args.poses, args.noise, args.seed, args.drop
+        config, args.poses, args.noise, args.seed, args.drop, spec
     )
     truth = {str(v): t.camera for v, t in array.cameras.items()}
     views = list(observations.views)
@@ -372,7 +418,8 @@ def main() -> None:
         "imports_s": round(imports_s, 3),
         "cameras": len(views),
         "image_size": [config.cameras.width, config.cameras.height],
-        "board": {"squares": [10, 7], "square_m": 0.04, "corners": len(board)},
+        "horizontal_fov_deg": config.sim.horizontal_fov_deg,
+        "board": {"squares": [spec.squares_x, spec.squares_y], "square_m": spec.square_m, "corners": len(board)},
         "poses": args.poses,
         "noise_px": args.noise,
         "seed": args.seed,

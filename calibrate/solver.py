@@ -241,9 +241,7 @@ def _levenberg_marquardt(
     return x, iterations
 
 
-def _parameter_std(
-    x: np.ndarray, layout: _Layout, obs: BoardObservations
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _parameter_std(x: np.ndarray, layout: _Layout, obs: BoardObservations) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Standard deviations from the inverse of J^T J scaled by the residual variance (the Gauss-Markov covariance at
     the solution): intrinsics (C, 4 + d), camera rvec/tvec (C, 6) (zero for the reference camera), and the intrinsic
     covariance blocks (C, 4 + d, 4 + d)."""

@@ -129,19 +129,49 @@ class Catalog:
                 tuple(values[c] for c in CAPTURE_COLUMNS),
             )
 
-    def captures(self, subject: int | None = None, limit: int | None = None) -> list[dict[str, Any]]:
-        """Captures, newest first (optionally of one subject)."""
+    def captures(
+        self,
+        subject: int | None = None,
+        limit: int | None = None,
+        *,
+        kind: str | None = None,
+        complete: bool | None = None,
+    ) -> list[dict[str, Any]]:
+        """Captures, newest first (optionally of one subject, of one kind, complete or not)."""
         query = "SELECT * FROM captures"
-        parameters: list[Any] = []
-        if subject is not None:
-            query += " WHERE subject = ?"
-            parameters.append(subject)
+        conditions, parameters = [], []
+        for column, value in (("subject", subject), ("kind", kind)):
+            if value is not None:
+                conditions.append(f"{column} = ?")
+                parameters.append(value)
+        if complete is not None:
+            conditions.append("complete = ?")
+            parameters.append(int(complete))
+        if conditions:
+            query += " WHERE " + " AND ".join(conditions)
         query += " ORDER BY created DESC, capture_id DESC"
         if limit is not None:
             query += " LIMIT ?"
             parameters.append(int(limit))
         with self._lock:
             return [dict(row) for row in self._connection.execute(query, parameters)]
+
+    def record_model(self, model_id: str, path: str, created: str, info: dict[str, Any]) -> None:
+        """Insert or update one model (its model.json summary as `info`)."""
+        with self.transaction() as db:
+            db.execute(
+                "INSERT INTO models (model_id, path, created, info) VALUES (?, ?, ?, ?) "
+                "ON CONFLICT(model_id) DO UPDATE SET path=excluded.path, created=excluded.created, info=excluded.info",
+                (model_id, path, created, json.dumps(info, default=str)),
+            )
+
+    def models(self) -> list[dict[str, Any]]:
+        """Models, newest first, with `info` decoded."""
+        with self._lock:
+            rows = [dict(r) for r in self._connection.execute("SELECT * FROM models ORDER BY created DESC, model_id")]
+        for row in rows:
+            row["info"] = json.loads(row["info"]) if row["info"] else {}
+        return rows
 
     def capture(self, capture_id: str) -> dict[str, Any] | None:
         with self._lock:
@@ -151,9 +181,11 @@ class Catalog:
     def rebuild(self, data_root: Path) -> int:
         """Re-index every capture manifest under `data_root`; returns how many were found."""
         count = 0
-        for manifest_path in sorted(data_root.glob("*/*/captures/*/manifest.json")) + sorted(
-            data_root.glob("calibration-captures/*/manifest.json")
-        ):
+        for manifest_path in [
+            *sorted(data_root.glob("*/*/captures/*/manifest.json")),
+            *sorted(data_root.glob("calibration-captures/*/manifest.json")),
+            *sorted(data_root.glob("background-captures/*/manifest.json")),
+        ]:
             try:
                 manifest = json.loads(manifest_path.read_bytes())
                 row = capture_row(manifest, manifest_path.parent.relative_to(data_root))

@@ -38,8 +38,9 @@ def mesh_to_ply(vertices: np.ndarray, faces: np.ndarray, colors_bgr: np.ndarray 
 def write_ground_truth(
     writer: CaptureWriter, source: GroundTruthSource, angles: list[float | None], settings: list[dict] | None = None
 ) -> None:
-    """cameras.json (calibration.json schema), the scene mesh in its own frame, per frameset the table pose and (when
-    a device such as the board holder moved the scene) the scene's pose on the table."""
+    """cameras.json (calibration.json schema), the scene mesh in its own frame (no faces for the empty rig), per
+    frameset the table pose and (when a device such as the board holder moved the scene) the scene's pose on the
+    table."""
     writer.write_json("ground_truth/cameras.json", source.calibration_json())
     mesh = source.scene_mesh()
     writer.write_bytes("ground_truth/scene.ply", mesh_to_ply(mesh.vertices, mesh.faces, mesh.vertex_colors))
@@ -54,7 +55,13 @@ def write_ground_truth(
         }
     writer.write_json(
         "ground_truth/scene.json",
-        {**source.scene_info(), "mesh": "ground_truth/scene.ply", "frame": "scene", "framesets": poses},
+        {
+            **source.scene_info(),
+            "mesh": "ground_truth/scene.ply",
+            "mesh_faces": len(mesh.faces),  # 0 for the empty rig (a valid PLY with no elements)
+            "frame": "scene",
+            "framesets": poses,
+        },
     )
     writer.manifest["ground_truth"] = {
         "cameras": "ground_truth/cameras.json",

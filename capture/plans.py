@@ -36,7 +36,8 @@ Step = Move | Set | Acquire
 
 @dataclass(frozen=True)
 class CapturePlan:
-    """What to capture. `kind` is "lightfield" (one frameset) or "sweep" (one frameset per table angle)."""
+    """What to capture. `kind` is "lightfield" (one frameset), "sweep" (one frameset per table angle),
+    "calibration" (board poses) or "background" (the empty rig: background plates)."""
 
     kind: str
     steps: tuple[Step, ...]
@@ -90,6 +91,20 @@ def light_field_plan(turntable_deg: float | None = None) -> CapturePlan:
     """One light field: (optionally rotate to `turntable_deg`, then) one frameset of every camera."""
     steps: tuple[Step, ...] = (Acquire(0),) if turntable_deg is None else (Move(turntable_deg), Acquire(0))
     return CapturePlan("lightfield", steps, "one light field", {})
+
+
+def background_plan(sweep: tuple[float, float, float] | None = None) -> CapturePlan:
+    """Background plates of the empty rig: one frameset of every camera, or (with `sweep`, START, STOP, STEP
+    degrees) one per table angle, the way a subject's sweep would be taken."""
+    if sweep is None:
+        return CapturePlan("background", (Acquire(0),), "background plates of the empty rig", {})
+    swept = sweep_plan(*sweep)
+    return CapturePlan(
+        "background",
+        swept.steps,
+        f"background plates of the empty rig, {swept.description}",
+        swept.parameters,
+    )
 
 
 def parse_sweep(spec: str) -> tuple[float, float, float]:

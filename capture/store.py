@@ -2,6 +2,7 @@
 
     subjects/<NNNN>/captures/<capture-id>/manifest.json, frames/<kkk>/r<row>c<col>.png, ground_truth/...
     calibration-captures/<capture-id>/...
+    background-captures/<capture-id>/...      the empty rig (background plates), kind "background"
 
 A capture directory is created new (never reused or overwritten). Its manifest is written at once with
 `complete: false` and rewritten atomically (temp file, fsync, rename) as the last act of a successful capture, so a
@@ -34,6 +35,7 @@ from rig.errors import CaptureExists, DiskFull, StorageError
 from rig.types import CameraId, Frame
 
 MANIFEST_FORMAT = "rig-capture/1"
+BACKGROUND_KIND = "background"  # manifest kind of an empty-rig capture (background plates for segmentation)
 _CAPTURE_ID = re.compile(r"^\d{8}T\d{6}-[0-9a-f]{6}$")
 DEPTH_SCALE_M = 1e-4  # uint16 depth PNGs: value * DEPTH_SCALE_M = metres (0.1 mm steps, up to 6.55 m)
 # Fast PNG settings, measured on 640x480 sim frames of a person: colour with the Up filter and Huffman-only coding
@@ -177,20 +179,27 @@ class CaptureStore:
                 f"{needed_bytes / 1e6:.0f} MB; free space or choose another --data directory"
             )
 
-    def capture_parent(self, subject: int | None) -> Path:
+    def capture_parent(self, subject: int | None, kind: str | None = None) -> Path:
+        """Where captures of `subject` go: a background capture (kind "background", no subject) under
+        background-captures/, any other capture without a subject under calibration-captures/."""
+        if kind == BACKGROUND_KIND:
+            if subject is not None:
+                raise StorageError(f"a background capture is of the empty rig; it has no subject (got {subject})")
+            return self.root / "background-captures"
         if subject is None:
             return self.root / "calibration-captures"
         return self.root / "subjects" / f"{subject:04d}" / "captures"
 
     def begin(self, subject: int | None, kind: str, backend: str, info: dict[str, Any]) -> CaptureWriter:
-        """Create a new capture directory and its incomplete manifest. subject None = a calibration capture.
+        """Create a new capture directory and its incomplete manifest. subject None = a calibration capture, or a
+        background capture when `kind` is "background".
 
         `info` adds keys to the manifest (rig, scene, plan, camera_settings, ...); it cannot override the ones the
         store owns (ids, status, timestamps)."""
         info = dict(info)
         created = now_iso()
         capture_id = f"{created[:19].replace('-', '').replace(':', '')}-{secrets.token_hex(3)}"
-        directory = self.capture_parent(subject) / capture_id
+        directory = self.capture_parent(subject, kind) / capture_id
         try:
             directory.parent.mkdir(parents=True, exist_ok=True)
             directory.mkdir()
@@ -223,7 +232,7 @@ class CaptureStore:
         return writer
 
     def find(self, capture_id: str) -> Path:
-        """The directory of a capture by id (searching subjects and calibration captures)."""
+        """The directory of a capture by id (searching subjects, calibration and background captures)."""
         if not _CAPTURE_ID.match(capture_id):
             raise StorageError(
                 f"{capture_id!r} is not a capture id (like 20261214T211347-a00361) nor a capture directory"
@@ -231,12 +240,29 @@ class CaptureStore:
         row = self.catalog.capture(capture_id)
         if row is not None and (self.root / row["path"]).is_dir():
             return self.root / row["path"]
-        matches = list(self.root.glob(f"subjects/*/captures/{capture_id}")) + list(
-            self.root.glob(f"calibration-captures/{capture_id}")
-        )
+        matches = [
+            *self.root.glob(f"subjects/*/captures/{capture_id}"),
+            *self.root.glob(f"calibration-captures/{capture_id}"),
+            *self.root.glob(f"background-captures/{capture_id}"),
+        ]
         if not matches:
             raise StorageError(f"no capture {capture_id!r} under {self.root} (see: rig captures list)")
         return matches[0]
+
+    def latest_background(self) -> Path | None:
+        """The directory of the newest complete background capture (the empty rig), or None when there is none.
+
+        The catalog says which are newest; the manifest on disk has the last word (a capture the catalog calls
+        complete but whose directory is gone or whose manifest says otherwise is skipped). Captures the catalog does
+        not know yet are found after `self.catalog.rebuild(self.root)`."""
+        for row in self.catalog.captures(kind=BACKGROUND_KIND, complete=True):
+            directory = self.root / row["path"]
+            try:
+                if read_manifest(directory).get("complete") is True:
+                    return directory
+            except StorageError:
+                continue
+        return None
 
 
 class CaptureWriter:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import threading
 import time
+import zlib
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -34,6 +35,9 @@ class SimWorld:
         self.renderer = SceneRenderer(scene, config.sim.background_bgr, config.sim.antialias)
         self.table_deg = 0.0
         self.scene_pose = Transform.identity()  # T_table_scene: where a holder put the scene on the table
+        # Sensor noise is drawn per (seed, camera, trigger, scene): two captures of different scenes (a subject and
+        # the empty rig's background plate) must not share one noise pattern, as no two real exposures do.
+        self.noise_key = zlib.crc32(scene.name.encode())
         self._lock = threading.Lock()
         self._pulse_ns = 0
         _single_threaded_blas()
@@ -159,7 +163,8 @@ class SimCamera:
             try:
                 color, depth, mask = self.world.render(self.view, table_deg, scene_pose, mount_error)
                 truth = self.world.array.cameras[self.view]
-                image = expose(color, truth.color_gain, truth.color_offset, exposure_scale, sim.noise_sigma, rng)
+                noise_rng = np.random.default_rng([sim.seed, 0x5E5502, self.index, sequence, self.world.noise_key])
+                image = expose(color, truth.color_gain, truth.color_offset, exposure_scale, sim.noise_sigma, noise_rng)
                 frame = Frame(
                     camera=self.view,
                     image=image,

@@ -374,7 +374,10 @@ def _sample_bilinear(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
     maps[0, :n] = uv[:, 0] * w - 0.5
     maps[1, :n] = uv[:, 1] * h - 0.5
     sampled = cv2.remap(
-        texture, maps[0].reshape(rows, columns), maps[1].reshape(rows, columns), cv2.INTER_LINEAR,
+        texture,
+        maps[0].reshape(rows, columns),
+        maps[1].reshape(rows, columns),
+        cv2.INTER_LINEAR,
         borderMode=cv2.BORDER_REPLICATE,
     )
     return sampled.reshape(-1, texture.shape[2])[:n]

@@ -1,4 +1,5 @@
-"""Scenes by name: `person` (synthetic subject N), `sphere`, `torus`, `chair`, `board`, or a mesh file path."""
+"""Scenes by name: `person` (synthetic subject N), `sphere`, `torus`, `chair`, `board`, `empty` (nothing on the
+turntable: a background plate), or a mesh file path."""
 
 from __future__ import annotations
 
@@ -7,7 +8,8 @@ from pathlib import Path
 from rig.errors import ConfigError
 from sim.scene import Scene
 
-SCENE_NAMES = ("person", "sphere", "torus", "chair", "board")
+SCENE_NAMES = ("person", "sphere", "torus", "chair", "board", "empty")
+EMPTY_DESCRIPTION = "nothing on the turntable: the backdrop only (a background plate)"
 
 
 def make_scene(name: str = "person", subject: int | None = None) -> Scene:
@@ -30,6 +32,8 @@ def make_scene(name: str = "person", subject: int | None = None) -> Scene:
         from sim.objects import make_chair
 
         return make_chair()
+    if name == "empty":
+        return empty_scene()
     if name == "board":
         from sim.board import make_board_scene
 
@@ -39,3 +43,8 @@ def make_scene(name: str = "person", subject: int | None = None) -> Scene:
 
         return load_mesh_scene(name)
     raise ConfigError(f"--sim-scene {name!r}: unknown scene; choose one of {', '.join(SCENE_NAMES)} or a mesh file")
+
+
+def empty_scene() -> Scene:
+    """The empty rig: no surface at all, so every camera sees the backdrop (ground-truth masks all false)."""
+    return Scene("empty", (), EMPTY_DESCRIPTION)

@@ -17,7 +17,8 @@ import typer
 app = typer.Typer(
     name="rig",
     help="Light-field capture rig: capture subjects on the 6x8 camera array (or the built-in simulated rig), "
-    "browse the capture store, probe devices, export captures to COLMAP and nerfstudio.",
+    "browse the capture store, probe devices, calibrate, export captures to COLMAP and nerfstudio, build light field "
+    "morphable models, match an image to one and render virtual views.",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
@@ -106,22 +107,31 @@ def capture(
         str,
         typer.Option(
             "--sim-scene",
-            help="Sim backend only: person, sphere, torus, chair, board, or a mesh file path.",
+            help="Sim backend only: person, sphere, torus, chair, board, empty, or a mesh file path.",
         ),
     ] = "person",
     seed: Annotated[int | None, typer.Option("--seed", help="Sim backend only: override sim.seed.")] = None,
+    background: Annotated[
+        bool,
+        typer.Option(
+            "--background",
+            help="Capture the empty rig (background plates for segmentation; no --subject) into "
+            "DATA/background-captures/. Sim: the empty scene.",
+        ),
+    ] = False,
     as_json: JsonOption = False,
 ) -> None:
     """Capture subject N's light field (one frameset of all views), or a turntable sweep.
 
     The capture lands in DATA/subjects/<NNNN>/captures/<capture-id>/ (a board without --subject goes to
-    DATA/calibration-captures/). Its manifest says complete: true only once every file is on disk.
+    DATA/calibration-captures/, the empty rig with --background to DATA/background-captures/). Its manifest says
+    complete: true only once every file is on disk.
     """
 
     def body() -> None:
         from rig.cli.capture_cmd import run_capture
 
-        result = run_capture(parse_subject(subject), data, rig_file, sweep, sim_scene, seed, as_json)
+        result = run_capture(parse_subject(subject), data, rig_file, sweep, sim_scene, seed, as_json, background)
         _emit(result, as_json, f"capture complete: {result['capture_dir']}")
 
     _run(as_json, body)
@@ -178,7 +188,10 @@ def captures_list(
         if not rows:
             typer.echo(f"no captures in {store.root}")
         for row in rows:
-            who = "calib" if row["subject"] is None else f"{row['subject']:>5d}"
+            if row["subject"] is not None:
+                who = f"{row['subject']:>5d}"
+            else:  # no subject: a background plate of the empty rig, or a calibration board capture
+                who = "   bg" if row["kind"] == "background" else "calib"
             typer.echo(
                 f"{row['capture_id']}  {who}  {row['kind']:10s} {row['status']:11s} "
                 f"{row['framesets']:>3d} x {row['views'] // max(row['framesets'], 1):>2d} views  {row['path']}"
@@ -325,6 +338,149 @@ def export(
 
         summary = export_capture(format_name, capture, out, calibration, allow_incomplete)
         _emit({"ok": True, **summary}, as_json, f"exported {format_name} to {out}")
+
+    _run(as_json, body)
+
+
+model_app = typer.Typer(help="Light field morphable models built from captured subjects.", no_args_is_help=True)
+app.add_typer(model_app, name="model")
+
+
+@model_app.command("build")
+def model_build(
+    subjects: Annotated[str, typer.Option("--subjects", help="Subjects, e.g. 1-50 or 1,3,7-9.", show_default=False)],
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Model directory (default DATA/models/<model-id>).", show_default=False)
+    ] = None,
+    calibration: Annotated[
+        str | None,
+        typer.Option(
+            "--calibration",
+            help="calibration.json, its directory or its id (default: the newest in DATA/calibrations); its colour "
+            "correction is applied.",
+            show_default=False,
+        ),
+    ] = None,
+    background: Annotated[
+        Path | None,
+        typer.Option("--background", help="Background (empty rig) capture (default: the newest).", show_default=False),
+    ] = None,
+    size: Annotated[str, typer.Option("--size", help="Working resolution WIDTHxHEIGHT.")] = "320x240",
+    flow: Annotated[str, typer.Option("--flow", help="Optical flow: dis, deepflow, lk or farneback.")] = "dis",
+    masks: Annotated[
+        str,
+        typer.Option("--masks", help="Subject masks: segment (against the background capture) or truth (sim)."),
+    ] = "segment",
+    pca: Annotated[float, typer.Option("--pca", help="Share of variance the principal components keep.")] = 0.98,
+    workers: Annotated[
+        int | None, typer.Option("--workers", help="Local worker processes (default: one per core).")
+    ] = None,
+    scheduler: Annotated[
+        str | None,
+        typer.Option("--scheduler", help="dask.distributed scheduler address, tcp://host:port.", show_default=False),
+    ] = None,
+    data: DataOption = None,
+    as_json: JsonOption = False,
+) -> None:
+    """Build a light field morphable model from each subject's newest light-field capture: per view, the average
+    light field by bootstrapping, then every subject's shape (flow from the average) and texture."""
+
+    def body() -> None:
+        from rig.cli.model_cmd import run_model_build
+
+        result = run_model_build(
+            subjects, out, data, calibration, background, size, flow, masks, pca, workers, scheduler, as_json
+        )
+        _emit(result, as_json, f"model: {result['model_dir']} ({len(result['subjects'])} subjects)")
+
+    _run(as_json, body)
+
+
+@app.command("match")
+def match(
+    image: Annotated[Path, typer.Argument(help="An image of a person in front of the rig (PNG or JPEG).")],
+    model: Annotated[Path, typer.Option("--model", help="Model directory.", show_default=False)],
+    out: Annotated[Path, typer.Option("--out", help="Output directory (new or empty).", show_default=False)],
+    view: Annotated[str, typer.Option("--view", help="The input's view (r<row>c<col>) or auto.")] = "auto",
+    mask: Annotated[
+        Path | None,
+        typer.Option("--mask", help="The person's mask (white on black); default: segmented.", show_default=False),
+    ] = None,
+    solver: Annotated[str, typer.Option("--solver", help="linear, pca or lm (texture refined by LM).")] = "lm",
+    as_json: JsonOption = False,
+) -> None:
+    """Match one image to the model and infer every view of the person: writes views/r<row>c<col>.png (and
+    .mask.png) and match.json (pose, b, c, timings, confidence)."""
+
+    def body() -> None:
+        from rig.cli.model_cmd import run_match
+
+        result = run_match(image, model, view, out, mask, solver)
+        flag = " (LOW CONFIDENCE: " + "; ".join(result["reasons"]) + ")" if result["low_confidence"] else ""
+        _emit(result, as_json, f"matched at {result['pose']['view']}: {out}{flag}")
+
+    _run(as_json, body)
+
+
+render_app = typer.Typer(
+    help="Render a model's light field from a virtual camera anywhere inside the grid, or a traversal video.",
+    no_args_is_help=True,
+)
+app.add_typer(render_app, name="render")
+
+
+@render_app.command("view")
+def render_view_command(
+    model: Annotated[Path, typer.Option("--model", help="Model directory.", show_default=False)],
+    out: Annotated[Path, typer.Option("--out", help="Output image (.png); a .mask.png is written beside it.")],
+    row: Annotated[float, typer.Option("--row", help="Virtual camera row, 0..rows-1 (fractions between views).")],
+    col: Annotated[float, typer.Option("--col", help="Virtual camera column, 0..cols-1.")],
+    subject: Annotated[
+        int | None, typer.Option("--subject", help="A subject of the model (default: the average).", show_default=False)
+    ] = None,
+    match_dir: Annotated[
+        Path | None, typer.Option("--match", help="A `rig match` output directory to render.", show_default=False)
+    ] = None,
+    as_json: JsonOption = False,
+) -> None:
+    """One virtual view, interpolated through the model's correspondences (not a blend of the nearest views)."""
+
+    def body() -> None:
+        from rig.cli.render_cmd import run_render
+
+        result = run_render(model, out, row, col, subject, match_dir)
+        _emit(result, as_json, f"rendered {out}")
+
+    _run(as_json, body)
+
+
+@render_app.command("traversal")
+def render_traversal_command(
+    model: Annotated[Path, typer.Option("--model", help="Model directory.", show_default=False)],
+    out: Annotated[Path, typer.Option("--out", help="Output .mp4, or a directory for numbered PNGs.")],
+    subjects: Annotated[
+        str | None,
+        typer.Option("--subjects", help="Subjects to travel through, in order (default: all).", show_default=False),
+    ] = None,
+    frames: Annotated[int, typer.Option("--frames", help="Frames in the video.")] = 120,
+    fps: Annotated[int, typer.Option("--fps", help="Frames per second.")] = 24,
+    path: Annotated[
+        str | None,
+        typer.Option(
+            "--path", help="Camera path 'ROW,COL;ROW,COL;...' (default: once around the grid).", show_default=False
+        ),
+    ] = None,
+    as_json: JsonOption = False,
+) -> None:
+    """A traversal along the manifold between subjects while the virtual camera moves (the paper's Figure 5)."""
+
+    def body() -> None:
+        from rig.cli.model_cmd import parse_subjects
+        from rig.cli.render_cmd import run_traversal
+
+        chosen = parse_subjects(subjects) if subjects else []
+        result = run_traversal(model, out, chosen, frames, fps, path)
+        _emit(result, as_json, f"traversal: {out}")
 
     _run(as_json, body)
 

@@ -11,14 +11,13 @@ from rig.protocols import RigDevices
 
 
 def open_devices(config: RigConfig, scene: Any = None, subject: int | None = None) -> RigDevices:
-    """The devices of `config`'s backend. `scene` (sim only): person, sphere, torus, chair, board or a mesh path;
-    None for an empty table (probing)."""
+    """The devices of `config`'s backend. `scene` (sim only): person, sphere, torus, chair, board, empty or a mesh
+    path; None for an empty table (probing)."""
     backend = config.rig.backend
     if backend == "sim":
         from sim.rig import build_sim_rig
-        from sim.scene import Scene
 
-        return build_sim_rig(config, scene if scene is not None else Scene("empty", ()), subject)
+        return build_sim_rig(config, scene if scene is not None else "empty", subject)
     if scene is not None and scene != "person":  # a name or a sim Scene object
         raise ConfigError(f"--sim-scene applies to the sim backend only; {config.source} selects backend {backend!r}")
     raise ConfigError(

@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from capture.plans import CapturePlan, light_field_plan, parse_sweep, sweep_plan
+from capture.plans import CapturePlan, background_plan, light_field_plan, parse_sweep, sweep_plan
 from capture.runner import CaptureEvent, Runner
 from capture.store import CaptureStore
 from rig.cli.backends import open_store_and_devices
@@ -23,8 +23,10 @@ def run_capture(
     sim_scene: str,
     seed: int | None,
     as_json: bool,
+    background: bool = False,
 ) -> dict[str, Any]:
-    """Capture and return the JSON summary (capture_dir, subject, framesets, elapsed_s, ...)."""
+    """Capture and return the JSON summary (capture_dir, subject, framesets, elapsed_s, ...). `background`: the
+    empty rig (background plates) into DATA/background-captures/ instead of a subject."""
     config = resolve_config(rig_file)
     if config.rig.backend != "sim" and (sim_scene != "person" or seed is not None):
         raise ConfigError(
@@ -32,10 +34,29 @@ def run_capture(
         )
     if seed is not None:
         config = config.with_updates(sim={"seed": seed})
-    if subject is None and not (config.rig.backend == "sim" and sim_scene == "board"):
-        raise ConfigError("--subject N is required (N >= 1); only a board capture (--sim-scene board) may omit it")
-    plan = sweep_plan(*parse_sweep(sweep)) if sweep else light_field_plan()
-    store, devices = open_store_and_devices(config, data or default_data_root(), sim_scene, subject)
+    if background:
+        if subject is not None:
+            raise ConfigError(
+                f"--background captures the empty rig and takes no --subject (got {subject}); clear the turntable "
+                "and run rig capture --background"
+            )
+        if sim_scene not in ("person", "empty"):
+            raise ConfigError(
+                f"--background captures the empty rig; --sim-scene {sim_scene!r} would put something on the table"
+            )
+        sim_scene = "empty"
+    elif subject is None and not (config.rig.backend == "sim" and sim_scene == "board"):
+        raise ConfigError(
+            "--subject N is required (N >= 1); only a board capture (--sim-scene board) or a background capture "
+            "(--background) may omit it"
+        )
+    sweep_spec = parse_sweep(sweep) if sweep else None
+    if background:
+        plan = background_plan(sweep_spec)
+    else:
+        plan = sweep_plan(*sweep_spec) if sweep_spec else light_field_plan()
+    scene = sim_scene if config.rig.backend == "sim" or not background else None
+    store, devices = open_store_and_devices(config, data or default_data_root(), scene, subject)
     info: dict[str, Any] = {}
     if devices.ground_truth is not None:
         info["scene"] = devices.ground_truth.scene_info()
@@ -77,6 +98,7 @@ def run_plan(
         "frames": result.frames,
         "elapsed_s": round(result.elapsed_s, 3),
         "complete": result.manifest["complete"],
+        "kind": result.manifest["kind"],
     }
 
 

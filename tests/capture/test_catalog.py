@@ -184,6 +184,24 @@ def test_rebuild_reindexes_the_manifests_into_a_fresh_catalog(data_root: Path, t
     fresh.close()
 
 
+def test_rebuild_indexes_background_captures_and_queries_filter_by_kind(data_root: Path, tmp_path: Path) -> None:
+    _populate(data_root)
+    store = CaptureStore(data_root, durable=False)
+    background = store.begin(None, "background", "sim", {})
+    background.finish()
+    store.begin(None, "background", "sim", {})  # left in progress
+    store.close()
+    fresh = Catalog(tmp_path / "rebuilt.sqlite")
+    assert fresh.rebuild(data_root) == 5
+    kinds = sorted((r["kind"], r["complete"]) for r in fresh.captures(kind="background"))
+    assert kinds == [("background", 0), ("background", 1)]
+    (done,) = fresh.captures(kind="background", complete=True)
+    assert done["capture_id"] == background.manifest["capture_id"] and done["path"].startswith("background-captures/")
+    assert [r["kind"] for r in fresh.captures(12, kind="sweep", complete=False)] == ["sweep"]
+    assert fresh.captures(12, kind="background") == []
+    fresh.close()
+
+
 def test_rebuild_skips_manifests_that_are_not_json(data_root: Path, tmp_path: Path) -> None:
     original = _populate(data_root)
     broken = data_root / "subjects" / "0012" / "captures" / "20300101T000000-000000"

@@ -22,3 +22,11 @@ def test_ply_round_trips_through_trimesh() -> None:
     np.testing.assert_array_equal(mesh.visual.vertex_colors[:, :3], rgb)
     plain = trimesh.load(io.BytesIO(mesh_to_ply(vertices, faces, None)), file_type="ply", process=False)
     assert len(plain.vertices) == 50 and len(plain.faces) == 80
+
+
+def test_an_empty_scene_is_a_valid_ply_with_no_elements() -> None:
+    """The empty rig (a background capture) has no surface: its scene.ply still parses, with nothing in it."""
+    data = mesh_to_ply(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int32), None)
+    assert b"element vertex 0\n" in data and b"element face 0\n" in data and data.endswith(b"end_header\n")
+    loaded = trimesh.load(io.BytesIO(data), file_type="ply", process=False)
+    assert len(getattr(loaded, "vertices", [])) == 0 and len(getattr(loaded, "faces", [])) == 0

@@ -9,10 +9,10 @@ import cv2
 import numpy as np
 import pytest
 
-from capture.plans import light_field_plan, sweep_plan
+from capture.plans import background_plan, light_field_plan, sweep_plan
 from capture.runner import Runner
 from capture.store import CaptureStore, LocalSink, read_manifest, verify_capture
-from rig.errors import CameraErrors, CaptureAborted, DiskFull, TurntableAlarm
+from rig.errors import CameraErrors, CaptureAborted, DiskFull, StorageError, TurntableAlarm
 from sim.faults import QuotaSink
 from sim.rig import build_sim_rig
 from tests.conftest import small_config
@@ -25,6 +25,30 @@ def run(config, data_root, plan=None, scene="sphere", sink=None, **runner_option
         runner = Runner(devices, store, on_event=events.append, **runner_options)
         result = runner.run(plan or light_field_plan(), 12, {"scene": {"name": scene}})
     return result, events, store
+
+
+def test_background_capture_of_the_empty_rig(config, data_root) -> None:
+    """Background plates: the subject capture's layout under background-captures/, ground truth with no surface."""
+    store = CaptureStore(data_root)
+    with build_sim_rig(config, "empty") as devices:
+        result = Runner(devices, store).run(background_plan(), None, {"scene": {"name": "empty"}})
+    manifest = read_manifest(result.capture_dir)
+    assert result.capture_dir.parent == data_root / "background-captures"
+    assert manifest["kind"] == "background" and manifest["complete"] and manifest["subject"] is None
+    assert sorted(manifest["framesets"][0]["views"]) == sorted(str(v) for v in config.views)
+    assert verify_capture(result.capture_dir) == []
+    masks = sorted((result.capture_dir / "ground_truth/masks/000").glob("*.png"))
+    assert len(masks) == len(config.views)
+    assert all(not cv2.imread(str(path), cv2.IMREAD_UNCHANGED).any() for path in masks)
+    scene = json.loads((result.capture_dir / "ground_truth/scene.json").read_text())
+    assert scene["name"] == "empty" and scene["mesh_faces"] == 0
+    assert store.latest_background() == result.capture_dir
+    assert store.catalog.capture(result.capture_id)["kind"] == "background"
+    with build_sim_rig(config, "empty") as devices, pytest.raises(StorageError, match="no subject"):
+        Runner(devices, store).run(background_plan(), 12)
+    swept = background_plan((0.0, 90.0, 45.0))
+    assert swept.kind == "background" and swept.angles() == [0.0, 45.0] and swept.needs_turntable
+    store.close()
 
 
 def test_light_field_capture_is_complete_with_checksums_and_ground_truth(config, data_root) -> None:

@@ -8,7 +8,9 @@ import json
 import os
 import re
 import secrets
+import shutil
 import threading
+import time
 from pathlib import Path
 
 import cv2
@@ -128,6 +130,36 @@ def test_begin_without_subject_is_a_calibration_capture(store: CaptureStore, dat
     assert on_disk(writer)["subject"] is None and on_disk(writer)["complete"] is False
     assert not (data_root / "subjects").exists()
     assert store.catalog.capture(writer.manifest["capture_id"])["subject"] is None
+
+
+def test_a_background_capture_goes_to_background_captures(store: CaptureStore, data_root: Path) -> None:
+    writer = store.begin(None, "background", "sim", {})
+    assert writer.directory == data_root / "background-captures" / writer.manifest["capture_id"]
+    assert on_disk(writer)["kind"] == "background" and on_disk(writer)["subject"] is None
+    row = store.catalog.capture(writer.manifest["capture_id"])
+    assert row["kind"] == "background" and row["path"] == f"background-captures/{writer.manifest['capture_id']}"
+    assert store.find(writer.manifest["capture_id"]) == writer.directory
+    with pytest.raises(StorageError, match="empty rig; it has no subject"):
+        store.begin(3, "background", "sim", {})
+
+
+def test_latest_background_is_the_newest_complete_one(store: CaptureStore, data_root: Path) -> None:
+    assert store.latest_background() is None
+    older = store.begin(None, "background", "sim", {})
+    older.finish()
+    time.sleep(0.002)  # captures are ordered by their start time (milliseconds)
+    newer = store.begin(None, "background", "sim", {})
+    newer.finish()
+    time.sleep(0.002)
+    store.begin(None, "background", "sim", {})  # newest, but still in progress
+    store.begin(5, "lightfield", "sim", {}).finish()
+    store.begin(None, "calibration", "sim", {}).finish()
+    assert store.latest_background() == newer.directory
+    manifest = on_disk(newer)  # the manifest on disk has the last word over the catalog
+    (newer.directory / "manifest.json").write_text(json.dumps({**manifest, "complete": False}))
+    assert store.latest_background() == older.directory
+    shutil.rmtree(older.directory)  # gone from disk, still in the catalog
+    assert store.latest_background() is None
 
 
 def test_begin_does_not_mutate_the_callers_info(store: CaptureStore) -> None:
@@ -417,12 +449,14 @@ def test_find_locates_a_capture_with_and_without_the_catalog(store: CaptureStore
     writer = store.begin(4, "lightfield", "sim", {})
     capture_id = writer.manifest["capture_id"]
     assert store.find(capture_id) == writer.directory
+    background = store.begin(None, "background", "sim", {})
     store.close()
     (data_root / "catalog.sqlite").unlink()
     for suffix in ("-wal", "-shm"):
         (data_root / f"catalog.sqlite{suffix}").unlink(missing_ok=True)
     fresh = CaptureStore(data_root, durable=False)
     assert fresh.find(capture_id) == writer.directory  # found on disk when the index lacks it
+    assert fresh.find(background.manifest["capture_id"]) == background.directory
     with pytest.raises(StorageError, match="'nope' is not a capture id"):
         fresh.find("nope")
     with pytest.raises(StorageError, match="'20991231T000000-abcdef'"):  # well formed, but no such capture

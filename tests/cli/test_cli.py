@@ -96,6 +96,29 @@ def test_same_subject_and_seed_give_identical_images_and_subjects_differ(tmp_pat
     assert (mask_12 != mask_13).mean() > 0.005  # different head shapes
 
 
+def test_background_capture_of_the_empty_rig_is_stored_catalogued_and_listed(tmp_path: Path, small_rig: Path) -> None:
+    result = last_json(rig("capture", "--background", "--rig", str(small_rig), "--json", cwd=tmp_path))
+    directory = Path(result["capture_dir"])
+    assert directory.parent == tmp_path / "rig-data" / "background-captures"
+    assert result["kind"] == "background" and result["subject"] is None and result["complete"] is True
+    manifest = json.loads((directory / "manifest.json").read_text())
+    assert manifest["kind"] == "background" and manifest["scene"]["name"] == "empty"
+    mask = cv2.imread(str(directory / "ground_truth/masks/000/r1c2.png"), cv2.IMREAD_UNCHANGED)
+    assert mask.shape == (120, 160) and not mask.any()
+    shown = last_json(rig("captures", "show", result["capture_id"], "--verify", "--json", cwd=tmp_path))
+    assert shown["problems"] == [] and shown["kind"] == "background" and shown["scene"] == "empty"
+    (row,) = last_json(rig("captures", "list", "--json", cwd=tmp_path))["captures"]
+    assert row["capture_id"] == result["capture_id"] and row["kind"] == "background" and row["complete"] == 1
+    listing = rig("captures", "list", cwd=tmp_path).stdout
+    assert f"{result['capture_id']}     bg  background" in listing
+    for args, text in (
+        (("--subject", "3"), "takes no --subject"),
+        (("--sim-scene", "sphere"), "would put something on the table"),
+    ):
+        process = rig("capture", "--background", *args, "--rig", str(small_rig), cwd=tmp_path, check=False)
+        assert process.returncode == 1 and text in process.stderr and "Traceback" not in process.stderr
+
+
 @pytest.mark.parametrize("subject", ["0", "-3", "abc", "1.5", ""])
 def test_subject_must_be_a_positive_integer(tmp_path: Path, small_rig: Path, subject: str) -> None:
     process = rig("capture", "--subject", subject, "--rig", str(small_rig), "--json", cwd=tmp_path, check=False)

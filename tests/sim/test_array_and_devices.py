@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
 from rig.config import RigConfig
 from rig.errors import CameraDisconnected, FrameDropped, TurntableAlarm
-from rig.types import CameraId
+from rig.types import CameraId, Frame
 from sim.array import build_array
 from sim.rig import build_sim_rig
 from sim.scene import Scene
@@ -74,6 +75,23 @@ def test_camera_trigger_read_and_timestamps(config) -> None:
         assert camera.read() is frames[0]
         second = camera.trigger().wait(10)
         assert second.sequence == frames[0].sequence + 1
+
+
+def test_sensor_noise_is_deterministic_per_scene_and_differs_between_scenes(config) -> None:
+    """A background plate and a subject's capture must not share one noise pattern (no two real exposures do),
+    while the same scene and seed repeat exactly."""
+
+    def first_frame(scene: str) -> Frame:
+        with build_sim_rig(config, scene) as devices:
+            return devices.cameras[CameraId(0, 0)].trigger().wait(10)
+
+    empty, again, sphere = first_frame("empty"), first_frame("empty"), first_frame("sphere")
+    np.testing.assert_array_equal(empty.image, again.image)
+    backdrop = ~cv2.dilate(sphere.truth["mask"].astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    difference = empty.image[backdrop].astype(float) - sphere.image[backdrop].astype(float)
+    # Two independent exposures of the backdrop (~180 grey levels): each has read noise 1.5 and shot noise
+    # 2 * sqrt(180 / 255) = 1.68 grey levels, so the difference sqrt(2) * 2.25 = 3.18 (measured 3.20), not zero.
+    assert 3.18 * 0.95 < difference.std() < 3.18 * 1.05
 
 
 def test_disconnect_fault_after_n_frames(config) -> None:

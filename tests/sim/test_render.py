@@ -13,6 +13,7 @@ from sim.array import TABLE_AXIS_WORLD, build_array
 from sim.board import make_board_scene
 from sim.objects import make_sphere
 from sim.render import SceneRenderer
+from sim.scenes import make_scene
 from tests.conftest import small_config
 
 
@@ -92,6 +93,20 @@ def test_lights_and_backdrop_stay_fixed_in_the_world_while_the_table_turns() -> 
     np.testing.assert_allclose(a.color[background], b.color[background], atol=1e-6)
     np.testing.assert_array_equal(a.mask, b.mask)  # a sphere on the axis looks the same outline
     assert not np.allclose(a.color[a.mask], b.color[b.mask], atol=0.02)  # but its texture turned
+
+
+def test_the_empty_scene_renders_the_backdrop_only() -> None:
+    """The empty rig (`--sim-scene empty`, background captures): nothing to hit, so no mask, no depth, and exactly
+    the backdrop a scene shows around itself."""
+    config = small_config(width=320, height=240)
+    empty = make_scene("empty")
+    assert empty.name == "empty" and empty.surfaces == () and len(empty.combined_mesh().faces) == 0
+    plate, _, _ = render(empty, config, table_deg=30.0)
+    assert not plate.mask.any() and not plate.depth.any() and (plate.triangle == -1).all()
+    sphere, _, _ = render(make_sphere(0.1), config, table_deg=30.0)
+    away = ~cv2.dilate(sphere.mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    np.testing.assert_array_equal(plate.color[away], sphere.color[away])
+    assert plate.color.std(axis=(0, 1)).max() < 0.05  # a plain cloth, a little darker towards the floor
 
 
 def test_specular_highlight_is_view_dependent() -> None:

@@ -1,0 +1,230 @@
+"""Benchmark: the light field morphable model on sim subjects. Prints one JSON object.
+
+    python bench/lfmm.py [--data DIR] [--subjects 1-50] [--held-out 20] [--folds 4] [--size 320x240]
+                         [--masks segment|truth] [--flow dis] [--workers 2] [--skip-full-build]
+
+1. Captures every subject that has no capture yet in the data root (the built-in default 6x8 sim rig, 640x480), and
+   a background capture of the empty rig when --masks segment.
+2. Full build: all subjects, all views, at the working size: wall time and peak memory (this process and the largest
+   worker), bootstrap iterations.
+3. Held-out evaluation: the first --held-out subjects are split into --folds folds; each fold's model is built
+   without that fold's subjects ("build without subject k", with the other held-out subjects of the fold also left
+   out, so 4 builds instead of 20). For held-out subject k the input is its view number (7 k mod V) (the poses cycle
+   through the grid); the 47 other inferred views are compared with its true capture (masked PSNR and SSIM, inside
+   the union of the true and inferred masks, subjects on black), with the per-view figures by grid distance from the
+   input. Baselines in the same run: the average light field, the nearest prototype by MSE at the input view (its
+   captured views), the input copied to every view, the input warped along the average's inter-view flows. Pose:
+   the estimated view against the true one. Match time per input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from machine import machine, peak_rss_mb
+
+
+def ensure_captures(root: Path, subjects: list[int], background: bool) -> dict:
+    from capture.store import CaptureStore
+    from rig.cli.model_cmd import latest_background, latest_captures
+
+    store = CaptureStore(root)
+    made = []
+    try:
+        for subject in subjects:
+            try:
+                latest_captures(store, [subject])
+            except Exception:
+                made.append(subject)
+        needs_background = background and latest_background(store) is None
+    finally:
+        store.close()
+    started = time.perf_counter()
+    for subject in made:
+        subprocess.run(
+            [sys.executable, "-m", "rig", "capture", "--subject", str(subject), "--data", str(root), "--json"],
+            check=True,
+            capture_output=True,
+        )
+    if needs_background:
+        subprocess.run(
+            [sys.executable, "-m", "rig", "capture", "--background", "--data", str(root), "--json"],
+            check=True,
+            capture_output=True,
+        )
+    return {"captured_now": made, "background_captured_now": needs_background, "s": time.perf_counter() - started}
+
+
+def stats(values) -> dict:
+    a = np.asarray([v for v in values if np.isfinite(v)], float)
+    if a.size == 0:
+        return {}
+    return {"mean": round(float(a.mean()), 4), "min": round(float(a.min()), 4), "max": round(float(a.max()), 4)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--data", type=Path, default=Path("bench-data/lfmm"))
+    parser.add_argument("--subjects", default="1-50")
+    parser.add_argument("--held-out", type=int, default=20)
+    parser.add_argument("--folds", type=int, default=4)
+    parser.add_argument("--size", default="320x240")
+    parser.add_argument("--masks", default="segment", choices=["segment", "truth"])
+    parser.add_argument("--flow", default="dis")
+    parser.add_argument("--solver", default="lm")
+    parser.add_argument("--workers", type=int, default=None)
+    parser.add_argument("--skip-full-build", action="store_true")
+    args = parser.parse_args()
+
+    from capture.store import CaptureStore
+    from pipeline.evaluate import masked_psnr, masked_ssim, warp_along_average
+    from pipeline.lightfield import load_view, view_position
+    from pipeline.match import match_image
+    from pipeline.model import BuildSettings, LightFieldModel, build_model
+    from rig.cli.model_cmd import latest_background, latest_captures, parse_size, parse_subjects
+
+    subjects = parse_subjects(args.subjects)
+    size = parse_size(args.size)
+    root = args.data.resolve()
+    results: dict = {"benchmark": "lfmm", "machine": machine(), "subjects": len(subjects), "size": list(size)}
+    results["captures"] = ensure_captures(root, subjects, args.masks == "segment")
+    store = CaptureStore(root)
+    captures = latest_captures(store, subjects)
+    background = latest_background(store) if args.masks == "segment" else None
+    store.close()
+    settings = BuildSettings(size=size, method=args.flow, mask_source=args.masks)
+    models_dir = root / "bench-models"
+    shutil.rmtree(models_dir, ignore_errors=True)
+    models_dir.mkdir(parents=True)
+
+    if not args.skip_full_build:
+        t0 = time.perf_counter()
+        full = build_model(captures, models_dir / "full", settings, background=background, workers=args.workers)
+        info = LightFieldModel(full).info
+        results["full_build"] = {
+            "subjects": len(captures),
+            "views": len(info["views"]),
+            "wall_s": round(time.perf_counter() - t0, 1),
+            "target_s": 600,
+            "peak_rss_mb_main": round(peak_rss_mb(), 1),
+            "peak_rss_mb_largest_worker": round(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024, 1),
+            "target_rss_mb": 4096,
+            "bootstrap_iterations": stats([v["iterations"] for v in info["bootstrap"]["views"].values()]),
+            "bootstrap_all_converged": info["bootstrap"]["all_converged"],
+            "pca": info["pca"],
+            "timings_s": info["timings_s"],
+            "model_bytes": sum(p.stat().st_size for p in full.iterdir()),
+        }
+        shutil.rmtree(full)
+
+    held = captures[: args.held_out]
+    folds = [held[k :: args.folds] for k in range(args.folds)]
+    methods = ("model", "average", "nearest_prototype", "input_copied", "input_warped")
+    per_method = {m: {"psnr": [], "ssim": []} for m in methods}
+    by_distance: dict[int, dict[str, list[float]]] = {}
+    poses, match_s, low_confidence, build_s = [], [], 0, []
+    for fold_index, fold in enumerate(folds):
+        if not fold:
+            continue
+        ids = {c.capture_id for c in fold}
+        training = [c for c in captures if c.capture_id not in ids]
+        t0 = time.perf_counter()
+        directory = build_model(
+            training, models_dir / f"fold{fold_index}", settings, background=background, workers=args.workers
+        )
+        build_s.append(time.perf_counter() - t0)
+        model = LightFieldModel(directory)
+        views = model.views
+        for capture in fold:
+            k = captures.index(capture)
+            source = views[(7 * k) % len(views)]
+            mask_source = "truth"  # the truth to compare against; the input itself is segmented by the matcher
+            truth = [load_view(capture, v, size, mask_source=mask_source) for v in views]
+            from pipeline.lightfield import read_image
+
+            raw = read_image(capture.image[source])
+            t1 = time.perf_counter()
+            given_mask = None
+            if args.masks == "truth":
+                import cv2
+
+                given_mask = cv2.imread(str(capture.truth_mask[source]), cv2.IMREAD_GRAYSCALE) > 127
+            result = match_image(model, raw, given_mask, solver=args.solver)
+            match_s.append(time.perf_counter() - t1)
+            poses.append(result.view == source)
+            low_confidence += int(result.low_confidence)
+            s_index = views.index(source)
+            input_image, input_mask = truth[s_index]
+            # nearest prototype by MSE at the input view: its own captured views
+            errors = []
+            for p in training:
+                image_p, mask_p = load_view(p, source, size, mask_source=mask_source)
+                errors.append(np.mean((image_p * mask_p[..., None] - input_image * input_mask[..., None]) ** 2))
+            nearest = training[int(np.argmin(errors))]
+            nearest_views = [load_view(nearest, v, size, mask_source=mask_source) for v in views]
+            warped_images, warped_masks = warp_along_average(model, input_image, input_mask, source)
+            sr, sc = view_position(source)
+            for i, view in enumerate(views):
+                if view == source:
+                    continue
+                t_image, t_mask = truth[i]
+                candidates = {
+                    "model": (result.images[i], result.masks[i]),
+                    "average": (np.asarray(model.average[i]), np.asarray(model.average_mask[i])),
+                    "nearest_prototype": nearest_views[i],
+                    "input_copied": (input_image, input_mask),
+                    "input_warped": (warped_images[i], warped_masks[i]),
+                }
+                r, c = view_position(view)
+                distance = max(abs(r - sr), abs(c - sc))
+                for name, (image, mask) in candidates.items():
+                    psnr = masked_psnr(t_image, t_mask, image, mask)
+                    ssim = masked_ssim(t_image, t_mask, image, mask)
+                    per_method[name]["psnr"].append(psnr)
+                    per_method[name]["ssim"].append(ssim)
+                    by_distance.setdefault(distance, {m: [] for m in methods})[name].append(psnr)
+        shutil.rmtree(directory)
+
+    summary = {m: {"psnr_db": stats(v["psnr"]), "ssim": stats(v["ssim"])} for m, v in per_method.items()}
+    model_psnr = summary["model"]["psnr_db"]["mean"]
+    model_ssim = summary["model"]["ssim"]["mean"]
+    results["held_out"] = {
+        "subjects": len(held),
+        "folds": args.folds,
+        "training_subjects_per_model": len(captures) - len(folds[0]),
+        "solver": args.solver,
+        "masks": args.masks,
+        "fold_build_s": [round(s, 1) for s in build_s],
+        "methods": summary,
+        "margin_over_best_baseline": {
+            "psnr_db": round(model_psnr - max(summary[m]["psnr_db"]["mean"] for m in methods[1:]), 3),
+            "ssim": round(model_ssim - max(summary[m]["ssim"]["mean"] for m in methods[1:]), 4),
+        },
+        "psnr_db_by_grid_distance": {
+            str(d): {m: round(float(np.nanmean(v)), 3) for m, v in row.items()}
+            for d, row in sorted(by_distance.items())
+        },
+        "pose_correct": round(float(np.mean(poses)), 3),
+        "pose_target": 0.95,
+        "low_confidence_matches": low_confidence,
+        "match_s": stats(match_s),
+        "match_target_s": 1.0,
+    }
+    results["peak_rss_mb"] = round(peak_rss_mb(), 1)
+    print(json.dumps(results, indent=2))
+
+
+if __name__ == "__main__":
+    main()

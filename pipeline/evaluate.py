@@ -1,0 +1,54 @@
+"""Image comparison inside the subject: masked PSNR and SSIM, and the baselines an inferred light field is judged
+against (the average light field, the nearest prototype, the input copied, the input warped along the average's
+inter-view correspondences)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.model import LightFieldModel
+from pipeline.warp import sample
+
+
+def _region(true_mask: np.ndarray, predicted_mask: np.ndarray) -> np.ndarray:
+    return np.asarray(true_mask, bool) | np.asarray(predicted_mask, bool)
+
+
+def masked_psnr(truth: np.ndarray, true_mask: np.ndarray, predicted: np.ndarray, predicted_mask: np.ndarray) -> float:
+    """PSNR (dB, peak 1) of the subjects on black, over the union of both masks. Images (H, W, 3) in [0, 1]."""
+    region = _region(true_mask, predicted_mask)
+    if not region.any():
+        return float("nan")
+    a = np.asarray(truth, np.float32) * np.asarray(true_mask, np.float32)[..., None]
+    b = np.asarray(predicted, np.float32) * np.asarray(predicted_mask, np.float32)[..., None]
+    mse = float(np.mean((a[region] - b[region]) ** 2))
+    return float(10 * np.log10(1.0 / max(mse, 1e-12)))
+
+
+def masked_ssim(truth: np.ndarray, true_mask: np.ndarray, predicted: np.ndarray, predicted_mask: np.ndarray) -> float:
+    """Mean SSIM (scikit-image, 7x7 window, colour) of the subjects on black, over the union of both masks."""
+    from skimage.metrics import structural_similarity
+
+    region = _region(true_mask, predicted_mask)
+    if not region.any():
+        return float("nan")
+    a = np.asarray(truth, np.float32) * np.asarray(true_mask, np.float32)[..., None]
+    b = np.asarray(predicted, np.float32) * np.asarray(predicted_mask, np.float32)[..., None]
+    _, full = structural_similarity(a, b, data_range=1.0, channel_axis=2, full=True)
+    return float(full.mean(axis=2)[region].mean())
+
+
+def warp_along_average(
+    model: LightFieldModel, image: np.ndarray, mask: np.ndarray, source: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """Baseline: the input image (at view `source`, working size) carried to every view by the average light
+    field's correspondences. Returns images (V, H, W, 3), masks (V, H, W)."""
+    images, masks = [], []
+    h, w = mask.shape
+    x, y = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    for flow in model.path_flows_to(source):
+        map_x, map_y = x + flow[..., 0], y + flow[..., 1]
+        warped_mask = sample(np.asarray(mask, np.float32), map_x, map_y) > 0.5
+        images.append(sample(np.asarray(image, np.float32), map_x, map_y) * warped_mask[..., None])
+        masks.append(warped_mask)
+    return np.stack(images), np.stack(masks)

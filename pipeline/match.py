@@ -1,0 +1,373 @@
+"""Matching one 2D image to the light field morphable model (the seed paper's section 4) and inferring every view.
+
+1. Pose: the view of the average light field with the least mean squared error against the image (subject on black;
+   the image is segmented against that view's background plate when the model has plates, or a mask is given),
+   the error taken on grey gradients (`pose_features`) rather than colours; then refined between the views
+   (`refine_pose`).
+2. Shape and texture of the image: S_novel = flow from the average's view to the image; T_novel = the image
+   backward-warped onto the average's grid.
+3. Coefficients: c from S_novel ~ sum c_i S_i and b from T_novel ~ sum b_i T_i at that view (the paper's equation 5),
+   with sum c_i = sum b_i = 1 (a combination of prototypes around their mean). Solvers: "linear" (ridge-regularised
+   least squares over all prototypes), "pca" (the model's principal components with a Gaussian prior by their
+   eigenvalues), and "lm" (the pca solution, then the texture refined by Levenberg-Marquardt on the paper's
+   objective, equation 4, in the novel image's frame: the synthesised view against the image).
+4. Synthesis of every view with b and c. Beyond the paper (`transfer_detail`, on by default): what the model's
+   texture misses of the image at its view (T_novel - sum b_i T_i, where the image sees the subject) is carried to
+   every other view along the average light field's inter-view correspondences and added to that view's texture,
+   so the inferred views keep the person's own details (moles, eyebrows, glasses) instead of the prototypes' blend.
+
+The result carries a confidence check: an image with (almost) no subject, or whose synthesised view stays far from
+it, is flagged `low_confidence` with the reason, never returned as a silent guess.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from pipeline.bootstrap import masked
+from pipeline.lightfield import resize_image, resize_mask
+from pipeline.model import LightFieldModel, ModelError
+from pipeline.warp import backward_warp, flow_map, invert_flow, sample
+
+SOLVERS = ("linear", "pca", "lm")
+DEFAULT_SOLVER = "lm"
+RIDGE = 1e-3  # "linear": Tikhonov weight relative to the mean squared singular value
+MIN_SUBJECT_SHARE = 0.2
+MIN_REGION_PX = 100  # of the average's mask area: smaller means no person in the image
+MAX_RESIDUAL_RMS = 0.12  # [0, 1] grey RMS of the synthesised view against the image, inside the subject
+
+
+@dataclass
+class MatchResult:
+    """view: the estimated pose (a view name); view_errors: MSE per view; b, c: (n,) weights of the prototypes;
+    images (V, H, W, 3) float32 and masks (V, H, W) bool: the inferred light field."""
+
+    view: str
+    view_errors: dict[str, float]
+    b: np.ndarray
+    c: np.ndarray
+    images: np.ndarray
+    masks: np.ndarray
+    residual_rms: float
+    subject_share: float
+    low_confidence: bool
+    reasons: list[str] = field(default_factory=list)
+    timings_s: dict[str, float] = field(default_factory=dict)
+    solver: str = DEFAULT_SOLVER
+    position: dict[str, Any] | None = None  # the pose refined between the views: row, col, mse, refined
+
+    def to_json(self, model: LightFieldModel) -> dict[str, Any]:
+        return {
+            "pose": {
+                "view": self.view,
+                "method": "least MSE against the average light field's views",
+                **(self.position or {}),
+            },
+            "view_errors": {k: round(v, 6) for k, v in self.view_errors.items()},
+            "solver": self.solver,
+            "b": [round(float(v), 6) for v in self.b],
+            "c": [round(float(v), 6) for v in self.c],
+            "subjects": model.subjects,
+            "residual_rms": round(self.residual_rms, 5),
+            "subject_share": round(self.subject_share, 4),
+            "low_confidence": self.low_confidence,
+            "reasons": self.reasons,
+            "timings_s": {k: round(v, 4) for k, v in self.timings_s.items()},
+            "model": str(model.directory),
+        }
+
+
+def prepare_image(model: LightFieldModel, image: np.ndarray) -> np.ndarray:
+    """An input image (H, W, 3) uint8 or float BGR at the model's aspect ratio, as float32 [0, 1] at its size."""
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ModelError(f"the input must be a colour image (H, W, 3), got shape {image.shape}")
+    w, h = model.size
+    if abs(image.shape[1] * h - image.shape[0] * w) > max(w, h):
+        raise ModelError(
+            f"the input is {image.shape[1]}x{image.shape[0]}, the model's views {w}x{h}: another aspect ratio "
+            "(an image from another camera or rig?)"
+        )
+    if image.dtype == np.uint8:
+        image = image.astype(np.float32) / np.float32(255.0)
+    return resize_image(np.asarray(image, np.float32), (w, h))
+
+
+def _segment_against(model: LightFieldModel, image: np.ndarray, index: int) -> np.ndarray:
+    from pipeline.segment import segment
+
+    plate = np.asarray(model.plates[index])
+    return segment((np.clip(image, 0, 1) * 255 + 0.5).astype(np.uint8), plate)
+
+
+POSE_BLUR_PX = 1.0
+
+
+def pose_features(image: np.ndarray) -> np.ndarray:
+    """What the pose is judged on: the grey gradient (Sobel after a 1 px Gaussian) of the subject on black, (H, W, 2).
+
+    Measured on the default rig at 320x240 (a model of 8 sim people, 4 others' 192 views as inputs): plain MSE of the
+    colour images found the right view for 61 %, brightness-normalised colour 87 %, the gradients 99.5 % (the
+    subject's skin and hair tone dominates a colour MSE; the gradients carry where the features and the outline are)."""
+    grey = cv2.GaussianBlur(np.asarray(image, np.float32).mean(axis=-1), (0, 0), POSE_BLUR_PX)
+    return np.stack([cv2.Sobel(grey, cv2.CV_32F, 1, 0), cv2.Sobel(grey, cv2.CV_32F, 0, 1)], axis=-1)
+
+
+def pose_error(image: np.ndarray, mask: np.ndarray, reference: np.ndarray) -> float:
+    """MSE of the pose features of the subject (image, mask) against those of `reference` (a subject on black)."""
+    return float(np.mean((pose_features(masked(image, mask)) - pose_features(reference)) ** 2))
+
+
+def estimate_pose(
+    model: LightFieldModel, image: np.ndarray, mask: np.ndarray | None
+) -> tuple[int, dict[str, float], np.ndarray]:
+    """(view index, pose error per view, the image's mask at that view): least MSE against the average light
+    field's views, on the pose features."""
+    errors: dict[str, float] = {}
+    masks: dict[int, np.ndarray] = {}
+    cache = model.__dict__.setdefault("_pose_features", {})
+    given = None if mask is None else pose_features(masked(image, mask))
+    for index, view in enumerate(model.views):
+        m = mask if mask is not None else _segment_against(model, image, index) if model.plates is not None else None
+        if m is None:
+            raise ModelError("this model has no background plates: give the input's mask (--mask FILE)")
+        masks[index] = m
+        if index not in cache:
+            cache[index] = pose_features(np.asarray(model.average[index]))
+        features = given if given is not None else pose_features(masked(image, m))
+        errors[view] = float(np.mean((features - cache[index]) ** 2))
+    best = min(errors, key=errors.get)
+    index = model.views.index(best)
+    if mask is None:
+        # an image of the empty rig segments to nothing against its own view's plate (and to noise elsewhere)
+        emptiest = min(range(len(model.views)), key=lambda i: masks[i].sum())
+        if masks[emptiest].sum() < MIN_SUBJECT_SHARE * np.asarray(model.average_mask[emptiest]).sum():
+            return emptiest, errors, masks[emptiest]
+    return index, errors, masks[index]
+
+
+def refine_pose(
+    model: LightFieldModel, image: np.ndarray, mask: np.ndarray, index: int, errors: dict[str, float]
+) -> dict[str, Any]:
+    """The pose between the views: a parabola through the MSE of the best view and its neighbours along each grid
+    axis gives a continuous (row, col) within half a view of it; the average light field rendered there through its
+    correspondences (pipeline.render) must fit the image better than the view itself, else the view stands."""
+    from pipeline.lightfield import view_position
+    from pipeline.render import render_view
+
+    row, col = view_position(model.views[index])
+    rows, cols = model.grid
+    best = errors[model.views[index]]
+
+    def vertex(low: str, high: str) -> float:
+        if low not in errors or high not in errors:
+            return 0.0
+        e_low, e_high = errors[low], errors[high]
+        curvature = e_low - 2 * best + e_high
+        if curvature <= 0:
+            return 0.0
+        return float(np.clip(0.5 * (e_low - e_high) / curvature, -0.5, 0.5))
+
+    d_row = vertex(f"r{row - 1}c{col}", f"r{row + 1}c{col}")
+    d_col = vertex(f"r{row}c{col - 1}", f"r{row}c{col + 1}")
+    refined = {"row": float(row), "col": float(col), "mse": best, "refined": False}
+    if d_row == 0.0 and d_col == 0.0:
+        return refined
+    u, v = float(np.clip(row + d_row, 0, rows - 1)), float(np.clip(col + d_col, 0, cols - 1))
+    n = model.prototypes
+    mean = np.full(n, 1.0 / n, np.float32)
+    # both through the same renderer: the prototypes' mean at the view and between the views
+    at_view, _ = render_view(model, float(row), float(col), mean, mean)
+    between, _ = render_view(model, u, v, mean, mean)
+    best = pose_error(image, mask, at_view)
+    mse = pose_error(image, mask, between)
+    refined["mse"] = best
+    if mse < best:
+        refined = {"row": round(u, 3), "col": round(v, 3), "mse": mse, "refined": True}
+    return refined
+
+
+def _affine_solve(basis: np.ndarray, target: np.ndarray, ridge: float) -> np.ndarray:
+    """Weights w (sum 1) minimising ||basis^T w - target||^2 + ridge * ||w - mean||^2 * scale; basis (n, P)."""
+    n = basis.shape[0]
+    mean = basis.mean(axis=0)
+    deviations = basis - mean  # (n, P)
+    gram = deviations @ deviations.T
+    scale = np.trace(gram) / n
+    rhs = deviations @ (target - mean)
+    alpha = np.linalg.solve(gram + ridge * scale * np.eye(n), rhs)
+    alpha -= alpha.mean()
+    return 1.0 / n + alpha
+
+
+def _pca_solve(
+    basis: np.ndarray, target: np.ndarray, mixing: np.ndarray, eigenvalues: np.ndarray, noise_variance: float
+) -> np.ndarray:
+    """Weights (sum 1) whose deviation from the mean lies in the span of the principal components: the MAP
+    estimate with residual noise of variance `noise_variance` per element and a Gaussian prior on each component's
+    coefficient of variance eigenvalue / n (the prototypes' spread along it). basis (n, P); mixing (n, k)."""
+    n = basis.shape[0]
+    mean = basis.mean(axis=0)
+    components = mixing.T @ (basis - mean)  # (k, P): the unit components' entries at this view's pixels
+    normal = components @ components.T / noise_variance + np.diag(n / np.maximum(eigenvalues, 1e-12))
+    beta = np.linalg.solve(normal, components @ (target - mean) / noise_variance)
+    alpha = mixing @ beta
+    alpha -= alpha.mean()
+    return 1.0 / n + alpha
+
+
+def match_image(
+    model: LightFieldModel,
+    image: np.ndarray,
+    mask: np.ndarray | None = None,
+    view: str | None = None,
+    solver: str = DEFAULT_SOLVER,
+    synthesize: bool = True,
+    transfer_detail: bool = True,
+) -> MatchResult:
+    """Match `image` (any size with the model's aspect ratio, BGR) and infer every view. mask: the subject's
+    (H, W) bool mask at the image's size (default: segmented against the model's plates). view: a known pose
+    (default: estimated)."""
+    from pipeline.flow import compute_flow
+
+    if solver not in SOLVERS:
+        raise ModelError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
+    t0 = time.perf_counter()
+    novel = prepare_image(model, image)
+    small_mask = None if mask is None else resize_mask(np.asarray(mask, bool), model.size)
+    if view is None:
+        index, errors, novel_mask = estimate_pose(model, novel, small_mask)
+    else:
+        index = model.view_index(view)
+        novel_mask = small_mask if small_mask is not None else _segment_against(model, novel, index)
+        errors = {}
+    position = refine_pose(model, novel, novel_mask, index, errors) if errors else None
+    t_pose = time.perf_counter()
+    reasons: list[str] = []
+    average_mask = np.asarray(model.average_mask[index])
+    share = float(novel_mask.sum() / max(average_mask.sum(), 1))
+    if share < MIN_SUBJECT_SHARE:
+        reasons.append(
+            f"almost no subject in the image ({share:.0%} of the average's silhouette at {model.views[index]})"
+        )
+    average = np.asarray(model.average[index])
+    flow = compute_flow(masked(average, average_mask), masked(novel, novel_mask), model.info["flow_method"])
+    texture, weight = backward_warp(novel, flow, novel_mask)
+    t_flow = time.perf_counter()
+
+    region = average_mask & (weight > 0.5)
+    shapes = np.asarray(model.shapes[index])[:, region]  # (n, P, 2)
+    textures = np.asarray(model.textures[index], np.float32)[:, region]  # (n, P, 3)
+    n = shapes.shape[0]
+    s_basis, s_target = shapes.reshape(n, -1).astype(np.float64), flow[region].ravel().astype(np.float64)
+    t_basis, t_target = textures.reshape(n, -1).astype(np.float64), texture[region].ravel().astype(np.float64)
+    if region.sum() < MIN_REGION_PX:
+        # nothing to fit: the mean of the prototypes, flagged
+        reasons.append(f"only {int(region.sum())} pixels of the subject correspond to the model (need {MIN_REGION_PX})")
+        c = b = np.full(n, 1.0 / n)
+    elif solver == "linear":
+        c = _affine_solve(s_basis, s_target, RIDGE)
+        b = _affine_solve(t_basis, t_target, RIDGE)
+    else:
+        pca = model.pca
+        c = _pca_solve(s_basis, s_target, pca["shape_mixing"], pca["shape_eigenvalues"], 0.25)
+        b = _pca_solve(t_basis, t_target, pca["texture_mixing"], pca["texture_eigenvalues"], 0.02**2)
+    if solver == "lm" and region.sum() >= MIN_REGION_PX:
+        b = _refine_texture(model, index, novel, novel_mask, b, c)
+    t_solve = time.perf_counter()
+
+    synthesized, synthesized_mask = model.synthesize_view(index, b, c)
+    both = synthesized_mask & novel_mask
+    residual = float(np.sqrt(np.mean((synthesized[both] - novel[both]) ** 2))) if both.any() else float("inf")
+    if residual > MAX_RESIDUAL_RMS:
+        reasons.append(f"the synthesised view differs from the image by {residual:.3f} RMS (limit {MAX_RESIDUAL_RMS})")
+    if synthesize:
+        texture_at = None
+        if transfer_detail:
+            texture_at = detail_transfer(model, index, texture, weight * average_mask, b)
+        images, masks = model.synthesize(b, c, texture_at)
+    else:
+        images = masks = np.zeros((0,))
+    t_end = time.perf_counter()
+    return MatchResult(
+        view=model.views[index],
+        view_errors=errors,
+        b=b,
+        c=c,
+        images=images,
+        masks=masks,
+        residual_rms=residual,
+        subject_share=share,
+        low_confidence=bool(reasons),
+        reasons=reasons,
+        timings_s={
+            "pose": t_pose - t0,
+            "flow": t_flow - t_pose,
+            "solve": t_solve - t_flow,
+            "synthesis": t_end - t_solve,
+            "total": t_end - t0,
+        },
+        solver=solver,
+        position=position,
+    )
+
+
+def detail_transfer(
+    model: LightFieldModel, index: int, texture: np.ndarray, weight: np.ndarray, b: np.ndarray
+) -> Callable[[int], np.ndarray]:
+    """texture_at(view index) for synthesis: sum b_i T_i at that view plus the residual of the image's texture
+    (`texture` with validity `weight`, on view `index`'s grid) carried there by the average's path flow."""
+    residual = (texture - model.view_texture(index, b)) * (weight > 0.5)[..., None]
+    paths = model.path_flows_to(model.views[index])
+
+    def texture_at(target: int) -> np.ndarray:
+        base = model.view_texture(target, b)
+        if target == index:
+            return base + residual
+        return base + sample(residual, flow_map(paths[target]))
+
+    return texture_at
+
+
+def _refine_texture(
+    model: LightFieldModel, index: int, novel: np.ndarray, novel_mask: np.ndarray, b: np.ndarray, c: np.ndarray
+) -> np.ndarray:
+    """Levenberg-Marquardt on equation 4 over b with c fixed: residual = synthesised view - image inside both
+    silhouettes, in the image's frame. The synthesised view is linear in b (the warp by sum c_i S_i is fixed), so
+    the Jacobian is the prototypes' textures warped into the image's frame."""
+    from scipy.optimize import least_squares
+
+    inverse = invert_flow(model.view_shape(index, c))
+    h, w = novel_mask.shape
+    x, y = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    map_x, map_y = x + inverse[..., 0], y + inverse[..., 1]
+    support = sample(np.asarray(model.average_mask[index], np.float32), map_x, map_y) > 0.5
+    region = support & novel_mask
+    if region.sum() < 50:
+        return b
+    textures = np.asarray(model.textures[index], np.float32)
+    warped = np.stack([sample(t, map_x, map_y)[region].ravel() for t in textures])  # (n, P)
+    target = novel[region].ravel()
+    n = len(b)
+    mean = warped.mean(axis=0)
+    deviations = warped - mean  # rows sum to zero: the Jacobian of the residual with respect to alpha
+    gram = deviations @ deviations.T
+    prior = RIDGE * np.trace(gram) / n
+    # The residual is linear in alpha, so its squared norm equals that of the n-row reduced residual
+    # L^T alpha - L^-1 J^T r0 (J^T J + prior = L L^T) plus a constant: LM runs on the reduced form, same minimiser.
+    normal = gram + prior * np.eye(n)
+    lower = np.linalg.cholesky(normal)
+    reduced_target = np.linalg.solve(lower, deviations @ (target - mean))
+
+    def residuals(alpha: np.ndarray) -> np.ndarray:
+        return lower.T @ alpha - reduced_target
+
+    solution = least_squares(residuals, b - 1.0 / n, jac=lambda _: lower.T, method="lm", max_nfev=20)
+    alpha = solution.x - solution.x.mean()
+    return 1.0 / n + alpha

@@ -1,0 +1,498 @@
+"""The light field morphable model (the seed paper's section 3): per view, the average light field, the shapes S_i
+(flows from the average to prototype i) and textures T_i (prototype i warped onto the average), built by bootstrapping
+each view through an executor; the model directory that holds it; synthesis of L = (sum b_i T_i) o (sum c_i S_i).
+
+Model directory (format 1; `model.json` is written last, the directory is built under `<out>.partial` and renamed):
+
+    model.json            subjects, capture ids, views, grid, working size, flow method, bootstrap log per view,
+                          PCA summary, calibration and background ids, software version, timings
+    average.npy           (V, H, W, 3) float32 BGR [0, 1]: the average light field
+    average_mask.npy      (V, H, W) bool
+    shapes.npy            (V, n, H, W, 2) float32 px: S_i per view
+    textures.npy          (V, n, H, W, 3) float16 BGR [0, 1]: T_i per view
+    coverage.npy          (V, n, H, W) float16: valid-sample weight of T_i before hole filling
+    interview.npy         (V, 8, H, W, 2) float32 px: flows of the average from each view to its 8 neighbours
+                          (NEIGHBOURS order; zero where there is none); chained, they carry a pixel of one view to
+                          its corresponding pixel in any other (rendering between views, texture transfer)
+    plates.npy            (V, H, W, 3) uint8: the background plate per view at the working size (when segmented)
+    pca.npz               per kind (shape, texture): eigenvalues and the (n, k) mixing matrix of the principal
+                          components (components are combinations of the prototypes' deviations from the mean)
+
+Arrays load memory-mapped (`LightFieldModel(directory)`), so a model is cheap to open.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from pipeline.bootstrap import DEFAULT_LIMIT, DEFAULT_MAX_ITERATIONS, bootstrap_view, masked
+from pipeline.executor import run_tasks
+from pipeline.lightfield import DEFAULT_SIZE, CaptureViews, grid_shape, load_view, read_image, resize_image
+from pipeline.warp import forward_warp
+from rig.errors import ConfigError, RigError, StorageError
+
+log = logging.getLogger(__name__)
+
+FORMAT_VERSION = 1
+MIN_SUBJECTS = 3
+BOX_MARGIN_PX = 4
+# (d_row, d_col) of the 8 neighbours a view keeps flows of the average light field to
+NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
+
+
+class ModelError(RigError, ValueError):
+    """A model cannot be built or used as asked."""
+
+
+def software_version() -> str:
+    try:
+        return metadata.version("lightfield-rig")
+    except metadata.PackageNotFoundError:  # pragma: no cover - running from a source tree
+        return "unknown"
+
+
+@dataclass(frozen=True)
+class BuildSettings:
+    """How to build: working size (w, h), flow method, bootstrap limit and iterations, mask source, PCA share of
+    explained variance to keep (0 = no PCA)."""
+
+    size: tuple[int, int] = DEFAULT_SIZE
+    method: str = "dis"
+    limit: float = DEFAULT_LIMIT
+    max_iterations: int = DEFAULT_MAX_ITERATIONS
+    mask_source: str = "segment"
+    pca_variance: float = 0.98
+
+
+@dataclass(frozen=True)
+class ViewTask:
+    """Everything one worker needs for one view (picklable; files by path)."""
+
+    view: str
+    captures: tuple[CaptureViews, ...]
+    settings: BuildSettings
+    color: Mapping[str, Any] | None
+    background: CaptureViews | None
+
+
+def load_view_stack(task: ViewTask) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """The view of every subject at the working size: images (n, H, W, 3), masks (n, H, W), the plate (H, W, 3)
+    uint8 at the working size or None."""
+    from calibrate.color import apply_color_correction
+
+    plate = None
+    if task.background is not None:
+        plate = read_image(task.background.image[task.view])
+        if task.color is not None:
+            plate = apply_color_correction(plate, task.color)
+    images, masks = [], []
+    for capture in task.captures:
+        image, mask = load_view(
+            capture, task.view, task.settings.size, task.color, plate, None, task.settings.mask_source
+        )
+        images.append(image)
+        masks.append(mask)
+    small_plate = None if plate is None else resize_image(plate, task.settings.size)
+    return np.stack(images), np.stack(masks), small_plate
+
+
+def build_view(task: ViewTask) -> dict[str, Any]:
+    """Bootstrap one view (worker side). Returns the arrays and the bootstrap log."""
+    started = time.perf_counter()
+    images, masks, plate = load_view_stack(task)
+    loaded = time.perf_counter()
+    empty = [c.capture_dir.name for c, m in zip(task.captures, masks, strict=True) if m.mean() < 0.002]
+    if empty:
+        raise ModelError(f"{task.view}: no subject found (empty mask) in {', '.join(empty)}")
+    result = bootstrap_view(images, masks, task.settings.method, task.settings.limit, task.settings.max_iterations)
+    return {
+        "view": task.view,
+        "reference": result.reference,
+        "reference_mask": result.reference_mask,
+        "shapes": result.shapes,
+        "textures": result.textures.astype(np.float16),
+        "coverage": result.coverage.astype(np.float16),
+        "plate": plate,
+        "changes": result.changes,
+        "converged": result.converged,
+        "start_subject_index": result.start,
+        "load_s": loaded - started,
+        "bootstrap_s": time.perf_counter() - loaded,
+    }
+
+
+@dataclass(frozen=True)
+class InterviewTask:
+    view: str
+    image: np.ndarray
+    mask: np.ndarray
+    neighbours: tuple[tuple[np.ndarray, np.ndarray] | None, ...]
+    method: str
+
+
+def interview_flows(task: InterviewTask) -> tuple[str, np.ndarray]:
+    """Flows of the average light field from one view to its NEIGHBOURS (zeros where absent)."""
+    from pipeline.flow import compute_flow
+
+    h, w = task.mask.shape
+    flows = np.zeros((len(NEIGHBOURS), h, w, 2), np.float32)
+    source = masked(task.image, task.mask)
+    for k, neighbour in enumerate(task.neighbours):
+        if neighbour is not None:
+            flows[k] = compute_flow(source, masked(*neighbour), task.method)
+    return task.view, flows
+
+
+def _check_captures(captures: Sequence[CaptureViews]) -> tuple[str, ...]:
+    if len(captures) < MIN_SUBJECTS:
+        raise ModelError(f"a model needs at least {MIN_SUBJECTS} subjects, got {len(captures)}")
+    views = captures[0].views
+    for capture in captures[1:]:
+        if capture.views != views:
+            missing = sorted(set(views) - set(capture.views))
+            extra = sorted(set(capture.views) - set(views))
+            raise ModelError(
+                f"{capture.capture_dir}: its views differ from {captures[0].capture_dir}'s"
+                + (f" (missing {', '.join(missing)})" if missing else "")
+                + (f" (extra {', '.join(extra)})" if extra else "")
+            )
+    sizes = {}
+    for capture in captures:
+        image = cv2.imread(str(capture.image[views[0]]), cv2.IMREAD_UNCHANGED)
+        if image is None:
+            raise StorageError(f"cannot read {capture.image[views[0]]}")
+        sizes.setdefault((image.shape[1], image.shape[0]), []).append(capture.capture_dir.name)
+    if len(sizes) > 1:
+        described = "; ".join(f"{w}x{h}: {', '.join(names)}" for (w, h), names in sizes.items())
+        raise ModelError(f"the captures have mixed resolutions ({described}); build from captures of one rig setup")
+    return views
+
+
+def build_model(
+    captures: Sequence[CaptureViews],
+    out_dir: str | Path,
+    settings: BuildSettings = BuildSettings(),
+    calibration: Mapping[str, Any] | None = None,
+    calibration_id: str | None = None,
+    background: CaptureViews | None = None,
+    scheduler: str | None = None,
+    workers: int | None = None,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> Path:
+    """Build the model of `captures` (one per subject) into `out_dir` (must not exist). Streams: each worker loads
+    one view of every subject. calibration: calibration.json (its colour correction is applied); background: the
+    empty-rig capture (needed when settings.mask_source is "segment"). progress(stage, done, total)."""
+    started = time.perf_counter()
+    out = Path(out_dir)
+    if out.exists():
+        raise StorageError(f"{out} already exists; models are never overwritten")
+    views = _check_captures(captures)
+    rows, cols = grid_shape(views)
+    if settings.mask_source == "segment":
+        if background is None:
+            raise ModelError("segmenting the subjects needs a background capture (rig capture --background)")
+        missing = sorted(set(views) - set(background.views))
+        if missing:
+            raise ModelError(f"the background capture {background.capture_dir} lacks {', '.join(missing)}")
+    color = ((calibration or {}).get("color") or {}).get("cameras", {})
+    tasks = [ViewTask(v, tuple(captures), settings, color.get(v), background) for v in views]
+    n, (w, h), V = len(captures), settings.size, len(views)
+    partial = out.with_name(out.name + ".partial")
+    if partial.exists():
+        shutil.rmtree(partial)
+    partial.mkdir(parents=True)
+    fmt = np.lib.format
+    average = fmt.open_memmap(partial / "average.npy", "w+", np.float32, (V, h, w, 3))
+    average_mask = fmt.open_memmap(partial / "average_mask.npy", "w+", np.bool_, (V, h, w))
+    shapes = fmt.open_memmap(partial / "shapes.npy", "w+", np.float32, (V, n, h, w, 2))
+    textures = fmt.open_memmap(partial / "textures.npy", "w+", np.float16, (V, n, h, w, 3))
+    coverage = fmt.open_memmap(partial / "coverage.npy", "w+", np.float16, (V, n, h, w))
+    plates = np.zeros((V, h, w, 3), np.uint8) if background is not None else None
+    gram_shape = np.zeros((n, n))
+    gram_texture = np.zeros((n, n))
+    bootstrap_log: dict[str, dict[str, Any]] = {}
+    load_s = bootstrap_s = 0.0
+    for done, (index, result) in enumerate(run_tasks(build_view, tasks, scheduler, workers), start=1):
+        average[index] = result["reference"]
+        average_mask[index] = result["reference_mask"]
+        shapes[index] = result["shapes"]
+        textures[index] = result["textures"]
+        coverage[index] = result["coverage"]
+        if plates is not None and result["plate"] is not None:
+            plates[index] = result["plate"]
+        s = result["shapes"].reshape(n, -1).astype(np.float64)
+        t = result["textures"].reshape(n, -1).astype(np.float64)
+        s -= s.mean(axis=0)
+        t -= t.mean(axis=0)
+        gram_shape += s @ s.T
+        gram_texture += t @ t.T
+        bootstrap_log[result["view"]] = {
+            "iterations": len(result["changes"]),
+            "changes": [round(c, 6) for c in result["changes"]],
+            "converged": result["converged"],
+            "start_subject": captures[result["start_subject_index"]].subject,
+        }
+        load_s += result["load_s"]
+        bootstrap_s += result["bootstrap_s"]
+        log.info("view %s: %d iterations, changes %s", result["view"], len(result["changes"]), result["changes"])
+        if progress:
+            progress("bootstrap", done, V)
+    built = time.perf_counter()
+    interview = fmt.open_memmap(partial / "interview.npy", "w+", np.float32, (V, len(NEIGHBOURS), h, w, 2))
+    index_of = {v: i for i, v in enumerate(views)}
+    inter_tasks = []
+    for v in views:
+        r, c = int(v[1 : v.index("c")]), int(v[v.index("c") + 1 :])
+        neighbours = []
+        for dr, dc in NEIGHBOURS:
+            name = f"r{r + dr}c{c + dc}"
+            neighbours.append((average[index_of[name]], average_mask[index_of[name]]) if name in index_of else None)
+        inter_tasks.append(
+            InterviewTask(
+                v,
+                np.array(average[index_of[v]]),
+                np.array(average_mask[index_of[v]]),
+                tuple(neighbours),
+                settings.method,
+            )
+        )
+    for done, (_, (view, flows)) in enumerate(run_tasks(interview_flows, inter_tasks, scheduler, workers), start=1):
+        interview[index_of[view]] = flows
+        if progress:
+            progress("interview flows", done, V)
+    for array in (average, average_mask, shapes, textures, coverage, interview):
+        array.flush()
+    if plates is not None:
+        np.save(partial / "plates.npy", plates)
+    pca = _pca(gram_shape, gram_texture, settings.pca_variance)
+    np.savez(partial / "pca.npz", **{k: v for k, v in pca.items() if isinstance(v, np.ndarray)})
+    document = {
+        "format": "lightfield-morphable-model",
+        "format_version": FORMAT_VERSION,
+        "software": {"name": "lightfield-rig", "version": software_version()},
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "subjects": [c.subject for c in captures],
+        "captures": [c.capture_id for c in captures],
+        "views": list(views),
+        "grid": [rows, cols],
+        "size": [w, h],
+        "flow_method": settings.method,
+        "mask_source": settings.mask_source,
+        "bootstrap": {
+            "limit": settings.limit,
+            "max_iterations": settings.max_iterations,
+            "views": bootstrap_log,
+            "max_iterations_used": max(b["iterations"] for b in bootstrap_log.values()),
+            "all_converged": all(b["converged"] for b in bootstrap_log.values()),
+        },
+        "pca": {k: v for k, v in pca.items() if not isinstance(v, np.ndarray)},
+        "calibration_id": calibration_id,
+        "color_corrected": bool(color),
+        "background_capture": background.capture_id if background is not None else None,
+        "timings_s": {
+            "total": round(time.perf_counter() - started, 2),
+            "bootstrap_wall": round(built - started, 2),
+            "interview_wall": round(time.perf_counter() - built, 2),
+            "load_cpu": round(load_s, 2),
+            "bootstrap_cpu": round(bootstrap_s, 2),
+        },
+        "scheduler": scheduler,
+    }
+    (partial / "model.json").write_text(json.dumps(document, indent=2))
+    partial.rename(out)
+    return out
+
+
+def _pca(gram_shape: np.ndarray, gram_texture: np.ndarray, keep: float) -> dict[str, Any]:
+    """Principal components of the prototypes' deviations from their mean, from the (n, n) Gram matrices: component
+    k = sum_i mixing[i, k] (X_i - mean), unit norm; eigenvalues = squared norms of the projections."""
+    out: dict[str, Any] = {"explained_variance_kept": keep}
+    for name, gram in (("shape", gram_shape), ("texture", gram_texture)):
+        values, vectors = np.linalg.eigh(gram)
+        order = np.argsort(values)[::-1]
+        values, vectors = np.clip(values[order], 0, None), vectors[:, order]
+        share = np.cumsum(values) / max(values.sum(), 1e-12)
+        k = int(np.searchsorted(share, keep) + 1) if keep > 0 else len(values) - 1
+        k = max(1, min(k, len(values) - 1))
+        mixing = vectors[:, :k] / np.sqrt(np.maximum(values[:k], 1e-12))
+        out[f"{name}_eigenvalues"] = values[:k]
+        out[f"{name}_mixing"] = mixing
+        out[f"{name}_components"] = k
+        out[f"{name}_explained"] = round(float(share[k - 1]), 4)
+    return out
+
+
+@dataclass
+class LightFieldModel:
+    """A model directory opened lazily (arrays memory-mapped). See the module docstring for the layout."""
+
+    directory: Path
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.directory = Path(self.directory)
+        path = self.directory / "model.json"
+        if not path.exists():
+            partial = self.directory.with_name(self.directory.name + ".partial")
+            hint = " (an unfinished build is at {partial})" if partial.exists() else ""
+            raise StorageError(f"{self.directory} is not a model directory: no model.json{hint}")
+        self.info = json.loads(path.read_text())
+        if self.info.get("format_version") != FORMAT_VERSION:
+            raise StorageError(
+                f"{path}: model format {self.info.get('format_version')}, this software reads {FORMAT_VERSION}"
+            )
+
+        def load(name: str) -> np.ndarray:
+            return np.load(self.directory / name, mmap_mode="r")
+
+        self.average = load("average.npy")
+        self.average_mask = load("average_mask.npy")
+        self.shapes = load("shapes.npy")
+        self.textures = load("textures.npy")
+        self.coverage = load("coverage.npy")
+        self.interview = load("interview.npy")
+        plates = self.directory / "plates.npy"
+        self.plates = np.load(plates, mmap_mode="r") if plates.exists() else None
+        with np.load(self.directory / "pca.npz") as pca:
+            self.pca = {k: pca[k] for k in pca.files}
+
+    @property
+    def views(self) -> list[str]:
+        return list(self.info["views"])
+
+    @property
+    def grid(self) -> tuple[int, int]:
+        rows, cols = self.info["grid"]
+        return int(rows), int(cols)
+
+    @property
+    def size(self) -> tuple[int, int]:
+        w, h = self.info["size"]
+        return int(w), int(h)
+
+    @property
+    def subjects(self) -> list[int]:
+        return list(self.info["subjects"])
+
+    @property
+    def prototypes(self) -> int:
+        return int(self.shapes.shape[1])
+
+    def view_index(self, view: str) -> int:
+        try:
+            return self.views.index(view)
+        except ValueError:
+            raise ConfigError(f"view {view!r} is not in the model (views {self.views[0]}..{self.views[-1]})") from None
+
+    def view_box(self, index: int) -> tuple[int, int, int, int]:
+        """(y0, y1, x0, x1): the part of view `index` that matters for synthesis, the average's silhouette grown by
+        BOX_MARGIN_PX (outside it textures carry no weight)."""
+        boxes = self.__dict__.setdefault("_boxes", {})
+        if index not in boxes:
+            mask = np.asarray(self.average_mask[index])
+            h, w = mask.shape
+            ys, xs = np.nonzero(mask)
+            if len(ys) == 0:
+                boxes[index] = (0, h, 0, w)
+            else:
+                m = BOX_MARGIN_PX
+                boxes[index] = (
+                    max(0, int(ys.min()) - m),
+                    min(h, int(ys.max()) + m + 1),
+                    max(0, int(xs.min()) - m),
+                    min(w, int(xs.max()) + m + 1),
+                )
+        return boxes[index]
+
+    def view_shape(self, index: int, c: np.ndarray) -> np.ndarray:
+        """sum_i c_i S_i at view `index`: (H, W, 2), computed inside view_box and continued to the edges outside."""
+        y0, y1, x0, x1 = self.view_box(index)
+        part = np.tensordot(np.asarray(c, np.float32), self.shapes[index, :, y0:y1, x0:x1], axes=1)
+        h, w = self.average_mask.shape[1:]
+        return cv2.copyMakeBorder(part, y0, h - y1, x0, w - x1, cv2.BORDER_REPLICATE)
+
+    def view_texture(self, index: int, b: np.ndarray) -> np.ndarray:
+        """sum_i b_i T_i at view `index`: (H, W, 3), 0 outside view_box."""
+        y0, y1, x0, x1 = self.view_box(index)
+        h, w = self.average_mask.shape[1:]
+        out = np.zeros((h, w, 3), np.float32)
+        part = np.asarray(self.textures[index, :, y0:y1, x0:x1], np.float32)
+        out[y0:y1, x0:x1] = np.tensordot(np.asarray(b, np.float32), part, axes=1)
+        return out
+
+    def synthesize_view(
+        self, index: int, b: np.ndarray, c: np.ndarray, texture: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """One view of L = (sum b_i T_i) o (sum c_i S_i): (image (H, W, 3) float32, mask (H, W) bool).
+        texture: an (H, W, 3) texture on the average's grid to use instead of sum b_i T_i."""
+        texture = self.view_texture(index, b) if texture is None else texture
+        image, weight = forward_warp(texture, self.view_shape(index, c), np.asarray(self.average_mask[index]))
+        mask = weight > 0.5
+        return np.clip(image, 0, 1) * mask[..., None], mask
+
+    def synthesize(
+        self, b: np.ndarray, c: np.ndarray, texture_at: Callable[[int], np.ndarray] | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Every view: images (V, H, W, 3) float32, masks (V, H, W) bool. texture_at(index): the texture per view
+        (default sum b_i T_i)."""
+        pairs = [
+            self.synthesize_view(i, b, c, None if texture_at is None else texture_at(i)) for i in range(len(self.views))
+        ]
+        return np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
+
+    def neighbour_flow(self, index: int, d_row: int, d_col: int) -> np.ndarray:
+        """The average's flow from view `index` to its neighbour (d_row, d_col), both in -1..1: (H, W, 2)."""
+        return np.asarray(self.interview[index, NEIGHBOURS.index((d_row, d_col))])
+
+    def path_flow(self, source: str, target: str) -> np.ndarray:
+        """Flow from the average's view `source` to its view `target` (H, W, 2), chained through neighbours
+        (diagonal steps first, then straight): the pixel x of `source` corresponds to x + flow(x) in `target`."""
+        from pipeline.lightfield import view_position
+        from pipeline.warp import compose
+
+        (r, c), (tr, tc) = view_position(source), view_position(target)
+        if (r, c) == (tr, tc):
+            w, h = self.size
+            return np.zeros((h, w, 2), np.float32)
+        dr, dc = int(np.sign(tr - r)), int(np.sign(tc - c))
+        step = self.neighbour_flow(self.view_index(source), dr, dc)
+        return compose(step, self.path_flow(f"r{r + dr}c{c + dc}", target))
+
+    def path_flows_to(self, target: str) -> list[np.ndarray]:
+        """path_flow(view, target) for every view (index order), built outward from `target` so each view costs one
+        composition (the same chains as path_flow: diagonal steps first, then straight)."""
+        from pipeline.lightfield import view_position
+        from pipeline.warp import compose
+
+        tr, tc = view_position(target)
+        w, h = self.size
+        flows: dict[tuple[int, int], np.ndarray] = {(tr, tc): np.zeros((h, w, 2), np.float32)}
+        rows, cols = self.grid
+        # by distance from the target: a view's first step leads to a view one step closer, already done
+        order = sorted(
+            ((r, c) for r in range(rows) for c in range(cols)), key=lambda p: max(abs(p[0] - tr), abs(p[1] - tc))
+        )
+        for r, c in order:
+            if (r, c) in flows:
+                continue
+            dr, dc = int(np.sign(tr - r)), int(np.sign(tc - c))
+            step = self.neighbour_flow(self.view_index(f"r{r}c{c}"), dr, dc)
+            flows[r, c] = compose(step, flows[r + dr, c + dc])
+        return [flows[view_position(v)] for v in self.views]
+
+    def prototype_view(self, index: int, prototype: int) -> tuple[np.ndarray, np.ndarray]:
+        """Prototype `prototype` re-synthesised at view `index` (its own b = c = unit vector)."""
+        unit = np.zeros(self.prototypes, np.float32)
+        unit[prototype] = 1
+        return self.synthesize_view(index, unit, unit)

@@ -1,0 +1,251 @@
+"""The light field morphable model end to end on real sim captures: build (bootstrap per view), model directory,
+match a held-out person, infer every view; the dask path; bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from capture.store import CaptureStore
+from pipeline.evaluate import masked_psnr
+from pipeline.lightfield import capture_views, load_view
+from pipeline.match import match_image
+from pipeline.model import BuildSettings, LightFieldModel, ModelError, build_model
+from rig.cli.capture_cmd import run_capture
+from rig.cli.model_cmd import latest_background, latest_captures, parse_subjects
+from rig.errors import ConfigError, StorageError
+
+SIZE = (160, 120)
+RIG_TOML = """
+[rig]
+name = "model-test"
+rows = 2
+cols = 3
+[cameras]
+width = 160
+height = 120
+[sim]
+column_spacing_m = 0.08
+row_spacing_m = 0.08
+"""
+TRAINING = [1, 2, 3, 4, 5]
+HELD_OUT = 6
+
+
+@pytest.fixture(scope="module")
+def sim_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("lfmm") / "data"
+    rig = root.parent / "rig.toml"
+    rig.write_text(RIG_TOML)
+    for subject in [*TRAINING, HELD_OUT]:
+        run_capture(subject, root, rig, None, "person", None, True)
+    run_capture(None, root, rig, None, "person", None, True, background=True)
+    return root
+
+
+@pytest.fixture(scope="module")
+def training(sim_root: Path) -> tuple[list, object]:
+    store = CaptureStore(sim_root)
+    try:
+        return latest_captures(store, TRAINING), latest_background(store)
+    finally:
+        store.close()
+
+
+@pytest.fixture(scope="module")
+def model(sim_root: Path, training) -> LightFieldModel:
+    captures, background = training
+    directory = build_model(
+        captures, sim_root / "models" / "m1", BuildSettings(size=SIZE), background=background, workers=2
+    )
+    return LightFieldModel(directory)
+
+
+def held_out(sim_root: Path):
+    store = CaptureStore(sim_root)
+    try:
+        return latest_captures(store, [HELD_OUT])[0]
+    finally:
+        store.close()
+
+
+def test_model_directory(model: LightFieldModel) -> None:
+    info = model.info
+    assert info["format_version"] == 1 and info["subjects"] == TRAINING
+    assert info["views"] == ["r0c0", "r0c1", "r0c2", "r1c0", "r1c1", "r1c2"] and info["grid"] == [2, 3]
+    assert info["size"] == list(SIZE) and info["flow_method"] == "dis" and info["mask_source"] == "segment"
+    assert info["software"]["version"]
+    assert model.shapes.shape == (6, 5, 120, 160, 2) and model.textures.shape == (6, 5, 120, 160, 3)
+    assert isinstance(model.shapes, np.memmap)  # loaded lazily
+    # Algorithm 1: every view converged under the paper's limit, the change logged per iteration
+    bootstrap = info["bootstrap"]
+    assert bootstrap["all_converged"]
+    for log in bootstrap["views"].values():
+        assert log["changes"][-1] < 0.01 <= max(log["changes"]) and len(log["changes"]) == log["iterations"]
+    assert 1 <= info["pca"]["shape_components"] <= 4
+
+
+def test_prototypes_are_reproduced(model: LightFieldModel, training) -> None:
+    """The model's own subject, b = c = e_k, gives back its capture: shapes and textures are consistent."""
+    captures, _ = training
+    gaps = []
+    for k in range(len(captures)):
+        for index, view in enumerate(model.views):
+            image, mask = model.prototype_view(index, k)
+            true_image, true_mask = load_view(captures[k], view, SIZE, mask_source="truth")
+            average = masked_psnr(true_image, true_mask, model.average[index], model.average_mask[index])
+            gaps.append(masked_psnr(true_image, true_mask, image, mask) - average)
+    # measured: every view of every prototype above the average light field, by 2.2 dB at least, 7.5 dB on average
+    # (17-26 dB against 13-17 dB; the silhouette's edge pixels dominate what is left at 160x120)
+    assert min(gaps) > 1.0 and np.mean(gaps) > 5.0, gaps
+
+
+def test_match_held_out_person(model: LightFieldModel, sim_root: Path) -> None:
+    person = held_out(sim_root)
+    raw = cv2.imread(str(person.image["r1c1"]))
+    result = match_image(model, raw)
+    assert result.view == "r1c1"  # pose by least MSE
+    assert not result.low_confidence, result.reasons
+    assert result.images.shape == (6, 120, 160, 3)
+    assert abs(result.b.sum() - 1) < 1e-6 and abs(result.c.sum() - 1) < 1e-6
+    gains = []
+    for index, view in enumerate(model.views):
+        if view == "r1c1":
+            continue
+        truth, true_mask = load_view(person, view, SIZE, mask_source="truth")
+        ours = masked_psnr(truth, true_mask, result.images[index], result.masks[index])
+        average = masked_psnr(truth, true_mask, model.average[index], model.average_mask[index])
+        gains.append(ours - average)
+    # the inferred views beat the average light field by several dB (measured 6-8 dB)
+    assert min(gains) > 3, gains
+
+
+def test_no_person_is_flagged(model: LightFieldModel, training) -> None:
+    _, background = training
+    plate = cv2.imread(str(background.image["r0c1"]))
+    result = match_image(model, plate, synthesize=False)
+    assert result.low_confidence and "no subject" in " ".join(result.reasons)
+
+
+def test_bad_inputs(model: LightFieldModel, sim_root: Path, training, tmp_path: Path) -> None:
+    captures, background = training
+    with pytest.raises(ModelError, match="at least 3 subjects"):
+        build_model(captures[:2], tmp_path / "m", BuildSettings(size=SIZE), background=background)
+    with pytest.raises(ModelError, match="aspect ratio"):
+        match_image(model, np.zeros((100, 100, 3), np.uint8))
+    with pytest.raises(ModelError, match="background capture"):
+        build_model(captures, tmp_path / "m", BuildSettings(size=SIZE), background=None)
+    with pytest.raises(StorageError, match="never overwritten"):
+        build_model(captures, model.directory, BuildSettings(size=SIZE), background=background)
+    # a capture with a view missing from its frameset: named
+    broken = tmp_path / "broken"
+    shutil.copytree(captures[0].capture_dir, broken)
+    manifest = json.loads((broken / "manifest.json").read_text())
+    del manifest["framesets"][0]["views"]["r0c2"]
+    (broken / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(StorageError, match="r0c2"):
+        capture_views(broken)
+    with pytest.raises(ConfigError, match="subject id or a range"):
+        parse_subjects("1-x")
+
+
+def test_other_rig_layout_refused(sim_root: Path, training, tmp_path: Path) -> None:
+    captures, background = training
+    rig = tmp_path / "rig.toml"
+    rig.write_text(RIG_TOML.replace("cols = 3", "cols = 2"))
+    other = run_capture(7, sim_root, rig, None, "person", None, True)
+    with pytest.raises(ModelError, match="views differ"):
+        build_model(
+            [*captures, capture_views(other["capture_dir"])],
+            tmp_path / "m",
+            BuildSettings(size=SIZE),
+            background=background,
+        )
+
+
+def test_dask_build_equals_local(model: LightFieldModel, training, tmp_path: Path) -> None:
+    distributed = pytest.importorskip("distributed")
+    captures, background = training
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        directory = build_model(
+            captures,
+            tmp_path / "dask",
+            BuildSettings(size=SIZE),
+            background=background,
+            scheduler=cluster.scheduler_address,
+        )
+    remote = LightFieldModel(directory)
+    assert remote.info["scheduler"] == cluster.scheduler_address
+    for name in ("average", "average_mask", "shapes", "textures", "coverage", "interview", "plates"):
+        assert np.array_equal(getattr(remote, name), getattr(model, name)), name
+    assert remote.info["bootstrap"]["views"] == model.info["bootstrap"]["views"]
+
+
+def test_cli_build_and_match(sim_root: Path, tmp_path: Path) -> None:
+    """`rig model build` then `rig match` as an operator runs them (real subprocesses)."""
+    import subprocess
+    import sys
+
+    def rig(*args: str) -> dict:
+        process = subprocess.run(
+            [sys.executable, "-m", "rig", *args, "--json"], capture_output=True, text=True, cwd=tmp_path, timeout=300
+        )
+        assert process.returncode == 0, process.stderr
+        return json.loads(process.stdout.strip().splitlines()[-1])
+
+    built = rig("model", "build", "--subjects", "1-5", "--data", str(sim_root), "--size", "160x120", "--workers", "2")
+    model_dir = Path(built["model_dir"])
+    assert model_dir.parent == sim_root / "models" and built["subjects"] == TRAINING and built["all_converged"]
+    person = held_out(sim_root)
+    out = tmp_path / "match"
+    matched = rig("match", str(person.image["r0c2"]), "--model", str(model_dir), "--out", str(out))
+    assert matched["pose"]["view"] == "r0c2" and not matched["low_confidence"]
+    written = sorted(p.name for p in (out / "views").glob("r*c*.png") if not p.name.endswith(".mask.png"))
+    assert written == [f"{v}.png" for v in ["r0c0", "r0c1", "r0c2", "r1c0", "r1c1", "r1c2"]]
+    document = json.loads((out / "match.json").read_text())
+    assert len(document["b"]) == len(document["c"]) == 5 and document["timings_s"]["total"] > 0
+    # render the match from between the views, and a traversal between two subjects
+    view = rig(
+        "render",
+        "view",
+        "--model",
+        str(model_dir),
+        "--out",
+        str(tmp_path / "v.png"),
+        "--row",
+        "0.5",
+        "--col",
+        "1.5",
+        "--match",
+        str(out),
+    )
+    rendered = cv2.imread(view["out"])
+    assert rendered.shape == (120, 160, 3) and rendered.max() > 50
+    video = rig(
+        "render",
+        "traversal",
+        "--model",
+        str(model_dir),
+        "--out",
+        str(tmp_path / "t.mp4"),
+        "--subjects",
+        "1,3",
+        "--frames",
+        "12",
+    )
+    capture = cv2.VideoCapture(video["out"])
+    assert int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) == 12
+    capture.release()
+    # a subject without a capture: one clear line, exit 1
+    process = subprocess.run(
+        [sys.executable, "-m", "rig", "model", "build", "--subjects", "1-5,40", "--data", str(sim_root)],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+    )
+    assert process.returncode == 1 and "subject(s) 40" in process.stderr and "Traceback" not in process.stderr

@@ -99,6 +99,17 @@ def prepare_image(model: LightFieldModel, image: np.ndarray) -> np.ndarray:
     return resize_image(np.asarray(image, np.float32), (w, h))
 
 
+def corrected(model: LightFieldModel, image: np.ndarray, index: int) -> np.ndarray:
+    """The input as camera `index` would give it after the model's colour correction (none when the model has none
+    for that view): value' = gain * value + offset per BGR channel, [0, 1] units."""
+    correction = (model.info.get("color") or {}).get(model.views[index])
+    if not correction:
+        return image
+    gain = np.asarray(correction["gain_bgr"], np.float32)
+    offset = np.asarray(correction["offset_bgr"], np.float32)
+    return np.clip(image * gain + offset, 0, 1)
+
+
 def _segment_against(model: LightFieldModel, image: np.ndarray, index: int) -> np.ndarray:
     from pipeline.segment import segment
 
@@ -134,13 +145,14 @@ def estimate_pose(
     cache = model.__dict__.setdefault("_pose_features", {})
     given = None if mask is None else pose_features(masked(image, mask))
     for index, view in enumerate(model.views):
-        m = mask if mask is not None else _segment_against(model, image, index) if model.plates is not None else None
+        as_seen = corrected(model, image, index)  # the plates and the average are colour-corrected
+        m = mask if mask is not None else _segment_against(model, as_seen, index) if model.plates is not None else None
         if m is None:
             raise ModelError("this model has no background plates: give the input's mask (--mask FILE)")
         masks[index] = m
         if index not in cache:
             cache[index] = pose_features(np.asarray(model.average[index]))
-        features = given if given is not None else pose_features(masked(image, m))
+        features = given if given is not None else pose_features(masked(as_seen, m))
         errors[view] = float(np.mean((features - cache[index]) ** 2))
     best = min(errors, key=errors.get)
     index = model.views.index(best)
@@ -245,8 +257,11 @@ def match_image(
         index, errors, novel_mask = estimate_pose(model, novel, small_mask)
     else:
         index = model.view_index(view)
-        novel_mask = small_mask if small_mask is not None else _segment_against(model, novel, index)
+        novel_mask = (
+            small_mask if small_mask is not None else _segment_against(model, corrected(model, novel, index), index)
+        )
         errors = {}
+    novel = corrected(model, novel, index)
     position = refine_pose(model, novel, novel_mask, index, errors) if errors else None
     t_pose = time.perf_counter()
     reasons: list[str] = []

@@ -299,6 +299,7 @@ def build_model(
         "pca": {k: v for k, v in pca.items() if not isinstance(v, np.ndarray)},
         "calibration_id": calibration_id,
         "color_corrected": bool(color),
+        "color": {view: dict(color[view]) for view in views if view in color},
         "background_capture": background.capture_id if background is not None else None,
         "timings_s": {
             "total": round(time.perf_counter() - started, 2),

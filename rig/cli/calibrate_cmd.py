@@ -104,6 +104,11 @@ def run_calibration_solve(
         color, color_problem = _color_correction(Path(capture_dirs[0]), spec, result.reference)
     if color is not None:
         document["color"] = color
+        if color_problem:
+            document["warnings"] = [
+                *document["warnings"],
+                f"no colour correction for {', '.join(color['uncorrected'])}: {color_problem}",
+            ]
     else:
         document["warnings"] = [*document["warnings"], f"no colour correction: {color_problem}"]
     if capture_dirs:
@@ -146,13 +151,27 @@ def _color_correction(capture_dir: Path, spec: Any, reference: str) -> tuple[dic
 
     frameset = read_manifest(capture_dir)["framesets"][0]
     samples = {}
-    try:
-        for view, entry in frameset["views"].items():
-            image = cv2.imread(str(capture_dir / entry["path"]), cv2.IMREAD_COLOR)
+    problems = []
+    for view, entry in frameset["views"].items():
+        image = cv2.imread(str(capture_dir / entry["path"]), cv2.IMREAD_COLOR)
+        try:
             samples[view] = square_samples(image, detect_board(image, spec), spec, view)
-        return color_json(fit_gain_offset(samples, reference), reference), None
-    except ColorCalibrationError as exc:
-        return None, str(exc)
+        except ColorCalibrationError as exc:
+            problems.append(str(exc))
+    if reference not in samples:
+        return None, "; ".join(problems) or f"the reference camera {reference} has no colour samples"
+    # camera by camera, so one camera whose whites clip (or that missed the board) leaves the others corrected
+    corrections = {}
+    for view in samples:
+        try:
+            corrections.update(fit_gain_offset({view: samples[view], reference: samples[reference]}, reference))
+        except ColorCalibrationError as exc:
+            problems.append(str(exc))
+    document = color_json({v: corrections[v] for v in samples if v in corrections}, reference)
+    if problems:
+        document["uncorrected"] = sorted(set(frameset["views"]) - set(document["cameras"]))
+        return document, "; ".join(problems)
+    return document, None
 
 
 def _compare_with_truth(capture_dir: Path, result: Any, color_document: dict | None = None) -> dict[str, float] | None:

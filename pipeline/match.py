@@ -11,10 +11,11 @@
    least squares over all prototypes), "pca" (the model's principal components with a Gaussian prior by their
    eigenvalues), and "lm" (the pca solution, then the texture refined by Levenberg-Marquardt on the paper's
    objective, equation 4, in the novel image's frame: the synthesised view against the image).
-4. Synthesis of every view with b and c. Beyond the paper (`transfer_detail`, on by default): what the model's
-   texture misses of the image at its view (T_novel - sum b_i T_i, where the image sees the subject) is carried to
-   every other view along the average light field's inter-view correspondences and added to that view's texture,
-   so the inferred views keep the person's own details (moles, eyebrows, glasses) instead of the prototypes' blend.
+4. Synthesis of every view with b and c. Beyond the paper (`transfer_detail`, on by default): what the model misses
+   of the image at its view — texture T_novel - sum b_i T_i where the image sees the subject, and shape S_novel -
+   sum c_i S_i (continued smoothly outside) — is carried to every other view along the average light field's
+   inter-view correspondences and added to that view's texture and shape, so the inferred views keep the person's own
+   details (moles, eyebrows, glasses) and outline instead of the prototypes' blend.
 
 The result carries a confidence check: an image with (almost) no subject, or whose synthesised view stays far from
 it, is flagged `low_confidence` with the reason, never returned as a silent guess.
@@ -141,27 +142,40 @@ def estimate_pose(
     """(view index, pose error per view, the image's mask at that view): least MSE against the average light
     field's views, on the pose features."""
     errors: dict[str, float] = {}
-    masks: dict[int, np.ndarray] = {}
     cache = model.__dict__.setdefault("_pose_features", {})
-    given = None if mask is None else pose_features(masked(image, mask))
-    for index, view in enumerate(model.views):
-        as_seen = corrected(model, image, index)  # the plates and the average are colour-corrected
-        m = mask if mask is not None else _segment_against(model, as_seen, index) if model.plates is not None else None
-        if m is None:
+    if mask is None:
+        if model.plates is None:
             raise ModelError("this model has no background plates: give the input's mask (--mask FILE)")
-        masks[index] = m
+        plate_index = nearest_plate(model, image)
+        mask = _segment_against(model, corrected(model, image, plate_index), plate_index)
+    for index, view in enumerate(model.views):
         if index not in cache:
             cache[index] = pose_features(np.asarray(model.average[index]))
-        features = given if given is not None else pose_features(masked(as_seen, m))
+        features = pose_features(masked(corrected(model, image, index), mask))
         errors[view] = float(np.mean((features - cache[index]) ** 2))
     best = min(errors, key=errors.get)
-    index = model.views.index(best)
-    if mask is None:
-        # an image of the empty rig segments to nothing against its own view's plate (and to noise elsewhere)
-        emptiest = min(range(len(model.views)), key=lambda i: masks[i].sum())
-        if masks[emptiest].sum() < MIN_SUBJECT_SHARE * np.asarray(model.average_mask[emptiest]).sum():
-            return emptiest, errors, masks[emptiest]
-    return index, errors, masks[index]
+    return model.views.index(best), errors, mask
+
+
+# [0, 1]: a pixel matches a plate within this in every channel, at half the working size. Measured on the default
+# rig (2 people x 48 views, no colour correction): 0.005 and 0.01 pick the right plate for every view, 0.02 for 90 %
+# at 160x120 (neighbouring cameras see nearly the same backdrop), the median difference for 98 %.
+PLATE_MATCH_TOLERANCE = 0.01
+
+
+def nearest_plate(model: LightFieldModel, image: np.ndarray) -> int:
+    """The view whose background plate the image's background matches: the plate that the most pixels (at half the
+    working size) equal within PLATE_MATCH_TOLERANCE. Behind the person the right plate matches to the noise, while
+    another camera's plate differs a little everywhere (its view of the backdrop, its colour response). The image is
+    then segmented once, against that plate."""
+    w, h = model.size
+    small = (max(w // 2, 8), max(h // 2, 8))
+    matches = []
+    for index in range(len(model.views)):
+        plate = cv2.resize(np.asarray(model.plates[index], np.float32) / 255.0, small, interpolation=cv2.INTER_AREA)
+        seen = cv2.resize(corrected(model, image, index), small, interpolation=cv2.INTER_AREA)
+        matches.append(float((np.abs(seen - plate) < PLATE_MATCH_TOLERANCE).all(axis=2).mean()))
+    return int(np.argmax(matches))
 
 
 def refine_pose(
@@ -303,10 +317,10 @@ def match_image(
     if residual > MAX_RESIDUAL_RMS:
         reasons.append(f"the synthesised view differs from the image by {residual:.3f} RMS (limit {MAX_RESIDUAL_RMS})")
     if synthesize:
-        texture_at = None
+        texture_at = shape_at = None
         if transfer_detail:
-            texture_at = detail_transfer(model, index, texture, weight * average_mask, b)
-        images, masks = model.synthesize(b, c, texture_at)
+            texture_at, shape_at = detail_transfer(model, index, texture, weight * average_mask, flow, b, c)
+        images, masks = model.synthesize(b, c, texture_at, shape_at)
     else:
         images = masks = np.zeros((0,))
     t_end = time.perf_counter()
@@ -333,21 +347,51 @@ def match_image(
     )
 
 
+SHAPE_FILL_SIGMA_PX = 8.0
+
+
+def _smooth_fill(field: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """`field` (H, W, C) kept where `valid`, continued smoothly elsewhere (normalised Gaussian convolution)."""
+    w = valid.astype(np.float32)
+    spread = cv2.GaussianBlur(field * w[..., None], (0, 0), SHAPE_FILL_SIGMA_PX)
+    weight = cv2.GaussianBlur(w, (0, 0), SHAPE_FILL_SIGMA_PX)[..., None]
+    filled = spread / np.maximum(weight, 1e-6) * (weight > 1e-3)
+    return np.where(valid[..., None], field, filled).astype(np.float32)
+
+
 def detail_transfer(
-    model: LightFieldModel, index: int, texture: np.ndarray, weight: np.ndarray, b: np.ndarray
-) -> Callable[[int], np.ndarray]:
-    """texture_at(view index) for synthesis: sum b_i T_i at that view plus the residual of the image's texture
-    (`texture` with validity `weight`, on view `index`'s grid) carried there by the average's path flow."""
-    residual = (texture - model.view_texture(index, b)) * (weight > 0.5)[..., None]
+    model: LightFieldModel,
+    index: int,
+    texture: np.ndarray,
+    weight: np.ndarray,
+    shape: np.ndarray,
+    b: np.ndarray,
+    c: np.ndarray,
+) -> tuple[Callable[[int], np.ndarray], Callable[[int], np.ndarray]]:
+    """(texture_at, shape_at)(view index) for synthesis: sum b_i T_i and sum c_i S_i at that view plus what the
+    model leaves unexplained at the image's view (`texture` and `shape` = the image's T_novel and S_novel on view
+    `index`'s grid, `weight` their validity), carried there along the average's correspondences. At the image's own
+    view this gives back the image; nearby views inherit its details and its exact outline, far ones the model."""
+    valid = weight > 0.5
+    texture_residual = (texture - model.view_texture(index, b)) * valid[..., None]
+    shape_residual = _smooth_fill(shape - model.view_shape(index, c), valid)
     paths = model.path_flows_to(model.views[index])
+    maps = {}
+
+    def carried(field: np.ndarray, target: int) -> np.ndarray:
+        if target == index:
+            return field
+        if target not in maps:
+            maps[target] = flow_map(paths[target])
+        return sample(field, maps[target])
 
     def texture_at(target: int) -> np.ndarray:
-        base = model.view_texture(target, b)
-        if target == index:
-            return base + residual
-        return base + sample(residual, flow_map(paths[target]))
+        return model.view_texture(target, b) + carried(texture_residual, target)
 
-    return texture_at
+    def shape_at(target: int) -> np.ndarray:
+        return model.view_shape(target, c) + carried(shape_residual, target)
+
+    return texture_at, shape_at
 
 
 def _refine_texture(

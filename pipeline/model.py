@@ -433,22 +433,40 @@ class LightFieldModel:
         return out
 
     def synthesize_view(
-        self, index: int, b: np.ndarray, c: np.ndarray, texture: np.ndarray | None = None
+        self,
+        index: int,
+        b: np.ndarray,
+        c: np.ndarray,
+        texture: np.ndarray | None = None,
+        shape: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """One view of L = (sum b_i T_i) o (sum c_i S_i): (image (H, W, 3) float32, mask (H, W) bool).
-        texture: an (H, W, 3) texture on the average's grid to use instead of sum b_i T_i."""
+        texture / shape: an (H, W, 3) texture / (H, W, 2) shape on the average's grid to use instead of sum b_i T_i
+        / sum c_i S_i."""
         texture = self.view_texture(index, b) if texture is None else texture
-        image, weight = forward_warp(texture, self.view_shape(index, c), np.asarray(self.average_mask[index]))
+        shape = self.view_shape(index, c) if shape is None else shape
+        image, weight = forward_warp(texture, shape, np.asarray(self.average_mask[index]))
         mask = weight > 0.5
         return np.clip(image, 0, 1) * mask[..., None], mask
 
     def synthesize(
-        self, b: np.ndarray, c: np.ndarray, texture_at: Callable[[int], np.ndarray] | None = None
+        self,
+        b: np.ndarray,
+        c: np.ndarray,
+        texture_at: Callable[[int], np.ndarray] | None = None,
+        shape_at: Callable[[int], np.ndarray] | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Every view: images (V, H, W, 3) float32, masks (V, H, W) bool. texture_at(index): the texture per view
-        (default sum b_i T_i)."""
+        """Every view: images (V, H, W, 3) float32, masks (V, H, W) bool. texture_at(index) / shape_at(index): the
+        texture / shape per view (default sum b_i T_i / sum c_i S_i)."""
         pairs = [
-            self.synthesize_view(i, b, c, None if texture_at is None else texture_at(i)) for i in range(len(self.views))
+            self.synthesize_view(
+                i,
+                b,
+                c,
+                None if texture_at is None else texture_at(i),
+                None if shape_at is None else shape_at(i),
+            )
+            for i in range(len(self.views))
         ]
         return np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
 

@@ -150,6 +150,7 @@ def run_model_build(
     finally:
         store.close()
     return {
+        "ok": True,
         "model_dir": str(directory),
         "model_id": directory.name,
         "subjects": subjects,
@@ -202,4 +203,4 @@ def run_match(
     if out.exists():
         out.rmdir()
     partial.rename(out)
-    return {"out": str(out), **{k: document[k] for k in ("pose", "low_confidence", "reasons", "timings_s")}}
+    return {"ok": True, "out": str(out), **{k: document[k] for k in ("pose", "low_confidence", "reasons", "timings_s")}}

@@ -200,7 +200,8 @@ def test_cli_build_and_match(sim_root: Path, tmp_path: Path) -> None:
 
     built = rig("model", "build", "--subjects", "1-5", "--data", str(sim_root), "--size", "160x120", "--workers", "2")
     model_dir = Path(built["model_dir"])
-    assert model_dir.parent == sim_root / "models" and built["subjects"] == TRAINING and built["all_converged"]
+    assert built["ok"] and model_dir.parent == sim_root / "models" and built["subjects"] == TRAINING
+    assert built["all_converged"]
     person = held_out(sim_root)
     out = tmp_path / "match"
     matched = rig("match", str(person.image["r0c2"]), "--model", str(model_dir), "--out", str(out))
@@ -249,3 +250,17 @@ def test_cli_build_and_match(sim_root: Path, tmp_path: Path) -> None:
         cwd=tmp_path,
     )
     assert process.returncode == 1 and "subject(s) 40" in process.stderr and "Traceback" not in process.stderr
+
+
+def test_mixed_resolutions_refused(sim_root: Path, training, tmp_path: Path) -> None:
+    captures, background = training
+    rig = tmp_path / "rig.toml"
+    rig.write_text(RIG_TOML.replace("width = 160", "width = 200").replace("height = 120", "height = 150"))
+    other = run_capture(8, sim_root, rig, None, "person", None, True)
+    with pytest.raises(ModelError, match=r"mixed resolutions \(160x120: .*; 200x150: "):
+        build_model(
+            [*captures, capture_views(other["capture_dir"])],
+            tmp_path / "m",
+            BuildSettings(size=SIZE),
+            background=background,
+        )

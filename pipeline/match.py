@@ -34,7 +34,7 @@ import numpy as np
 from pipeline.bootstrap import masked
 from pipeline.lightfield import resize_image, resize_mask
 from pipeline.model import LightFieldModel, ModelError
-from pipeline.warp import backward_warp, compose, flow_map, invert_flow, sample
+from pipeline.warp import backward_warp, flow_map, invert_flow, sample
 
 SOLVERS = ("linear", "pca", "lm")
 DEFAULT_SOLVER = "lm"
@@ -316,10 +316,11 @@ def match_image(
     residual = float(np.sqrt(np.mean((synthesized[both] - novel[both]) ** 2))) if both.any() else float("inf")
     if residual > MAX_RESIDUAL_RMS:
         reasons.append(f"the synthesised view differs from the image by {residual:.3f} RMS (limit {MAX_RESIDUAL_RMS})")
-    if synthesize and transfer_detail:
-        images, masks = synthesize_from_image(model, index, novel, novel_mask, flow, weight * average_mask, b, c)
-    elif synthesize:
-        images, masks = model.synthesize(b, c)
+    if synthesize:
+        texture_at = shape_at = None
+        if transfer_detail:
+            texture_at, shape_at = detail_transfer(model, index, texture, weight * average_mask, flow, b, c)
+        images, masks = model.synthesize(b, c, texture_at, shape_at)
     else:
         images = masks = np.zeros((0,))
     t_end = time.perf_counter()
@@ -391,45 +392,6 @@ def detail_transfer(
         return model.view_shape(target, c) + carried(shape_residual, target)
 
     return texture_at, shape_at
-
-
-def synthesize_from_image(
-    model: LightFieldModel,
-    index: int,
-    image: np.ndarray,
-    image_mask: np.ndarray,
-    flow: np.ndarray,
-    weight: np.ndarray,
-    b: np.ndarray,
-    c: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Every view of the matched person, drawn from the image itself. For a pixel z of view v: the matched shape at
-    v (sum c_i S_i plus the image's shape residual carried there, see detail_transfer) inverted gives the average's
-    point x_v behind z; the average's correspondences carry x_v to x on the image's view, and S_novel to the image's
-    pixel; the colour is sampled there once, plus the model's view-dependent change between the two views (sum b_i
-    T_i at v minus at the image's view, carried to x_v), and the mask is the image's own, sampled the same way, inside
-    the average's silhouette moved by the matched shape. At the image's view this is (nearly) the image: measured on
-    a model of 8 people at 320x240, 28.9 dB where synthesising from the model's textures gave 27.4 and without the
-    residuals 21.2; the neighbouring views gain 0.3-0.5 dB over the texture-residual synthesis.
-    Returns images (V, H, W, 3) float32 and masks (V, H, W) bool."""
-    _, shape_at = detail_transfer(model, index, np.zeros_like(image), weight, flow, b, c)
-    paths = model.path_flows_to(model.views[index])
-    source_texture = model.view_texture(index, b)
-    images, masks = [], []
-    for target in range(len(model.views)):
-        behind = invert_flow(shape_at(target))  # z -> x_v
-        to_source = compose(behind, paths[target])  # z -> x on the image's view
-        to_image = compose(to_source, flow)  # z -> the image's pixel
-        colour = sample(image, flow_map(to_image))
-        if target != index:
-            change = model.view_texture(target, b) - sample(source_texture, flow_map(paths[target]))
-            colour = colour + sample(change, flow_map(behind))
-        mask = (sample(image_mask.astype(np.float32), flow_map(to_image)) > 0.5) & (
-            sample(np.asarray(model.average_mask[target], np.float32), flow_map(behind)) > 0.5
-        )
-        images.append(np.clip(colour, 0, 1) * mask[..., None])
-        masks.append(mask)
-    return np.stack(images), np.stack(masks)
 
 
 def _refine_texture(

@@ -135,6 +135,7 @@ def main() -> None:
     per_method = {m: {"psnr": [], "ssim": []} for m in methods}
     by_distance: dict[int, dict[str, list[float]]] = {}
     poses, match_s, low_confidence, build_s = [], [], 0, []
+    match_parts: dict[str, list[float]] = {}
     for fold_index, fold in enumerate(folds):
         if not fold:
             continue
@@ -163,6 +164,8 @@ def main() -> None:
                 given_mask = cv2.imread(str(capture.truth_mask[source]), cv2.IMREAD_GRAYSCALE) > 127
             result = match_image(model, raw, given_mask, solver=args.solver)
             match_s.append(time.perf_counter() - t1)
+            for key, value in result.timings_s.items():
+                match_parts.setdefault(key, []).append(value)
             poses.append(result.view == source)
             low_confidence += int(result.low_confidence)
             s_index = views.index(source)
@@ -220,6 +223,7 @@ def main() -> None:
         "pose_target": 0.95,
         "low_confidence_matches": low_confidence,
         "match_s": stats(match_s),
+        "match_s_by_step": {k: stats(v) for k, v in match_parts.items()},
         "match_target_s": 1.0,
     }
     results["peak_rss_mb"] = round(peak_rss_mb(), 1)

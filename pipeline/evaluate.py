@@ -10,17 +10,21 @@ from pipeline.model import LightFieldModel
 from pipeline.warp import sample
 
 
-def _region(true_mask: np.ndarray, predicted_mask: np.ndarray) -> np.ndarray:
-    return np.asarray(true_mask, bool) | np.asarray(predicted_mask, bool)
+def _on_black(
+    truth: np.ndarray, true_mask: np.ndarray, predicted: np.ndarray, predicted_mask: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Both subjects on black (H, W, 3) float32 and the union of their masks (H, W) bool."""
+    region = np.asarray(true_mask, bool) | np.asarray(predicted_mask, bool)
+    a = np.asarray(truth, np.float32) * np.asarray(true_mask, np.float32)[..., None]
+    b = np.asarray(predicted, np.float32) * np.asarray(predicted_mask, np.float32)[..., None]
+    return a, b, region
 
 
 def masked_psnr(truth: np.ndarray, true_mask: np.ndarray, predicted: np.ndarray, predicted_mask: np.ndarray) -> float:
     """PSNR (dB, peak 1) of the subjects on black, over the union of both masks. Images (H, W, 3) in [0, 1]."""
-    region = _region(true_mask, predicted_mask)
+    a, b, region = _on_black(truth, true_mask, predicted, predicted_mask)
     if not region.any():
         return float("nan")
-    a = np.asarray(truth, np.float32) * np.asarray(true_mask, np.float32)[..., None]
-    b = np.asarray(predicted, np.float32) * np.asarray(predicted_mask, np.float32)[..., None]
     mse = float(np.mean((a[region] - b[region]) ** 2))
     return float(10 * np.log10(1.0 / max(mse, 1e-12)))
 
@@ -29,11 +33,9 @@ def masked_ssim(truth: np.ndarray, true_mask: np.ndarray, predicted: np.ndarray,
     """Mean SSIM (scikit-image, 7x7 window, colour) of the subjects on black, over the union of both masks."""
     from skimage.metrics import structural_similarity
 
-    region = _region(true_mask, predicted_mask)
+    a, b, region = _on_black(truth, true_mask, predicted, predicted_mask)
     if not region.any():
         return float("nan")
-    a = np.asarray(truth, np.float32) * np.asarray(true_mask, np.float32)[..., None]
-    b = np.asarray(predicted, np.float32) * np.asarray(predicted_mask, np.float32)[..., None]
     _, full = structural_similarity(a, b, data_range=1.0, channel_axis=2, full=True)
     return float(full.mean(axis=2)[region].mean())
 

@@ -38,7 +38,15 @@ import numpy as np
 
 from pipeline.bootstrap import DEFAULT_LIMIT, DEFAULT_MAX_ITERATIONS, bootstrap_view, masked
 from pipeline.executor import run_tasks
-from pipeline.lightfield import DEFAULT_SIZE, CaptureViews, grid_shape, load_view, read_image, resize_image
+from pipeline.lightfield import (
+    DEFAULT_SIZE,
+    CaptureViews,
+    grid_shape,
+    load_view,
+    read_image,
+    resize_image,
+    view_position,
+)
 from pipeline.warp import forward_warp
 from rig.errors import ConfigError, RigError, StorageError
 
@@ -253,7 +261,7 @@ def build_model(
     index_of = {v: i for i, v in enumerate(views)}
     inter_tasks = []
     for v in views:
-        r, c = int(v[1 : v.index("c")]), int(v[v.index("c") + 1 :])
+        r, c = view_position(v)
         neighbours = []
         for dr, dc in NEIGHBOURS:
             name = f"r{r + dr}c{c + dc}"
@@ -346,7 +354,7 @@ class LightFieldModel:
         path = self.directory / "model.json"
         if not path.exists():
             partial = self.directory.with_name(self.directory.name + ".partial")
-            hint = " (an unfinished build is at {partial})" if partial.exists() else ""
+            hint = f" (an unfinished build is at {partial})" if partial.exists() else ""
             raise StorageError(f"{self.directory} is not a model directory: no model.json{hint}")
         self.info = json.loads(path.read_text())
         if self.info.get("format_version") != FORMAT_VERSION:
@@ -477,7 +485,6 @@ class LightFieldModel:
     def path_flow(self, source: str, target: str) -> np.ndarray:
         """Flow from the average's view `source` to its view `target` (H, W, 2), chained through neighbours
         (diagonal steps first, then straight): the pixel x of `source` corresponds to x + flow(x) in `target`."""
-        from pipeline.lightfield import view_position
         from pipeline.warp import compose
 
         (r, c), (tr, tc) = view_position(source), view_position(target)
@@ -491,7 +498,6 @@ class LightFieldModel:
     def path_flows_to(self, target: str) -> list[np.ndarray]:
         """path_flow(view, target) for every view (index order), built outward from `target` so each view costs one
         composition (the same chains as path_flow: diagonal steps first, then straight)."""
-        from pipeline.lightfield import view_position
         from pipeline.warp import compose
 
         tr, tc = view_position(target)

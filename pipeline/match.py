@@ -39,6 +39,10 @@ from pipeline.warp import backward_warp, flow_map, invert_flow, sample
 SOLVERS = ("linear", "pca", "lm")
 DEFAULT_SOLVER = "lm"
 RIDGE = 1e-3  # "linear": Tikhonov weight relative to the mean squared singular value
+# "pca": the residual noise per element the prior is weighed against: the flow's error on a sim head between
+# neighbouring cameras is ~0.5 px (bench/flow.py: DIS 0.61 px mean), a texture's ~0.02 (sensor noise plus warping)
+SHAPE_NOISE_PX = 0.5
+TEXTURE_NOISE = 0.02
 MIN_SUBJECT_SHARE = 0.2
 MIN_REGION_PX = 100  # of the average's mask area: smaller means no person in the image
 MAX_RESIDUAL_RMS = 0.12  # [0, 1] grey RMS of the synthesised view against the image, inside the subject
@@ -305,8 +309,8 @@ def match_image(
         b = _affine_solve(t_basis, t_target, RIDGE)
     else:
         pca = model.pca
-        c = _pca_solve(s_basis, s_target, pca["shape_mixing"], pca["shape_eigenvalues"], 0.25)
-        b = _pca_solve(t_basis, t_target, pca["texture_mixing"], pca["texture_eigenvalues"], 0.02**2)
+        c = _pca_solve(s_basis, s_target, pca["shape_mixing"], pca["shape_eigenvalues"], SHAPE_NOISE_PX**2)
+        b = _pca_solve(t_basis, t_target, pca["texture_mixing"], pca["texture_eigenvalues"], TEXTURE_NOISE**2)
     if solver == "lm" and region.sum() >= MIN_REGION_PX:
         b = _refine_texture(model, index, novel, novel_mask, b, c)
     t_solve = time.perf_counter()

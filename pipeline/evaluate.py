@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.model import LightFieldModel
-from pipeline.warp import sample
+from pipeline.warp import flow_map, sample
 
 
 def _on_black(
@@ -46,11 +46,9 @@ def warp_along_average(
     """Baseline: the input image (at view `source`, working size) carried to every view by the average light
     field's correspondences. Returns images (V, H, W, 3), masks (V, H, W)."""
     images, masks = [], []
-    h, w = mask.shape
-    x, y = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
     for flow in model.path_flows_to(source):
-        map_x, map_y = x + flow[..., 0], y + flow[..., 1]
-        warped_mask = sample(np.asarray(mask, np.float32), map_x, map_y) > 0.5
-        images.append(sample(np.asarray(image, np.float32), map_x, map_y) * warped_mask[..., None])
+        mapping = flow_map(flow)
+        warped_mask = sample(np.asarray(mask, np.float32), mapping) > 0.5
+        images.append(sample(np.asarray(image, np.float32), mapping) * warped_mask[..., None])
         masks.append(warped_mask)
     return np.stack(images), np.stack(masks)

@@ -406,16 +406,13 @@ def _refine_texture(
     the Jacobian is the prototypes' textures warped into the image's frame."""
     from scipy.optimize import least_squares
 
-    inverse = invert_flow(model.view_shape(index, c))
-    h, w = novel_mask.shape
-    x, y = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-    map_x, map_y = x + inverse[..., 0], y + inverse[..., 1]
-    support = sample(np.asarray(model.average_mask[index], np.float32), map_x, map_y) > 0.5
+    mapping = flow_map(invert_flow(model.view_shape(index, c)))
+    support = sample(np.asarray(model.average_mask[index], np.float32), mapping) > 0.5
     region = support & novel_mask
     if region.sum() < 50:
         return b
     textures = np.asarray(model.textures[index], np.float32)
-    warped = np.stack([sample(t, map_x, map_y)[region].ravel() for t in textures])  # (n, P)
+    warped = np.stack([sample(t, mapping)[region].ravel() for t in textures])  # (n, P)
     target = novel[region].ravel()
     n = len(b)
     mean = warped.mean(axis=0)

@@ -51,8 +51,8 @@ def latest_captures(store: Any, subjects: list[int]) -> list[Any]:
     for subject in subjects:
         rows = [
             r
-            for r in store.catalog.captures(subject=subject)
-            if r["complete"] and r["kind"] == "lightfield" and (store.root / r["path"]).is_dir()
+            for r in store.catalog.captures(subject=subject, kind="lightfield", complete=True)
+            if (store.root / r["path"]).is_dir()
         ]
         if not rows:
             missing.append(subject)
@@ -71,10 +71,8 @@ def latest_background(store: Any) -> Any | None:
     """The newest complete background (empty rig) capture as CaptureViews, or None."""
     from pipeline.lightfield import capture_views
 
-    for row in store.catalog.captures():
-        if row["kind"] == "background" and row["complete"] and (store.root / row["path"]).is_dir():
-            return capture_views(store.root / row["path"])
-    return None
+    directory = store.latest_background()
+    return None if directory is None else capture_views(directory)
 
 
 def find_calibration(data_root: Path, given: str | None) -> tuple[dict | None, str | None]:
@@ -162,33 +160,23 @@ def run_model_build(
     }
 
 
-def read_input_image(path: Path) -> Any:
-    import cv2
-    import numpy as np
-
-    data = np.fromfile(path, np.uint8) if path.is_file() else None
-    image = cv2.imdecode(data, cv2.IMREAD_COLOR) if data is not None and data.size else None
-    if image is None:
-        raise StorageError(f"cannot read the image {path}")
-    return image
-
-
 def run_match(
     image_path: Path, model_dir: Path, view: str, out: Path, mask_path: Path | None, solver: str
 ) -> dict[str, Any]:
     import cv2
     import numpy as np
 
+    from pipeline.lightfield import read_image
     from pipeline.match import match_image
     from pipeline.model import LightFieldModel
 
     if out.exists() and any(out.iterdir()):
         raise StorageError(f"--out {out} exists and is not empty; matches are never overwritten")
     model = LightFieldModel(model_dir)
-    image = read_input_image(image_path)
+    image = read_image(image_path)
     mask = None
     if mask_path is not None:
-        mask = read_input_image(mask_path)[..., 0] > 127
+        mask = read_image(mask_path)[..., 0] > 127
         if mask.shape != image.shape[:2]:
             raise ConfigError(f"--mask {mask_path}: {mask.shape[::-1]} but the image is {image.shape[1::-1]}")
     result = match_image(model, image, mask, None if view == "auto" else view, solver)

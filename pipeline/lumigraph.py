@@ -361,33 +361,62 @@ def save(lumigraph: Lumigraph, directory: str | Path) -> Path:
     (calibration.json schema, plus `views` (the order) and `depth_scale_m`: one depth unit, DEPTH_SCALE_M unless the
     farthest depth needs a coarser step to fit 16 bits). Returns the directory."""
     directory = Path(directory)
-    scale = _depth_scale(lumigraph.depths)
-    try:
-        (directory / "views").mkdir(parents=True, exist_ok=True)
-        (directory / "mesh.ply").write_bytes(
-            mesh_to_ply(lumigraph.proxy.vertices, lumigraph.proxy.faces, lumigraph.proxy.vertex_colors)
-        )
-        for name, image in zip(lumigraph.names, lumigraph.images, strict=True):
-            (directory / "views" / f"{name}.png").write_bytes(encode_png(image))
-        if lumigraph.depths is not None:
-            (directory / "depth").mkdir(exist_ok=True)
-            for name, depth in zip(lumigraph.names, lumigraph.depths, strict=True):
-                values = depth_to_png(depth * np.float32(DEPTH_SCALE_M / scale))
-                (directory / "depth" / f"{name}.png").write_bytes(encode_png(values, "smooth"))
-        content: dict[str, Any] = {
-            "cameras": {
-                name: camera.to_json() for name, camera in zip(lumigraph.names, lumigraph.cameras, strict=True)
-            },
-            "views": lumigraph.names,
-            "depth_scale_m": scale,
-        }
-        (directory / "cameras.json").write_text(json.dumps(content, indent=1))
-    except OSError as exc:
-        raise StorageError(f"cannot write the lumigraph to {directory}: {exc}") from None
+    scale = depth_scale_for(lumigraph.depths)
+    write_mesh(directory, lumigraph.proxy)
+    for index, (name, image) in enumerate(zip(lumigraph.names, lumigraph.images, strict=True)):
+        depth = None if lumigraph.depths is None else lumigraph.depths[index]
+        write_view(directory, name, image, depth, scale)
+    write_cameras(directory, lumigraph.names, lumigraph.cameras, scale)
     return directory
 
 
-def _depth_scale(depths: list[np.ndarray] | None) -> float:
+def write_mesh(directory: str | Path, mesh: TriangleMesh) -> None:
+    """`directory/mesh.ply`: binary PLY with vertex colours when the mesh has them."""
+    directory = Path(directory)
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        (directory / "mesh.ply").write_bytes(mesh_to_ply(mesh.vertices, mesh.faces, mesh.vertex_colors))
+    except OSError as exc:
+        raise StorageError(f"cannot write {directory / 'mesh.ply'}: {exc}") from None
+
+
+def write_view(
+    directory: str | Path, name: str, image: np.ndarray, depth: np.ndarray | None, depth_scale_m: float
+) -> None:
+    """One view of the stage layout: `views/<name>.png` ((H, W, 3) uint8 BGR) and, with a depth ((H, W) float32,
+    0 = none), `depth/<name>.png` in uint16 units of `depth_scale_m` (from `depth_scale_for`)."""
+    directory = Path(directory)
+    try:
+        (directory / "views").mkdir(parents=True, exist_ok=True)
+        (directory / "views" / f"{name}.png").write_bytes(encode_png(image))
+        if depth is not None:
+            (directory / "depth").mkdir(exist_ok=True)
+            values = depth_to_png(depth * np.float32(DEPTH_SCALE_M / depth_scale_m))
+            (directory / "depth" / f"{name}.png").write_bytes(encode_png(values, "smooth"))
+    except OSError as exc:
+        raise StorageError(f"cannot write view {name} of the lumigraph in {directory}: {exc}") from None
+
+
+def write_cameras(
+    directory: str | Path, names: Sequence[str], cameras: Sequence[CameraModel], depth_scale_m: float
+) -> None:
+    """`directory/cameras.json`: calibration.json's `cameras`, plus `views` (the order) and `depth_scale_m`."""
+    directory = Path(directory)
+    content: dict[str, Any] = {
+        "cameras": {name: camera.to_json() for name, camera in zip(names, cameras, strict=True)},
+        "views": list(names),
+        "depth_scale_m": depth_scale_m,
+    }
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        (directory / "cameras.json").write_text(json.dumps(content, indent=1))
+    except OSError as exc:
+        raise StorageError(f"cannot write {directory / 'cameras.json'}: {exc}") from None
+
+
+def depth_scale_for(depths: Sequence[np.ndarray] | None) -> float:
+    """The depth PNG step (metres, or proxy units) for these depths: DEPTH_SCALE_M, or the next power of ten up when
+    the farthest depth does not fit 16 bits."""
     farthest = max((float(np.nanmax(d, initial=0.0)) for d in depths), default=0.0) if depths else 0.0
     scale = DEPTH_SCALE_M
     while farthest / scale > _UINT16_MAX - 1:
@@ -424,18 +453,19 @@ def load(directory: str | Path) -> Lumigraph:
     mesh_path = directory / "mesh.ply"
     if not mesh_path.is_file():
         raise StorageError(f"{mesh_path} does not exist")
-    images = [_read_png(directory / "views" / f"{name}.png", cv2.IMREAD_COLOR) for name in names]
+    images = [read_png(directory / "views" / f"{name}.png", cv2.IMREAD_COLOR) for name in names]
     depths = None
     if (directory / "depth").is_dir():
         depths = [
-            depth_from_png(_read_png(directory / "depth" / f"{name}.png", cv2.IMREAD_UNCHANGED))
+            depth_from_png(read_png(directory / "depth" / f"{name}.png", cv2.IMREAD_UNCHANGED))
             * (scale / DEPTH_SCALE_M)
             for name in names
         ]
     return Lumigraph(_read_mesh(mesh_path), names, cameras, images, depths)
 
 
-def _read_png(path: Path, flags: int) -> np.ndarray:
+def read_png(path: Path, flags: int) -> np.ndarray:
+    """An image file read with cv2 `flags`; StorageError naming a missing or undecodable file."""
     if not path.is_file():
         raise StorageError(f"{path} does not exist")
     image = cv2.imread(str(path), flags)

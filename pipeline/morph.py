@@ -1,0 +1,297 @@
+"""3D shape and texture morphing of two lumigraphs (seed 001, section 4): the whole run behind `rig morph`.
+
+1. open both lumigraphs (a capture, a saved lumigraph directory or a COLMAP text model) and align them: view i of
+   both has camera K_i (`pipeline.align`);
+2. the morph specification: a correspondence file (checked against both proxies) or automatic proposals;
+3. per view, for every stage α_k = k / (M − 1): the 2D morph of colour and depth (`pipeline.morph2d`), written
+   straight into `DIR/stages/<kk>/views/` and `depth/`. Views are independent: one task per view through the
+   executor (local processes, or dask with a scheduler address), each task doing all stages of its view;
+4. per stage: the morphed depth of every view unprojected into one point cloud, filtered, normals, screened Poisson
+   at one depth for all stages, colour carried to the mesh (`pipeline.reconstruct`), so `DIR/stages/<kk>/` is a
+   complete lumigraph L_α (mesh.ply, views/, depth/, cameras.json; `pipeline.lumigraph.load` reads it);
+5. `DIR/morph.json`: stages, α, the spec used, per-stage point counts and timings. Written last: a morph directory
+   without it is incomplete.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from pipeline import lumigraph as lumigraph_io
+from pipeline.executor import run_tasks
+from pipeline.lumigraph import Lumigraph
+from rig import __version__
+from rig.errors import ConfigError, StorageError
+from rig.geometry.camera import CameraModel
+
+Progress = Callable[[str, int, int], None]  # (phase, done, total)
+
+
+@dataclass(frozen=True)
+class MorphSettings:
+    """stages: M ≥ 2, equally spaced in α from 0 to 1. poisson_depth: the octree depth of screened Poisson (one for
+    all stages). max_pairs: the cap on automatic correspondences. scheduler/workers: see `pipeline.executor`."""
+
+    stages: int = 15
+    poisson_depth: int = 8
+    max_pairs: int = 400
+    scheduler: str | None = None
+    workers: int | None = None
+    seed: int = 0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def alphas(self) -> list[float]:
+        if self.stages < 2:
+            raise ConfigError(f"--stages {self.stages}: a morph needs at least 2 stages (α = 0 and α = 1)")
+        return [k / (self.stages - 1) for k in range(self.stages)]
+
+
+def open_lumigraph(
+    path: str | Path, *, calibration: str | Path | None = None, proxy: str = "auto", scale: float = 1.0
+) -> Lumigraph:
+    """A lumigraph from `path`: a capture directory (manifest.json; built by `pipeline.lumigraph_build`), a saved
+    lumigraph (cameras.json + views/) or a COLMAP text model (cameras.txt + images.txt). StorageError otherwise."""
+    path = Path(path)
+    if (path / "manifest.json").is_file():
+        from pipeline.lumigraph_build import from_capture
+
+        return from_capture(path, calibration=calibration, proxy=proxy, scale=scale)
+    if (path / "cameras.json").is_file():
+        lumigraph = lumigraph_io.load(path)
+    elif (path / "cameras.txt").is_file() and (path / "images.txt").is_file():
+        lumigraph = lumigraph_io.import_colmap(path)
+    else:
+        raise StorageError(
+            f"{path} is neither a capture (manifest.json), a lumigraph (cameras.json, views/) nor a COLMAP text "
+            "model (cameras.txt, images.txt)"
+        )
+    if scale != 1.0:
+        lumigraph = lumigraph_io.resize(lumigraph, scale)
+    return lumigraph if lumigraph.depths is not None else lumigraph_io.render_depth(lumigraph)
+
+
+def morph_spec(source: Lumigraph, target: Lumigraph, correspondences: str | Path, settings: MorphSettings) -> Any:
+    """The MorphSpec: `auto` proposes pairs from image features; a path is loaded and checked against both proxies."""
+    from pipeline.morph_spec import check_spec, load_spec
+
+    if str(correspondences) == "auto":
+        from pipeline.correspondence_auto import auto_correspondences
+
+        return auto_correspondences(source, target, max_pairs=settings.max_pairs, seed=settings.seed)
+    spec = load_spec(correspondences)
+    check_spec(spec, source.proxy, target.proxy)
+    return spec
+
+
+@dataclass
+class _ViewTask:
+    """One view of the aligned lumigraphs, morphed at every α and written into every stage directory."""
+
+    name: str
+    camera: CameraModel
+    source_image: np.ndarray
+    source_depth: np.ndarray
+    target_image: np.ndarray
+    target_depth: np.ndarray
+    spec: Any
+    alphas: list[float]
+    stage_dirs: list[str]
+    depth_scale_m: float
+
+
+def _morph_view_task(task: _ViewTask) -> dict[str, Any]:
+    from pipeline.morph2d import morph_view, prepare_view
+
+    started = time.perf_counter()
+    pairs = prepare_view(task.spec, task.camera, task.source_depth, task.target_depth)
+    prepare_s = time.perf_counter() - started
+    morph_s = save_s = 0.0
+    info: dict[str, Any] = {}
+    for alpha, directory in zip(task.alphas, task.stage_dirs, strict=True):
+        tick = time.perf_counter()
+        result = morph_view(pairs, task.source_image, task.source_depth, task.target_image, task.target_depth, alpha)
+        depth = np.where(result.mask, result.depth, 0).astype(np.float32)
+        image = np.where(result.mask[..., None], result.image, 0).astype(np.uint8)
+        tock = time.perf_counter()
+        lumigraph_io.write_view(directory, task.name, image, depth, task.depth_scale_m)
+        morph_s += tock - tick
+        save_s += time.perf_counter() - tock
+        info = dict(result.info)
+    return {"view": task.name, "prepare_s": prepare_s, "morph_s": morph_s, "save_s": save_s, "info": info}
+
+
+@dataclass
+class _StageTask:
+    index: int
+    alpha: float
+    directory: str
+    names: list[str]
+    cameras: list[CameraModel]
+    poisson_depth: int
+
+
+def _reconstruct_stage_task(task: _StageTask) -> dict[str, Any]:
+    from pipeline.reconstruct import ReconstructSettings, point_cloud, reconstruct
+
+    started = time.perf_counter()
+    stage = Path(task.directory)
+    content = json.loads((stage / "cameras.json").read_text())
+    scale = float(content["depth_scale_m"])
+    images, depths, masks = [], [], []
+    for name in task.names:
+        images.append(lumigraph_io.read_png(stage / "views" / f"{name}.png", cv2.IMREAD_COLOR))
+        raw = lumigraph_io.read_png(stage / "depth" / f"{name}.png", cv2.IMREAD_UNCHANGED)
+        depth = raw.astype(np.float32) * np.float32(scale)
+        depths.append(depth)
+        masks.append(depth > 0)
+    points, colours = point_cloud(task.cameras, images, depths, masks)
+    cloud_s = time.perf_counter() - started
+    if len(points) < 100:
+        raise ConfigError(
+            f"stage {task.index:02d} (α = {task.alpha:.3f}): only {len(points)} surface points in the morphed depth "
+            "of all views; the correspondences do not cover the objects (check them, or use --correspondences auto)"
+        )
+    mesh, stats = reconstruct(points, colours, ReconstructSettings(poisson_depth=task.poisson_depth))
+    lumigraph_io.write_mesh(stage, mesh)
+    return {
+        "index": task.index,
+        "alpha": task.alpha,
+        "point_cloud_s": cloud_s,
+        "vertices": len(mesh.vertices),
+        "faces": len(mesh.faces),
+        **{key: value for key, value in stats.items() if isinstance(value, int | float | str)},
+    }
+
+
+def run_morph(
+    source: Lumigraph,
+    target: Lumigraph,
+    correspondences: str | Path,
+    out: str | Path,
+    settings: MorphSettings = MorphSettings(),
+    progress: Progress | None = None,
+    inputs: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Morph `source` into `target` in `settings.stages` stages under `out` (DESIGN.md's layout); returns morph.json's
+    content. `out` must not already hold a morph (StorageError); a failed run leaves no morph.json."""
+    out = Path(out)
+    if (out / "morph.json").exists():
+        raise StorageError(f"{out} already holds a morph (morph.json); choose another --out or remove it")
+    report = progress or (lambda phase, done, total: None)
+    alphas = settings.alphas()
+    timings: dict[str, float] = {}
+    started = time.perf_counter()
+
+    from pipeline.align import align
+
+    tick = time.perf_counter()
+    source, target = align(source, target)
+    timings["align_s"] = time.perf_counter() - tick
+    if source.depths is None or target.depths is None:
+        raise ConfigError("both lumigraphs need depth images after alignment (render them from the proxies)")
+
+    tick = time.perf_counter()
+    spec = morph_spec(source, target, correspondences, settings)
+    timings["correspondences_s"] = time.perf_counter() - tick
+    if len(spec.source_points) < 3:
+        raise ConfigError(f"the morph needs at least 3 correspondence pairs, got {len(spec.source_points)}")
+
+    stage_dirs = [out / "stages" / f"{k:02d}" for k in range(len(alphas))]
+    if (out / "stages").exists():
+        shutil.rmtree(out / "stages")  # left by a failed run (no morph.json): start clean
+    depth_scale = lumigraph_io.depth_scale_for([*source.depths, *target.depths])
+    for directory in stage_dirs:
+        lumigraph_io.write_cameras(directory, source.names, source.cameras, depth_scale)
+
+    tasks = [
+        _ViewTask(
+            name,
+            source.cameras[i],
+            source.images[i],
+            source.depths[i],
+            target.images[i],
+            target.depths[i],
+            spec,
+            alphas,
+            [str(d) for d in stage_dirs],
+            depth_scale,
+        )
+        for i, name in enumerate(source.names)
+    ]
+    tick = time.perf_counter()
+    views: list[dict[str, Any]] = [{} for _ in tasks]
+    for done, (index, result) in enumerate(
+        run_tasks(_morph_view_task, tasks, settings.scheduler, settings.workers), start=1
+    ):
+        views[index] = result
+        report("2d-morph", done, len(tasks))
+    timings["morph2d_wall_s"] = time.perf_counter() - tick
+    timings["morph2d_per_view_stage_ms"] = 1e3 * sum(v["morph_s"] for v in views) / (len(tasks) * len(alphas))
+    timings["save_per_view_stage_ms"] = 1e3 * sum(v["save_s"] for v in views) / (len(tasks) * len(alphas))
+    fallbacks = {v["view"]: v["info"].get("fallback") for v in views if v["info"].get("fallback")}
+
+    stage_tasks = [
+        _StageTask(k, alpha, str(stage_dirs[k]), source.names, source.cameras, settings.poisson_depth)
+        for k, alpha in enumerate(alphas)
+    ]
+    tick = time.perf_counter()
+    stages: list[dict[str, Any]] = [{} for _ in stage_tasks]
+    for done, (index, result) in enumerate(
+        run_tasks(_reconstruct_stage_task, stage_tasks, settings.scheduler, settings.workers), start=1
+    ):
+        stages[index] = {**result, "dir": str(stage_dirs[index].relative_to(out))}
+        report("reconstruct", done, len(stage_tasks))
+    timings["reconstruct_wall_s"] = time.perf_counter() - tick
+    timings["total_s"] = time.perf_counter() - started
+
+    document = {
+        "format": 1,
+        "software": {"name": "lightfield-rig", "version": __version__},
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "inputs": inputs or {},
+        "views": source.names,
+        "stages": stages,
+        "alphas": alphas,
+        "correspondences": {
+            "source": "auto" if str(correspondences) == "auto" else str(correspondences),
+            "pairs": len(spec.source_points),
+            "kinds": sorted(set(spec.kinds)),
+        },
+        "settings": {
+            "stages": settings.stages,
+            "poisson_depth": settings.poisson_depth,
+            "max_pairs": settings.max_pairs,
+            "scheduler": settings.scheduler,
+        },
+        "fallback_views": fallbacks,
+        "timings": timings,
+    }
+    from pipeline.morph_spec import save_spec
+
+    save_spec(spec, out / "correspondences.json")
+    temporary = out / "morph.json.partial"
+    temporary.write_text(json.dumps(document, indent=1))
+    temporary.replace(out / "morph.json")
+    return document
+
+
+def stage_directories(morph_dir: str | Path) -> list[Path]:
+    """The stage lumigraphs of a finished morph, in α order; StorageError when `morph_dir` has no morph.json."""
+    morph_dir = Path(morph_dir)
+    path = morph_dir / "morph.json"
+    try:
+        document = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise StorageError(
+            f"{path} does not exist: {morph_dir} is not a finished morph (rig morph writes it last)"
+        ) from None
+    return [morph_dir / stage["dir"] for stage in document["stages"]]

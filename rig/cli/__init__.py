@@ -485,6 +485,173 @@ def render_traversal_command(
     _run(as_json, body)
 
 
+@app.command("morph")
+def morph(
+    source: Annotated[Path, typer.Argument(help="Source: a capture (turntable sweep), a lumigraph or a COLMAP model.")],
+    target: Annotated[Path, typer.Argument(help="Target, the same kinds as the source.")],
+    correspondences: Annotated[
+        str,
+        typer.Option(
+            "--correspondences",
+            help="A correspondence file (docs/morph.md), or auto: pairs proposed from image features.",
+            show_default=False,
+        ),
+    ],
+    out: Annotated[Path, typer.Option("--out", help="Morph directory (new): stages/<kk>/ and morph.json.")],
+    stages: Annotated[int, typer.Option("--stages", help="Stages M, alpha = k/(M-1).")] = 15,
+    calibration: Annotated[
+        Path | None,
+        typer.Option(
+            "--calibration", help="calibration.json for captures (default: sim ground truth).", show_default=False
+        ),
+    ] = None,
+    proxy: Annotated[
+        str, typer.Option("--proxy", help="Proxy of captures: auto, ground-truth, hull, colmap or a mesh file.")
+    ] = "auto",
+    scale: Annotated[float, typer.Option("--scale", help="Resample every view by this factor (0, 1].")] = 1.0,
+    poisson_depth: Annotated[int, typer.Option("--poisson-depth", help="Screened Poisson octree depth.")] = 8,
+    max_pairs: Annotated[int, typer.Option("--max-pairs", help="At most this many automatic pairs.")] = 400,
+    workers: Annotated[
+        int | None, typer.Option("--workers", help="Local worker processes (default: one per core).")
+    ] = None,
+    scheduler: Annotated[
+        str | None,
+        typer.Option("--scheduler", help="dask.distributed scheduler address, tcp://host:port.", show_default=False),
+    ] = None,
+    as_json: JsonOption = False,
+) -> None:
+    """Morph one lumigraph into another (3D shape and texture, seed 001): per view 2D morphs of colour and depth,
+    then a screened Poisson mesh per stage; every stage is a complete lumigraph."""
+
+    def body() -> None:
+        from rig.cli.morph_cmd import run_morph_command
+
+        result = run_morph_command(
+            source,
+            target,
+            correspondences,
+            stages,
+            out,
+            calibration,
+            proxy,
+            scale,
+            poisson_depth,
+            max_pairs,
+            workers,
+            scheduler,
+            as_json,
+        )
+        _emit(result, as_json, f"morph: {out} ({result['stages']} stages, {result['views']} views)")
+
+    _run(as_json, body)
+
+
+lumigraph_app = typer.Typer(
+    help="Lumigraphs (proxy mesh, cameras, colour and depth images): build, import, render.", no_args_is_help=True
+)
+app.add_typer(lumigraph_app, name="lumigraph")
+
+
+@lumigraph_app.command("build")
+def lumigraph_build(
+    capture_dir: Annotated[Path, typer.Argument(help="A capture directory (a turntable sweep).")],
+    out: Annotated[Path, typer.Option("--out", help="Lumigraph directory (new).")],
+    calibration: Annotated[
+        Path | None,
+        typer.Option("--calibration", help="calibration.json (default: sim ground truth).", show_default=False),
+    ] = None,
+    proxy: Annotated[
+        str, typer.Option("--proxy", help="auto, ground-truth (sim), hull (visual hull), colmap, or a mesh file.")
+    ] = "auto",
+    scale: Annotated[float, typer.Option("--scale", help="Resample every view by this factor (0, 1].")] = 1.0,
+    as_json: JsonOption = False,
+) -> None:
+    """A lumigraph from a capture: one view per camera and table angle, cameras in the table frame."""
+
+    def body() -> None:
+        from rig.cli.morph_cmd import run_lumigraph_build
+
+        result = run_lumigraph_build(capture_dir, out, calibration, proxy, scale)
+        _emit(result, as_json, f"lumigraph: {out} ({result['views']} views)")
+
+    _run(as_json, body)
+
+
+@lumigraph_app.command("import")
+def lumigraph_import(
+    directory: Annotated[Path, typer.Argument(help="A COLMAP text model: cameras.txt, images.txt, images/, proxy.")],
+    out: Annotated[Path, typer.Option("--out", help="Lumigraph directory (new).")],
+    images: Annotated[str, typer.Option("--images", help="The photos' folder inside the model.")] = "images",
+    scale: Annotated[float, typer.Option("--scale", help="Resample every view by this factor.")] = 1.0,
+    as_json: JsonOption = False,
+) -> None:
+    """Import a COLMAP text model with its photos and proxy mesh; depth is rendered from the proxy."""
+
+    def body() -> None:
+        from rig.cli.morph_cmd import run_lumigraph_import
+
+        result = run_lumigraph_import(directory, out, images, scale)
+        _emit(result, as_json, f"lumigraph: {out} ({result['views']} views)")
+
+    _run(as_json, body)
+
+
+@lumigraph_app.command("render")
+def lumigraph_render(
+    directory: Annotated[Path, typer.Argument(help="A lumigraph directory, or a morph directory (a video).")],
+    out: Annotated[Path, typer.Option("--out", help="Output .png for one camera; .mp4 or a folder for a video.")],
+    view: Annotated[
+        str | None, typer.Option("--view", help="Render from this view's camera.", show_default=False)
+    ] = None,
+    camera: Annotated[
+        Path | None,
+        typer.Option("--camera", help="A camera JSON (one calibration.json camera entry).", show_default=False),
+    ] = None,
+    hold_out: Annotated[
+        bool, typer.Option("--hold-out", help="With --view: leave that view out and compare against it (PSNR).")
+    ] = False,
+    k: Annotated[int, typer.Option("--k", help="Blend the k best cameras per pixel.")] = 4,
+    frames: Annotated[int, typer.Option("--frames", help="Video frames (no --view/--camera).")] = 120,
+    fps: Annotated[int, typer.Option("--fps", help="Video frames per second.")] = 24,
+    as_json: JsonOption = False,
+) -> None:
+    """Unstructured lumigraph rendering (Buehler et al. 2001) from a camera, or a video from a camera moving
+    around the object (for a morph directory, alpha goes from 0 to 1 during the video)."""
+
+    def body() -> None:
+        from rig.cli.morph_cmd import run_lumigraph_render
+
+        result = run_lumigraph_render(directory, out, view, camera, hold_out, k, frames, fps)
+        _emit(result, as_json, f"rendered {out}")
+
+    _run(as_json, body)
+
+
+@app.command("daemon")
+def daemon(
+    host: Annotated[str, typer.Option("--host", help="Address to listen on (loopback unless told otherwise).")] = (
+        "127.0.0.1"
+    ),
+    port: Annotated[int, typer.Option("--port", help="Port (0: any free port, printed at start).")] = 8470,
+    data: DataOption = None,
+    rig_file: RigOption = None,
+) -> None:
+    """The lab capture daemon: owns the rig, runs queued jobs one at a time, serves the HTTP API and the status page
+    at http://HOST:PORT/ (see docs/daemon.md). The token is created in DATA/daemon/token at the first start."""
+
+    def body() -> None:
+        from rig.cli.daemon_cmd import run_daemon
+
+        raise typer.Exit(run_daemon(host, port, data, rig_file))
+
+    _run(False, body)
+
+
+from rig.cli.turntable_cmd import turntable_app  # noqa: E402  (it uses _run/_emit above; loads only typer)
+
+app.add_typer(turntable_app, name="turntable")
+
+
 def main() -> None:
     """Console-script entry point."""
     try:

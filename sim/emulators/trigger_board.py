@@ -1,0 +1,243 @@
+"""A byte-level LFTRIG/1 trigger board behind a pyserial URL: `trigger-emu://[NAME][?option=value&...]`.
+
+The protocol is defined in rig/drivers/trigger.py (and docs/drivers-turntable.md); this emulator writes the same
+bytes independently. Pulses of an armed train fire at t_arm + k / rate on the board's clock (microseconds since
+reset, running `drift_ppm` fast against the host's monotonic clock); each is reported as `P <id> <board_time_us>`.
+
+URL options: baud=115200, boot_s=0 (delay before the banner), drift_ppm=0, mute=1 (never answers), seed=0, and the
+faults (each fires once; LINE is a 1-based line count or a prefix such as ARM): drop=N (the report of pulse N is
+lost; the pulse itself fired), lose_ok=LINE, garble=LINE, vanish=LINE, vanish_after_s=S.
+"""
+
+from __future__ import annotations
+
+import random
+import threading
+import time
+from typing import Any
+
+from sim.emulators.port import (
+    EmulatedDevice,
+    EmulatedSerial,
+    line_trigger,
+    option_bool,
+    option_float,
+    reject_unknown,
+)
+
+OPTIONS = "baud, boot_s, drift_ppm, mute, seed, drop, lose_ok, garble, vanish, vanish_after_s"
+
+
+class TriggerBoardEmulator(EmulatedDevice):
+    """The emulated board: a loop thread fires the train's pulses; lines are answered as they arrive."""
+
+    def __init__(
+        self,
+        *,
+        baudrate: int = 115200,
+        boot_s: float = 0.0,
+        drift_ppm: float = 0.0,
+        mute: bool = False,
+        seed: int = 0,
+        drop: set[int] | None = None,
+        lose_ok: str | None = None,
+        garble: str | None = None,
+        vanish: str | None = None,
+        vanish_after_s: float | None = None,
+    ):
+        super().__init__()
+        self.baudrate = baudrate
+        self.boot_s, self.drift_ppm, self.mute = boot_s, drift_ppm, mute
+        self.drop = set(drop or ())
+        self._lose_ok, self._garble, self._vanish = line_trigger(lose_ok), line_trigger(garble), line_trigger(vanish)
+        self._vanish_after_s = vanish_after_s
+        self._rng = random.Random(seed)
+        self._cond = threading.Condition()
+        self._running = False
+        self._thread: threading.Thread | None = None
+        self._rx = bytearray()
+        self.lines_received = 0
+        self.fired: list[tuple[int, int]] = []  # (id, board_time_us) of every pulse that fired, for tests
+        self._reset_state(time.monotonic())
+
+    def _reset_state(self, now: float) -> None:
+        self._epoch = now  # board clock zero (host monotonic seconds)
+        self.rate_hz = 30.0
+        self.width_us = 100
+        self.armed = False
+        self._armed_at_us = 0
+        self._train_k = 0
+        self.next_id = 1
+
+    def board_us(self, now: float) -> int:
+        return int((now - self._epoch) * 1e6 * (1.0 + self.drift_ppm * 1e-6))
+
+    def _host_time(self, board_us: float) -> float:
+        return self._epoch + board_us / 1e6 / (1.0 + self.drift_ppm * 1e-6)
+
+    # --- host side ---------------------------------------------------------------------------------------------
+    def on_open(self) -> None:
+        self._opened_at = time.monotonic()
+        self._booted_at = self._opened_at + self.boot_s
+        self._booted = False
+        self._running = True
+        self._thread = threading.Thread(target=self._loop, name="trigger-emulator", daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        with self._cond:
+            self._running = False
+            self._cond.notify_all()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=2.0)
+
+    def receive(self, data: bytes) -> None:
+        with self._cond:
+            now = time.monotonic()
+            if self.mute or self.vanished or not self._booted:
+                return
+            self._fire_due(now)
+            for byte in data:
+                if byte in b"\r\n":
+                    if self._rx:
+                        line = self._rx.decode("ascii", "replace")
+                        self._rx.clear()
+                        self._handle(line, now)
+                else:
+                    self._rx.append(byte)
+            self._cond.notify_all()
+
+    # --- output ------------------------------------------------------------------------------------------------
+    def _send(self, text: str, garble: bool = False) -> None:
+        data = text.encode("ascii") + b"\r\n"
+        if garble:
+            data = bytes(self._rng.randrange(0x80, 0x100) if b not in b"\r\n" else b for b in data)
+        self.emit(data)
+
+    def _boot(self, now: float) -> None:
+        self._reset_state(now)
+        self._send("LFTRIG 1.0")
+
+    # --- time ----------------------------------------------------------------------------------------------------
+    def _loop(self) -> None:
+        with self._cond:
+            while self._running:
+                now = time.monotonic()
+                if self._vanish_after_s is not None and now - self._opened_at >= self._vanish_after_s:
+                    self.vanish()
+                if not self._booted and now >= self._booted_at and not self.mute:
+                    self._booted = True
+                    self._boot(now)
+                self._fire_due(now)
+                waits = []
+                if self.armed:
+                    waits.append(self._host_time(self._next_train_us()) - now)
+                if not self._booted and not self.mute:
+                    waits.append(self._booted_at - now)
+                if self._vanish_after_s is not None and not self.vanished:
+                    waits.append(self._opened_at + self._vanish_after_s - now)
+                self._cond.wait(max(min(waits), 0.0002) if waits else None)
+
+    def _next_train_us(self) -> float:
+        return self._armed_at_us + (self._train_k + 1) * 1e6 / self.rate_hz
+
+    def _fire_due(self, now: float) -> None:
+        while self.armed and self._host_time(self._next_train_us()) <= now:
+            self._train_k += 1
+            self._fire(round(self._next_train_us() - 1e6 / self.rate_hz))
+
+    def _fire(self, board_time_us: int) -> None:
+        pulse_id = self.next_id
+        self.next_id += 1
+        self.fired.append((pulse_id, board_time_us))
+        if pulse_id not in self.drop:
+            self._send(f"P {pulse_id} {board_time_us}")
+
+    # --- lines ---------------------------------------------------------------------------------------------------
+    def _handle(self, raw: str, now: float) -> None:
+        self.lines_received += 1
+        index = self.lines_received
+        if self._vanish(index, raw):
+            self.vanish()
+            return
+        lose, garble = self._lose_ok(index, raw), self._garble(index, raw)
+
+        def answer(text: str) -> None:
+            if not lose:
+                self._send(text, garble)
+
+        words = raw.strip().split()
+        command, args = (words[0], words[1:]) if words else ("", [])
+        if len(raw) > 64:
+            return answer("ERR 4 line too long")
+        if command == "?" and not args:
+            state = "armed" if self.armed else "idle"
+            self._send(f"S {state} {self.rate_hz:.3f} {self.width_us} {self.next_id} {self.board_us(now)}")
+            return answer("OK")
+        if command in ("RATE", "WIDTH"):
+            if len(args) != 1:
+                return answer("ERR 2 bad value")
+            try:
+                value = float(args[0])
+            except ValueError:
+                return answer("ERR 2 bad value")
+            if command == "RATE":
+                if not 0.1 <= value <= 1000.0 or self.width_us >= 1e6 / value:
+                    return answer("ERR 2 bad value")
+                if self.armed:  # a new rate takes effect from the last pulse
+                    self._armed_at_us = self._next_train_us() - 1e6 / self.rate_hz
+                    self._train_k = 0
+                self.rate_hz = value
+            else:
+                if value != int(value) or not 1 <= value <= 100_000 or value >= 1e6 / self.rate_hz:
+                    return answer("ERR 2 bad value")
+                self.width_us = int(value)
+            return answer("OK")
+        if args:
+            return answer("ERR 2 bad value")
+        if command == "ARM":
+            if not self.armed:
+                self.armed, self._armed_at_us, self._train_k = True, self.board_us(now), 0
+            return answer("OK")
+        if command == "STOP":
+            self.armed = False
+            return answer("OK")
+        if command == "PULSE":
+            if self.armed:
+                return answer("ERR 3 busy (armed)")
+            answer("OK")
+            self._fire(self.board_us(now))
+            return None
+        if command == "RESET":
+            self._boot(now)
+            return None
+        return answer("ERR 1 unknown command")
+
+
+class TriggerBoardSerial(EmulatedSerial):
+    """pyserial URL handler for `trigger-emu://`: a fresh emulated board behind every opened port."""
+
+    scheme = "trigger-emu"
+
+    def make_device(self, name: str, options: dict[str, str]) -> TriggerBoardEmulator:
+        kwargs: dict[str, Any] = {}
+        for key in ("lose_ok", "garble", "vanish"):
+            if key in options:
+                kwargs[key] = options.pop(key)
+        for key in ("boot_s", "drift_ppm", "vanish_after_s"):
+            value = option_float(options, key, None)
+            if value is not None:
+                kwargs[key] = value
+        if "mute" in options:
+            kwargs["mute"] = option_bool(options, "mute", True)
+        if "baud" in options:
+            kwargs["baudrate"] = int(options.pop("baud"))
+        if "seed" in options:
+            kwargs["seed"] = int(options.pop("seed"))
+        if "drop" in options:
+            kwargs["drop"] = {int(v) for v in options.pop("drop").split(",") if v}
+        reject_unknown(options, OPTIONS)
+        return TriggerBoardEmulator(**kwargs)
+
+
+Serial = TriggerBoardSerial  # the name pyserial's URL mechanism looks up

@@ -38,7 +38,7 @@ _POLL_S = 0.05
 
 @dataclass(frozen=True)
 class CaptureEvent:
-    """A progress event. kind: start, move, frameset, frame, retry, done, failed, aborted."""
+    """A progress event. kind: start, move, frameset, frame, retry, paused, resumed, done, failed, aborted."""
 
     kind: str
     capture_id: str
@@ -71,6 +71,7 @@ class Runner:
         on_event: Callable[[CaptureEvent], None] | None = None,
         writer_threads: int = 2,
         rig_info: dict[str, Any] | None = None,
+        on_frame: Callable[[int, Frame], None] | None = None,
     ):
         self.devices = devices
         self.store = store
@@ -80,6 +81,9 @@ class Runner:
         self.rig_info = rig_info or {}
         self._abort = threading.Event()
         self._abort_reason = ""
+        self.on_frame = on_frame  # called with (frameset index, Frame) once a frame is stored; must not raise
+        self._running = threading.Event()  # cleared while paused
+        self._running.set()
 
     def abort(self, reason: str = "abort requested") -> None:
         """Stop the running capture as soon as possible (thread-safe); it ends with CaptureAborted."""
@@ -87,6 +91,26 @@ class Runner:
         self._abort.set()
         if self.devices.turntable is not None:
             self.devices.turntable.stop()
+
+    def pause(self) -> None:
+        """Hold the capture before its next step (the step in progress finishes first); thread-safe."""
+        self._running.clear()
+
+    def resume(self) -> None:
+        """Continue a paused capture (thread-safe)."""
+        self._running.set()
+
+    @property
+    def paused(self) -> bool:
+        return not self._running.is_set()
+
+    def _wait_while_paused(self, progress: _Progress) -> None:
+        if self._running.is_set():
+            return
+        progress.emit("paused", "capture paused before its next step")
+        while not self._running.wait(_POLL_S):
+            self._check_abort()  # abort() still ends a paused capture
+        progress.emit("resumed", "capture resumed")
 
     # --- the run ----------------------------------------------------------------------------------------------------
     def run(self, plan: CapturePlan, subject: int | None, info: dict[str, Any] | None = None) -> CaptureResult:
@@ -109,6 +133,7 @@ class Runner:
         info.setdefault("rig", self.rig_info)
         info["plan"] = plan.to_json()
         info["camera_settings"] = {str(v): c.read_configuration() for v, c in self.devices.cameras.items()}
+        info.setdefault("sync", _capture_sync(info["camera_settings"], self.rig_info))
         writer = self.store.begin(subject, plan.kind, self.devices.backend, info)
         progress = _Progress(self, writer.manifest["capture_id"], total)
         progress.emit(
@@ -167,6 +192,7 @@ class Runner:
         angle: float | None = None
         for step in plan.steps:
             self._check_abort()
+            self._wait_while_paused(progress)
             if isinstance(step, Move):
                 self._move(step.turntable_deg, progress)
                 angle = step.turntable_deg
@@ -260,12 +286,15 @@ class Runner:
             hint = " (check the USB cables and hubs)" if CameraDisconnected in kinds else ""
             raise CameraErrors(f"frameset {index}{hint}", failures)
         stamps = [f.timestamp_ns for f in frames.values()]
+        kinds = sorted({str(f.metadata["sync"]) for f in frames.values() if "sync" in f.metadata})
+        extra = {"drops": sum(int(f.metadata.get("drops", 0)) for f in frames.values())} if kinds else {}
         writer.set_frameset_info(
             index,
             angle,
             spread_ns=int(max(stamps) - min(stamps)) if stamps else 0,
             retries=sum(attempts.values()),
-            sync=self.rig_info.get("sync", "software trigger"),
+            sync=", ".join(kinds) if kinds else self.rig_info.get("sync", "software trigger"),
+            **extra,
         )
         progress.emit("frameset", f"frameset {index} exposed", index=index, turntable_deg=angle)
         return futures
@@ -276,6 +305,11 @@ class Runner:
         self._check_abort()  # a skipped write must fail its future, never look like a stored frame
         writer.add_frame(index, angle, frame)
         progress.frame_done(str(frame.camera), index)
+        if self.on_frame is not None:
+            try:
+                self.on_frame(index, frame)
+            except Exception:
+                log.exception("a frame subscriber failed")
 
 
 class _Progress:
@@ -301,6 +335,16 @@ class _Progress:
         with self._lock:  # events are emitted under the lock so their counts never go backwards
             self.done += 1
             self.emit("frame", f"{view} frameset {index}", done=self.done, view=view, index=index)
+
+
+def _capture_sync(camera_settings: dict[str, dict[str, Any]], rig_info: dict[str, Any]) -> Any:
+    """Which synchronisation the capture had, for the manifest: what the cameras report (a free-running camera's
+    software grouping, +-1/2 frame; a hardware trigger, < 10 us), else the rig's description."""
+    reported = [s["sync"] for s in camera_settings.values() if isinstance(s, dict) and s.get("sync")]
+    if not reported:
+        return rig_info.get("sync", "software trigger")
+    distinct = {repr(r): r for r in reported}
+    return next(iter(distinct.values())) if len(distinct) == 1 else list(distinct.values())
 
 
 def _raise_first_error(futures: list[Future]) -> None:

@@ -55,23 +55,47 @@ def run_capture(
         plan = background_plan(sweep_spec)
     else:
         plan = sweep_plan(*sweep_spec) if sweep_spec else light_field_plan()
+    from rig.cli.daemon_cmd import capture_through_daemon
+
+    remote = capture_through_daemon(config, data, subject, sweep_spec, sim_scene, seed, background, as_json)
+    if remote is not None:  # a rig daemon runs at the configured address: it owns the rig, so it captures
+        return remote
     scene = sim_scene if config.rig.backend == "sim" or not background else None
-    store, devices = open_store_and_devices(config, data or default_data_root(), scene, subject)
+    from capture.daemon.lock import RigLock
+
+    lock = RigLock(data or default_data_root(), holder="rig capture (in-process)").acquire()  # before any device
+    try:
+        store, devices = open_store_and_devices(config, data or default_data_root(), scene, subject)
+    except BaseException:
+        lock.release()
+        raise
     info: dict[str, Any] = {}
     if devices.ground_truth is not None:
         info["scene"] = devices.ground_truth.scene_info()
     if config.rig.backend == "sim":
         info["sim"] = {"seed": config.sim.seed, "scene": sim_scene}
-    return {"ok": True, **run_plan(config, store, devices, plan, subject, info), "backend": config.rig.backend}
+    summary = run_plan(config, store, devices, plan, subject, info, lock)
+    return {"ok": True, **summary, "backend": config.rig.backend}
 
 
 def run_plan(
-    config: RigConfig, store: CaptureStore, devices: RigDevices, plan: CapturePlan, subject: int | None, info: dict
+    config: RigConfig,
+    store: CaptureStore,
+    devices: RigDevices,
+    plan: CapturePlan,
+    subject: int | None,
+    info: dict,
+    lock: Any = None,
 ) -> dict[str, Any]:
-    """Run `plan` on `devices` into `store` with a progress display; closes the devices and the store. Returns the
-    JSON summary every capturing command prints."""
+    """Run `plan` on `devices` into `store` with a progress display; closes the devices, the store and the rig lock.
+    Takes the rig lock (capture.daemon.lock.RigLock) unless `lock` is one already held. Returns the JSON summary
+    every capturing command prints."""
     progress = ProgressDisplay(plan.frameset_count * len(devices.cameras))
+    from capture.daemon.lock import RigLock
+
     try:
+        if lock is None:  # two processes never drive the same rig: RigBusy while a daemon or a capture has it
+            lock = RigLock(store.root, holder="rig capture (in-process)").acquire()
         runner = Runner(
             devices,
             store,
@@ -90,6 +114,8 @@ def run_plan(
     finally:
         devices.close()
         store.close()
+        if lock is not None:
+            lock.release()
     return {
         "capture_dir": str(result.capture_dir),
         "capture_id": result.capture_id,

@@ -1,0 +1,74 @@
+"""The contact sheet: the latest frame of every view as a small JPEG, kept in memory.
+
+The runner hands each stored frame to `offer()` (on its writer threads); making a thumbnail from the frame already in
+memory costs well under a millisecond (an area resize and a small JPEG), so the page can show a capture live without
+reading anything back from disk.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from rig.types import Frame
+
+THUMBNAIL_WIDTH = 96  # px; the 6x8 sheet is then ~770 px wide
+_JPEG = [cv2.IMWRITE_JPEG_QUALITY, 75]
+
+
+@dataclass(frozen=True)
+class Thumbnail:
+    view: str
+    version: int  # increases with every new thumbnail of any view (a cache key for the page)
+    frameset: int
+    jpeg: bytes
+    size: tuple[int, int]  # (w, h) px
+
+
+def make_thumbnail(image: np.ndarray, width: int = THUMBNAIL_WIDTH) -> tuple[bytes, tuple[int, int]]:
+    """JPEG bytes and (w, h) of `image` ((H, W, 3) uint8 BGR, or (H, W) grey) scaled to `width` px wide."""
+    height, full_width = image.shape[:2]
+    size = (width, max(1, round(height * width / full_width)))
+    small = cv2.resize(image, size, interpolation=cv2.INTER_AREA) if full_width > width else image
+    ok, buffer = cv2.imencode(".jpg", small, _JPEG)
+    if not ok:
+        raise ValueError(f"could not encode a {image.shape} thumbnail")
+    return buffer.tobytes(), (int(small.shape[1]), int(small.shape[0]))
+
+
+class ThumbnailSheet:
+    """Latest thumbnail per view. `on_update(thumbnail)` is called after each new one (must not raise)."""
+
+    def __init__(self, on_update: Callable[[Thumbnail], None] | None = None):
+        self._lock = threading.Lock()
+        self._thumbnails: dict[str, Thumbnail] = {}
+        self._version = 0
+        self.on_update = on_update
+
+    def offer(self, index: int, frame: Frame) -> None:
+        """Make and keep the thumbnail of one stored frame (frameset `index`)."""
+        image = frame.image
+        if image is None and frame.encoded is not None:  # a JPEG as the camera sent it: decode at 1/4 size
+            image = cv2.imdecode(np.frombuffer(frame.encoded, np.uint8), cv2.IMREAD_REDUCED_COLOR_4)
+        if image is None:
+            return
+        jpeg, size = make_thumbnail(image)
+        with self._lock:
+            self._version += 1
+            thumbnail = Thumbnail(str(frame.camera), self._version, int(index), jpeg, size)
+            self._thumbnails[thumbnail.view] = thumbnail
+        if self.on_update is not None:
+            self.on_update(thumbnail)
+
+    def get(self, view: str) -> Thumbnail | None:
+        with self._lock:
+            return self._thumbnails.get(view)
+
+    def versions(self) -> dict[str, int]:
+        """{view: version} of every view that has a thumbnail."""
+        with self._lock:
+            return {view: t.version for view, t in self._thumbnails.items()}

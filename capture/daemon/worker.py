@@ -1,0 +1,444 @@
+"""The daemon core: owns the rig (the exclusive rig lock), runs one job at a time from the queue, and carries out
+pause, resume, cancel and the e-stop.
+
+Devices come from a `RigProvider` the composition root passes in (rig/cli/daemon_cmd.py), so this module never
+imports `sim`. The devices of a job are opened when it starts and closed when it ends (the sim builds its scene per
+subject; a hardware provider may keep its ports open between jobs).
+
+States (`status()["state"]`): `estop` (until cleared) over `paused` over `busy` (a job runs) over `idle`. The e-stop
+and the pause are kept in `<data>/daemon/state.json`, so a restarted daemon stays stopped until an operator clears it.
+
+E-stop: the turntable's `stop(emergency=True)` (an immediate soft reset on the GRBL controller), then the running
+capture is aborted (the runner stops waiting at once and unstages every camera); the job ends `cancelled`, its capture
+kept and marked incomplete; no job starts until `clear_estop()`.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import rig
+from capture.daemon.events import EventHub
+from capture.daemon.jobs import Job, JobConflict, JobQueue
+from capture.daemon.lock import RigLock, daemon_dir, write_json_atomic
+from capture.daemon.specs import describe, parse_request, plan_for, subject_of
+from capture.daemon.thumbnails import Thumbnail, ThumbnailSheet
+from capture.runner import CaptureEvent, Runner
+from capture.store import CaptureStore, now_iso
+from rig.errors import CaptureAborted, RigError
+from rig.protocols import RigDevices
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class OpenedRig:
+    """The devices for one job and what its manifest should record about them (scene, sim seed, board, ...)."""
+
+    devices: RigDevices
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+class RigProvider(Protocol):
+    """What the composition root gives the daemon: the rig's description and a way to open its devices."""
+
+    rig_info: dict[str, Any]  # name, backend, rows, cols, config, move_timeout_s, sync (the runner's rig_info)
+
+    def open(self, request: Any) -> OpenedRig:
+        """The devices for one job request (a capture.daemon.specs request); RigError when they cannot be opened."""
+        ...
+
+
+@dataclass
+class _Running:
+    job: Job
+    runner: Runner | None = None
+    devices: RigDevices | None = None
+    end_state: str | None = None  # set by cancel / e-stop / shutdown before the runner is aborted
+    end_reason: str = ""
+    last_saved: float = 0.0
+
+
+class Daemon:
+    """One data root's daemon. `start()` takes the rig lock, recovers the queue and starts the worker thread;
+    `shutdown(reason)` interrupts the running job; `stop()` waits for the worker and releases everything."""
+
+    def __init__(
+        self,
+        store: CaptureStore,
+        provider: RigProvider,
+        *,
+        hub: EventHub | None = None,
+        progress_interval_s: float = 0.5,
+        on_frame: Callable[[int, Any], None] | None = None,
+    ):
+        self.store = store
+        self.provider = provider
+        self.hub = hub or EventHub()
+        self.thumbnails = ThumbnailSheet(self._thumbnail_changed)
+        self.progress_interval_s = progress_interval_s
+        self.extra_on_frame = on_frame
+        self.lock = RigLock(store.root, holder="rig daemon")
+        self.directory = daemon_dir(store.root)
+        self.queue: JobQueue | None = None
+        self.started = now_iso()
+        self.url: str | None = None
+        self._state = threading.Condition(threading.Lock())
+        self._paused = False
+        self._estop: dict[str, Any] | None = None
+        self._running: _Running | None = None
+        self._stopping = False
+        self._thread: threading.Thread | None = None
+        self.recovered: list[Job] = []
+
+    # --- life -------------------------------------------------------------------------------------------------------
+    def start(self) -> None:
+        self.lock.acquire()  # RigBusy when another daemon or capture drives this rig
+        try:
+            self.queue = JobQueue(self.store.catalog)
+            self.recovered = self.queue.recover(self.store.root)
+            saved = _read_state(self.directory / "state.json")
+            self._paused = bool(saved.get("paused", False))
+            self._estop = saved.get("estop") or None
+        except BaseException:
+            self.lock.release()
+            raise
+        for job in self.recovered:
+            log.warning("job %d was interrupted by the daemon's previous end", job.id)
+        self._thread = threading.Thread(target=self._work, name="daemon-worker", daemon=True)
+        self._thread.start()
+
+    def announce(self, url: str) -> None:
+        """Record where this daemon listens (<data>/daemon/daemon.json), for `rig capture` to find it."""
+        self.url = url
+        write_json_atomic(
+            self.directory / "daemon.json",
+            {"url": url, "pid": os.getpid(), "started": self.started, "version": rig.__version__},
+        )
+
+    def shutdown(self, reason: str = "the daemon is shutting down") -> None:
+        """Stop taking jobs and interrupt the running one (thread-safe, returns at once; `stop()` waits)."""
+        with self._state:
+            self._stopping = True
+            running = self._running
+            if running is not None and running.end_state is None:
+                running.end_state, running.end_reason = "interrupted", reason
+            self._state.notify_all()
+        if running is not None and running.runner is not None:
+            running.runner.abort(reason)
+        # The event streams end once the job's last event is out (the server waits for open streams to close).
+        threading.Thread(target=self._close_streams, name="daemon-close-streams", daemon=True).start()
+
+    def _close_streams(self) -> None:
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(20.0)
+        self.hub.close()
+
+    def stop(self, timeout_s: float = 30.0) -> None:
+        self.shutdown()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+        self.hub.close()
+        if self.queue is not None:
+            self.queue.close()
+        (self.directory / "daemon.json").unlink(missing_ok=True)
+        self.lock.release()
+
+    # --- requests ---------------------------------------------------------------------------------------------------
+    def submit(self, request: Any) -> Job:
+        job = self._queue.submit(request.kind, request.model_dump(mode="json"))
+        self.hub.publish("job", {"job_id": job.id, "job": job.to_json()})
+        with self._state:
+            self._state.notify_all()
+        return job
+
+    def job(self, job_id: int) -> Job:
+        job = self._queue.get(job_id)
+        with self._state:
+            running = self._running
+        if running is not None and running.job.id == job.id and job.state == "running":
+            job.progress = dict(running.job.progress)
+        return job
+
+    def cancel(self, job_id: int) -> Job:
+        """Cancel a queued job, or abort the running one; JobConflict for a job that already ended."""
+        with self._state:
+            running = self._running if self._running is not None and self._running.job.id == job_id else None
+            if running is not None and running.end_state is None:
+                running.end_state = "cancelled"
+                running.end_reason = f"cancelled by the operator (POST /api/jobs/{job_id}/cancel)"
+            runner = running.runner if running is not None else None
+        if running is not None:
+            if runner is not None:
+                runner.abort(running.end_reason)
+            self._wait_for_end(job_id, 10.0)
+            return self.job(job_id)
+        if self._queue.cancel_queued(job_id):
+            job = self._queue.get(job_id)
+            self.hub.publish("job", {"job_id": job.id, "job": job.to_json()})
+            return job
+        job = self._queue.get(job_id)  # JobNotFound when there is none
+        if job.state == "running":  # claimed between the two looks: cancel it as the running job
+            return self.cancel(job_id)
+        raise JobConflict(f"job {job_id} already ended ({job.state}); only queued or running jobs can be cancelled")
+
+    def pause(self) -> dict[str, Any]:
+        """Hold the queue (no job starts) and the running capture before its next step."""
+        with self._state:
+            self._paused = True
+            runner = self._running.runner if self._running else None
+            self._save_state()
+        if runner is not None:
+            runner.pause()
+        return self._status_changed()
+
+    def resume(self) -> dict[str, Any]:
+        with self._state:
+            if self._estop is not None:
+                raise JobConflict("the rig is e-stopped; clear the e-stop first (POST /api/estop/clear)")
+            self._paused = False
+            runner = self._running.runner if self._running else None
+            self._save_state()
+            self._state.notify_all()
+        if runner is not None:
+            runner.resume()
+        return self._status_changed()
+
+    def estop(self, reason: str = "e-stop pressed") -> dict[str, Any]:
+        """Emergency stop: the turntable's stop(emergency=True), the capture aborted, cameras unstaged; the state is
+        estop until `clear_estop()`."""
+        with self._state:
+            self._estop = {"since": now_iso(), "reason": reason}
+            self._save_state()
+            running = self._running
+            if running is not None and running.end_state is None:
+                running.end_state, running.end_reason = "cancelled", f"stopped by the e-stop ({reason})"
+            devices = running.devices if running else None
+            runner = running.runner if running else None
+        if devices is not None and devices.turntable is not None:
+            try:
+                devices.turntable.stop(emergency=True)
+            except Exception:
+                log.exception("the turntable's emergency stop failed")
+        if runner is not None:
+            runner.abort(running.end_reason)
+        if running is not None and not self._wait_for_end(running.job.id, 3.0) and devices is not None:
+            for camera in devices.cameras.values():  # the runner did not get there in time: unstage here
+                try:
+                    camera.unstage()
+                except Exception:
+                    log.exception("unstaging %s after the e-stop failed", camera.name)
+        log.warning("E-STOP: %s", reason)
+        return self._status_changed()
+
+    def clear_estop(self) -> dict[str, Any]:
+        with self._state:
+            if self._estop is None:
+                raise JobConflict("the rig is not e-stopped")
+            self._estop = None
+            self._save_state()
+            self._state.notify_all()
+        return self._status_changed()
+
+    def status(self) -> dict[str, Any]:
+        with self._state:
+            running = self._running
+            paused, estop = self._paused, self._estop
+        if estop is not None:
+            state = "estop"
+        elif paused:
+            state = "paused"
+        else:
+            state = "busy" if running is not None else "idle"
+        rig_info = dict(self.provider.rig_info)
+        if running is not None and running.devices is not None and running.devices.turntable is not None:
+            try:
+                rig_info["turntable"] = running.devices.turntable.status()
+            except Exception as exc:
+                rig_info["turntable"] = {"state": "unknown", "error": str(exc)}
+        return {
+            "state": state,
+            "job": running.job.to_json() if running is not None else None,
+            "rig": rig_info,
+            "paused": paused,
+            "estop": estop,
+            "queue": self._queue.counts(),
+            "daemon": {
+                "version": rig.__version__,
+                "pid": os.getpid(),
+                "started": self.started,
+                "data_root": str(self.store.root),
+                "url": self.url,
+            },
+        }
+
+    # --- the worker -------------------------------------------------------------------------------------------------
+    @property
+    def _queue(self) -> JobQueue:
+        if self.queue is None:
+            raise RuntimeError("the daemon has not been started")
+        return self.queue
+
+    def _work(self) -> None:
+        while True:
+            with self._state:
+                while not self._stopping and (self._paused or self._estop is not None):
+                    self._state.wait(1.0)
+                if self._stopping:
+                    return
+            job = self._queue.next_queued()
+            if job is None:
+                with self._state:
+                    if not self._stopping:
+                        self._state.wait(0.5)
+                continue
+            with self._state:  # claimed under the state lock: a pause or e-stop never lands between the two
+                if self._stopping or self._paused or self._estop is not None:
+                    continue
+                claimed = self._queue.claim(job.id)
+                if claimed is None:
+                    continue  # cancelled meanwhile
+                running = self._running = _Running(claimed)
+            try:
+                self._run(running)
+            except Exception:  # never let one job end the worker
+                log.exception("job %d: unexpected error in the worker", claimed.id)
+            finally:
+                with self._state:
+                    self._running = None
+                    self._state.notify_all()
+                self._status_changed()
+
+    def _run(self, running: _Running) -> None:
+        job = running.job
+        self.hub.publish("job", {"job_id": job.id, "job": job.to_json()})
+        self._status_changed()
+        opened: OpenedRig | None = None
+        try:
+            request = parse_request(job.request)
+            plan = plan_for(request)
+            log.info("job %d: %s", job.id, describe(request))
+            opened = self.provider.open(request)
+            runner = Runner(
+                opened.devices,
+                self.store,
+                on_event=lambda event: self._on_event(running, event),
+                rig_info=self.provider.rig_info,
+                on_frame=self._on_frame,
+            )
+            with self._state:
+                running.devices, running.runner = opened.devices, runner
+                if self._paused:
+                    runner.pause()
+                abort_reason = running.end_reason if running.end_state else None
+            if abort_reason:  # cancelled, e-stopped or shut down while the devices were opening: no capture
+                raise CaptureAborted("before the capture started")
+            result = runner.run(plan, subject_of(request), opened.info)
+            summary = {
+                "capture_dir": str(result.capture_dir),
+                "capture_id": result.capture_id,
+                "subject": result.subject,
+                "framesets": result.framesets,
+                "frames": result.frames,
+                "elapsed_s": round(result.elapsed_s, 3),
+                "complete": result.manifest["complete"],
+                "kind": result.manifest["kind"],
+                "backend": opened.devices.backend,
+            }
+            job.progress = {**job.progress, "frames_done": result.frames, "fraction": 1.0}
+            self._queue.finish(
+                job.id,
+                "succeeded",
+                result=summary,
+                progress=job.progress,
+                capture_id=result.capture_id,
+                capture_dir=str(result.capture_dir),
+            )
+        except CaptureAborted as exc:
+            state, reason = running.end_state or "cancelled", running.end_reason
+            message = str(exc) if reason and reason in str(exc) else f"{reason or 'aborted'}: {exc}"
+            self._queue.finish(job.id, state, message, "CaptureAborted", progress=job.progress)
+        except RigError as exc:
+            directory = getattr(exc, "capture_dir", None)
+            values = {"capture_dir": str(directory)} if directory is not None else {}
+            self._queue.finish(job.id, "failed", str(exc), type(exc).__name__, progress=job.progress, **values)
+        except Exception as exc:  # a bug or an unexpected library error: the job fails, the daemon stays up
+            log.exception("job %d failed unexpectedly", job.id)
+            self._queue.finish(
+                job.id, "failed", f"internal error: {type(exc).__name__}: {exc}", "InternalError", progress=job.progress
+            )
+        finally:
+            if opened is not None:
+                try:
+                    opened.devices.close()
+                except Exception:
+                    log.exception("closing the devices of job %d failed", job.id)
+            ended = self._queue.get(job.id)
+            self.hub.publish("job", {"job_id": ended.id, "job": ended.to_json()})
+
+    def _on_event(self, running: _Running, event: CaptureEvent) -> None:
+        job = running.job
+        total = max(event.frames_total, 1)
+        progress = {
+            "frames_done": event.frames_done,
+            "frames_total": event.frames_total,
+            "fraction": round(event.frames_done / total, 4),
+            "event": event.kind,
+            "message": event.message if event.kind != "frame" else job.progress.get("message", ""),
+        }
+        job.progress = progress
+        now = time.monotonic()
+        if event.kind == "start":
+            job.capture_id = event.capture_id
+            job.capture_dir = event.data.get("capture_dir")
+            self._queue.update(job.id, capture_id=job.capture_id, capture_dir=job.capture_dir, progress=progress)
+            running.last_saved = now
+        elif event.kind != "frame" or now - running.last_saved >= self.progress_interval_s:
+            self._queue.update(job.id, progress=progress)
+            running.last_saved = now
+        self.hub.publish("progress", {"job_id": job.id, "capture_id": event.capture_id, **progress, **event.data})
+
+    def _on_frame(self, index: int, frame: Any) -> None:
+        self.thumbnails.offer(index, frame)
+        if self.extra_on_frame is not None:
+            self.extra_on_frame(index, frame)
+
+    def _thumbnail_changed(self, thumbnail: Thumbnail) -> None:
+        self.hub.publish(
+            "thumbnail", {"view": thumbnail.view, "version": thumbnail.version, "frameset": thumbnail.frameset}
+        )
+
+    def _wait_for_end(self, job_id: int, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        with self._state:
+            while self._running is not None and self._running.job.id == job_id:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._state.wait(left)
+        return True
+
+    def _save_state(self) -> None:  # under self._state
+        write_json_atomic(self.directory / "state.json", {"paused": self._paused, "estop": self._estop})
+
+    def _status_changed(self) -> dict[str, Any]:
+        status = self.status()
+        self.hub.publish("status", {"state": status["state"], "paused": status["paused"], "estop": status["estop"]})
+        return status
+
+
+def _read_state(path: Path) -> dict[str, Any]:
+    import json
+
+    try:
+        value = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    return value if isinstance(value, dict) else {}

@@ -1,0 +1,83 @@
+"""The status page in headless Chromium (Debian's /usr/bin/chromium, driven by playwright): a subject queued from
+the page, the 6x8 contact sheet of 48 thumbnails appearing and updating during the capture, and the e-stop button.
+
+Skipped, with the reason, where /usr/bin/chromium is absent (.ci/run installs Debian's chromium when it can)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.capture.daemon_process import DaemonProcess, rig_toml, wait_for, wait_job
+
+CHROMIUM = Path("/usr/bin/chromium")
+ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+pytestmark = pytest.mark.skipif(
+    not CHROMIUM.exists(), reason=f"{CHROMIUM} is absent: install Debian's chromium (apt-get install chromium)"
+)
+ALL_LOADED = "[...document.querySelectorAll('#sheet img')].every(i => i.complete && i.naturalWidth > 0)"
+SLOW = "[sim.timing]\ndegrees_per_s = 60.0\n"  # 0.5 s per 30 deg move: time to watch
+VERSIONS = "Object.fromEntries([...document.querySelectorAll('#sheet img')].map(i => [i.alt, +i.dataset.version]))"
+
+
+@pytest.fixture
+def page(tmp_path: Path):
+    sync_api = pytest.importorskip("playwright.sync_api")
+    with sync_api.sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path=str(CHROMIUM), args=ARGS)
+        try:
+            yield browser.new_page(viewport={"width": 1400, "height": 1000})
+        finally:
+            browser.close()
+
+
+def test_contact_sheet_fills_and_updates_during_a_capture_and_the_estop_button_works(page, tmp_path: Path) -> None:
+    (tmp_path / "rig.toml").write_text(rig_toml(rows=6, cols=8, width=64, height=48, extra=SLOW))
+    with DaemonProcess(tmp_path / "data", tmp_path / "rig.toml") as daemon:
+        client = daemon.client()
+        page.goto(f"{daemon.url}/#token={daemon.token}")
+        page.wait_for_selector("#state[data-state='idle']")
+        assert page.locator("#sheet img.thumb").count() == 48
+        assert "#token" not in page.url  # the token is kept in the page's storage, not left in the address bar
+        # queue subject 12 from the page: a sweep of 4 framesets
+        page.select_option("#kind", "sweep")
+        page.fill("#subject", "12")
+        page.fill("#stop", "120")
+        page.fill("#step", "30")
+        page.click("#submit")
+        job_id = wait_for(lambda: client.request("GET", "/api/jobs")["jobs"], 10, "the job from the page")[-1]["id"]
+        seen: dict[str, set[int]] = {}
+        while client.job(job_id)["state"] in ("queued", "running"):
+            for view, version in page.evaluate(VERSIONS).items():
+                seen.setdefault(view, set()).add(version)
+            time.sleep(0.1)
+        job = client.job(job_id)
+        assert job["state"] == "succeeded" and job["request"] == {**job["request"], "subject": 12, "kind": "sweep"}
+        page.wait_for_function(ALL_LOADED, timeout=10_000)
+        assert len(seen) == 48
+        updated = [view for view, versions in seen.items() if len(versions - {0}) >= 2]
+        assert len(updated) >= 40, f"only {len(updated)} thumbnails changed while the capture ran"
+        page.wait_for_selector(f"#captures li a[href='/api/captures/{job['capture_id']}']", timeout=5_000)
+        page.screenshot(path=str(tmp_path / "status-page.png"))
+        # the e-stop button during a long sweep
+        running = client.submit({"kind": "sweep", "subject": 13, "start_deg": 0, "stop_deg": 360, "step_deg": 30})
+        wait_for(lambda: client.job(running["id"])["progress"].get("frames_done", 0) >= 48, 60, "the sweep to run")
+        page.click("#estop")
+        page.wait_for_selector("#state[data-state='estop']", timeout=5_000)
+        assert client.status()["state"] == "estop"
+        stopped = wait_job(client, running["id"], ("cancelled", "failed", "succeeded"), 10)
+        assert stopped["state"] == "cancelled" and "e-stop" in stopped["error"]
+        assert "E-STOP" in page.inner_text("#message")
+        page.click("#estop-clear")
+        page.wait_for_selector("#state[data-state='idle']", timeout=5_000)

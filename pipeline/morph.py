@@ -140,35 +140,33 @@ class _StageTask:
 
 
 def _reconstruct_stage_task(task: _StageTask) -> dict[str, Any]:
-    from pipeline.reconstruct import ReconstructSettings, point_cloud, reconstruct
+    from pipeline.reconstruct import ReconstructSettings, reconstruct_views
 
     started = time.perf_counter()
     stage = Path(task.directory)
     content = json.loads((stage / "cameras.json").read_text())
     scale = float(content["depth_scale_m"])
-    images, depths, masks = [], [], []
+    images, depths = [], []
     for name in task.names:
         images.append(lumigraph_io.read_png(stage / "views" / f"{name}.png", cv2.IMREAD_COLOR))
         raw = lumigraph_io.read_png(stage / "depth" / f"{name}.png", cv2.IMREAD_UNCHANGED)
-        depth = raw.astype(np.float32) * np.float32(scale)
-        depths.append(depth)
-        masks.append(depth > 0)
-    points, colours = point_cloud(task.cameras, images, depths, masks)
-    cloud_s = time.perf_counter() - started
-    if len(points) < 100:
+        depths.append(raw.astype(np.float32) * np.float32(scale))
+    read_s = time.perf_counter() - started
+    if sum(int(np.count_nonzero(d)) for d in depths) < 100:
         raise ConfigError(
-            f"stage {task.index:02d} (α = {task.alpha:.3f}): only {len(points)} surface points in the morphed depth "
-            "of all views; the correspondences do not cover the objects (check them, or use --correspondences auto)"
+            f"stage {task.index:02d} (α = {task.alpha:.3f}): almost no surface in the morphed depth of all views; "
+            "the correspondences do not cover the objects (check them, or use --correspondences auto)"
         )
-    mesh, stats = reconstruct(points, colours, ReconstructSettings(poisson_depth=task.poisson_depth))
+    # the camera centres go with the points, so walls seen from both sides (an open bottom) are told apart
+    mesh, stats = reconstruct_views(
+        task.cameras, images, depths, [d > 0 for d in depths], ReconstructSettings(poisson_depth=task.poisson_depth)
+    )
     lumigraph_io.write_mesh(stage, mesh)
     return {
         "index": task.index,
         "alpha": task.alpha,
-        "point_cloud_s": cloud_s,
-        "vertices": len(mesh.vertices),
-        "faces": len(mesh.faces),
-        **{key: value for key, value in stats.items() if isinstance(value, int | float | str)},
+        "read_s": read_s,
+        **{key: value for key, value in stats.items() if isinstance(value, int | float | str | bool) or value is None},
     }
 
 

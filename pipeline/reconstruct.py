@@ -1,0 +1,464 @@
+"""Reconstruction of a morph stage's geometry (seed 001, section 4.3): the depth images of every view unprojected into
+one point cloud, filtered and smoothed, normals from MeshLab's point-cloud filter, screened Poisson surface
+reconstruction (pymeshlab), low-density parts trimmed and the points' colours carried to the mesh.
+
+Steps of `reconstruct` (all parameters in `ReconstructSettings`, constant for all stages of a morph):
+
+1. merge duplicates: one point per voxel of `voxel_size` (default: the median pixel footprint depth / f of the
+   samples, at least half a Poisson cell), position and colour averaged (views overlap; the paper's "duplicate points");
+2. statistical outlier removal: a point whose mean distance to its `outlier_neighbours` nearest points exceeds the
+   mean of that figure by `outlier_std_ratio` standard deviations is dropped;
+3. smoothing: each point is moved onto the least-squares plane of its `smooth_neighbours` nearest points
+   (`smooth_iterations` times; a first-order moving least squares);
+4. normals: pymeshlab `compute_normal_for_point_clouds` (k, smoothiter), oriented towards the cameras that saw each
+   point when the viewpoints are known (`reconstruct_views`, or `viewpoints=`). A point seen from both sides of the
+   surface (an open shell: looking into the chair's open bottom shows the inside of the same thin walls seen from
+   outside) becomes two points offset by `two_sided_offset_cells` Poisson cells to either side with opposite
+   normals, so Poisson closes the shell into a thin solid instead of cancelling it. Without viewpoints MeshLab's own
+   (spanning-tree) orientation is used, flipped as a whole if it points inwards on average;
+5. `generate_surface_reconstruction_screened_poisson` at `poisson_depth`; its per-vertex scalar is the sampling
+   density;
+6. trimming (`trim`): "components" drops connected components that are tiny or lie entirely below the density
+   threshold (spurious shells; keeps the surface closed, so an open-bottom object comes out watertight as in the
+   paper's section 5.1), "faces" also drops every face whose corners are all below it (opens the surface where there
+   was no data, as PoissonRecon's SurfaceTrimmer), "none";
+7. colour: inverse-distance blend of the `colour_neighbours` nearest points.
+
+`point_cloud` does the unprojection with depth-edge rejection: a pixel is kept where its 3x3 neighbourhood's depth
+range is below `edge_threshold` of its depth and it is at least `edge_erosion_px` inside the valid region (mixed
+pixels along silhouettes and depth steps land between surfaces).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from pipeline import mesh_metrics
+from rig.errors import ConfigError
+from rig.geometry.camera import CameraModel
+from rig.geometry.mesh import TriangleMesh
+
+TRIM_MODES = ("components", "faces", "none")
+
+
+@dataclass(frozen=True)
+class ReconstructSettings:
+    """Parameters of the stage reconstruction (lengths in the lumigraph's units, metres for captures).
+
+    poisson_depth: octree depth of screened Poisson (8: 256 cells along the 1.3x enlarged bounding box).
+    poisson_scale / poisson_samples_per_node / poisson_point_weight / poisson_iterations: MeshLab's `scale`,
+        `samplespernode`, `pointweight` (screening weight) and `iters`. The scale is 1.3 rather than MeshLab's 1.1:
+        where the views miss a region (the poles of a sphere seen by near-horizontal cameras) Poisson's closing cap
+        bulges out, and in a 1.1 box it was cut open; a surface that still leaves the box is solved again in a larger
+        one (stats poisson_scale).
+    poisson_threads: OpenMP threads for Poisson. 1 by default: on this 2-core VM under load 2 threads took 85 s where
+        1 took 10 s (OpenMP busy-waits when the cores are shared); stages run in parallel through the executor.
+    voxel_size: merge points closer than this (None: the median pixel footprint of the samples or half a Poisson
+        cell, whichever is larger: finer detail is lost in Poisson anyway; 0: no merging).
+    edge_threshold / edge_erosion_px: depth-edge rejection in `point_cloud` (see module doc).
+    outlier_neighbours / outlier_std_ratio: statistical outlier removal (0 neighbours: off).
+    smooth_neighbours / smooth_iterations: plane-projection smoothing (0 iterations: off).
+    normal_neighbours / normal_smooth_iterations: `compute_normal_for_point_clouds` k and smoothiter.
+    two_sided_ratio: a point is seen from both sides when the weaker side's weight is at least this fraction of the
+        stronger's; two_sided_offset_cells: how far (Poisson cells) its two copies move apart to either side.
+    trim: one of TRIM_MODES; trim_density_drop: the density threshold is the median vertex density minus this
+        (PoissonRecon's density is in octree-depth units: about 6.8 on well sampled surface at depth 8, 3.4 on a
+        cap closing a hole); min_component_fraction: components with fewer faces than this fraction of the largest
+        are dropped in every mode but "none".
+    colour_neighbours: points blended for a vertex colour.
+    """
+
+    poisson_depth: int = 8
+    poisson_scale: float = 1.3
+    poisson_samples_per_node: float = 1.5
+    poisson_point_weight: float = 4.0
+    poisson_iterations: int = 8
+    poisson_threads: int = 1
+    voxel_size: float | None = None
+    edge_threshold: float = 0.02
+    edge_erosion_px: int = 1
+    outlier_neighbours: int = 16
+    outlier_std_ratio: float = 3.0
+    smooth_neighbours: int = 16
+    smooth_iterations: int = 1
+    normal_neighbours: int = 12
+    normal_smooth_iterations: int = 2
+    two_sided_ratio: float = 0.25
+    two_sided_offset_cells: float = 1.0
+    trim: str = "components"
+    trim_density_drop: float = 2.0
+    min_component_fraction: float = 0.01
+    colour_neighbours: int = 4
+
+    def __post_init__(self) -> None:
+        if self.trim not in TRIM_MODES:
+            raise ConfigError(f"reconstruction trim must be one of {', '.join(TRIM_MODES)}, got {self.trim!r}")
+        if not 1 <= self.poisson_depth <= 16:
+            raise ConfigError(f"poisson_depth must be in 1..16, got {self.poisson_depth}")
+
+
+@dataclass(eq=False)
+class PointCloud:
+    """points (N, 3) float64, colours (N, 3) uint8 BGR, viewpoints (N, 3) float64: the centre of the camera that saw
+    each point, footprint (N,) float32: the pixel's size on the surface (depth / f)."""
+
+    points: np.ndarray
+    colours: np.ndarray
+    viewpoints: np.ndarray
+    footprint: np.ndarray
+    stats: dict = field(default_factory=dict)
+
+
+# --- point cloud ----------------------------------------------------------------------------------------------------
+def point_cloud(
+    cameras: Sequence[CameraModel],
+    images: Sequence[np.ndarray],
+    depths: Sequence[np.ndarray],
+    masks: Sequence[np.ndarray | None] | None = None,
+    settings: ReconstructSettings | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Every kept depth pixel of every view unprojected into the cameras' common frame.
+
+    cameras: K_i with T_cam_rig; images: (H, W, 3) uint8 BGR; depths: (H, W) float32 along the optical axis, 0 or
+    NaN = none; masks: optional (H, W) bool per view (None = where the depth is). Returns points (N, 3) float64 and
+    colours (N, 3) uint8 BGR. ConfigError naming the view whose image, depth or mask has the wrong size.
+    """
+    cloud = point_cloud_views(cameras, images, depths, masks, settings)
+    return cloud.points, cloud.colours
+
+
+def point_cloud_views(
+    cameras: Sequence[CameraModel],
+    images: Sequence[np.ndarray],
+    depths: Sequence[np.ndarray],
+    masks: Sequence[np.ndarray | None] | None = None,
+    settings: ReconstructSettings | None = None,
+) -> PointCloud:
+    """`point_cloud` with each point's viewpoint and footprint (what `reconstruct` orients normals and merges by)."""
+    settings = settings or ReconstructSettings()
+    if not len(cameras) == len(images) == len(depths) or (masks is not None and len(masks) != len(cameras)):
+        raise ConfigError(
+            f"point cloud: {len(cameras)} cameras, {len(images)} images, {len(depths)} depths"
+            + ("" if masks is None else f", {len(masks)} masks")
+            + "; give one of each per view"
+        )
+    parts: list[tuple[np.ndarray, ...]] = []
+    rejected = 0
+    for index, (camera, image, depth) in enumerate(zip(cameras, images, depths, strict=True)):
+        mask = None if masks is None else masks[index]
+        expected = (camera.height, camera.width)
+        for what, array in (("colour image", image), ("depth image", depth), ("mask", mask)):
+            if array is not None and np.shape(array)[:2] != expected:
+                raise ConfigError(
+                    f"point cloud view {index}: the {what} is {np.shape(array)[:2]}, the camera's image is {expected}"
+                )
+        keep, edges = _kept_pixels(np.asarray(depth, np.float32), mask, settings)
+        rejected += edges
+        rows, cols = np.nonzero(keep)
+        z = depth[rows, cols].astype(np.float64)
+        rays = camera.pixel_rays()[rows, cols].astype(np.float64)
+        points_cam = rays * (z / rays[:, 2])[:, None]
+        T_rig_cam = camera.T_cam_rig.inverse()
+        centre = T_rig_cam.t
+        parts.append(
+            (
+                T_rig_cam.apply(points_cam),
+                np.asarray(image)[rows, cols],
+                np.broadcast_to(centre, (len(z), 3)),
+                (z / camera.K[0, 0]).astype(np.float32),
+            )
+        )
+    if not parts or sum(len(p[0]) for p in parts) == 0:
+        empty = np.zeros((0, 3))
+        return PointCloud(empty, np.zeros((0, 3), np.uint8), empty, np.zeros(0, np.float32), {"points_raw": 0})
+    points, colours, viewpoints, footprint = (np.concatenate([p[i] for p in parts]) for i in range(4))
+    return PointCloud(points, colours, viewpoints, footprint, {"points_raw": len(points), "edge_rejected": rejected})
+
+
+def _kept_pixels(depth: np.ndarray, mask: np.ndarray | None, settings: ReconstructSettings) -> tuple[np.ndarray, int]:
+    """(H, W) bool pixels to unproject and the number rejected at depth edges."""
+    depth = np.nan_to_num(depth, nan=0.0)
+    valid = depth > 0
+    if mask is not None:
+        valid &= np.asarray(mask, bool)
+    kernel = np.ones((3, 3), np.uint8)
+    if settings.edge_erosion_px > 0:
+        size = 2 * settings.edge_erosion_px + 1
+        inner = cv2.erode(valid.astype(np.uint8), np.ones((size, size), np.uint8), borderValue=0).astype(bool)
+    else:
+        inner = valid
+    highest = cv2.dilate(np.where(valid, depth, 0).astype(np.float32), kernel)
+    lowest = cv2.erode(np.where(valid, depth, np.inf).astype(np.float32), kernel)
+    smooth = (highest - lowest) <= settings.edge_threshold * np.maximum(depth, 1e-12)
+    keep = inner & smooth
+    return keep, int(valid.sum() - keep.sum())
+
+
+# --- reconstruction -------------------------------------------------------------------------------------------------
+def reconstruct(
+    points: np.ndarray,
+    colours: np.ndarray,
+    settings: ReconstructSettings | None = None,
+    *,
+    viewpoints: np.ndarray | None = None,
+    footprint: np.ndarray | None = None,
+) -> tuple[TriangleMesh, dict]:
+    """A closed (per `settings.trim`) triangle mesh through the points, with vertex colours.
+
+    points: (N, 3) float64; colours: (N, 3) uint8 BGR; viewpoints: optional (N, 3) the centre of the camera that saw
+    each point (orients the normals and finds surfaces seen from both sides; without it MeshLab's propagated
+    orientation is used, which fails on open shells seen from both sides such as the chair); footprint: optional
+    (N,) pixel size on the surface (the default voxel size; without it half a Poisson cell). Returns the mesh
+    (vertex_colors BGR in [0, 1]) and stats: points_in, points (into Poisson), two_sided, voxel_size, merged_away,
+    outliers, normals_s, poisson_s, poisson_scale, total_s, vertices, faces, trimmed_faces, and watertight, euler,
+    genus, components (pipeline.mesh_metrics.topology).
+    ConfigError when fewer than 16 points are left (nothing to reconstruct: name the stage in the caller).
+    """
+    settings = settings or ReconstructSettings()
+    started = time.perf_counter()
+    points = np.asarray(points, np.float64).reshape(-1, 3)
+    colours = np.asarray(colours).reshape(-1, 3)
+    if len(colours) != len(points):
+        raise ConfigError(f"reconstruct: {len(points)} points but {len(colours)} colours")
+    stats: dict = {"points_in": len(points), "settings": asdict(settings)}
+    directions = None
+    if viewpoints is not None:
+        offset = np.asarray(viewpoints, np.float64).reshape(-1, 3) - points
+        directions = offset / np.maximum(np.linalg.norm(offset, axis=1, keepdims=True), 1e-12)
+    merged, merged_colours, voxel = _merge(points, colours.astype(np.float64), footprint, settings, stats)
+    keep = _inliers(merged, settings, stats)
+    if keep.sum() < 16:
+        raise ConfigError(
+            f"reconstruct: only {int(keep.sum())} points left after filtering; the depth images are (nearly) empty"
+        )
+    renumber = np.cumsum(keep) - 1
+    merged, merged_colours = _smooth(merged[keep], settings), merged_colours[keep]
+    if directions is not None:
+        seen = keep[voxel]
+        directions, voxel = directions[seen], renumber[voxel[seen]]
+
+    began = time.perf_counter()
+    normals = _normals(merged, settings)
+    oriented, two_sided = _orient(merged, normals, directions, voxel, settings)
+    stats["normals_s"] = round(time.perf_counter() - began, 3)
+    samples, sample_normals = merged, oriented
+    if two_sided.any():
+        cell = float(np.ptp(merged, axis=0).max()) * settings.poisson_scale / 2**settings.poisson_depth
+        shift = settings.two_sided_offset_cells * cell * oriented[two_sided]
+        samples = np.concatenate([merged, merged[two_sided] - shift])
+        sample_normals = np.concatenate([oriented, -oriented[two_sided]])
+        samples[: len(merged)][two_sided] += shift
+    stats["points"], stats["two_sided"] = len(merged), int(two_sided.sum())
+
+    began = time.perf_counter()
+    vertices, faces, density, stats["poisson_scale"] = _poisson(samples, sample_normals, settings)
+    stats["poisson_s"] = round(time.perf_counter() - began, 3)
+    vertices, faces, trimmed = _trim(vertices, faces, density, settings)
+    stats["trimmed_faces"] = trimmed
+    vertex_colours = _transfer_colours(vertices, merged, merged_colours, settings.colour_neighbours)
+    mesh = TriangleMesh(vertices, faces, (vertex_colours / 255.0).astype(np.float32))
+    topology = mesh_metrics.topology(mesh)
+    stats.update({key: topology[key] for key in ("watertight", "euler", "genus", "components")})
+    stats.update(vertices=len(vertices), faces=len(faces))
+    stats["total_s"] = round(time.perf_counter() - started, 3)
+    return mesh, stats
+
+
+def reconstruct_views(
+    cameras: Sequence[CameraModel],
+    images: Sequence[np.ndarray],
+    depths: Sequence[np.ndarray],
+    masks: Sequence[np.ndarray | None] | None = None,
+    settings: ReconstructSettings | None = None,
+) -> tuple[TriangleMesh, dict]:
+    """`point_cloud_views` then `reconstruct` with the viewpoints and footprints (one call per stage); stats also
+    carry points_raw, edge_rejected and point_cloud_s."""
+    began = time.perf_counter()
+    cloud = point_cloud_views(cameras, images, depths, masks, settings)
+    cloud_s = round(time.perf_counter() - began, 3)
+    mesh, stats = reconstruct(
+        cloud.points, cloud.colours, settings, viewpoints=cloud.viewpoints, footprint=cloud.footprint
+    )
+    return mesh, {**cloud.stats, "point_cloud_s": cloud_s, **stats}
+
+
+def _merge(
+    points: np.ndarray, colours: np.ndarray, footprint: np.ndarray | None, settings: ReconstructSettings, stats: dict
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One point per voxel (mean position and colour); returns them and each input point's voxel (N,) int."""
+    size = settings.voxel_size
+    if size is None and len(points):
+        extent = np.percentile(points, 99, axis=0) - np.percentile(points, 1, axis=0)  # robust to outliers
+        half_cell = 0.5 * float(extent.max()) * settings.poisson_scale / 2**settings.poisson_depth
+        size = max(half_cell, float(np.median(footprint)) if footprint is not None and len(footprint) else 0.0)
+    stats["voxel_size"] = size
+    if not size or len(points) == 0:
+        stats["merged_away"] = 0
+        return points, colours, np.arange(len(points))
+    cells = np.floor((points - points.min(axis=0)) / size).astype(np.int64)
+    extent = cells.max(axis=0) + 1
+    keys = cells[:, 0] + extent[0] * (cells[:, 1] + extent[1] * cells[:, 2])
+    _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+
+    def mean(values: np.ndarray) -> np.ndarray:
+        summed = [np.bincount(inverse, values[:, a], len(counts)) for a in range(values.shape[1])]
+        return np.stack(summed, 1) / counts[:, None]
+
+    stats["merged_away"] = int(len(points) - len(counts))
+    return mean(points), mean(colours), inverse
+
+
+def _inliers(points: np.ndarray, settings: ReconstructSettings, stats: dict) -> np.ndarray:
+    """(N,) bool: statistical outlier removal (mean distance to the k nearest against the population)."""
+    k = settings.outlier_neighbours
+    if k <= 0 or len(points) <= k:
+        stats["outliers"] = 0
+        return np.ones(len(points), bool)
+    distances, _ = cKDTree(points).query(points, k + 1)
+    mean_distance = distances[:, 1:].mean(axis=1)
+    keep = mean_distance <= mean_distance.mean() + settings.outlier_std_ratio * mean_distance.std()
+    stats["outliers"] = int((~keep).sum())
+    return keep
+
+
+def _normals(points: np.ndarray, settings: ReconstructSettings) -> np.ndarray:
+    """(N, 3) unit normals, unoriented: MeshLab's `compute_normal_for_point_clouds` (plane fit over k neighbours,
+    smoothed `normal_smooth_iterations` times)."""
+    import pymeshlab
+
+    meshes = pymeshlab.MeshSet()
+    meshes.add_mesh(pymeshlab.Mesh(vertex_matrix=points))
+    meshes.compute_normal_for_point_clouds(
+        k=settings.normal_neighbours, smoothiter=settings.normal_smooth_iterations, flipflag=False
+    )
+    return meshes.current_mesh().vertex_normal_matrix()
+
+
+def _orient(
+    points: np.ndarray,
+    normals: np.ndarray,
+    directions: np.ndarray | None,
+    voxel: np.ndarray,
+    settings: ReconstructSettings,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Normals flipped towards the side the cameras saw each point from, and (N,) bool two-sided points: seen from
+    both sides of the surface (an open shell such as a chair seen into its open bottom), each side weighing at
+    least `two_sided_ratio` of the other (weights |cos| of the viewing angle, so grazing views count little).
+    Without viewing directions: MeshLab's orientation, flipped as a whole if it points inwards on average; nothing
+    two-sided."""
+    if directions is None:  # MeshLab's own orientation is consistent (spanning-tree propagation); fix its sign
+        outward = np.einsum("ij,ij->i", normals, points - points.mean(axis=0)).mean() >= 0
+        return normals if outward else -normals, np.zeros(len(points), bool)
+    cosine = np.einsum("ij,ij->i", directions, normals[voxel])
+    front = np.bincount(voxel, np.clip(cosine, 0, None), len(points))
+    back = np.bincount(voxel, np.clip(-cosine, 0, None), len(points))
+    sign = np.where(front >= back, 1.0, -1.0)
+    strong, weak = np.maximum(front, back), np.minimum(front, back)
+    two_sided = (strong > 0) & (weak >= settings.two_sided_ratio * strong)
+    return normals * sign[:, None], two_sided
+
+
+def _poisson(
+    points: np.ndarray, normals: np.ndarray, settings: ReconstructSettings
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Screened Poisson through oriented points: vertices (V, 3), faces (F, 3), density (V,) (MeshLab's vertex
+    scalar; inf when absent) and the box scale used. Poisson's surface is closed unless it leaves its box (a cube
+    `scale` times the points' extent), which an unconstrained cap over a large unseen region can: then it is solved
+    again in a box 1.5 times larger (twice at most; not when trimming faces, which opens such caps anyway)."""
+    import pymeshlab
+
+    scale = settings.poisson_scale
+    for attempt in range(3):
+        meshes = pymeshlab.MeshSet()
+        meshes.add_mesh(pymeshlab.Mesh(vertex_matrix=points, v_normals_matrix=normals))
+        meshes.generate_surface_reconstruction_screened_poisson(
+            depth=settings.poisson_depth,
+            scale=scale,
+            samplespernode=settings.poisson_samples_per_node,
+            pointweight=settings.poisson_point_weight,
+            iters=settings.poisson_iterations,
+            preclean=False,
+            threads=settings.poisson_threads,
+        )
+        surface = meshes.current_mesh()
+        vertices, faces = surface.vertex_matrix(), surface.face_matrix()
+        if attempt == 2 or len(faces) == 0 or settings.trim == "faces" or _closed(faces):
+            break
+        scale *= 1.5
+    density = surface.vertex_scalar_array() if surface.has_vertex_scalar() else np.full(len(vertices), np.inf)
+    return vertices, faces, density, scale
+
+
+def _closed(faces: np.ndarray) -> bool:
+    """Every edge shared by exactly two faces."""
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    keys = edges[:, 0].astype(np.int64) * (int(faces.max()) + 1) + edges[:, 1]
+    _, counts = np.unique(keys, return_counts=True)
+    return bool(np.all(counts == 2))
+
+
+def _smooth(points: np.ndarray, settings: ReconstructSettings) -> np.ndarray:
+    """Project every point onto the least-squares plane of its k nearest neighbours (itself included)."""
+    k = min(settings.smooth_neighbours, len(points))
+    for _ in range(settings.smooth_iterations if k >= 4 else 0):
+        _, neighbours = cKDTree(points).query(points, k)
+        local = points[neighbours]  # (N, k, 3)
+        centre = local.mean(axis=1)
+        offsets = local - centre[:, None]
+        covariance = np.einsum("nki,nkj->nij", offsets, offsets)
+        _, vectors = np.linalg.eigh(covariance)
+        normal = vectors[:, :, 0]  # smallest eigenvalue's eigenvector
+        points = points - np.einsum("ij,ij->i", points - centre, normal)[:, None] * normal
+    return points
+
+
+def _trim(
+    vertices: np.ndarray, faces: np.ndarray, density: np.ndarray, settings: ReconstructSettings
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Drop low-density faces / components per `settings.trim`; returns compacted vertices, faces and the count."""
+    if settings.trim == "none" or len(faces) == 0:
+        return vertices, faces, 0
+    threshold = float(np.median(density)) - settings.trim_density_drop
+    low = density < threshold
+    keep = np.ones(len(faces), bool)
+    if settings.trim == "faces":
+        keep &= ~low[faces].all(axis=1)
+    labels = _face_components(faces, len(vertices))
+    sizes = np.bincount(labels[keep], minlength=labels.max() + 1)
+    dense = np.zeros(labels.max() + 1, bool)
+    np.logical_or.at(dense, labels, ~low[faces].all(axis=1))
+    component_ok = (sizes >= settings.min_component_fraction * sizes.max()) & dense
+    keep &= component_ok[labels]
+    used = np.zeros(len(vertices), bool)
+    used[faces[keep].ravel()] = True
+    remap = np.cumsum(used) - 1
+    return vertices[used], remap[faces[keep]].astype(np.int32), int((~keep).sum())
+
+
+def _face_components(faces: np.ndarray, vertex_count: int) -> np.ndarray:
+    """(F,) component label of each face (faces connected through shared vertices)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    rows = np.repeat(np.arange(len(faces)), 3)
+    incidence = coo_matrix((np.ones(rows.size), (rows, faces.ravel())), shape=(len(faces), vertex_count)).tocsr()
+    _, vertex_labels = connected_components(incidence.T @ incidence, directed=False)
+    return vertex_labels[faces[:, 0]]
+
+
+def _transfer_colours(vertices: np.ndarray, points: np.ndarray, colours: np.ndarray, k: int) -> np.ndarray:
+    """(V, 3) float64 BGR 0..255: inverse-distance blend of the k nearest points' colours."""
+    k = max(1, min(k, len(points)))
+    distances, neighbours = cKDTree(points).query(vertices, k)
+    if k == 1:
+        return colours[neighbours]
+    weights = 1.0 / np.maximum(distances, 1e-12)
+    weights /= weights.sum(axis=1, keepdims=True)
+    return np.einsum("vk,vkc->vc", weights, colours[neighbours])

@@ -57,6 +57,7 @@ class CameraSection(_Strict):
     gain: float = Field(1.0, ge=0)
     white_balance_k: float = Field(5000.0, ge=1000, le=15000)
     read_timeout_s: float = Field(5.0, gt=0)
+    v4l2_api: Literal["linuxpy", "opencv"] = "linuxpy"  # how V4L2 devices are streamed (docs/drivers-cameras.md)
     views: dict[str, ViewSettings] = Field(default_factory=dict)
 
     @field_validator("views")

@@ -29,6 +29,16 @@ class FrameDropped(DeviceError):
     """A camera delivered no frame for a trigger; a retry may succeed."""
 
 
+class CameraNotFound(DeviceError, FileNotFoundError):
+    """A configured camera is not there (no such device path, serial or OAK device id); the message names the grid
+    position and the path."""
+
+
+class USBBandwidthError(DeviceError):
+    """A USB host controller cannot carry the streams planned on it (refused before streaming, or VIDIOC_STREAMON
+    failed with ENOSPC, "No space left on device", which is this and not a full disk)."""
+
+
 class TurntableAlarm(DeviceError):
     """The turntable controller raised an alarm (limit, stall); it must be homed or reset before moving again."""
 

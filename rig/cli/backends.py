@@ -20,10 +20,44 @@ def open_devices(config: RigConfig, scene: Any = None, subject: int | None = Non
         return build_sim_rig(config, scene if scene is not None else "empty", subject)
     if scene is not None and scene != "person":  # a name or a sim Scene object
         raise ConfigError(f"--sim-scene applies to the sim backend only; {config.source} selects backend {backend!r}")
-    raise ConfigError(
-        f"backend {backend!r} (rig.backend in {config.source}) has no driver in this release yet; "
-        'use backend = "sim" (the simulated rig) for now'
-    )
+    if backend == "v4l2":
+        from rig.drivers.usb import video_nodes
+        from rig.drivers.v4l2 import open_v4l2_cameras
+
+        sysfs_root, dev_root = hardware_roots()
+        cameras: dict = open_v4l2_cameras(config, video_nodes(sysfs_root, dev_root), sysfs_root)
+        return _hardware_rig(config, cameras)
+    if backend == "oak":
+        from rig.drivers.oak import open_oak_cameras
+
+        return _hardware_rig(config, open_oak_cameras(config))
+    raise ConfigError(f"backend {backend!r} (rig.backend in {config.source}) has no driver; use sim, v4l2 or oak")
+
+
+def hardware_roots() -> tuple[Path, Path]:
+    """Where the kernel's sysfs and /dev are: /sys and /dev, or $RIG_SYSFS_ROOT and $RIG_DEV_ROOT (a container's
+    bind mounts, or a simulated tree in tests)."""
+    import os
+
+    return Path(os.environ.get("RIG_SYSFS_ROOT") or "/sys"), Path(os.environ.get("RIG_DEV_ROOT") or "/dev")
+
+
+def _hardware_rig(config: RigConfig, cameras: dict) -> RigDevices:
+    """Free-running cameras plus the turntable of [turntable] (None when disabled); closing unstages the cameras
+    and closes the table's port."""
+    turntable = None
+    if config.turntable.enabled:
+        from rig.cli.turntable_cmd import open_turntable
+
+        turntable = open_turntable(config.turntable)
+
+    def close() -> None:
+        for camera in cameras.values():
+            camera.unstage()
+        if turntable is not None and hasattr(turntable, "close"):
+            turntable.close()
+
+    return RigDevices(config.rig.backend, cameras, turntable, on_close=close)
 
 
 def open_store(config: RigConfig, data_root: Path) -> Any:

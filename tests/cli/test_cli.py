@@ -133,7 +133,7 @@ def test_subject_must_be_a_positive_integer(tmp_path: Path, small_rig: Path, sub
     [
         ("[rig]\nbackend = 'webcam'\n", ["rig.backend", "webcam", "sim, v4l2, oak"]),
         ("[sim]\nnoise_sigma = 'loud'\n", ["sim.noise_sigma", "loud"]),
-        ("[rig]\nbackend = 'v4l2'\n", ["v4l2", "no driver"]),
+        ("[rig]\nbackend = 'v4l2'\n", ["v4l2", "no device or serial"]),
     ],
 )
 def test_bad_rig_config_names_the_key_and_the_file(tmp_path: Path, clean_env, toml: str, expected: list) -> None:

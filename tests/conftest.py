@@ -49,3 +49,13 @@ def clean_env(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> dict[str, str]
             monkeypatch.delenv(key)
     monkeypatch.chdir(tmp_path)
     return dict(os.environ)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Tests marked `hardware` need the real rig: skipped unless RIG_HARDWARE=1 (DESIGN.md)."""
+    if os.environ.get("RIG_HARDWARE") == "1":
+        return
+    skip = pytest.mark.skip(reason="needs the real rig hardware; run with RIG_HARDWARE=1")
+    for item in items:
+        if "hardware" in item.keywords:
+            item.add_marker(skip)

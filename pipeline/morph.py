@@ -112,7 +112,7 @@ def _morph_view_task(task: _ViewTask) -> dict[str, Any]:
     from pipeline.morph2d import morph_view, prepare_view
 
     started = time.perf_counter()
-    pairs = prepare_view(task.spec, task.camera, task.source_depth, task.target_depth)
+    pairs = prepare_view(task.spec, task.camera, task.source_depth, task.target_depth, name=task.name)
     prepare_s = time.perf_counter() - started
     morph_s = save_s = 0.0
     info: dict[str, Any] = {}

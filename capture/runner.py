@@ -79,6 +79,7 @@ class Runner:
         self.on_event = on_event
         self.writer_threads = writer_threads
         self.rig_info = rig_info or {}
+        self._confirmed_deg: float | None = None  # the table's confirmed angle for the framesets being taken
         self._abort = threading.Event()
         self._abort_reason = ""
         self.on_frame = on_frame  # called with (frameset index, Frame) once a frame is stored; must not raise
@@ -190,11 +191,12 @@ class Runner:
     def _execute(self, plan: CapturePlan, writer: CaptureWriter, pool: ThreadPoolExecutor, progress: _Progress) -> None:
         pending: list[Future] = []
         angle: float | None = None
+        self._confirmed_deg = None
         for step in plan.steps:
             self._check_abort()
             self._wait_while_paused(progress)
             if isinstance(step, Move):
-                self._move(step.turntable_deg, progress)
+                self._confirmed_deg = self._move(step.turntable_deg, progress)
                 angle = step.turntable_deg
             elif isinstance(step, Set):
                 progress.emit("move", f"{step.device} to {step.value:g}", device=step.device, value=step.value)
@@ -241,7 +243,8 @@ class Runner:
             except TimeoutError:
                 self._check_abort()
 
-    def _move(self, degrees: float, progress: _Progress) -> None:
+    def _move(self, degrees: float, progress: _Progress) -> float | None:
+        """Turn the table to `degrees`; the angle the device confirmed it reached (None when it reports none)."""
         turntable = self.devices.turntable
         assert turntable is not None
         timeout = float(self.rig_info.get("move_timeout_s", 60.0))
@@ -249,7 +252,8 @@ class Runner:
             progress.emit("move", "homing the turntable")
             self._wait(turntable.home(), timeout, "turntable homing")
         progress.emit("move", f"turntable to {degrees:g} deg", turntable_deg=degrees)
-        self._wait(turntable.set(degrees), timeout, f"turntable move to {degrees:g} deg")
+        confirmed = self._wait(turntable.set(degrees), timeout, f"turntable move to {degrees:g} deg")
+        return float(confirmed) if isinstance(confirmed, int | float) else None
 
     def _acquire(
         self, index: int, angle: float | None, writer: CaptureWriter, pool: ThreadPoolExecutor, progress: _Progress
@@ -288,6 +292,8 @@ class Runner:
         stamps = [f.timestamp_ns for f in frames.values()]
         kinds = sorted({str(f.metadata["sync"]) for f in frames.values() if "sync" in f.metadata})
         extra = {"drops": sum(int(f.metadata.get("drops", 0)) for f in frames.values())} if kinds else {}
+        if angle is not None and self._confirmed_deg is not None:
+            extra["turntable_confirmed_deg"] = self._confirmed_deg  # where the table said it arrived
         writer.set_frameset_info(
             index,
             angle,

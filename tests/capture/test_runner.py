@@ -90,6 +90,8 @@ def test_sweep_turns_the_table_between_framesets(config, data_root) -> None:
     result, events, _ = run(config, data_root, sweep_plan(0, 90, 30))
     manifest = read_manifest(result.capture_dir)
     assert [f["turntable_deg"] for f in manifest["framesets"]] == [0, 30, 60]
+    # the angle the table confirmed it reached is kept beside the commanded one
+    assert [f["turntable_confirmed_deg"] for f in manifest["framesets"]] == [0, 30, 60]
     scene = json.loads((result.capture_dir / "ground_truth/scene.json").read_text())
     assert list(scene["framesets"]) == ["000", "001", "002"]
     T0 = np.array(scene["framesets"]["000"]["T_rig_table"])

@@ -72,6 +72,9 @@ class ReconstructSettings:
         cap closing a hole); min_component_fraction: components with fewer faces than this fraction of the largest
         are dropped in every mode but "none".
     colour_neighbours: points blended for a vertex colour.
+    consistency_tolerance / consistency_max_share: `consistent_points` in `reconstruct_views` drops a point that, in
+        more than this share of the views it projects into (and at least 2), lies in front of what the view saw there
+        by more than the tolerance (relative depth) or where the view saw no surface; 0 share turns it off.
     """
 
     poisson_depth: int = 8
@@ -95,6 +98,8 @@ class ReconstructSettings:
     trim_density_drop: float = 2.0
     min_component_fraction: float = 0.01
     colour_neighbours: int = 4
+    consistency_tolerance: float = 0.01
+    consistency_max_share: float = 0.1
 
     def __post_init__(self) -> None:
         if self.trim not in TRIM_MODES:
@@ -277,15 +282,65 @@ def reconstruct_views(
     masks: Sequence[np.ndarray | None] | None = None,
     settings: ReconstructSettings | None = None,
 ) -> tuple[TriangleMesh, dict]:
-    """`point_cloud_views` then `reconstruct` with the viewpoints and footprints (one call per stage); stats also
-    carry points_raw, edge_rejected and point_cloud_s."""
+    """`point_cloud_views`, then `consistent_points` across the views, then `reconstruct` with the viewpoints and
+    footprints (one call per stage); stats also carry points_raw, edge_rejected, inconsistent and point_cloud_s."""
+    settings = settings or ReconstructSettings()
     began = time.perf_counter()
     cloud = point_cloud_views(cameras, images, depths, masks, settings)
+    inconsistent = 0
+    if settings.consistency_max_share > 0 and len(cloud.points):
+        views = [
+            np.where(np.asarray(m, bool), d, 0) if m is not None else d
+            for m, d in zip(masks or [None] * len(depths), depths, strict=True)
+        ]
+        keep = consistent_points(
+            cloud.points, cameras, views, settings.consistency_tolerance, settings.consistency_max_share
+        )
+        inconsistent = int((~keep).sum())
+        cloud = PointCloud(
+            cloud.points[keep], cloud.colours[keep], cloud.viewpoints[keep], cloud.footprint[keep], cloud.stats
+        )
     cloud_s = round(time.perf_counter() - began, 3)
     mesh, stats = reconstruct(
         cloud.points, cloud.colours, settings, viewpoints=cloud.viewpoints, footprint=cloud.footprint
     )
-    return mesh, {**cloud.stats, "point_cloud_s": cloud_s, **stats}
+    return mesh, {**cloud.stats, "inconsistent": inconsistent, "point_cloud_s": cloud_s, **stats}
+
+
+def consistent_points(
+    points: np.ndarray,
+    cameras: Sequence[CameraModel],
+    depths: Sequence[np.ndarray],
+    tolerance: float = 0.01,
+    max_share: float = 0.1,
+) -> np.ndarray:
+    """(N,) bool: the points the views agree on. Each view that `points` (N, 3) project into votes against a point
+    lying in front of its depth (D_j, (H, W) float32, 0 = no surface) by more than `tolerance` × depth, or inside
+    its image where it saw no surface: free space for that view. The 2D morphs of the views are made independently,
+    so between the correspondence pairs their surfaces disagree a little; a point that more than `max_share` of its
+    views (and at least 2) see through is a floater, and floaters are what give Poisson spurious handles. Depth is
+    compared with the nearest depth around the pixel (3×3) and the silhouette with the widest, so a point on the
+    edge of the surface is not voted out by rounding."""
+    points = np.asarray(points, dtype=np.float64)
+    votes = np.zeros(len(points), np.int32)
+    seen = np.zeros(len(points), np.int32)
+    kernel = np.ones((3, 3), np.uint8)
+    for camera, depth in zip(cameras, depths, strict=True):
+        depth = np.nan_to_num(np.asarray(depth, np.float32), nan=0.0)
+        nearest = cv2.erode(np.where(depth > 0, depth, np.inf).astype(np.float32), kernel)
+        covered = cv2.dilate((depth > 0).astype(np.uint8), kernel).astype(bool)
+        pixels, z = camera.project(points)
+        with np.errstate(invalid="ignore"):
+            u, v = np.rint(pixels[:, 0]), np.rint(pixels[:, 1])
+            inside = np.isfinite(u) & np.isfinite(v) & (z > 0) & (u >= 0) & (v >= 0)
+            inside &= (u < camera.width) & (v < camera.height)
+        index = np.flatnonzero(inside)
+        rows, cols = v[index].astype(np.intp), u[index].astype(np.intp)
+        in_front = z[index] < nearest[rows, cols] * (1.0 - tolerance)
+        outside = ~covered[rows, cols]
+        seen[index] += 1
+        votes[index] += (in_front | outside).astype(np.int32)
+    return votes <= np.maximum(1, np.floor(max_share * seen))
 
 
 def _merge(

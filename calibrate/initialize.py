@@ -41,6 +41,7 @@ def calibrate_each_camera(
 ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray], dict[tuple[int, int], Transform], dict[int, float]]:
     """Per camera: K, dist (5) and T_cam_board per frame it saw, from OpenCV's single-camera calibration."""
     K, dist, poses, rms = {}, {}, {}, {}
+    planar = _flattened(observations.board_points)
     for c, view in enumerate(observations.views):
         mine = observations.camera == c
         frames = []
@@ -55,7 +56,7 @@ def calibrate_each_camera(
                 f"camera {view} sees the board ({MIN_CORNERS_PER_VIEW}+ corners) in only {len(frames)} frame(s); "
                 f"it needs at least {MIN_FRAMES_PER_CAMERA} — capture more board poses in its view"
             )
-        object_points = [observations.board_points[observations.corner[rows]].astype(np.float32) for _, rows in frames]
+        object_points = [planar[observations.corner[rows]].astype(np.float32) for _, rows in frames]
         image_points = [observations.pixel[rows].astype(np.float32) for _, rows in frames]
         size = tuple(observations.image_sizes[view])
         error, K_c, dist_c, rvecs, tvecs = cv2.calibrateCamera(
@@ -65,6 +66,20 @@ def calibrate_each_camera(
         for (f, _), rvec, tvec in zip(frames, rvecs, tvecs, strict=True):
             poses[(c, f)] = Transform.from_rvec(rvec.ravel(), tvec.ravel())
     return K, dist, poses, rms
+
+
+def _flattened(points: np.ndarray) -> np.ndarray:
+    """The board points (M, 3) with z = 0 for OpenCV's planar start, when the board is nearly flat (a modelled bend
+    of a few mm: OpenCV's calibrateCamera refuses non-planar points without a first K); the joint adjustment then
+    uses the points as given."""
+    extent = np.ptp(points[:, :2], axis=0).max()
+    if np.abs(points[:, 2]).max() > 0.05 * extent:
+        raise ConfigError(
+            "the board's points are not planar (z beyond 5 % of its size); only flat boards are supported"
+        )
+    flat = points.copy()
+    flat[:, 2] = 0.0
+    return flat
 
 
 def _spread(points: np.ndarray) -> bool:

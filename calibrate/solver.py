@@ -11,11 +11,17 @@ frame at once); J^T J (a few hundred unknowns per side) is factorised densely. `
 evaluations and 75 s, while this converges in about 10 iterations. The robust loss (soft-L1, `loss_scale_px`) is
 applied by iterative reweighting; then corners beyond `outlier_sigma` robust standard deviations are rejected and
 the inliers solved again without a robust loss.
+
+With `frame_times_s` (free-running cameras filming a moving board, see `calibrate.motion`) every view but one per
+frame also gets an exposure time offset, with a weak prior, and the board moves at the velocity its neighbouring
+frames give; frame columns are then differenced in three interleaved groups (a residual depends on its frame and
+both neighbours) and the offsets in one more group.
 """
 
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,6 +29,8 @@ from scipy.linalg import cho_factor, cho_solve
 from scipy.sparse import csr_matrix
 
 from calibrate.initialize import InitialGuess, initial_guess
+from calibrate.layout import POSE, TURNTABLE, ParameterLayout
+from calibrate.motion import frame_timing, moved_points
 from calibrate.observations import BoardObservations
 from calibrate.projection import DISTORTION_SIZES, project, rotations_from_rvecs
 from rig.errors import ConfigError
@@ -30,8 +38,6 @@ from rig.geometry.camera import CameraModel
 from rig.geometry.transforms import Transform, rotation_from_rvec, rvec_from_rotation
 
 log = logging.getLogger(__name__)
-_POSE = 6
-_TURNTABLE = 10  # axis (2), point (2), board pose at 0 deg (6)
 
 
 @dataclass
@@ -55,6 +61,8 @@ class CalibrationResult:
     # per view: (4 + d, 4 + d) covariance of fx, fy, cx, cy, dist... (for projection uncertainty maps)
     intrinsic_covariance: dict[str, np.ndarray] = field(default_factory=dict)
     turntable: dict | None = None  # {axis_rig, point_rig} when turntable frames were given
+    # moving-board model only: per view name, per frame name, the exposure time offset (s) from the frame's clock
+    time_offsets_s: dict[str, dict[str, float]] = field(default_factory=dict)
 
     def to_json(self) -> dict:
         """The calibration.json document (DESIGN.md schema) plus solve statistics."""
@@ -67,102 +75,34 @@ class CalibrationResult:
             "outliers": int((~self.inlier).sum()),
             "warnings": self.warnings,
             **({"turntable": self.turntable} if self.turntable else {}),
+            **({"time_offsets": self.time_offset_summary()} if self.time_offsets_s else {}),
         }
 
-
-class _Layout:
-    """Where each unknown lives in the parameter vector.
-
-    Frames on the turntable (`turntable_deg`: frame index -> commanded angle) share one board pose T0 (the board at
-    0 deg) and the axis: T_rig_board(θ) = Rot(axis, point, θ) T0. The axis is a unit vector a = normalise(a0 + u e1 +
-    v e2) and the point p = p0 + s e1 + t e2 (e1, e2 perpendicular to the starting axis a0): 10 unknowns in all.
-    """
-
-    def __init__(
-        self, cameras: int, frames: int, reference: int, distortion: int, turntable_deg: dict[int, float] | None = None
-    ):
-        self.cameras, self.frames, self.reference, self.distortion = cameras, frames, reference, distortion
-        self.intrinsic_size = 4 + distortion
-        self.intrinsics_start = 0
-        self.extrinsics_start = cameras * self.intrinsic_size
-        self.moving = [c for c in range(cameras) if c != reference]
-        self.extrinsic_slot = {c: i for i, c in enumerate(self.moving)}
-        self.frames_start = self.extrinsics_start + len(self.moving) * _POSE
-        self.turntable_rad = {f: np.radians(d) for f, d in (turntable_deg or {}).items()}
-        self.free_frames = [f for f in range(frames) if f not in self.turntable_rad]
-        self.frame_slot = np.full(frames, -1)
-        self.frame_slot[self.free_frames] = np.arange(len(self.free_frames))
-        self.turntable_start = self.frames_start + len(self.free_frames) * _POSE
-        self.size = self.turntable_start + (_TURNTABLE if self.turntable_rad else 0)
-        self.axis0 = np.array([0.0, -1.0, 0.0])
-        self.point0 = np.zeros(3)
-        self.basis = np.eye(3)[:2]
-
-    def set_axis_start(self, axis: np.ndarray, point: np.ndarray) -> None:
-        self.axis0 = axis / np.linalg.norm(axis)
-        helper = np.eye(3)[np.argmin(np.abs(self.axis0))]
-        e1 = np.cross(self.axis0, helper)
-        e1 /= np.linalg.norm(e1)
-        self.basis = np.stack([e1, np.cross(self.axis0, e1)])
-        self.point0 = point - (point @ self.axis0) * self.axis0
-
-    def axis_and_point(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        u, v, s, t = x[self.turntable_start : self.turntable_start + 4]
-        axis = self.axis0 + u * self.basis[0] + v * self.basis[1]
-        return axis / np.linalg.norm(axis), self.point0 + s * self.basis[0] + t * self.basis[1]
-
-    def unpack(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """intrinsics (C, 4 + d), camera rvec/tvec (C, 6) (reference zero), frame rvec/tvec (F, 6)."""
-        intrinsics = x[: self.extrinsics_start].reshape(self.cameras, self.intrinsic_size)
-        extrinsics = np.zeros((self.cameras, _POSE))
-        extrinsics[self.moving] = x[self.extrinsics_start : self.frames_start].reshape(-1, _POSE)
-        frames = np.zeros((self.frames, _POSE))
-        frames[self.free_frames] = x[self.frames_start : self.turntable_start].reshape(-1, _POSE)
-        if self.turntable_rad:
-            axis, point = self.axis_and_point(x)
-            base = x[self.turntable_start + 4 : self.turntable_start + _TURNTABLE]
-            R0, t0 = rotations_from_rvecs(base[:3])[0], base[3:]
-            for f, theta in self.turntable_rad.items():
-                R_axis = rotations_from_rvecs(axis * theta)[0]
-                frames[f, :3] = rvec_from_rotation(R_axis @ R0)
-                frames[f, 3:] = R_axis @ (t0 - point) + point
-        return intrinsics, extrinsics[:, :3], extrinsics[:, 3:], frames
-
-    def groups(self) -> list[np.ndarray]:
-        """Column groups that share no residual: each camera parameter of all cameras, each parameter of all free
-        frames, and each turntable unknown alone."""
-        groups = []
-        for k in range(self.intrinsic_size):
-            groups.append(self.intrinsics_start + np.arange(self.cameras) * self.intrinsic_size + k)
-        for k in range(_POSE):
-            groups.append(self.extrinsics_start + np.arange(len(self.moving)) * _POSE + k)
-            groups.append(self.frames_start + np.arange(len(self.free_frames)) * _POSE + k)
-        groups += [np.array([self.turntable_start + k]) for k in range(self.size - self.turntable_start)]
-        return [g for g in groups if len(g)]
-
-    def owner_columns(self, camera: np.ndarray, frame: np.ndarray, group: np.ndarray) -> np.ndarray:
-        """For each observation, the column of `group` it depends on (-1 if none)."""
-        first = int(group[0])
-        if first < self.extrinsics_start:
-            return camera * self.intrinsic_size + first % self.intrinsic_size
-        if first < self.frames_start:
-            k = (first - self.extrinsics_start) % _POSE
-            slots = np.array([self.extrinsic_slot.get(int(c), -1) for c in range(self.cameras)])[camera]
-            return np.where(slots >= 0, self.extrinsics_start + slots * _POSE + k, -1)
-        if first < self.turntable_start:
-            k = (first - self.frames_start) % _POSE
-            slots = self.frame_slot[frame]
-            return np.where(slots >= 0, self.frames_start + slots * _POSE + k, -1)
-        on_table = self.frame_slot[frame] < 0
-        return np.where(on_table, first, -1)
+    def time_offset_summary(self) -> dict:
+        """Per camera: how many views got an offset and their median, min and max, milliseconds."""
+        cameras = {}
+        for view, offsets in self.time_offsets_s.items():
+            values = 1000 * np.array(list(offsets.values()))
+            if len(values):
+                cameras[view] = {
+                    "views": len(values),
+                    "median_ms": float(np.median(values)),
+                    "min_ms": float(values.min()),
+                    "max_ms": float(values.max()),
+                }
+        return {"model": "per_view_time_offset", "cameras": cameras}
 
 
-def _residuals(x: np.ndarray, layout: _Layout, obs: BoardObservations) -> np.ndarray:
+def _residuals(x: np.ndarray, layout: ParameterLayout, obs: BoardObservations) -> np.ndarray:
     intrinsics, camera_rvecs, camera_tvecs, frame_poses = layout.unpack(x)
     R_cam = rotations_from_rvecs(camera_rvecs)
     R_frame = rotations_from_rvecs(frame_poses[:, :3])
     points = obs.board_points[obs.corner]
-    p_rig = np.einsum("nij,nj->ni", R_frame[obs.frame], points) + frame_poses[obs.frame, 3:]
+    if layout.timing is None:
+        p_rig = np.einsum("nij,nj->ni", R_frame[obs.frame], points) + frame_poses[obs.frame, 3:]
+    else:
+        offset = layout.offsets(x)[obs.camera, obs.frame]
+        p_rig = moved_points(points, obs.frame, offset, R_frame, frame_poses[:, 3:], layout.centre_board, layout.timing)
     p_cam = np.einsum("nij,nj->ni", R_cam[obs.camera], p_rig) + camera_tvecs[obs.camera]
     per_observation = intrinsics[obs.camera]
     predicted = project(p_cam, per_observation[:, :4], per_observation[:, 4:])
@@ -170,7 +110,7 @@ def _residuals(x: np.ndarray, layout: _Layout, obs: BoardObservations) -> np.nda
     return np.nan_to_num(residual, nan=1e3).ravel()  # a point behind a camera is a large, finite residual
 
 
-def _jacobian(x: np.ndarray, base: np.ndarray, layout: _Layout, obs: BoardObservations) -> csr_matrix:
+def _jacobian(x: np.ndarray, base: np.ndarray, layout: ParameterLayout, obs: BoardObservations) -> csr_matrix:
     """Forward differences, one evaluation per column group; (2N, P) sparse."""
     rows, cols, values = [], [], []
     observation_rows = np.arange(obs.count)
@@ -193,11 +133,13 @@ def _jacobian(x: np.ndarray, base: np.ndarray, layout: _Layout, obs: BoardObserv
 
 
 def _levenberg_marquardt(
-    x: np.ndarray, layout: _Layout, obs: BoardObservations, loss_scale_px: float | None, iterations: int
+    x: np.ndarray, layout: ParameterLayout, obs: BoardObservations, loss_scale_px: float | None, iterations: int
 ) -> tuple[np.ndarray, int]:
-    """Minimise the (optionally soft-L1 reweighted) reprojection error from x; returns x and the iterations used."""
+    """Minimise the (optionally soft-L1 reweighted) reprojection error from x, plus the layout's prior if it has
+    one; returns x and the iterations used."""
     damping = 1e-3
     residual = _residuals(x, layout, obs)
+    prior = layout.prior()
 
     def weights(r: np.ndarray) -> np.ndarray:
         if loss_scale_px is None:
@@ -205,19 +147,24 @@ def _levenberg_marquardt(
         norm = np.linalg.norm(r.reshape(-1, 2), axis=1)
         return np.repeat(1.0 / np.sqrt(1.0 + (norm / loss_scale_px) ** 2), 2)
 
-    def cost(r: np.ndarray) -> float:
+    def cost(r: np.ndarray, at: np.ndarray) -> float:
         if loss_scale_px is None:
-            return float(r @ r)
-        norm2 = np.sum(r.reshape(-1, 2) ** 2, axis=1)
-        return float(np.sum(2 * loss_scale_px**2 * (np.sqrt(1 + norm2 / loss_scale_px**2) - 1)))
+            value = float(r @ r)
+        else:
+            norm2 = np.sum(r.reshape(-1, 2) ** 2, axis=1)
+            value = float(np.sum(2 * loss_scale_px**2 * (np.sqrt(1 + norm2 / loss_scale_px**2) - 1)))
+        return value if prior is None else value + float(np.sum(prior * at**2))
 
-    current = cost(residual)
+    current = cost(residual, x)
     for iteration in range(1, iterations + 1):
         J = _jacobian(x, residual, layout, obs)
         w = weights(residual)
         Jw = J.multiply(w[:, None]).tocsr()
         JTJ = (J.T @ Jw).toarray()
         gradient = Jw.T @ residual
+        if prior is not None:
+            JTJ[np.diag_indices_from(JTJ)] += prior
+            gradient = gradient + prior * x
         diagonal = np.maximum(np.diag(JTJ), 1e-12)
         improved = False
         for _ in range(12):
@@ -228,7 +175,7 @@ def _levenberg_marquardt(
                 continue
             candidate = x + step
             candidate_residual = _residuals(candidate, layout, obs)
-            candidate_cost = cost(candidate_residual)
+            candidate_cost = cost(candidate_residual, candidate)
             if candidate_cost < current:
                 improved = True
                 relative = (current - candidate_cost) / max(current, 1e-300)
@@ -241,25 +188,30 @@ def _levenberg_marquardt(
     return x, iterations
 
 
-def _parameter_std(x: np.ndarray, layout: _Layout, obs: BoardObservations) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _parameter_std(
+    x: np.ndarray, layout: ParameterLayout, obs: BoardObservations
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Standard deviations from the inverse of J^T J scaled by the residual variance (the Gauss-Markov covariance at
     the solution): intrinsics (C, 4 + d), camera rvec/tvec (C, 6) (zero for the reference camera), and the intrinsic
     covariance blocks (C, 4 + d, 4 + d)."""
     residual = _residuals(x, layout, obs)
     J = _jacobian(x, residual, layout, obs)
     JTJ = (J.T @ J).toarray()
+    prior = layout.prior()
+    if prior is not None:
+        JTJ[np.diag_indices_from(JTJ)] += prior
     dof = max(len(residual) - len(x), 1)
     variance = float(residual @ residual) / dof
     covariance = np.linalg.pinv(JTJ) * variance
     std = np.sqrt(np.maximum(np.diag(covariance), 0))
-    extrinsic = np.zeros((layout.cameras, _POSE))
-    extrinsic[layout.moving] = std[layout.extrinsics_start : layout.frames_start].reshape(-1, _POSE)
+    extrinsic = np.zeros((layout.cameras, POSE))
+    extrinsic[layout.moving] = std[layout.extrinsics_start : layout.frames_start].reshape(-1, POSE)
     n = layout.intrinsic_size
     blocks = np.stack([covariance[c * n : (c + 1) * n, c * n : (c + 1) * n] for c in range(layout.cameras)])
     return std[: layout.extrinsics_start].reshape(layout.cameras, n), extrinsic, blocks
 
 
-def _pack(guess: InitialGuess, layout: _Layout) -> np.ndarray:
+def _pack(guess: InitialGuess, layout: ParameterLayout) -> np.ndarray:
     x = np.zeros(layout.size)
     for c in range(layout.cameras):
         K = guess.K[c]
@@ -268,15 +220,15 @@ def _pack(guess: InitialGuess, layout: _Layout) -> np.ndarray:
         x[c * layout.intrinsic_size : (c + 1) * layout.intrinsic_size] = [K[0, 0], K[1, 1], K[0, 2], K[1, 2], *dist]
     for c, slot in layout.extrinsic_slot.items():
         T = guess.T_cam_ref[c]
-        x[layout.extrinsics_start + slot * _POSE : layout.extrinsics_start + (slot + 1) * _POSE] = [*T.rvec(), *T.t]
+        x[layout.extrinsics_start + slot * POSE : layout.extrinsics_start + (slot + 1) * POSE] = [*T.rvec(), *T.t]
     for f in layout.free_frames:
         T = guess.T_ref_board[f]
-        start = layout.frames_start + layout.frame_slot[f] * _POSE
-        x[start : start + _POSE] = [*T.rvec(), *T.t]
+        start = layout.frames_start + layout.frame_slot[f] * POSE
+        x[start : start + POSE] = [*T.rvec(), *T.t]
     if layout.turntable_rad:
         axis, point, T0 = _turntable_start(guess, layout.turntable_rad)
         layout.set_axis_start(axis, point)
-        x[layout.turntable_start + 4 : layout.turntable_start + _TURNTABLE] = [*T0.rvec(), *T0.t]
+        x[layout.turntable_start + 4 : layout.turntable_start + TURNTABLE] = [*T0.rvec(), *T0.t]
     return x
 
 
@@ -312,11 +264,19 @@ def calibrate_rig(
     reference: str | None = None,
     max_evaluations: int = 100,
     turntable_deg: dict[str, float] | None = None,
+    frame_times_s: Mapping[str, float] | None = None,
 ) -> CalibrationResult:
     """Solve every camera and board pose jointly (see the module docstring). `turntable_deg` names the frames where
-    the board stood still on the turntable at a commanded angle (degrees); they also give the table's axis."""
+    the board stood still on the turntable at a commanded angle (degrees); they also give the table's axis.
+    `frame_times_s` (frame name -> seconds) switches on the moving-board model for free-running cameras
+    (`calibrate.motion`): one exposure time offset per view, in `time_offsets_s` of the result."""
     if distortion not in DISTORTION_SIZES:
         raise ConfigError(f"distortion model must have one of {DISTORTION_SIZES} coefficients, got {distortion}")
+    if frame_times_s is not None and turntable_deg:
+        raise ConfigError(
+            "the moving-board model (frame times) and turntable frames cannot be combined: turntable frames are "
+            "triggered with the board at rest; solve them without frame times"
+        )
     unseen = set(range(len(observations.frames))) - set(observations.frame.tolist())
     if unseen:
         log.info("%d frames have no detections and are left out", len(unseen))
@@ -334,7 +294,20 @@ def calibrate_rig(
         for name, deg in (turntable_deg or {}).items()
         if name in observations.frames
     }
-    layout = _Layout(len(observations.views), len(observations.frames), guess.reference, distortion, angles)
+    timing, offset_views = None, None
+    if frame_times_s is not None:
+        timing = frame_timing(observations.frames, frame_times_s)
+        offset_views = _offset_views(observations, guess.reference)
+    layout = ParameterLayout(
+        len(observations.views),
+        len(observations.frames),
+        guess.reference,
+        distortion,
+        angles,
+        timing,
+        offset_views,
+        observations.board_points.mean(axis=0),
+    )
     x0 = _pack(guess, layout)
     robust_x, robust_iterations = _levenberg_marquardt(
         x0, layout, observations, loss_scale_px if loss == "soft_l1" else None, max_evaluations
@@ -355,12 +328,28 @@ def calibrate_rig(
     if layout.turntable_rad:
         axis, point = layout.axis_and_point(final_x)
         result.turntable = {"axis_rig": axis.tolist(), "point_rig": (point - (point @ axis) * axis).tolist()}
+    if offset_views:
+        offsets = layout.offsets(final_x)
+        result.time_offsets_s = {view: {} for view in observations.views}
+        for c, f in offset_views:
+            result.time_offsets_s[observations.views[c]][observations.frames[f]] = float(offsets[c, f])
     return result
+
+
+def _offset_views(observations: BoardObservations, reference: int) -> list[tuple[int, int]]:
+    """The views (camera, frame) that get a time offset: all but each frame's clock camera (the reference camera
+    if it saw the frame, else the lowest-numbered camera that did)."""
+    seen = sorted(set(zip(observations.camera.tolist(), observations.frame.tolist(), strict=True)))
+    cameras_of: dict[int, list[int]] = {}
+    for c, f in seen:
+        cameras_of.setdefault(f, []).append(c)
+    clock = {f: reference if reference in cameras else min(cameras) for f, cameras in cameras_of.items()}
+    return [(c, f) for c, f in seen if c != clock[f]]
 
 
 def _result(
     x: np.ndarray,
-    layout: _Layout,
+    layout: ParameterLayout,
     obs: BoardObservations,
     residuals: np.ndarray,
     inlier: np.ndarray,

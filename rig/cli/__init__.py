@@ -146,6 +146,17 @@ def probe(rig_file: RigOption = None, as_json: JsonOption = False) -> None:
         from rig.config import resolve_config
 
         config = resolve_config(rig_file)
+        if config.rig.backend != "sim":  # hardware: report every camera and problem without streaming
+            from rig.cli.probe_cmd import probe_hardware, probe_lines
+
+            report = probe_hardware(config)
+            payload = {"config": config.source, "rig": config.rig.model_dump(), "ok": not report["problems"], **report}
+            _emit(payload, as_json, "\n".join(probe_lines(config, report)))
+            if report["problems"]:  # the report above is the JSON line; the exit code says it found problems
+                problems = report["problems"]
+                typer.echo(f"error: rig probe found {len(problems)} problem(s): {problems[0]}", err=True)
+                raise typer.Exit(1)
+            return
         with open_devices(config) as devices:
             description = devices.describe()
         payload = {"config": config.source, "rig": config.rig.model_dump(), **description}
@@ -269,15 +280,29 @@ def calibrate_capture(
             help="Then turn the table START:STOP:STEP deg with the board on it, for the axis (e.g. -45:60:15).",
         ),
     ] = None,
+    guided: Annotated[
+        bool,
+        typer.Option(
+            "--guided",
+            help="The operator guide with live coverage (always on hardware): Enter takes a frameset, q finishes.",
+        ),
+    ] = False,
+    interval: Annotated[
+        float | None, typer.Option("--interval", help="Guided: take a frameset every SECONDS instead of on Enter.")
+    ] = None,
+    fov: Annotated[
+        float | None,
+        typer.Option("--fov", help="Guided: nominal horizontal field of view (deg) for the live tilt; default 60."),
+    ] = None,
     as_json: JsonOption = False,
 ) -> None:
-    """Capture a ChArUco board in many poses that every camera sees (sim: a board holder moves it), into
-    DATA/calibration-captures/<capture-id>/."""
+    """Capture a ChArUco board in many poses that every camera sees (sim: a board holder moves it; hardware, or
+    --guided: the operator moves it, guided by live coverage), into DATA/calibration-captures/<capture-id>/."""
 
     def body() -> None:
         from rig.cli.calibrate_cmd import run_calibration_capture
 
-        result = run_calibration_capture(data, rig_file, poses, board, seed, sweep)
+        result = run_calibration_capture(data, rig_file, poses, board, seed, sweep, guided, interval, fov)
         _emit(result, as_json, f"calibration capture complete: {result['capture_dir']}")
 
     _run(as_json, body)

@@ -322,6 +322,15 @@ def calibrate_solve(
     out: Annotated[
         Path | None, typer.Option("--out", help="Output directory (default DATA/calibrations/<id>).")
     ] = None,
+    caliscope: Annotated[
+        Path | None,
+        typer.Option(
+            "--caliscope",
+            help="Instead of captures: a caliscope project (free-running cameras; solved with the moving-board "
+            "model from its frame times).",
+            show_default=False,
+        ),
+    ] = None,
     data: DataOption = None,
     as_json: JsonOption = False,
 ) -> None:
@@ -331,7 +340,7 @@ def calibrate_solve(
     def body() -> None:
         from rig.cli.calibrate_cmd import run_calibration_solve
 
-        result = run_calibration_solve(captures or [], board, distortion, out, data, images)
+        result = run_calibration_solve(captures or [], board, distortion, out, data, images, caliscope)
         _emit(result, as_json, f"calibration: {result['calibration_dir']} (RMS {result['rms_px']:.3f} px)")
 
     _run(as_json, body)

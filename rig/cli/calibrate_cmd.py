@@ -61,36 +61,18 @@ def run_calibration_solve(
     out: Path | None,
     data: Path | None,
     images: Path | None = None,
+    caliscope: Path | None = None,
 ) -> dict[str, Any]:
     """Detect, solve, write calibration.json (and compare with the sim's truth when the captures have it). With
-    `images`, the frames come from a folder DIR/<camera-name>/<frame>.png|jpg instead of captures."""
-    from calibrate.from_captures import board_spec_of, observations_from_captures
+    `images`, the frames come from a folder DIR/<camera-name>/<frame>.png|jpg instead of captures; with `caliscope`,
+    from a caliscope project's extrinsic videos, solved with the moving-board model (free-running cameras)."""
     from calibrate.solver import calibrate_rig
     from capture.store import CaptureStore, now_iso
-    from rig.boards import BoardSpec
 
-    if images is not None and capture_dirs:
-        raise ConfigError("give capture directories or --images DIR, not both")
-    if images is None and not capture_dirs:
-        raise ConfigError("name at least one calibration capture directory (or --images DIR --board FILE)")
-    if board_file is not None:
-        spec = BoardSpec.load(board_file)
-    elif images is not None:
-        raise ConfigError("--images needs the board's spec: --board FILE (JSON or TOML, see docs/calibration.md)")
-    else:
-        spec = board_spec_of(capture_dirs[0])
-        if spec is None:
-            raise ConfigError(f"{capture_dirs[0]} does not say which board it shows; give its spec with --board FILE")
-    if images is not None:
-        from calibrate.from_images import observations_from_image_folder
-
-        observations, counts = observations_from_image_folder(Path(images), spec)
-        counts = {k: v for k, v in counts.items() if k != "cameras"}
-        turntable: dict[str, float] = {}
-    else:
-        observations, counts = observations_from_captures([Path(d) for d in capture_dirs], spec)
-        turntable = counts.pop("turntable_deg")
-    result = calibrate_rig(observations, distortion=distortion, turntable_deg=turntable or None)
+    spec, observations, counts, turntable, frame_times_s = _observations(capture_dirs, board_file, images, caliscope)
+    result = calibrate_rig(
+        observations, distortion=distortion, turntable_deg=turntable or None, frame_times_s=frame_times_s
+    )
     created = now_iso()
     calibration_id = f"{created[:19].replace('-', '').replace(':', '')}-{secrets.token_hex(3)}"
     store = CaptureStore(data or default_data_root())
@@ -102,10 +84,11 @@ def run_calibration_solve(
         "created": created,
         "captures": [str(d) for d in capture_dirs],
         **({"images": str(images)} if images is not None else {}),
+        **({"caliscope": str(caliscope)} if caliscope is not None else {}),
         "board": spec.to_json(),
         **counts,
     }
-    color, color_problem, truth = None, "no capture to take colours from (--images)", None
+    color, color_problem, truth = None, "no capture to take colours from (--images or --caliscope)", None
     if capture_dirs:
         color, color_problem = _color_correction(Path(capture_dirs[0]), spec, result.reference)
     if color is not None:
@@ -144,6 +127,44 @@ def run_calibration_solve(
         **counts,
         **({"vs_ground_truth": truth} if truth else {}),
     }
+
+
+def _observations(
+    capture_dirs: list[Path], board_file: Path | None, images: Path | None, caliscope: Path | None
+) -> tuple[Any, Any, dict[str, Any], dict[str, float], dict[str, float] | None]:
+    """(board spec, observations, counts, turntable angles per frame, frame times or None) from calibration captures,
+    an image folder (--images) or a caliscope project (--caliscope: frame times for the moving-board model)."""
+    from calibrate.from_captures import board_spec_of, observations_from_captures
+    from rig.boards import BoardSpec
+
+    given = sum([bool(capture_dirs), images is not None, caliscope is not None])
+    if given > 1:
+        raise ConfigError("give calibration capture directories, --images DIR or --caliscope PROJECT: one of them")
+    if given == 0:
+        raise ConfigError("name at least one calibration capture directory (or --images DIR --board FILE)")
+    if caliscope is not None:
+        from calibrate.caliscope import caliscope_board, caliscope_recording
+
+        spec = BoardSpec.load(board_file) if board_file is not None else caliscope_board(Path(caliscope))
+        recording = caliscope_recording(Path(caliscope), spec)
+        counts = {"images": recording.images, "images_with_board": recording.images_with_board}
+        return spec, recording.observations, counts, {}, recording.frame_times_s
+    if board_file is not None:
+        spec = BoardSpec.load(board_file)
+    elif images is not None:
+        raise ConfigError("--images needs the board's spec: --board FILE (JSON or TOML, see docs/calibration.md)")
+    else:
+        spec = board_spec_of(capture_dirs[0])
+        if spec is None:
+            raise ConfigError(f"{capture_dirs[0]} does not say which board it shows; give its spec with --board FILE")
+    if images is not None:
+        from calibrate.from_images import observations_from_image_folder
+
+        observations, counts = observations_from_image_folder(Path(images), spec)
+        return spec, observations, {k: v for k, v in counts.items() if k != "cameras"}, {}, None
+    observations, counts = observations_from_captures([Path(d) for d in capture_dirs], spec)
+    turntable = counts.pop("turntable_deg")
+    return spec, observations, counts, turntable, None
 
 
 def _color_correction(capture_dir: Path, spec: Any, reference: str) -> tuple[dict | None, str | None]:

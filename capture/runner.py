@@ -58,6 +58,19 @@ class CaptureResult:
     elapsed_s: float
     manifest: dict[str, Any]
 
+    def summary(self) -> dict[str, Any]:
+        """What the CLI and the daemon report of a finished capture (JSON-ready)."""
+        return {
+            "capture_dir": str(self.capture_dir),
+            "capture_id": self.capture_id,
+            "subject": self.subject,
+            "framesets": self.framesets,
+            "frames": self.frames,
+            "elapsed_s": round(self.elapsed_s, 3),
+            "complete": self.manifest["complete"],
+            "kind": self.manifest["kind"],
+        }
+
 
 class Runner:
     """Runs plans on one rig's devices, storing into one capture store."""

@@ -31,6 +31,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from pipeline.lumigraph import Lumigraph, render_depth
+from pipeline.mesh_metrics import sample_surface
 from pipeline.morph_spec import MorphSpec, closest_points, propose_partners
 from rig.errors import ConfigError
 
@@ -315,14 +316,7 @@ def _fill(mesh, existing: np.ndarray, count: int, spacing: float, rng: np.random
 
 def _surface_samples(mesh, count: int, rng: np.random.Generator) -> np.ndarray:
     """`count` points uniformly over the surface area."""
-    triangles = mesh.triangles
-    area = 0.5 * np.linalg.norm(np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0]), axis=1)
-    face = rng.choice(len(triangles), size=count, p=area / area.sum())
-    u, v = rng.random(count), rng.random(count)
-    flip = u + v > 1
-    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
-    corners = triangles[face]
-    return corners[:, 0] + u[:, None] * (corners[:, 1] - corners[:, 0]) + v[:, None] * (corners[:, 2] - corners[:, 0])
+    return sample_surface(mesh, count, rng)
 
 
 def _fill_partners(

@@ -11,8 +11,9 @@ from scipy.spatial import cKDTree
 from rig.geometry.mesh import TriangleMesh
 
 
-def sample_surface(mesh: TriangleMesh, count: int, seed: int = 0) -> np.ndarray:
-    """`count` points (count, 3) float64 uniformly distributed over the mesh's area."""
+def sample_surface(mesh: TriangleMesh, count: int, seed: int | np.random.Generator = 0) -> np.ndarray:
+    """`count` points (count, 3) float64 uniformly distributed over the mesh's area (`seed`: a seed or a Generator,
+    which is advanced)."""
     triangles = np.asarray(mesh.vertices, dtype=np.float64)[np.asarray(mesh.faces)]
     areas = 0.5 * np.linalg.norm(np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0]), axis=1)
     if len(areas) == 0 or areas.sum() <= 0:

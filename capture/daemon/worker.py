@@ -341,17 +341,7 @@ class Daemon:
             if abort_reason:  # cancelled, e-stopped or shut down while the devices were opening: no capture
                 raise CaptureAborted("before the capture started")
             result = runner.run(plan, subject_of(request), opened.info)
-            summary = {
-                "capture_dir": str(result.capture_dir),
-                "capture_id": result.capture_id,
-                "subject": result.subject,
-                "framesets": result.framesets,
-                "frames": result.frames,
-                "elapsed_s": round(result.elapsed_s, 3),
-                "complete": result.manifest["complete"],
-                "kind": result.manifest["kind"],
-                "backend": opened.devices.backend,
-            }
+            summary = {**result.summary(), "backend": opened.devices.backend}
             job.progress = {**job.progress, "frames_done": result.frames, "fraction": 1.0}
             self._queue.finish(
                 job.id,

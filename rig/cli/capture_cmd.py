@@ -116,16 +116,7 @@ def run_plan(
         store.close()
         if lock is not None:
             lock.release()
-    return {
-        "capture_dir": str(result.capture_dir),
-        "capture_id": result.capture_id,
-        "subject": result.subject,
-        "framesets": result.framesets,
-        "frames": result.frames,
-        "elapsed_s": round(result.elapsed_s, 3),
-        "complete": result.manifest["complete"],
-        "kind": result.manifest["kind"],
-    }
+    return result.summary()
 
 
 class ProgressDisplay:

@@ -74,7 +74,8 @@ class ReconstructSettings:
     colour_neighbours: points blended for a vertex colour.
     consistency_tolerance / consistency_max_share: `consistent_points` in `reconstruct_views` drops a point that, in
         more than this share of the views it projects into (and at least 2), lies in front of what the view saw there
-        by more than the tolerance (relative depth) or where the view saw no surface; 0 share turns it off.
+        by more than the tolerance (relative depth) or (consistency_silhouette) where the view saw no surface; 0 share
+        turns it off.
     """
 
     poisson_depth: int = 8
@@ -100,6 +101,7 @@ class ReconstructSettings:
     colour_neighbours: int = 4
     consistency_tolerance: float = 0.01
     consistency_max_share: float = 0.1
+    consistency_silhouette: bool = True
 
     def __post_init__(self) -> None:
         if self.trim not in TRIM_MODES:
@@ -294,7 +296,12 @@ def reconstruct_views(
             for m, d in zip(masks or [None] * len(depths), depths, strict=True)
         ]
         keep = consistent_points(
-            cloud.points, cameras, views, settings.consistency_tolerance, settings.consistency_max_share
+            cloud.points,
+            cameras,
+            views,
+            settings.consistency_tolerance,
+            settings.consistency_max_share,
+            settings.consistency_silhouette,
         )
         inconsistent = int((~keep).sum())
         cloud = PointCloud(
@@ -313,6 +320,7 @@ def consistent_points(
     depths: Sequence[np.ndarray],
     tolerance: float = 0.01,
     max_share: float = 0.1,
+    silhouette: bool = True,
 ) -> np.ndarray:
     """(N,) bool: the points the views agree on. Each view that `points` (N, 3) project into votes against a point
     lying in front of its depth (D_j, (H, W) float32, 0 = no surface) by more than `tolerance` × depth, or inside
@@ -339,7 +347,7 @@ def consistent_points(
         in_front = z[index] < nearest[rows, cols] * (1.0 - tolerance)
         outside = ~covered[rows, cols]
         seen[index] += 1
-        votes[index] += (in_front | outside).astype(np.int32)
+        votes[index] += (in_front | outside).astype(np.int32) if silhouette else in_front.astype(np.int32)
     return votes <= np.maximum(1, np.floor(max_share * seen))
 
 

@@ -1,7 +1,7 @@
 """Benchmark: the light field morphable model on sim subjects. Prints one JSON object.
 
     python bench/lfmm.py [--data DIR] [--subjects 1-50] [--held-out 20] [--folds 4] [--size 320x240]
-                         [--masks segment|truth] [--flow dis] [--workers 2] [--skip-full-build]
+                         [--masks segment|truth] [--flow dis] [--workers 2] [--skip-full-build] [--models DIR]
 
 1. Captures every subject that has no capture yet in the data root (the built-in default 6x8 sim rig, 640x480), and
    a background capture of the empty rig when --masks segment.
@@ -14,7 +14,15 @@
    the union of the true and inferred masks, subjects on black), with the per-view figures by grid distance from the
    input. Baselines in the same run: the average light field, the nearest prototype by MSE at the input view (its
    captured views), the input copied to every view, the input warped along the average's inter-view flows. Pose:
-   the estimated view against the true one. Match time per input.
+   the estimated view against the true one (and the subject-only estimate, before the backdrop's candidates), with
+   every miss named. Match time per input, by step, in the evaluation pass and in a second pass over the same inputs
+   with the model warm.
+4. Diagnostics beside the baselines (not baselines): the paper's synthesis L = (sum b_i T_i) o (sum c_i S_i) with the
+   residuals carried (`synthesis="model"`), and the true input drawn along the average's correspondences the way the
+   matcher draws its views but without the model's colour gains (what the sampling alone gives over baseline 4).
+
+--models DIR keeps the fold models in DIR/fold<k> and reuses one whose training subjects and settings match (for
+reruns of the evaluation alone); without it they are built in DATA/bench-models and deleted.
 """
 
 from __future__ import annotations
@@ -74,6 +82,20 @@ def stats(values) -> dict:
     return {"mean": round(float(a.mean()), 4), "min": round(float(a.min()), 4), "max": round(float(a.max()), 4)}
 
 
+def reusable(directory: Path, training: list, settings) -> bool:
+    """Whether `directory` holds a finished model of exactly these captures built with these settings."""
+    path = directory / "model.json"
+    if not path.exists():
+        return False
+    info = json.loads(path.read_text())
+    return (
+        info.get("captures") == [c.capture_id for c in training]
+        and info.get("size") == list(settings.size)
+        and info.get("flow_method") == settings.method
+        and info.get("mask_source") == settings.mask_source
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", type=Path, default=Path("bench-data/lfmm"))
@@ -86,13 +108,15 @@ def main() -> None:
     parser.add_argument("--solver", default="lm")
     parser.add_argument("--workers", type=int, default=None)
     parser.add_argument("--skip-full-build", action="store_true")
+    parser.add_argument("--models", type=Path, default=None, help="keep and reuse fold models here")
     args = parser.parse_args()
 
     from capture.store import CaptureStore
     from pipeline.evaluate import masked_psnr, masked_ssim, warp_along_average
-    from pipeline.lightfield import load_view, view_position
+    from pipeline.lightfield import load_view, read_image, view_position
     from pipeline.match import match_image
     from pipeline.model import BuildSettings, LightFieldModel, build_model
+    from pipeline.render import views_from_input
     from rig.cli.model_cmd import latest_background, latest_captures, parse_size, parse_subjects
 
     subjects = parse_subjects(args.subjects)
@@ -105,12 +129,15 @@ def main() -> None:
     background = latest_background(store) if args.masks == "segment" else None
     store.close()
     settings = BuildSettings(size=size, method=args.flow, mask_source=args.masks)
-    models_dir = root / "bench-models"
-    shutil.rmtree(models_dir, ignore_errors=True)
-    models_dir.mkdir(parents=True)
+    keep_models = args.models is not None
+    models_dir = args.models.resolve() if keep_models else root / "bench-models"
+    if not keep_models:
+        shutil.rmtree(models_dir, ignore_errors=True)
+    models_dir.mkdir(parents=True, exist_ok=True)
 
     if not args.skip_full_build:
         t0 = time.perf_counter()
+        shutil.rmtree(models_dir / "full", ignore_errors=True)
         full = build_model(captures, models_dir / "full", settings, background=background, workers=args.workers)
         info = LightFieldModel(full).info
         results["full_build"] = {
@@ -132,29 +159,31 @@ def main() -> None:
     held = captures[: args.held_out]
     folds = [held[k :: args.folds] for k in range(args.folds)]
     methods = ("model", "average", "nearest_prototype", "input_copied", "input_warped")
-    per_method = {m: {"psnr": [], "ssim": []} for m in methods}
+    diagnostics = ("model_paper_synthesis", "input_drawn_without_colour_gains")
+    per_method = {m: {"psnr": [], "ssim": []} for m in methods + diagnostics}
     by_distance: dict[int, dict[str, list[float]]] = {}
-    poses, match_s, low_confidence, build_s = [], [], 0, []
+    poses, poses_by_subject, pose_misses, match_s, low_confidence, build_s = [], [], [], [], 0, []
     match_parts: dict[str, list[float]] = {}
+    match_parts_warm: dict[str, list[float]] = {}
     for fold_index, fold in enumerate(folds):
         if not fold:
             continue
         ids = {c.capture_id for c in fold}
         training = [c for c in captures if c.capture_id not in ids]
         t0 = time.perf_counter()
-        directory = build_model(
-            training, models_dir / f"fold{fold_index}", settings, background=background, workers=args.workers
-        )
-        build_s.append(time.perf_counter() - t0)
+        directory = models_dir / f"fold{fold_index}"
+        if not reusable(directory, training, settings):
+            shutil.rmtree(directory, ignore_errors=True)
+            build_model(training, directory, settings, background=background, workers=args.workers)
+            build_s.append(time.perf_counter() - t0)
         model = LightFieldModel(directory)
         views = model.views
+        fold_inputs = []
         for capture in fold:
             k = captures.index(capture)
             source = views[(7 * k) % len(views)]
             mask_source = "truth"  # the truth to compare against; the input itself is segmented by the matcher
             truth = [load_view(capture, v, size, mask_source=mask_source) for v in views]
-            from pipeline.lightfield import read_image
-
             raw = read_image(capture.image[source])
             t1 = time.perf_counter()
             given_mask = None
@@ -164,9 +193,20 @@ def main() -> None:
                 given_mask = cv2.imread(str(capture.truth_mask[source]), cv2.IMREAD_GRAYSCALE) > 127
             result = match_image(model, raw, given_mask, solver=args.solver)
             match_s.append(time.perf_counter() - t1)
+            fold_inputs.append((raw, given_mask))
             for key, value in result.timings_s.items():
                 match_parts.setdefault(key, []).append(value)
+            match_parts.setdefault("pose+flow+solve", []).append(
+                result.timings_s["total"] - result.timings_s["synthesis"]
+            )
+            paper = match_image(model, raw, given_mask, solver=args.solver, synthesis="model")
             poses.append(result.view == source)
+            by_subject = result.pose_info.get("view_by_subject", result.view)
+            poses_by_subject.append(by_subject == source)
+            if result.view != source or by_subject != source:
+                pose_misses.append(
+                    {"subject": capture.subject, "view": source, "estimated": result.view, "by_subject": by_subject}
+                )
             low_confidence += int(result.low_confidence)
             s_index = views.index(source)
             input_image, input_mask = truth[s_index]
@@ -178,6 +218,7 @@ def main() -> None:
             nearest = training[int(np.argmin(errors))]
             nearest_views = [load_view(nearest, v, size, mask_source=mask_source) for v in views]
             warped_images, warped_masks = warp_along_average(model, input_image, input_mask, source)
+            drawn_images, drawn_masks = views_from_input(model, s_index, input_image, input_mask, result.b, False)
             sr, sc = view_position(source)
             for i, view in enumerate(views):
                 if view == source:
@@ -189,6 +230,8 @@ def main() -> None:
                     "nearest_prototype": nearest_views[i],
                     "input_copied": (input_image, input_mask),
                     "input_warped": (warped_images[i], warped_masks[i]),
+                    "model_paper_synthesis": (paper.images[i], paper.masks[i]),
+                    "input_drawn_without_colour_gains": (drawn_images[i], drawn_masks[i]),
                 }
                 r, c = view_position(view)
                 distance = max(abs(r - sr), abs(c - sc))
@@ -197,8 +240,18 @@ def main() -> None:
                     ssim = masked_ssim(t_image, t_mask, image, mask)
                     per_method[name]["psnr"].append(psnr)
                     per_method[name]["ssim"].append(ssim)
-                    by_distance.setdefault(distance, {m: [] for m in methods})[name].append(psnr)
-        shutil.rmtree(directory)
+                    by_distance.setdefault(distance, {m: [] for m in methods + diagnostics})[name].append(psnr)
+        # the same matches again, the model now warm (page cache, pose features, plates): what a long-running matcher
+        # (the daemon, a batch) sees; the first pass includes reading the model cold
+        for raw, given_mask in fold_inputs:
+            result = match_image(model, raw, given_mask, solver=args.solver)
+            for key, value in result.timings_s.items():
+                match_parts_warm.setdefault(key, []).append(value)
+            match_parts_warm.setdefault("pose+flow+solve", []).append(
+                result.timings_s["total"] - result.timings_s["synthesis"]
+            )
+        if not keep_models:
+            shutil.rmtree(directory)
 
     summary = {m: {"psnr_db": stats(v["psnr"]), "ssim": stats(v["ssim"])} for m, v in per_method.items()}
     model_psnr = summary["model"]["psnr_db"]["mean"]
@@ -210,7 +263,8 @@ def main() -> None:
         "solver": args.solver,
         "masks": args.masks,
         "fold_build_s": [round(s, 1) for s in build_s],
-        "methods": summary,
+        "methods": {m: summary[m] for m in methods},
+        "diagnostics": {m: summary[m] for m in diagnostics},
         "margin_over_best_baseline": {
             "psnr_db": round(model_psnr - max(summary[m]["psnr_db"]["mean"] for m in methods[1:]), 3),
             "ssim": round(model_ssim - max(summary[m]["ssim"]["mean"] for m in methods[1:]), 4),
@@ -220,10 +274,13 @@ def main() -> None:
             for d, row in sorted(by_distance.items())
         },
         "pose_correct": round(float(np.mean(poses)), 3),
+        "pose_correct_subject_only": round(float(np.mean(poses_by_subject)), 3),
+        "pose_misses": pose_misses,
         "pose_target": 0.95,
         "low_confidence_matches": low_confidence,
         "match_s": stats(match_s),
         "match_s_by_step": {k: stats(v) for k, v in match_parts.items()},
+        "match_s_by_step_warm": {k: stats(v) for k, v in match_parts_warm.items()},
         "match_target_s": 1.0,
     }
     results["peak_rss_mb"] = round(peak_rss_mb(), 1)

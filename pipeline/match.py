@@ -1,9 +1,11 @@
 """Matching one 2D image to the light field morphable model (the seed paper's section 4) and inferring every view.
 
 1. Pose: the view of the average light field with the least mean squared error against the image (subject on black;
-   the image is segmented against that view's background plate when the model has plates, or a mask is given),
-   the error taken on grey gradients (`pose_features`) rather than colours; then refined between the views
-   (`refine_pose`).
+   the image is segmented at its own resolution against the background plate it matches when the model has plates,
+   or a mask is given), the error taken on grey gradients (`pose_features`) rather than colours. When the backdrop
+   behind the person matches one camera's plate to the noise (`camera_candidates`: the image comes from a camera of
+   the rig), only the views whose plates fit as well are candidates; otherwise every view is, and the pose is
+   refined between the views (`refine_pose`).
 2. Shape and texture of the image: S_novel = flow from the average's view to the image; T_novel = the image
    backward-warped onto the average's grid.
 3. Coefficients: c from S_novel ~ sum c_i S_i and b from T_novel ~ sum b_i T_i at that view (the paper's equation 5),
@@ -11,11 +13,15 @@
    least squares over all prototypes), "pca" (the model's principal components with a Gaussian prior by their
    eigenvalues), and "lm" (the pca solution, then the texture refined by Levenberg-Marquardt on the paper's
    objective, equation 4, in the novel image's frame: the synthesised view against the image).
-4. Synthesis of every view with b and c. Beyond the paper (`transfer_detail`, on by default): what the model misses
-   of the image at its view — texture T_novel - sum b_i T_i where the image sees the subject, and shape S_novel -
-   sum c_i S_i (continued smoothly outside) — is carried to every other view along the average light field's
-   inter-view correspondences and added to that view's texture and shape, so the inferred views keep the person's own
-   details (moles, eyebrows, glasses) and outline instead of the prototypes' blend.
+4. Synthesis of every view. `synthesis="input"` (default): each view drawn from the image itself along the model's
+   correspondences between the views, in that view's colour response taken from the matched texture combination
+   (`pipeline.render.views_from_input`). `synthesis="model"`: the paper's L = (sum b_i T_i) o (sum c_i S_i) per
+   view; beyond the paper (`transfer_detail`, on by default) what the model misses of the image at its view —
+   texture T_novel - sum b_i T_i where the image sees the subject, and shape S_novel - sum c_i S_i (continued
+   smoothly outside) — is carried to every other view along the average light field's inter-view correspondences
+   and added to that view's texture and shape. On held-out sim people the first is several dB closer to the truth
+   (docs/pipeline.md): the prototypes' per-view shapes are too noisy (DIS flows, ~1.4 px median disagreement between
+   neighbouring views) to move the person's features between views as well as the average's own correspondences do.
 
 The result carries a confidence check: an image with (almost) no subject, or whose synthesised view stays far from
 it, is flagged `low_confidence` with the reason, never returned as a silent guess.
@@ -38,6 +44,8 @@ from pipeline.warp import backward_warp, flow_map, invert_flow, sample
 
 SOLVERS = ("linear", "pca", "lm")
 DEFAULT_SOLVER = "lm"
+SYNTHESES = ("input", "model")
+DEFAULT_SYNTHESIS = "input"
 RIDGE = 1e-3  # "linear": Tikhonov weight relative to the mean squared singular value
 # "pca": the residual noise per element the prior is weighed against: the flow's error on a sim head between
 # neighbouring cameras is ~0.5 px (bench/flow.py: DIS 0.61 px mean), a texture's ~0.02 (sensor noise plus warping)
@@ -66,16 +74,20 @@ class MatchResult:
     timings_s: dict[str, float] = field(default_factory=dict)
     solver: str = DEFAULT_SOLVER
     position: dict[str, Any] | None = None  # the pose refined between the views: row, col, mse, refined
+    pose_info: dict[str, Any] = field(default_factory=dict)  # view_by_subject, backdrop candidates
+    synthesis: str = DEFAULT_SYNTHESIS
 
     def to_json(self, model: LightFieldModel) -> dict[str, Any]:
         return {
             "pose": {
                 "view": self.view,
                 "method": "least MSE against the average light field's views",
+                **self.pose_info,
                 **(self.position or {}),
             },
             "view_errors": {k: round(v, 6) for k, v in self.view_errors.items()},
             "solver": self.solver,
+            "synthesis": self.synthesis,
             "b": [round(float(v), 6) for v in self.b],
             "c": [round(float(v), 6) for v in self.c],
             "subjects": model.subjects,
@@ -115,11 +127,34 @@ def corrected(model: LightFieldModel, image: np.ndarray, index: int) -> np.ndarr
     return np.clip(image * gain + offset, 0, 1)
 
 
+SEGMENT_MAX_SCALE = 2  # the input is segmented at its own resolution, up to twice the working size
+
+
+def segmentation_image(model: LightFieldModel, image: np.ndarray) -> np.ndarray:
+    """The input (H, W, 3) uint8 or float BGR as float32 [0, 1] at the resolution it is segmented at: its own, or
+    SEGMENT_MAX_SCALE times the working size when larger (area-averaged)."""
+    image = np.asarray(image)
+    image = image.astype(np.float32) / np.float32(255.0) if image.dtype == np.uint8 else image.astype(np.float32)
+    w, h = model.size
+    if image.shape[1] > SEGMENT_MAX_SCALE * w:
+        image = resize_image(image, (SEGMENT_MAX_SCALE * w, SEGMENT_MAX_SCALE * h))
+    return image
+
+
 def _segment_against(model: LightFieldModel, image: np.ndarray, index: int) -> np.ndarray:
+    """The subject's mask (working size, bool) in `image` (float [0, 1], any size with the model's aspect ratio,
+    colour-corrected for view `index`), segmented at the image's own size against view `index`'s plate resized to
+    it (bilinear: the backdrop is smooth), then area-averaged to the working size like the model's own masks.
+    Measured on 10 held-out sim inputs at 640x480: IoU 0.9975 against the truth, where segmenting the image shrunk
+    to 320x240 gave 0.993."""
     from pipeline.segment import segment
 
     plate = np.asarray(model.plates[index])
-    return segment((np.clip(image, 0, 1) * 255 + 0.5).astype(np.uint8), plate)
+    h, w = image.shape[:2]
+    if (w, h) != (plate.shape[1], plate.shape[0]):
+        plate = cv2.resize(plate, (w, h), interpolation=cv2.INTER_LINEAR)
+    mask = segment((np.clip(image, 0, 1) * 255 + 0.5).astype(np.uint8), plate)
+    return resize_mask(mask, model.size)
 
 
 POSE_BLUR_PX = 1.0
@@ -141,30 +176,69 @@ def pose_error(image: np.ndarray, mask: np.ndarray, reference: np.ndarray) -> fl
 
 
 def estimate_pose(
-    model: LightFieldModel, image: np.ndarray, mask: np.ndarray | None
-) -> tuple[int, dict[str, float], np.ndarray]:
-    """(view index, pose error per view, the image's mask at that view): least MSE against the average light
-    field's views, on the pose features."""
+    model: LightFieldModel, image: np.ndarray, mask: np.ndarray | None, full: np.ndarray | None = None
+) -> tuple[int, dict[str, float], np.ndarray, dict[str, Any]]:
+    """(view index, pose error per view, the image's mask at that view, pose info): least MSE against the average
+    light field's views, on the pose features. image: (H, W, 3) float32 at the working size; full: the same image
+    at the resolution it is segmented at (`segmentation_image`; default `image`); mask: the subject's (H, W) bool
+    mask at the working size, or None to segment against the plates. When the backdrop identifies the camera
+    (`camera_candidates`), only its candidate views compete. Pose info: view_by_subject (the least-MSE view over
+    all views), backdrop_views (the candidates, or None)."""
     errors: dict[str, float] = {}
     cache = model.__dict__.setdefault("_pose_features", {})
+    candidates = None
     if mask is None:
         if model.plates is None:
             raise ModelError("this model has no background plates: give the input's mask (--mask FILE)")
-        plate_index = nearest_plate(model, image)
-        mask = _segment_against(model, corrected(model, image, plate_index), plate_index)
+        scores = plate_scores(model, image)
+        candidates = camera_candidates(model, image, scores)
+        plate_index = int(np.argmax(scores[0]))
+        full = image if full is None else full
+        mask = _segment_against(model, corrected(model, full, plate_index), plate_index)
     for index, view in enumerate(model.views):
         if index not in cache:
             cache[index] = pose_features(np.asarray(model.average[index]))
         features = pose_features(masked(corrected(model, image, index), mask))
         errors[view] = float(np.mean((features - cache[index]) ** 2))
-    best = min(errors, key=errors.get)
-    return model.views.index(best), errors, mask
+    by_subject = min(errors, key=errors.get)
+    allowed = [model.views[i] for i in candidates] if candidates is not None else list(model.views)
+    best = min(allowed, key=errors.get)
+    info = {"view_by_subject": by_subject, "backdrop_views": None if candidates is None else allowed}
+    return model.views.index(best), errors, mask, info
 
 
+PLATE_SCALE = 2  # plates are compared at half the working size (the noise averaged down, 4x fewer pixels)
 # [0, 1]: a pixel matches a plate within this in every channel, at half the working size. Measured on the default
 # rig (2 people x 48 views, no colour correction): 0.005 and 0.01 pick the right plate for every view, 0.02 for 90 %
 # at 160x120 (neighbouring cameras see nearly the same backdrop), the median difference for 98 %.
 PLATE_MATCH_TOLERANCE = 0.01
+# A rig camera's own plate matches its image's backdrop to the noise: the median over the image of the squared BGR
+# difference is then about 2 sigma^2 x the median of chi-square(3) (both images noisy, 3 channels), measured
+# 3.3e-5 for 3.0e-5 expected on the default sim rig; another camera's plate differs by its colour response and
+# view of the backdrop (measured 1.25x to 20x the right one's). The plate fits "to the noise" within
+# PLATE_NOISE_FACTOR of that expectation; its camera's candidates are the views within PLATE_CANDIDATE_RATIO of it.
+PLATE_NOISE_FACTOR = 2.0
+PLATE_CANDIDATE_RATIO = 2.0
+_CHI2_3_MEDIAN = 2.3660
+
+
+def plate_scores(model: LightFieldModel, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per view, how the image's backdrop matches that view's background plate, the image colour-corrected as that
+    camera would give it, both at 1/PLATE_SCALE of the working size: (matching (V,), the share of pixels within
+    PLATE_MATCH_TOLERANCE in every channel; errors (V,), the median over the image of the squared BGR difference).
+    Both look past the person, who covers well under half of the frame."""
+    w, h = model.size
+    small = (max(w // PLATE_SCALE, 8), max(h // PLATE_SCALE, 8))
+    cache = model.__dict__.setdefault("_small_plates", {})
+    matching, errors = np.empty(len(model.views)), np.empty(len(model.views))
+    for index in range(len(model.views)):
+        if index not in cache:
+            plate = np.asarray(model.plates[index], np.float32) / np.float32(255.0)
+            cache[index] = cv2.resize(plate, small, interpolation=cv2.INTER_AREA)
+        difference = cv2.resize(corrected(model, image, index), small, interpolation=cv2.INTER_AREA) - cache[index]
+        matching[index] = float((np.abs(difference) < PLATE_MATCH_TOLERANCE).all(axis=2).mean())
+        errors[index] = float(np.median((difference**2).sum(axis=2)))
+    return matching, errors
 
 
 def nearest_plate(model: LightFieldModel, image: np.ndarray) -> int:
@@ -172,14 +246,30 @@ def nearest_plate(model: LightFieldModel, image: np.ndarray) -> int:
     working size) equal within PLATE_MATCH_TOLERANCE. Behind the person the right plate matches to the noise, while
     another camera's plate differs a little everywhere (its view of the backdrop, its colour response). The image is
     then segmented once, against that plate."""
+    return int(np.argmax(plate_scores(model, image)[0]))
+
+
+def camera_candidates(
+    model: LightFieldModel, image: np.ndarray, scores: tuple[np.ndarray, np.ndarray] | None = None
+) -> list[int] | None:
+    """The views the image can come from, judged by its backdrop: when the best plate fits to the noise (the image
+    comes from a camera of the rig, under the plates' exposure and lights) and both plate scores agree on it, the
+    views whose plates fit within PLATE_CANDIDATE_RATIO of it; else None (an image from between the cameras, or the
+    backdrop changed: every view stays a candidate). image: (H, W, 3) float32 at the working size; scores: its
+    `plate_scores`."""
+    from pipeline.segment import estimate_noise
+
+    matching, errors = plate_scores(model, image) if scores is None else scores
+    best = int(np.argmin(errors))
+    if best != int(np.argmax(matching)):
+        return None
     w, h = model.size
-    small = (max(w // 2, 8), max(h // 2, 8))
-    matches = []
-    for index in range(len(model.views)):
-        plate = cv2.resize(np.asarray(model.plates[index], np.float32) / 255.0, small, interpolation=cv2.INTER_AREA)
-        seen = cv2.resize(corrected(model, image, index), small, interpolation=cv2.INTER_AREA)
-        matches.append(float((np.abs(seen - plate) < PLATE_MATCH_TOLERANCE).all(axis=2).mean()))
-    return int(np.argmax(matches))
+    small = (max(w // PLATE_SCALE, 8), max(h // PLATE_SCALE, 8))
+    seen = cv2.resize(corrected(model, image, best), small, interpolation=cv2.INTER_AREA)
+    expected = 2.0 * float(np.mean(estimate_noise(seen) ** 2)) * _CHI2_3_MEDIAN
+    if errors[best] > PLATE_NOISE_FACTOR * expected:
+        return None
+    return [int(i) for i in np.flatnonzero(errors <= PLATE_CANDIDATE_RATIO * errors[best])]
 
 
 def refine_pose(
@@ -260,27 +350,41 @@ def match_image(
     solver: str = DEFAULT_SOLVER,
     synthesize: bool = True,
     transfer_detail: bool = True,
+    synthesis: str = DEFAULT_SYNTHESIS,
 ) -> MatchResult:
     """Match `image` (any size with the model's aspect ratio, BGR) and infer every view. mask: the subject's
     (H, W) bool mask at the image's size (default: segmented against the model's plates). view: a known pose
-    (default: estimated)."""
+    (default: estimated). synthesis: "input" (the views drawn from the image) or "model" (L = (sum b_i T_i) o
+    (sum c_i S_i), with the image's residuals carried when transfer_detail); see the module docstring."""
     from pipeline.flow import compute_flow
 
     if solver not in SOLVERS:
         raise ModelError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
+    if synthesis not in SYNTHESES:
+        raise ModelError(f"synthesis must be one of {', '.join(SYNTHESES)}, got {synthesis!r}")
     t0 = time.perf_counter()
     novel = prepare_image(model, image)
+    full = segmentation_image(model, image) if mask is None else None
     small_mask = None if mask is None else resize_mask(np.asarray(mask, bool), model.size)
+    pose_info: dict[str, Any] = {}
     if view is None:
-        index, errors, novel_mask = estimate_pose(model, novel, small_mask)
+        index, errors, novel_mask, pose_info = estimate_pose(model, novel, small_mask, full)
     else:
         index = model.view_index(view)
         novel_mask = (
-            small_mask if small_mask is not None else _segment_against(model, corrected(model, novel, index), index)
+            small_mask if small_mask is not None else _segment_against(model, corrected(model, full, index), index)
         )
         errors = {}
     novel = corrected(model, novel, index)
-    position = refine_pose(model, novel, novel_mask, index, errors) if errors else None
+    # a pose the backdrop pinned to a camera of the rig is that camera's view; otherwise refined between the views
+    position = None
+    if errors and pose_info.get("backdrop_views"):
+        from pipeline.lightfield import view_position
+
+        row, col = view_position(model.views[index])
+        position = {"row": float(row), "col": float(col), "mse": errors[model.views[index]], "refined": False}
+    elif errors:
+        position = refine_pose(model, novel, novel_mask, index, errors)
     t_pose = time.perf_counter()
     reasons: list[str] = []
     average_mask = np.asarray(model.average_mask[index])
@@ -295,8 +399,10 @@ def match_image(
     t_flow = time.perf_counter()
 
     region = average_mask & (weight > 0.5)
-    shapes = np.asarray(model.shapes[index])[:, region]  # (n, P, 2)
-    textures = np.asarray(model.textures[index], np.float32)[:, region]  # (n, P, 3)
+    y0, y1, x0, x1 = model.view_box(index)  # the region lies inside the average's silhouette, so inside its box
+    inside = region[y0:y1, x0:x1]
+    shapes = np.asarray(model.shapes[index, :, y0:y1, x0:x1])[:, inside]  # (n, P, 2)
+    textures = np.asarray(model.textures[index, :, y0:y1, x0:x1], np.float32)[:, inside]  # (n, P, 3)
     n = shapes.shape[0]
     s_basis, s_target = shapes.reshape(n, -1).astype(np.float64), flow[region].ravel().astype(np.float64)
     t_basis, t_target = textures.reshape(n, -1).astype(np.float64), texture[region].ravel().astype(np.float64)
@@ -320,7 +426,11 @@ def match_image(
     residual = float(np.sqrt(np.mean((synthesized[both] - novel[both]) ** 2))) if both.any() else float("inf")
     if residual > MAX_RESIDUAL_RMS:
         reasons.append(f"the synthesised view differs from the image by {residual:.3f} RMS (limit {MAX_RESIDUAL_RMS})")
-    if synthesize:
+    if synthesize and synthesis == "input":
+        from pipeline.render import views_from_input
+
+        images, masks = views_from_input(model, index, novel, novel_mask, b)
+    elif synthesize:
         texture_at = shape_at = None
         if transfer_detail:
             texture_at, shape_at = detail_transfer(model, index, texture, weight * average_mask, flow, b, c)
@@ -348,6 +458,8 @@ def match_image(
         },
         solver=solver,
         position=position,
+        pose_info=pose_info,
+        synthesis=synthesis,
     )
 
 
@@ -411,8 +523,12 @@ def _refine_texture(
     region = support & novel_mask
     if region.sum() < 50:
         return b
-    textures = np.asarray(model.textures[index], np.float32)
-    warped = np.stack([sample(t, mapping)[region].ravel() for t in textures])  # (n, P)
+    # the prototypes' textures at the mapped points of the region (inside the average's silhouette, so inside its
+    # box: only that part of the textures is read and converted)
+    y0, y1, x0, x1 = model.view_box(index)
+    textures = np.asarray(model.textures[index, :, y0:y1, x0:x1], np.float32)
+    points = (mapping[region] - np.array([x0, y0], np.float32)).reshape(-1, 1, 2)
+    warped = np.stack([cv2.remap(t, points, None, cv2.INTER_LINEAR).reshape(-1) for t in textures])  # (n, P)
     target = novel[region].ravel()
     n = len(b)
     mean = warped.mean(axis=0)

@@ -10,6 +10,10 @@ sum w_k T_k(x_k); the colours are forward-warped from the anchor's grid by p(x) 
 sees past the anchor's frame the other corners, rendering from their own grids, fill in. At a grid position this is
 exactly `LightFieldModel.synthesize_view`. `blend_view` is the baseline without correspondences: the corner views
 synthesised and cross-faded.
+
+`views_from_input` infers the real views of a matched person from the input image itself: each view samples the
+image along the model's correspondences between the views and takes the view's colour response from the matched
+texture combination (`view_colour_gain`); `pipeline.match` uses it by default.
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ import cv2
 import numpy as np
 
 from pipeline.model import LightFieldModel
-from pipeline.warp import backward_warp, invert_flow, pixel_grid, sample
+from pipeline.warp import backward_warp, flow_map, invert_flow, pixel_grid, sample
 from rig.errors import ConfigError, StorageError
 
 TextureAt = Callable[[int], np.ndarray]  # view index -> (H, W, 3) float32 texture on the average's grid there
@@ -157,6 +161,87 @@ def synthesize_view(
     b_array, c_array = _coefficients(model, b, c)
     texture = None if texture_at is None else np.asarray(texture_at(index), np.float32)
     return model.synthesize_view(index, b_array, c_array, texture)
+
+
+COLOUR_SAMPLE_STEP_PX = 4  # the colour gains are fitted on every 4th pixel of each axis (~1000 samples of a head)
+COLOUR_MIN_SAMPLES = 50
+
+
+def view_colour_gain(
+    model: LightFieldModel,
+    source: int,
+    target: int,
+    b: Sequence[float],
+    source_to_target: np.ndarray,
+    source_texture: np.ndarray | None = None,
+) -> np.ndarray:
+    """(3,) float32 BGR gains from view `source` to view `target` of the instance b: colour_target = gain *
+    colour_source, the ratio of the mean texture sum b_i T_i over corresponding points of the two views (the
+    point x of the target's grid inside the average's silhouette and x + flow(x) of the source's;
+    `source_to_target` is that (H, W, 2) float32 flow, e.g. `model.path_flow(target_view, source_view)`). It
+    carries the cameras' different colour responses (the sim's: a gain per channel, plus a small offset) and the
+    person's average shading change between the views. Ones where fewer than COLOUR_MIN_SAMPLES points correspond.
+
+    Measured on 5 people not in the model (10 inputs, docs/pipeline.md): these gains add 0.34 dB and 0.004 SSIM to
+    the views drawn from the input; a full affine colour map fitted by least squares adds 0.44 dB but costs 0.003
+    SSIM (it flattens contrast: regression towards the mean of noisy, slightly misregistered samples)."""
+    ones = np.ones(3, np.float32)
+    if source == target:
+        return ones
+    b_array = np.asarray(b, np.float32).ravel()
+    step = COLOUR_SAMPLE_STEP_PX
+    target_mask = np.asarray(model.average_mask[target])[::step, ::step]
+    flow = np.asarray(source_to_target, np.float32)[::step, ::step]
+    ys, xs = np.nonzero(target_mask)
+    if len(ys) < COLOUR_MIN_SAMPLES:
+        return ones
+    points = np.stack([xs * step + flow[ys, xs, 0], ys * step + flow[ys, xs, 1]], axis=1).astype(np.float32)
+    points = points.reshape(-1, 1, 2)
+    source_mask = np.asarray(model.average_mask[source], np.float32)
+    inside = cv2.remap(source_mask, points, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT).ravel() > 0.99
+    if inside.sum() < COLOUR_MIN_SAMPLES:
+        return ones
+    if source_texture is None:
+        source_texture = model.view_texture(source, b_array)
+    seen = cv2.remap(np.asarray(source_texture, np.float32), points[inside], None, cv2.INTER_LINEAR).reshape(-1, 3)
+    rows, cols = ys[inside] * step, xs[inside] * step
+    wanted = np.tensordot(b_array, np.asarray(model.textures[target][:, rows, cols], np.float32), axes=1)
+    return (wanted.mean(axis=0) / np.maximum(seen.mean(axis=0), 1e-6)).astype(np.float32)
+
+
+def views_from_input(
+    model: LightFieldModel,
+    index: int,
+    image: np.ndarray,
+    mask: np.ndarray,
+    b: Sequence[float],
+    colour: bool = True,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Every real view of the person in `image`, drawn from the image itself: view k's pixel x shows the image at
+    x + path_flow(k, view index)(x), the model's correspondence between the views, in the colour response of
+    view k (`view_colour_gain` of the matched texture weights b; colour=False keeps the image's).
+
+    image (H, W, 3) float32 [0, 1] BGR at the model's working size, seen from view `index`; mask (H, W) bool, the
+    person in it. The samples are weighted by the mask (the backdrop never mixes into the person's edge) and the
+    image's border rows and columns continue beyond the frame (a neck cut by the frame's bottom edge stays cut
+    there, not short of it). A view's mask is the image's mask carried the same way (> 1/2).
+    Returns images (V, H, W, 3) float32, black outside the person, and masks (V, H, W) bool."""
+    b_array, _ = _coefficients(model, b, b)
+    weight = np.asarray(mask, np.float32)
+    weighted = np.asarray(image, np.float32) * weight[..., None]
+    source_texture = model.view_texture(index, b_array) if colour else None
+    images, masks = [], []
+    for target, flow in enumerate(model.path_flows_to(model.views[index])):
+        mapping = flow_map(flow)
+        samples = cv2.remap(weighted, mapping, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        coverage = cv2.remap(weight, mapping, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        view_mask = coverage > 0.5
+        colours = samples / np.maximum(coverage, np.float32(1e-3))[..., None]
+        if colour and target != index:
+            colours = colours * view_colour_gain(model, index, target, b_array, flow, source_texture)
+        images.append(np.clip(colours, 0, 1) * view_mask[..., None])
+        masks.append(view_mask)
+    return np.stack(images), np.stack(masks)
 
 
 def blend_view(

@@ -12,10 +12,11 @@ import numpy as np
 import pytest
 
 from capture.store import CaptureStore
-from pipeline.evaluate import masked_psnr
+from pipeline.evaluate import masked_psnr, warp_along_average
 from pipeline.lightfield import capture_views, load_view
-from pipeline.match import match_image
+from pipeline.match import camera_candidates, match_image, prepare_image
 from pipeline.model import BuildSettings, LightFieldModel, ModelError, build_model
+from pipeline.render import view_colour_gain, views_from_input
 from rig.cli.capture_cmd import run_capture
 from rig.cli.model_cmd import latest_background, latest_captures, parse_subjects
 from rig.errors import ConfigError, StorageError
@@ -111,18 +112,109 @@ def test_match_held_out_person(model: LightFieldModel, sim_root: Path) -> None:
     result = match_image(model, raw)
     assert result.view == "r1c1"  # pose by least MSE
     assert not result.low_confidence, result.reasons
-    assert result.images.shape == (6, 120, 160, 3)
+    assert result.images.shape == (6, 120, 160, 3) and result.synthesis == "input"
     assert abs(result.b.sum() - 1) < 1e-6 and abs(result.c.sum() - 1) < 1e-6
-    gains = []
+    paper = match_image(model, raw, synthesis="model")
+    assert np.array_equal(paper.b, result.b) and np.array_equal(paper.c, result.c)
+    source = model.view_index("r1c1")
+    true_source = load_view(person, "r1c1", SIZE, mask_source="truth")
+    warped_images, warped_masks = warp_along_average(model, *true_source, "r1c1")
+    gains, paper_gains, over_warped = [], [], []
     for index, view in enumerate(model.views):
-        if view == "r1c1":
+        if index == source:
             continue
         truth, true_mask = load_view(person, view, SIZE, mask_source="truth")
         ours = masked_psnr(truth, true_mask, result.images[index], result.masks[index])
         average = masked_psnr(truth, true_mask, model.average[index], model.average_mask[index])
         gains.append(ours - average)
-    # the inferred views beat the average light field by several dB (measured 6-8 dB)
-    assert min(gains) > 3, gains
+        paper_gains.append(masked_psnr(truth, true_mask, paper.images[index], paper.masks[index]) - average)
+        over_warped.append(ours - masked_psnr(truth, true_mask, warped_images[index], warped_masks[index]))
+    # the paper's synthesis beats the average light field by several dB (measured 5.2-7.4 dB); the views drawn from
+    # the input by more (measured 8.0-9.1 dB), and they beat the input warped along the average's correspondences
+    # (baseline 4, fed the true mask) in every view (measured +0.2 to +1.6 dB, +0.8 on average)
+    assert min(paper_gains) > 3, paper_gains
+    assert min(gains) > 6 and np.mean(gains) > np.mean(paper_gains) + 1, (gains, paper_gains)
+    assert min(over_warped) > 0 and np.mean(over_warped) > 0.5, over_warped
+    with pytest.raises(ModelError, match="synthesis must be one of"):
+        match_image(model, raw, synthesis="blend")
+
+
+def test_pose_by_the_backdrop(model: LightFieldModel, sim_root: Path) -> None:
+    """Every camera of the held-out person: the backdrop pins the camera, the subject's gradients agree; an image
+    whose backdrop fits no plate (brightened by 4 grey levels) leaves every view a candidate and the subject decides
+    alone (with the pose refined between the views)."""
+    person = held_out(sim_root)
+    for view in model.views:
+        raw = cv2.imread(str(person.image[view]))
+        result = match_image(model, raw, synthesize=False)
+        assert result.view == view and result.pose_info["backdrop_views"] == [view], (view, result.pose_info)
+        assert result.pose_info["view_by_subject"] == view and result.position["refined"] is False
+        assert not result.low_confidence, result.reasons
+    raw = cv2.imread(str(person.image["r0c1"]))
+    brighter = np.clip(raw.astype(np.int16) + 4, 0, 255).astype(np.uint8)
+    assert camera_candidates(model, prepare_image(model, brighter)) is None
+    assert camera_candidates(model, prepare_image(model, raw)) == [model.view_index("r0c1")]
+    result = match_image(model, brighter, cv2.imread(str(person.truth_mask["r0c1"]), 0) > 127, synthesize=False)
+    assert result.view == "r0c1" and result.pose_info["backdrop_views"] is None
+    assert set(result.position) == {"row", "col", "mse", "refined"}
+
+
+class _TwoViewModel:
+    """The parts of a LightFieldModel that views_from_input reads, for two views one column apart whose average
+    light field corresponds by a known shift; view 1's textures are view 0's through known BGR gains."""
+
+    views = ("r0c0", "r0c1")
+    size = (80, 60)
+    prototypes = 3
+    shift = (2.0, 3.0)  # (dx, dy) px: view 1's pixel x is view 0's x + shift
+
+    def __init__(self, gains: np.ndarray) -> None:
+        rng = np.random.default_rng(5)
+        h, w = 60, 80
+        mask = np.zeros((h, w), bool)
+        mask[8:, 16:60] = True  # a "neck" through the bottom edge
+        texture0 = rng.uniform(0.1, 0.8, (self.prototypes, h, w, 3)).astype(np.float32)
+        flow = np.zeros((h, w, 2), np.float32)
+        flow[..., 0], flow[..., 1] = self.shift
+        self.flows = {1: flow, 0: np.zeros_like(flow)}
+        from pipeline.warp import flow_map, sample
+
+        texture1 = np.stack([sample(t, flow_map(flow)) for t in texture0]) * gains
+        self.textures = np.stack([texture0, texture1]).astype(np.float16)
+        self.average_mask = np.stack([mask, mask])
+
+    def view_texture(self, index: int, b: np.ndarray) -> np.ndarray:
+        return np.tensordot(np.asarray(b, np.float32), self.textures[index].astype(np.float32), axes=1)
+
+    def path_flows_to(self, target: str) -> list[np.ndarray]:
+        assert target == "r0c0"
+        return [self.flows[0], self.flows[1]]
+
+
+def test_views_from_input_against_known_correspondence_and_colour() -> None:
+    gains = np.array([1.12, 0.9, 1.05], np.float32)  # BGR: view 1's camera response relative to view 0's
+    stub = _TwoViewModel(gains)
+    b = np.array([0.2, 0.5, 0.3], np.float32)
+    # exact up to the float16 storage of the textures (~4e-4 relative)
+    np.testing.assert_allclose(view_colour_gain(stub, 0, 1, b, stub.flows[1]), gains, rtol=2e-3)
+    assert np.array_equal(view_colour_gain(stub, 0, 0, b, stub.flows[0]), np.ones(3, np.float32))
+    h, w = 60, 80
+    image = np.zeros((h, w, 3), np.float32)
+    image[:] = (0.3, 0.5, 0.7)
+    person = np.zeros((h, w), bool)
+    person[12:, 20:56] = True  # the person, cut by the frame's bottom edge
+    images, masks = views_from_input(stub, 0, image, person, b)
+    assert np.array_equal(masks[0], person) and np.allclose(images[0][person], image[person])
+    # view 1 sees the image 3 rows lower: the person still reaches the bottom edge (the frame continues it)
+    expected = np.zeros_like(person)
+    expected[9:, 18:54] = True
+    assert np.array_equal(masks[1], expected), np.argwhere(masks[1] != expected)
+    # every pixel of the person, its edge included, has the person's colour through view 1's response (no black
+    # mixed in from outside the mask)
+    wanted = np.array([0.3, 0.5, 0.7], np.float32) * gains
+    np.testing.assert_allclose(images[1][masks[1]], np.broadcast_to(wanted, (masks[1].sum(), 3)), rtol=2e-3)
+    plain, _ = views_from_input(stub, 0, image, person, b, colour=False)
+    np.testing.assert_allclose(plain[1][masks[1]], np.broadcast_to(image[0, 0], (masks[1].sum(), 3)), atol=1e-5)
 
 
 def test_no_person_is_flagged(model: LightFieldModel, training) -> None:

@@ -59,7 +59,8 @@ MAX_RESIDUAL_RMS = 0.12  # [0, 1] grey RMS of the synthesised view against the i
 @dataclass
 class MatchResult:
     """view: the estimated pose (a view name); view_errors: MSE per view; b, c: (n,) weights of the prototypes;
-    images (V, H, W, 3) float32 and masks (V, H, W) bool: the inferred light field."""
+    images (V, H, W, 3) float32 and masks (V, H, W) bool: the inferred light field; pose_info: view_by_subject
+    and backdrop_views (see estimate_pose); synthesis: how the views were inferred ("input" or "model")."""
 
     view: str
     view_errors: dict[str, float]

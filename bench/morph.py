@@ -116,16 +116,10 @@ def true_mesh(capture_dir: Path):
     return TriangleMesh(T_table_scene.apply(np.asarray(loaded.vertices)), np.asarray(loaded.faces))
 
 
-def psnr(image: np.ndarray, truth: np.ndarray, mask: np.ndarray) -> float | None:
-    if not mask.any():
-        return None
-    error = (image.astype(np.float64) - truth.astype(np.float64))[mask]
-    return float(10 * np.log10(255.0**2 / max(float(np.mean(error**2)), 1e-12)))
-
-
 def held_out_psnr(stage, truth_lumigraph, other=None, alpha: float | None = None) -> dict:
     """Mean PSNR over the held-out views: ULR of `stage`, and (with `other` and `alpha`) the cross-dissolve
     (1 − α) ULR(stage) + α ULR(other), both inside the pixels both renderings and the true silhouette cover."""
+    from pipeline.evaluate import region_psnr
     from pipeline.ulr import render
 
     ours, dissolve = [], []
@@ -133,7 +127,7 @@ def held_out_psnr(stage, truth_lumigraph, other=None, alpha: float | None = None
         rendered, mask = render(stage, camera)
         truth_mask = image.max(axis=2) > 12  # the sim backdrop is dark; the object is lit
         if other is None:
-            value = psnr(rendered, image, mask & truth_mask)
+            value = region_psnr(rendered, image, mask & truth_mask)
             if value is not None:
                 ours.append(value)
             continue
@@ -141,7 +135,7 @@ def held_out_psnr(stage, truth_lumigraph, other=None, alpha: float | None = None
         target_image, target_mask = render(other[1], camera)
         blend = ((1 - alpha) * source_image.astype(np.float64) + alpha * target_image.astype(np.float64)).round()
         both = mask & source_mask & target_mask & truth_mask
-        a, b = psnr(rendered, image, both), psnr(blend.astype(np.uint8), image, both)
+        a, b = region_psnr(rendered, image, both), region_psnr(blend.astype(np.uint8), image, both)
         if a is not None and b is not None:
             ours.append(a)
             dissolve.append(b)

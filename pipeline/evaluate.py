@@ -52,3 +52,13 @@ def warp_along_average(
         images.append(sample(np.asarray(image, np.float32), mapping) * warped_mask[..., None])
         masks.append(warped_mask)
     return np.stack(images), np.stack(masks)
+
+
+def region_psnr(image: np.ndarray, truth: np.ndarray, region: np.ndarray) -> float | None:
+    """PSNR (dB, peak 255) of two (H, W, 3) uint8 images inside `region` (H, W) bool; None for an empty region,
+    inf for identical pixels."""
+    if not region.any():
+        return None
+    error = (image.astype(np.float64) - truth.astype(np.float64))[region]
+    mse = float(np.mean(error**2))
+    return float("inf") if mse == 0 else float(10 * np.log10(255.0**2 / mse))

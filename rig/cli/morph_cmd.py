@@ -138,6 +138,7 @@ def run_lumigraph_render(
     import numpy as np
 
     from capture.store import encode_png
+    from pipeline.evaluate import region_psnr
     from pipeline.lumigraph import load
     from pipeline.morph import stage_directories
     from pipeline.morph_video import camera_path, morph_video, orbit_keys
@@ -192,17 +193,7 @@ def run_lumigraph_render(
     if truth is not None:
         baseline, baseline_mask = blend_equal(sources, camera)
         both = mask & baseline_mask
-        result["held_out_psnr_db"] = _psnr(image, truth, both)
-        result["equal_blend_psnr_db"] = _psnr(baseline, truth, both)
+        result["held_out_psnr_db"] = region_psnr(image, truth, both)
+        result["equal_blend_psnr_db"] = region_psnr(baseline, truth, both)
     result["elapsed_s"] = time.perf_counter() - started
     return result
-
-
-def _psnr(image: Any, truth: Any, mask: Any) -> float | None:
-    import numpy as np
-
-    if not mask.any():
-        return None
-    error = (image.astype(np.float64) - truth.astype(np.float64))[mask]
-    mse = float(np.mean(error**2))
-    return float("inf") if mse == 0 else float(10 * np.log10(255.0**2 / mse))

@@ -12,14 +12,16 @@
    out, so 4 builds instead of 20). For held-out subject k the input is its view number (7 k mod V) (the poses cycle
    through the grid); the 47 other inferred views are compared with its true capture (masked PSNR and SSIM, inside
    the union of the true and inferred masks, subjects on black), with the per-view figures by grid distance from the
-   input. Baselines in the same run: the average light field, the nearest prototype by MSE at the input view (its
-   captured views), the input copied to every view, the input warped along the average's inter-view flows. Pose:
+   input. Baselines in the same run (given the true pose and the true mask, which the model must find itself): the
+   average light field, the nearest prototype by MSE at the input view (its captured views), the input copied to
+   every view, the input warped along the average's inter-view flows, sampled the way the matcher samples (weighted
+   by the mask, the frame's border continued; `views_from_input` without the model's colour gains). Pose:
    the estimated view against the true one (and the subject-only estimate, before the backdrop's candidates), with
    every miss named. Match time per input, by step, in the evaluation pass and in a second pass over the same inputs
    with the model warm.
 4. Diagnostics beside the baselines (not baselines): the paper's synthesis L = (sum b_i T_i) o (sum c_i S_i) with the
-   residuals carried (`synthesis="model"`), and the true input drawn along the average's correspondences the way the
-   matcher draws its views but without the model's colour gains (what the sampling alone gives over baseline 4).
+   residuals carried (`synthesis="model"`), and baseline 4 with plain bilinear sampling (`warp_along_average`: the
+   mask and the image warped separately, the black backdrop mixed into the edge), the issue's first reading of it.
 
 --models DIR keeps the fold models in DIR/fold<k> and reuses one whose training subjects and settings match (for
 reruns of the evaluation alone); without it they are built in DATA/bench-models and deleted.
@@ -159,7 +161,7 @@ def main() -> None:
     held = captures[: args.held_out]
     folds = [held[k :: args.folds] for k in range(args.folds)]
     methods = ("model", "average", "nearest_prototype", "input_copied", "input_warped")
-    diagnostics = ("model_paper_synthesis", "input_drawn_without_colour_gains")
+    diagnostics = ("model_paper_synthesis", "input_warped_plain_sampling")
     per_method = {m: {"psnr": [], "ssim": []} for m in methods + diagnostics}
     by_distance: dict[int, dict[str, list[float]]] = {}
     poses, poses_by_subject, pose_misses, match_s, low_confidence, build_s = [], [], [], [], 0, []
@@ -229,9 +231,9 @@ def main() -> None:
                     "average": (np.asarray(model.average[i]), np.asarray(model.average_mask[i])),
                     "nearest_prototype": nearest_views[i],
                     "input_copied": (input_image, input_mask),
-                    "input_warped": (warped_images[i], warped_masks[i]),
+                    "input_warped": (drawn_images[i], drawn_masks[i]),
                     "model_paper_synthesis": (paper.images[i], paper.masks[i]),
-                    "input_drawn_without_colour_gains": (drawn_images[i], drawn_masks[i]),
+                    "input_warped_plain_sampling": (warped_images[i], warped_masks[i]),
                 }
                 r, c = view_position(view)
                 distance = max(abs(r - sr), abs(c - sc))

@@ -441,6 +441,14 @@ def match(
         typer.Option("--mask", help="The person's mask (white on black); default: segmented.", show_default=False),
     ] = None,
     solver: Annotated[str, typer.Option("--solver", help="linear, pca or lm (texture refined by LM).")] = "lm",
+    synthesis: Annotated[
+        str,
+        typer.Option(
+            "--synthesis",
+            help="input: every view drawn from the image along the model's correspondences, in the view's colour "
+            "response from the matched texture; model: the paper's (sum b_i T_i) o (sum c_i S_i).",
+        ),
+    ] = "input",
     as_json: JsonOption = False,
 ) -> None:
     """Match one image to the model and infer every view of the person: writes views/r<row>c<col>.png (and
@@ -449,7 +457,7 @@ def match(
     def body() -> None:
         from rig.cli.model_cmd import run_match
 
-        result = run_match(image, model, view, out, mask, solver)
+        result = run_match(image, model, view, out, mask, solver, synthesis)
         flag = " (LOW CONFIDENCE: " + "; ".join(result["reasons"]) + ")" if result["low_confidence"] else ""
         _emit(result, as_json, f"matched at {result['pose']['view']}: {out}{flag}")
 

@@ -161,7 +161,13 @@ def run_model_build(
 
 
 def run_match(
-    image_path: Path, model_dir: Path, view: str, out: Path, mask_path: Path | None, solver: str
+    image_path: Path,
+    model_dir: Path,
+    view: str,
+    out: Path,
+    mask_path: Path | None,
+    solver: str,
+    synthesis: str = "input",
 ) -> dict[str, Any]:
     import cv2
     import numpy as np
@@ -179,7 +185,7 @@ def run_match(
         mask = read_image(mask_path)[..., 0] > 127
         if mask.shape != image.shape[:2]:
             raise ConfigError(f"--mask {mask_path}: {mask.shape[::-1]} but the image is {image.shape[1::-1]}")
-    result = match_image(model, image, mask, None if view == "auto" else view, solver)
+    result = match_image(model, image, mask, None if view == "auto" else view, solver, synthesis=synthesis)
     partial = out.with_name(out.name + ".partial")
     (partial / "views").mkdir(parents=True, exist_ok=True)
     for name, picture, picture_mask in zip(model.views, result.images, result.masks, strict=True):

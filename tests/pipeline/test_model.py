@@ -302,6 +302,35 @@ def test_cli_build_and_match(sim_root: Path, tmp_path: Path) -> None:
     assert written == [f"{v}.png" for v in ["r0c0", "r0c1", "r0c2", "r1c0", "r1c1", "r1c2"]]
     document = json.loads((out / "match.json").read_text())
     assert len(document["b"]) == len(document["c"]) == 5 and document["timings_s"]["total"] > 0
+    assert document["synthesis"] == "input" and document["pose"]["view_by_subject"] == "r0c2"
+    # the paper's synthesis on request: the same pose and coefficients, other views
+    paper_out = tmp_path / "match-model"
+    rig("match", str(person.image["r0c2"]), "--model", str(model_dir), "--out", str(paper_out), "--synthesis", "model")
+    paper = json.loads((paper_out / "match.json").read_text())
+    assert paper["synthesis"] == "model" and paper["b"] == document["b"] and paper["c"] == document["c"]
+    drawn, modelled = (cv2.imread(str(d / "views" / "r1c0.png")) for d in (out, paper_out))
+    assert np.abs(drawn.astype(int) - modelled.astype(int)).max() > 20
+    refused = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "rig",
+            "match",
+            str(person.image["r0c2"]),
+            "--model",
+            str(model_dir),
+            "--out",
+            str(tmp_path / "bad"),
+            "--synthesis",
+            "paper",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=120,
+    )
+    assert refused.returncode != 0 and "synthesis must be one of input, model" in refused.stderr
+    assert not (tmp_path / "bad").exists()
     # render the match from between the views, and a traversal between two subjects
     view = rig(
         "render",

@@ -6,6 +6,8 @@ Pixel centres are at integer coordinates (OpenCV's convention). Distortion coeff
 
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Any
@@ -19,6 +21,14 @@ from rig.geometry.transforms import Transform
 _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-10)
 _VALID_DIST_LENGTHS = (0, 4, 5, 8, 12, 14)
 _KNOT_STEP_PX = 8.0
+
+
+# pixel_rays by intrinsics (size, K, dist), shared by every camera object with the same ones (the views of a turntable
+# sweep are a few physical cameras at many table angles) and bounded in bytes: at 1170x1762 one field is 25 MB, and a
+# 110-view lumigraph caching one per view held 2.7 GB
+_RAYS: OrderedDict[tuple, np.ndarray] = OrderedDict()
+_RAYS_LOCK = threading.Lock()
+_RAYS_BUDGET_BYTES = 256 * 2**20
 
 
 @dataclass(frozen=True, eq=False)
@@ -36,6 +46,10 @@ class CameraModel:
     dist: np.ndarray = field(default_factory=lambda: np.zeros(5))
     T_cam_rig: Transform = field(default_factory=Transform.identity)
     _cache: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def __getstate__(self) -> dict[str, Any]:
+        # the caches (undistortion maps, knots) are rebuilt on demand; a pickled camera (an executor task) stays small
+        return {**self.__dict__, "_cache": {}}
 
     def __post_init__(self) -> None:
         K = np.asarray(self.K, dtype=np.float64).reshape(3, 3)
@@ -82,8 +96,7 @@ class CameraModel:
         pixels = np.full((len(points_cam), 2), np.nan)
         front = points_cam[:, 2] > 0
         if front.any():
-            projected, _ = cv2.projectPoints(points_cam[front], np.zeros(3), np.zeros(3), self.K, self.dist)
-            pixels[front] = projected.reshape(-1, 2)
+            pixels[front] = _distort_project(points_cam[front], self.K, self.dist)
         return pixels
 
     def undistort_points(self, pixels: np.ndarray) -> np.ndarray:
@@ -106,29 +119,38 @@ class CameraModel:
         return rays * np.asarray(depth, dtype=np.float64).reshape(-1, 1)
 
     def pixel_rays(self) -> np.ndarray:
-        """(H, W, 3) float32 unit ray directions in the camera frame through every pixel centre (cached).
+        """(H, W, 3) float32 unit ray directions in the camera frame through every pixel centre (cached, read-only).
 
         The undistortion is solved exactly at knots every 8 pixels and interpolated with a cubic spline in between
         (as separable weight matrices, so the whole grid is two matrix products); the distortion model is a smooth
         polynomial, so the interpolation error stays far below 1e-3 px (tested).
         """
-        if "pixel_rays" not in self._cache:
-            xs, ys, normalized = self._normalized_knots()
-            weights_x = _cubic_spline_weights(xs, self.width)  # (W, nx)
-            weights_y = _cubic_spline_weights(ys, self.height)  # (H, ny)
-            x = (weights_y @ (normalized[..., 0] @ weights_x.T)).astype(np.float32)
-            y = (weights_y @ (normalized[..., 1] @ weights_x.T)).astype(np.float32)
-            inverse_length = x * x
-            inverse_length += y * y
-            inverse_length += np.float32(1.0)
-            np.sqrt(inverse_length, out=inverse_length)
-            np.reciprocal(inverse_length, out=inverse_length)
-            rays = np.empty((self.height, self.width, 3), dtype=np.float32)
-            np.multiply(x, inverse_length, out=rays[..., 0])
-            np.multiply(y, inverse_length, out=rays[..., 1])
-            rays[..., 2] = inverse_length
-            self._cache["pixel_rays"] = rays
-        return self._cache["pixel_rays"]
+        key = (self.image_size, self.K.tobytes(), self.dist.tobytes())
+        with _RAYS_LOCK:
+            rays = _RAYS.get(key)
+            if rays is not None:
+                _RAYS.move_to_end(key)
+                return rays
+        xs, ys, normalized = self._normalized_knots()
+        weights_x = _cubic_spline_weights(xs, self.width)  # (W, nx)
+        weights_y = _cubic_spline_weights(ys, self.height)  # (H, ny)
+        x = (weights_y @ (normalized[..., 0] @ weights_x.T)).astype(np.float32)
+        y = (weights_y @ (normalized[..., 1] @ weights_x.T)).astype(np.float32)
+        inverse_length = x * x
+        inverse_length += y * y
+        inverse_length += np.float32(1.0)
+        np.sqrt(inverse_length, out=inverse_length)
+        np.reciprocal(inverse_length, out=inverse_length)
+        rays = np.empty((self.height, self.width, 3), dtype=np.float32)
+        np.multiply(x, inverse_length, out=rays[..., 0])
+        np.multiply(y, inverse_length, out=rays[..., 1])
+        rays[..., 2] = inverse_length
+        rays.flags.writeable = False  # shared by every camera with these intrinsics
+        with _RAYS_LOCK:
+            _RAYS[key] = rays
+            while len(_RAYS) > 1 and sum(r.nbytes for r in _RAYS.values()) > _RAYS_BUDGET_BYTES:
+                _RAYS.popitem(last=False)
+        return rays
 
     def rays_at(self, pixels: np.ndarray) -> np.ndarray:
         """Unit ray directions (N, 3) float32 in the camera frame through (sub-)pixel positions (N, 2) inside the
@@ -205,3 +227,25 @@ def _cubic_spline_weights(knots: np.ndarray, count: int) -> np.ndarray:
 def _cubic_spline_weights_cached(first: float, step: float, n_knots: int, count: int) -> np.ndarray:
     knots = first + step * np.arange(n_knots)
     return make_interp_spline(knots, np.eye(n_knots), k=3)(np.arange(count, dtype=np.float64))
+
+
+def _distort_project(points_cam: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Pixels (N, 2) of camera-frame points (N, 3) in front of the camera: OpenCV's model (cv2.projectPoints, which
+    uses fx, fy, cx, cy of K, not its skew) in numpy. cv2.projectPoints also computes the (2N, 15) Jacobian, 3 us a
+    point (7.6 s for the 2.5 M points of a gnome-sized morph stage, per view); this is ~30x faster. The tilted
+    model (14 coefficients with a non-zero tilt) goes to OpenCV."""
+    d = np.zeros(14)
+    d[: len(dist)] = dist
+    if d[12] or d[13]:
+        projected, _ = cv2.projectPoints(points_cam, np.zeros(3), np.zeros(3), K, np.asarray(dist, np.float64))
+        return projected.reshape(-1, 2)
+    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = d[:12]
+    x = points_cam[:, 0] / points_cam[:, 2]
+    y = points_cam[:, 1] / points_cam[:, 2]
+    r2 = x * x + y * y
+    r4 = r2 * r2
+    radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+    xy2 = 2 * x * y
+    xd = x * radial + p1 * xy2 + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r4
+    yd = y * radial + p1 * (r2 + 2 * y * y) + p2 * xy2 + s3 * r2 + s4 * r4
+    return np.stack([K[0, 0] * xd + K[0, 2], K[1, 1] * yd + K[1, 2]], axis=1)

@@ -62,6 +62,19 @@ def test_project_matches_opencv_and_unproject_inverts_it() -> None:
     np.testing.assert_allclose(cam.T_cam_rig.inverse().apply(back_cam), points_rig, atol=1e-7)
 
 
+@pytest.mark.parametrize("count", [0, 4, 5, 8, 12, 14])
+def test_projection_matches_opencv_for_every_distortion_model(count: int) -> None:
+    """The numpy projection equals cv2.projectPoints for each coefficient count OpenCV accepts (rational, thin
+    prism; the tilted model with a non-zero tilt is OpenCV's own)."""
+    rng = np.random.default_rng(count)
+    dist = rng.normal(0, 0.05, count)
+    K = np.array([[800.0, 0.0, 330.0], [0.0, 780.0, 250.0], [0.0, 0.0, 1.0]])
+    cam = CameraModel((640, 480), K, dist if count else np.zeros(5))
+    points = rng.uniform([-0.5, -0.4, 0.6], [0.5, 0.4, 2.0], (5000, 3))
+    expected, _ = cv2.projectPoints(points, np.zeros(3), np.zeros(3), K, cam.dist)
+    np.testing.assert_allclose(cam.project_cam(points), expected.reshape(-1, 2), atol=1e-9)
+
+
 def test_points_behind_the_camera_project_to_nan() -> None:
     pixels = camera().project_cam(np.array([[0.0, 0.0, -1.0], [0.0, 0.0, 1.0]]))
     assert np.isnan(pixels[0]).all() and np.isfinite(pixels[1]).all()

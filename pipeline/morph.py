@@ -159,7 +159,7 @@ def _reconstruct_stage_task(task: _StageTask) -> dict[str, Any]:
         )
     # the camera centres go with the points, so walls seen from both sides (an open bottom) are told apart
     mesh, stats = reconstruct_views(
-        task.cameras, images, depths, [d > 0 for d in depths], ReconstructSettings(poisson_depth=task.poisson_depth)
+        task.cameras, images, depths, [d > 0 for d in depths], ReconstructSettings.for_morph(task.poisson_depth)
     )
     lumigraph_io.write_mesh(stage, mesh)
     return {

@@ -8,8 +8,11 @@ target's visible points plus fixed border points just outside the image, so the 
 and target image, also where the other target does not see it); each target's image and depth are warped by its
 mesh (`pipeline.piecewise_affine`); a pixel is kept only where both targets contribute surface (for 0 < α < 1; at
 α = 0 and 1 the source, resp. the target, is kept whole, see `morph_view`'s single_target); colour and depth are
-blended (1 − α, α). Where a mesh folds over itself, the nearer triangle wins (painter's order by the interpolated
-vertex depth): the paper's depth test where warped regions overlap.
+blended (1 − α, α), except where a sample is not on the surface between its triangle's pairs or the two samples are
+not partners (outside the depth range of the triangle's pairs, resp. of their partners, by `surface_tolerance`: the
+far side seen through a hole, the occluder of a partially occluded pair). Where a mesh folds over itself, the
+nearer triangle wins (painter's order by the interpolated vertex depth): the paper's depth test where warped
+regions overlap.
 
 Frames: the lumigraphs are aligned, so view i of both has camera K_i; source points are in the source proxy frame,
 target points in the target proxy frame, and after alignment both are the cameras' frame.
@@ -37,6 +40,7 @@ CLASS_NAMES = ("both", "source-only", "target-only", "discarded")
 SINGLE_TARGET = ("endpoints", "discard", "dominant")  # what becomes of pixels one target alone covers
 MIN_PAIRS = 3
 DEPTH_TOLERANCE = 0.01  # relative: a projected point is visible where |D - z| <= 1 % of z (as pipeline.ulr)
+SURFACE_TOLERANCE = 0.03  # relative: a sample this far outside its triangle's pair depth range is another surface
 _BORDER_MARGIN_PX = 16.0  # border points sit this far outside the image
 _BORDER_STEPS = 8  # border points per image side
 _FAR_FACTOR = 3.0  # projections more than 3 image sizes outside the image are unusable partners
@@ -341,6 +345,7 @@ def morph_view(
     *,
     single_target: str = "endpoints",
     threads: int | None = None,
+    surface_tolerance: float | None = SURFACE_TOLERANCE,
 ) -> ViewMorph:
     """The 2D morph of one view at α in [0, 1] (see the module doc).
 
@@ -390,22 +395,34 @@ def morph_view(
         "mask_pixels": 0,
     }
     if roi[2] > roi[0] and roi[3] > roi[1]:
-        jobs = [(warps[k], roi, packed[k]) for k in range(2)]
+        jobs = [(warps[k], roi, packed[k], surface_tolerance) for k in range(2)]
         parallel = threads if threads is not None else (2 if cv2.getNumThreads() > 1 else 1)
         if parallel > 1:
             sides = list(_pool().map(lambda job: _warp_side(*job), jobs))
         else:
             sides = [_warp_side(*job) for job in jobs]
-        (colour_s, depth_s, valid_s), (colour_t, depth_t, valid_t) = sides
+        (colour_s, depth_s, valid_s, off_s, partner_s), (colour_t, depth_t, valid_t, off_t, partner_t) = sides
         keep = cv2.bitwise_and(valid_s, valid_t)  # uint8 255 / 0
+        if surface_tolerance is not None:
+            both = cv2.countNonZero(keep)
+            keep[off_s | off_t] = 0
+            info["off_surface"] = both - cv2.countNonZero(keep)
+            # each mesh also says how deep the partner of its sample lies (its pairs' partner depths over the
+            # triangle); where the other target's sample is far from that, the two samples are not partners (the
+            # partner is occluded there and the other target shows its occluder): the pixel is not kept
+            for partner, other in ((partner_s, depth_t), (partner_t, depth_s)):
+                low, high = partner[..., 0] * (1 - surface_tolerance), partner[..., 1] * (1 + surface_tolerance)
+                keep[(low > 0) & ((other < low) | (other > high))] = 0
+            info["not_partners"] = both - info["off_surface"] - cv2.countNonZero(keep)
         colour = cv2.addWeighted(colour_s, 1.0 - alpha, colour_t, alpha, 0.0)
         blend_depth = cv2.addWeighted(depth_s, 1.0 - alpha, depth_t, alpha, 0.0)
-        for kept, valid, other, own_colour, own_depth in (
-            (keep_source, valid_s, valid_t, colour_s, depth_s),
-            (keep_target, valid_t, valid_s, colour_t, depth_t),
+        blended = keep.copy()
+        for kept, valid, own_colour, own_depth in (
+            (keep_source, valid_s, colour_s, depth_s),
+            (keep_target, valid_t, colour_t, depth_t),
         ):
-            if kept:  # pixels this target alone covers: its own colour and depth
-                alone = cv2.bitwise_and(valid, cv2.bitwise_not(other))
+            if kept:  # pixels of this target not blended (it alone covers them): its own colour and depth
+                alone = cv2.bitwise_and(valid, cv2.bitwise_not(blended))
                 cv2.copyTo(own_colour, alone, colour)
                 cv2.copyTo(own_depth, alone, blend_depth)
                 keep = cv2.bitwise_or(keep, alone)
@@ -450,7 +467,9 @@ def _packed(pairs: ViewPairs, side: str, image: np.ndarray, depth: np.ndarray, w
     bgra = np.empty((height, width, 4), np.uint8)
     bgra[..., :3] = image
     bgra[..., 3] = np.where(surface > 0, np.uint8(255), np.uint8(0))
-    value = (bgra, np.ascontiguousarray(surface))
+    mesh = pairs.source_mesh if side == "source" else pairs.target_mesh
+    own_z, other_z = (mesh.source_z, mesh.target_z) if side == "source" else (mesh.target_z, mesh.source_z)
+    value = (bgra, np.ascontiguousarray(surface), _planar_depth(mesh, (width, height), own_z, other_z))
     pairs._cache[side] = (image, depth, value)
     return value
 
@@ -476,13 +495,35 @@ def _roi(reaches: list, kept: tuple[bool, bool], width: int, height: int) -> tup
     return (int(np.floor(x0)), int(np.floor(y0)), int(np.ceil(x1)), int(np.ceil(y1)))
 
 
+def _planar_depth(mesh: MorphMesh, size: tuple[int, int], *depths: np.ndarray) -> np.ndarray:
+    """(H, W, 2 len(depths)) float32: for each vertex depth (V,) given (this side's own pair depths, then the
+    partners'), the least and then the greatest of each triangle's three corner depths, at every pixel of this
+    side's own image (channels: min of each, then max of each); 0 in triangles with a border point (no depth
+    there) and where no triangle is. Warped with the side's map: the depth range its sample should lie in if it is
+    on the surface between the pairs, and the range its partner's should lie in."""
+    width, height = size
+    own = mesh.own_xy
+    planar = np.zeros((height, width, 2 * len(depths)), np.float32)
+    if len(mesh.triangles) == 0:
+        return planar
+    tid = rasterize(TriangleWarp(own, own, mesh.triangles), (0, 0, width, height))
+    corners = np.stack([z[mesh.triangles] for z in depths], axis=-1)  # (T, 3, C)
+    known = (np.isfinite(corners) & (corners > 0)).all(axis=(1, 2))
+    rows, cols = np.nonzero(tid < len(mesh.triangles))
+    t = tid[rows, cols]
+    good = known[t]
+    rows, cols, t = rows[good], cols[good], t[good]
+    planar[rows, cols] = np.concatenate([corners.min(axis=1), corners.max(axis=1)], axis=1)[t]
+    return planar
+
+
 def _warp_side(
-    warp: TriangleWarp, roi: tuple[int, int, int, int], packed: tuple
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    warp: TriangleWarp, roi: tuple[int, int, int, int], packed: tuple, surface_tolerance: float | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
     """Warp one target's colour and depth into the roi: (BGRA (h, w, 4) uint8, depth (h, w) float32, contributes
     (h, w) uint8 255/0). A pixel contributes where at least half of its bilinear sample's weight falls on surface;
     its depth is the bilinear depth over the surface taps alone (no mixing with the background's 0)."""
-    bgra, surface = packed
+    bgra, surface, planar = packed
     coords = warp_map(warp, roi, _workspace()).map  # this thread's buffers: used up before its next call
     # float maps: measured faster here than cv2.convertMaps to fixed point plus the fixed-point remap
     colour = cv2.remap(bgra, coords, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
@@ -496,7 +537,16 @@ def _warp_side(
         share, renormalised = _surface_taps(surface, coords.reshape(-1, 2)[partial])
         valid.reshape(-1)[partial] = np.where(share >= 0.5, np.uint8(255), np.uint8(0))
         depth.reshape(-1)[partial] = renormalised
-    return colour, depth, valid
+    partner = off = None
+    if surface_tolerance is not None:
+        # a sample far outside the depth range of its triangle's pair points is another surface than the pairs': the
+        # far side seen through a hole, or an occluder in front of partially occluded pairs; it does not contribute
+        expected = cv2.remap(planar, coords, None, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        low, high = expected[..., 0], expected[..., 2]
+        partner = np.ascontiguousarray(expected[..., [1, 3]])
+        off = (low > 0) & ((depth < low * (1 - surface_tolerance)) | (depth > high * (1 + surface_tolerance)))
+        off &= valid > 0
+    return colour, depth, valid, off, partner
 
 
 def _surface_taps(surface: np.ndarray, coords: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

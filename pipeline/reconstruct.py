@@ -74,8 +74,8 @@ class ReconstructSettings:
     colour_neighbours: points blended for a vertex colour.
     consistency_tolerance / consistency_max_share: `consistent_points` in `reconstruct_views` drops a point that, in
         more than this share of the views it projects into (and at least 2), lies in front of what the view saw there
-        by more than the tolerance (relative depth) or (consistency_silhouette) where the view saw no surface; 0 share
-        turns it off.
+        by more than the tolerance (relative depth) or (consistency_silhouette) where the view saw no surface, more than
+        consistency_margin_px pixels outside its surface; 0 share turns it off.
     """
 
     poisson_depth: int = 8
@@ -89,8 +89,8 @@ class ReconstructSettings:
     edge_erosion_px: int = 1
     outlier_neighbours: int = 16
     outlier_std_ratio: float = 3.0
-    smooth_neighbours: int = 16
-    smooth_iterations: int = 1
+    smooth_neighbours: int = 32
+    smooth_iterations: int = 2
     normal_neighbours: int = 12
     normal_smooth_iterations: int = 2
     two_sided_ratio: float = 0.25
@@ -102,6 +102,15 @@ class ReconstructSettings:
     consistency_tolerance: float = 0.01
     consistency_max_share: float = 0.1
     consistency_silhouette: bool = True
+    consistency_margin_px: float = 4.0
+
+    @classmethod
+    def for_morph(cls, poisson_depth: int = 8, **changes) -> ReconstructSettings:
+        """The settings of a morph stage (`pipeline.morph`): the views' 2D morphs are made independently, so their
+        surfaces disagree by a few millimetres (several Poisson cells at depth 8) between the correspondences, and
+        Poisson fits those layers with handles. More samples per octree node (8: PoissonRecon's advice for noisy
+        samples is 15-20) keep its cells coarser where the layers are."""
+        return cls(poisson_depth=poisson_depth, **{"poisson_samples_per_node": 8.0, **changes})
 
     def __post_init__(self) -> None:
         if self.trim not in TRIM_MODES:
@@ -157,6 +166,7 @@ def point_cloud_views(
         )
     parts: list[tuple[np.ndarray, ...]] = []
     rejected = 0
+    kept = []
     for index, (camera, image, depth) in enumerate(zip(cameras, images, depths, strict=True)):
         mask = None if masks is None else masks[index]
         expected = (camera.height, camera.width)
@@ -167,6 +177,14 @@ def point_cloud_views(
                 )
         keep, edges = _kept_pixels(np.asarray(depth, np.float32), mask, settings)
         rejected += edges
+        kept.append(keep)
+    stride = _pixel_stride(sum(int(np.count_nonzero(k)) for k in kept))
+    for index, (camera, image, depth, keep) in enumerate(zip(cameras, images, depths, kept, strict=True)):
+        if stride > 1:  # every stride-th pixel of each axis, each view on its own lattice offset
+            dy, dx = divmod((index * 7) % (stride * stride), stride)
+            lattice = np.zeros_like(keep)
+            lattice[dy::stride, dx::stride] = True
+            keep = keep & lattice
         rows, cols = np.nonzero(keep)
         z = depth[rows, cols].astype(np.float64)
         rays = camera.pixel_rays()[rows, cols].astype(np.float64)
@@ -185,7 +203,19 @@ def point_cloud_views(
         empty = np.zeros((0, 3))
         return PointCloud(empty, np.zeros((0, 3), np.uint8), empty, np.zeros(0, np.float32), {"points_raw": 0})
     points, colours, viewpoints, footprint = (np.concatenate([p[i] for p in parts]) for i in range(4))
-    return PointCloud(points, colours, viewpoints, footprint, {"points_raw": len(points), "edge_rejected": rejected})
+    stats = {"points_raw": len(points), "edge_rejected": rejected, "pixel_stride": stride}
+    return PointCloud(points, colours, viewpoints, footprint, stats)
+
+
+MAX_RAW_POINTS = 4_000_000
+
+
+def _pixel_stride(pixels: int) -> int:
+    """The pixel step per axis that keeps a cloud of `pixels` depth samples within MAX_RAW_POINTS: 1 for the sim's
+    working sizes; a gnome-sized lumigraph (110 views of 1170x1762) has ~60 M, which would need ~8 GB and make the
+    cross-view vote (every point against every view) minutes per stage. The many views overlap, so the lattices
+    (offset per view) still sample the surface more finely than a Poisson cell at depth 10."""
+    return max(1, int(np.ceil(np.sqrt(pixels / MAX_RAW_POINTS))))
 
 
 def _kept_pixels(depth: np.ndarray, mask: np.ndarray | None, settings: ReconstructSettings) -> tuple[np.ndarray, int]:
@@ -302,6 +332,7 @@ def reconstruct_views(
             settings.consistency_tolerance,
             settings.consistency_max_share,
             settings.consistency_silhouette,
+            settings.consistency_margin_px,
         )
         inconsistent = int((~keep).sum())
         cloud = PointCloud(
@@ -321,22 +352,33 @@ def consistent_points(
     tolerance: float = 0.01,
     max_share: float = 0.1,
     silhouette: bool = True,
+    margin_px: float = 0.0,
 ) -> np.ndarray:
     """(N,) bool: the points the views agree on. Each view that `points` (N, 3) project into votes against a point
-    lying in front of its depth (D_j, (H, W) float32, 0 = no surface) by more than `tolerance` × depth, or inside
-    its image where it saw no surface: free space for that view. The 2D morphs of the views are made independently,
-    so between the correspondence pairs their surfaces disagree a little; a point that more than `max_share` of its
-    views (and at least 2) see through is a floater, and floaters are what give Poisson spurious handles. Depth is
-    compared with the nearest depth around the pixel (3×3) and the silhouette with the widest, so a point on the
-    edge of the surface is not voted out by rounding."""
+    that it contradicts everywhere within `margin_px` of the point's projection: lying in front of the nearest
+    surface the view saw there (D_j, (H, W) float32, 0 = no surface) by more than `tolerance` × depth, or (with
+    `silhouette`) more than `margin_px` outside its surface (free space for that view). The 2D morphs of the views
+    are made independently, so between the correspondence pairs their surfaces disagree by millimetres and their
+    silhouettes by pixels (on steep and grazing surfaces a small offset along the normal is a large one along the
+    ray); a point that more than `max_share` of its views (and at least 2) see through is a floater, and floaters
+    are what give Poisson spurious handles. margin_px 0: the pixel and its 8 neighbours."""
     points = np.asarray(points, dtype=np.float64)
     votes = np.zeros(len(points), np.int32)
     seen = np.zeros(len(points), np.int32)
     kernel = np.ones((3, 3), np.uint8)
+    reach = max(1, int(np.ceil(margin_px)))
+    window = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * reach + 1, 2 * reach + 1))
     for camera, depth in zip(cameras, depths, strict=True):
         depth = np.nan_to_num(np.asarray(depth, np.float32), nan=0.0)
-        nearest = cv2.erode(np.where(depth > 0, depth, np.inf).astype(np.float32), kernel)
-        covered = cv2.dilate((depth > 0).astype(np.uint8), kernel).astype(bool)
+        # a view votes only against what it contradicts everywhere within margin_px of the point's projection: in
+        # front of the nearest surface it saw there (on steep and grazing surfaces a small offset along the normal
+        # is a large one along the ray, and the views' silhouettes differ by pixels), or no surface there at all
+        nearest = cv2.erode(np.where(depth > 0, depth, np.inf).astype(np.float32), window)
+        if margin_px > 0:  # pixels within margin_px of the surface count as covered
+            gap = cv2.distanceTransform((depth <= 0).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+            covered = gap <= margin_px
+        else:
+            covered = cv2.dilate((depth > 0).astype(np.uint8), kernel).astype(bool)
         pixels, z = camera.project(points)
         with np.errstate(invalid="ignore"):
             u, v = np.rint(pixels[:, 0]), np.rint(pixels[:, 1])

@@ -371,3 +371,34 @@ def test_single_target_pixels_by_policy() -> None:
     np.testing.assert_array_equal(run(0.75, "dominant").mask, both)
     with pytest.raises(ConfigError, match="single_target must be one of"):
         run(0.5, "keep")
+
+
+def test_samples_that_are_not_partners_are_discarded() -> None:
+    """Far plane at 1 m in both, identity pairs on a grid. The target has a near box (0.5 m) in front of some pairs
+    (their partners are hidden: source-only) and a window onto a plane at 2 m where no pair lies. At α = 0.5 the
+    target's samples there are the box and the far plane, not the pairs' surface: a blend would put points at
+    0.75 m and 1.5 m, on neither target. They are discarded (the sample lies more than 3 % outside the depth range
+    of its triangle's pairs, and of the partners of the other mesh's triangle there); the endpoints stay whole."""
+    source_depth = np.full((HEIGHT, WIDTH), 1.0, np.float32)
+    target_depth = source_depth.copy()
+    target_depth[40:90, 40:100] = 0.5  # occluder
+    target_depth[100:150, 150:210] = 2.0  # seen through a window
+    grid = np.array([[x, y] for x in np.arange(6.0, WIDTH, 16) for y in np.arange(6.0, HEIGHT, 16)])
+    in_window = (grid[:, 0] > 140) & (grid[:, 0] < 220) & (grid[:, 1] > 90) & (grid[:, 1] < 160)
+    points = _plane_spec(grid[~in_window], 1.0)
+    spec = MorphSpec(points, points, ["pair"] * len(points))
+    pairs = prepare_view(spec, CAMERA, source_depth, target_depth)
+    assert pairs.counts["source-only"] > 0
+    image = np.full((HEIGHT, WIDTH, 3), 100, np.uint8)
+    result = morph_view(pairs, image, source_depth, image, target_depth, 0.5)
+    assert result.info["not_partners"] + result.info["off_surface"] > 0.9 * (40 * 60 + 50 * 60)
+    kept = result.depth[result.mask]
+    np.testing.assert_allclose(kept, 1.0, atol=1e-4)  # only the surface both targets share is left
+    assert not result.mask[45:85, 45:95].any() and not result.mask[105:145, 155:205].any()
+    assert result.mask.sum() >= (target_depth == 1.0).sum() - 6 * (HEIGHT + WIDTH)  # and nearly all of it
+    literal = morph_view(pairs, image, source_depth, image, target_depth, 0.5, surface_tolerance=None)
+    assert np.isclose(literal.depth[60, 70], 0.75) and np.isclose(literal.depth[125, 180], 1.5)
+    start = morph_view(pairs, image, source_depth, image, target_depth, 0.0)
+    end = morph_view(pairs, image, source_depth, image, target_depth, 1.0)
+    assert start.mask.all() and (start.depth == source_depth).all()
+    assert end.mask.all() and (end.depth == target_depth).all()

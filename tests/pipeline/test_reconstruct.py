@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 
 from pipeline.mesh_metrics import topology
-from pipeline.reconstruct import ReconstructSettings, point_cloud, point_cloud_views, reconstruct, reconstruct_views
+from pipeline.reconstruct import (
+    ReconstructSettings,
+    consistent_points,
+    point_cloud,
+    point_cloud_views,
+    reconstruct,
+    reconstruct_views,
+)
 from pipeline.surface_distance import chamfer_distance, point_mesh_distance
 from rig.errors import ConfigError
 from rig.geometry.camera import CameraModel, intrinsics_from_fov
@@ -168,3 +175,21 @@ def test_bad_input_is_named(cameras, sphere) -> None:
         reconstruct(np.zeros((5, 3)), np.zeros((5, 3), np.uint8))
     with pytest.raises(ConfigError, match="trim must be one of"):
         ReconstructSettings(trim="everything")
+
+
+def test_consistency_filter_tolerates_small_disagreement_and_drops_floaters(cameras, sphere) -> None:
+    """A morph stage's views disagree by a few millimetres (each 2D morph is made alone): a point 3 mm off the
+    surface along its normal is up to several centimetres off it along a grazing ray and a few pixels outside
+    the silhouettes of the views that see it at their rim, so a view votes only against what it contradicts
+    everywhere within 4 px. Points: the true sphere (0.1 m) grown by 3 mm, and floaters 2.5 cm out."""
+    rng = np.random.default_rng(5)
+    directions = rng.normal(size=(3000, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    near, floaters = 0.103 * directions, 0.125 * directions
+    depths = sphere["depths"]
+    kept = consistent_points(np.concatenate([near, floaters]), cameras, depths, 0.01, 0.1, True, 4.0)
+    assert kept[: len(near)].mean() > 0.99 and not kept[len(near) :].any()
+    # judged at the projected pixel and its 8 neighbours only, most of the near shell is voted out (measured 9 %
+    # kept); the true surface is kept either way
+    assert consistent_points(near, cameras, depths, 0.01, 0.1, True, 0.0).mean() < 0.3
+    assert consistent_points(0.1 * directions, cameras, depths, 0.01, 0.1, True, 0.0).all()

@@ -405,14 +405,13 @@ def morph_view(
         keep = cv2.bitwise_and(valid_s, valid_t)  # uint8 255 / 0
         if surface_tolerance is not None:
             both = cv2.countNonZero(keep)
-            keep[off_s | off_t] = 0
+            keep = cv2.bitwise_and(keep, cv2.bitwise_not(cv2.bitwise_or(off_s, off_t)))
             info["off_surface"] = both - cv2.countNonZero(keep)
             # each mesh also says how deep the partner of its sample lies (its pairs' partner depths over the
             # triangle); where the other target's sample is far from that, the two samples are not partners (the
             # partner is occluded there and the other target shows its occluder): the pixel is not kept
-            for partner, other in ((partner_s, depth_t), (partner_t, depth_s)):
-                low, high = partner[..., 0] * (1 - surface_tolerance), partner[..., 1] * (1 + surface_tolerance)
-                keep[(low > 0) & ((other < low) | (other > high))] = 0
+            for (low, high), other in ((partner_s, depth_t), (partner_t, depth_s)):
+                keep = cv2.bitwise_and(keep, cv2.bitwise_not(_outside(other, low, high, surface_tolerance)))
             info["not_partners"] = both - info["off_surface"] - cv2.countNonZero(keep)
         colour = cv2.addWeighted(colour_s, 1.0 - alpha, colour_t, alpha, 0.0)
         blend_depth = cv2.addWeighted(depth_s, 1.0 - alpha, depth_t, alpha, 0.0)
@@ -519,7 +518,7 @@ def _planar_depth(mesh: MorphMesh, size: tuple[int, int], *depths: np.ndarray) -
 
 def _warp_side(
     warp: TriangleWarp, roi: tuple[int, int, int, int], packed: tuple, surface_tolerance: float | None = None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, tuple[np.ndarray, np.ndarray] | None]:
     """Warp one target's colour and depth into the roi: (BGRA (h, w, 4) uint8, depth (h, w) float32, contributes
     (h, w) uint8 255/0). A pixel contributes where at least half of its bilinear sample's weight falls on surface;
     its depth is the bilinear depth over the surface taps alone (no mixing with the background's 0)."""
@@ -542,11 +541,17 @@ def _warp_side(
         # a sample far outside the depth range of its triangle's pair points is another surface than the pairs': the
         # far side seen through a hole, or an occluder in front of partially occluded pairs; it does not contribute
         expected = cv2.remap(planar, coords, None, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        low, high = expected[..., 0], expected[..., 2]
-        partner = np.ascontiguousarray(expected[..., [1, 3]])
-        off = (low > 0) & ((depth < low * (1 - surface_tolerance)) | (depth > high * (1 + surface_tolerance)))
-        off &= valid > 0
+        low, partner_low, high, partner_high = cv2.split(expected)
+        off = cv2.bitwise_and(_outside(depth, low, high, surface_tolerance), valid)
+        partner = (partner_low, partner_high)
     return colour, depth, valid, off, partner
+
+
+def _outside(values: np.ndarray, low: np.ndarray, high: np.ndarray, tolerance: float) -> np.ndarray:
+    """(h, w) uint8 255 where a range is known (low > 0) and `values` lie below low (1 - tolerance) or above
+    high (1 + tolerance); all (h, w) float32. In OpenCV: the NumPy comparisons cost half the 2D morph's time."""
+    inside = cv2.inRange(values, low * np.float32(1 - tolerance), high * np.float32(1 + tolerance))
+    return cv2.bitwise_and(cv2.compare(low, 0, cv2.CMP_GT), cv2.bitwise_not(inside))
 
 
 def _surface_taps(surface: np.ndarray, coords: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

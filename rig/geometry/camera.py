@@ -232,7 +232,7 @@ def _cubic_spline_weights_cached(first: float, step: float, n_knots: int, count:
 def _distort_project(points_cam: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
     """Pixels (N, 2) of camera-frame points (N, 3) in front of the camera: OpenCV's model (cv2.projectPoints, which
     uses fx, fy, cx, cy of K, not its skew) in numpy. cv2.projectPoints also computes the (2N, 15) Jacobian, 3 us a
-    point (7.6 s for the 2.5 M points of a gnome-sized morph stage, per view); this is ~30x faster. The tilted
+    point (7.6 s for the 2.5 M points of a gnome-sized morph stage, per view); this took 0.37 s for them. The tilted
     model (14 coefficients with a non-zero tilt) goes to OpenCV."""
     d = np.zeros(14)
     d[: len(dist)] = dist

@@ -366,8 +366,11 @@ def consistent_points(
     votes = np.zeros(len(points), np.int32)
     seen = np.zeros(len(points), np.int32)
     kernel = np.ones((3, 3), np.uint8)
-    reach = max(1, int(np.ceil(margin_px)))
-    window = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * reach + 1, 2 * reach + 1))
+    if margin_px > 0:
+        reach = int(np.ceil(margin_px))
+        window = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * reach + 1, 2 * reach + 1))
+    else:  # the pixel and its 8 neighbours (a 3x3 ellipse would be a cross)
+        window = kernel
     for camera, depth in zip(cameras, depths, strict=True):
         depth = np.nan_to_num(np.asarray(depth, np.float32), nan=0.0)
         # a view votes only against what it contradicts everywhere within margin_px of the point's projection: in

@@ -157,9 +157,10 @@ def _reconstruct_stage_task(task: _StageTask) -> dict[str, Any]:
             f"stage {task.index:02d} (α = {task.alpha:.3f}): almost no surface in the morphed depth of all views; "
             "the correspondences do not cover the objects (check them, or use --correspondences auto)"
         )
-    # the camera centres go with the points, so walls seen from both sides (an open bottom) are told apart
+    # the camera centres go with the points, so walls seen from both sides (an open bottom) are told apart; the
+    # morphed depth is 0 wherever the view's mask is, so it is its own mask
     mesh, stats = reconstruct_views(
-        task.cameras, images, depths, [d > 0 for d in depths], ReconstructSettings.for_morph(task.poisson_depth)
+        task.cameras, images, depths, None, ReconstructSettings.for_morph(task.poisson_depth)
     )
     lumigraph_io.write_mesh(stage, mesh)
     return {

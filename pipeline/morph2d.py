@@ -395,24 +395,23 @@ def morph_view(
         "mask_pixels": 0,
     }
     if roi[2] > roi[0] and roi[3] > roi[1]:
-        jobs = [(warps[k], roi, packed[k], surface_tolerance) for k in range(2)]
+        jobs = [(warps[k], roi, packed[k], surface_tolerance, meshes[k].side) for k in range(2)]
         parallel = threads if threads is not None else (2 if cv2.getNumThreads() > 1 else 1)
         if parallel > 1:
             sides = list(_pool().map(lambda job: _warp_side(*job), jobs))
         else:
             sides = [_warp_side(*job) for job in jobs]
-        (colour_s, depth_s, valid_s, off_s, partner_s), (colour_t, depth_t, valid_t, off_t, partner_t) = sides
+        (colour_s, depth_s, valid_s, bounds_s), (colour_t, depth_t, valid_t, bounds_t) = sides
         keep = cv2.bitwise_and(valid_s, valid_t)  # uint8 255 / 0
         if surface_tolerance is not None:
             both = cv2.countNonZero(keep)
-            keep = cv2.bitwise_and(keep, cv2.bitwise_not(cv2.bitwise_or(off_s, off_t)))
-            info["off_surface"] = both - cv2.countNonZero(keep)
-            # each mesh also says how deep the partner of its sample lies (its pairs' partner depths over the
-            # triangle); where the other target's sample is far from that, the two samples are not partners (the
-            # partner is occluded there and the other target shows its occluder): the pixel is not kept
-            for (low, high), other in ((partner_s, depth_t), (partner_t, depth_s)):
-                keep = cv2.bitwise_and(keep, cv2.bitwise_not(_outside(other, low, high, surface_tolerance)))
-            info["not_partners"] = both - info["off_surface"] - cv2.countNonZero(keep)
+            # each mesh says, per triangle, how deep its own sample should lie if it is on the surface between the
+            # pairs, and how deep its partner in the other target (the pairs' partner depths): where the own sample
+            # is not (the far side seen through a hole), or the other target's sample is not (the partner is
+            # occluded there and the other target shows its occluder), the pixel is not kept
+            for (low, high), own, other in ((bounds_s, depth_s, depth_t), (bounds_t, depth_t, depth_s)):
+                keep = cv2.bitwise_and(keep, cv2.inRange(cv2.merge([own, other]), low, high))
+            info["range_rejected"] = both - cv2.countNonZero(keep)
         colour = cv2.addWeighted(colour_s, 1.0 - alpha, colour_t, alpha, 0.0)
         blend_depth = cv2.addWeighted(depth_s, 1.0 - alpha, depth_t, alpha, 0.0)
         blended = keep.copy()
@@ -468,7 +467,7 @@ def _packed(pairs: ViewPairs, side: str, image: np.ndarray, depth: np.ndarray, w
     bgra[..., 3] = np.where(surface > 0, np.uint8(255), np.uint8(0))
     mesh = pairs.source_mesh if side == "source" else pairs.target_mesh
     own_z, other_z = (mesh.source_z, mesh.target_z) if side == "source" else (mesh.target_z, mesh.source_z)
-    value = (bgra, np.ascontiguousarray(surface), _planar_depth(mesh, (width, height), own_z, other_z))
+    value = (bgra, np.ascontiguousarray(surface), _depth_ranges(mesh, own_z, other_z))
     pairs._cache[side] = (image, depth, value)
     return value
 
@@ -494,36 +493,36 @@ def _roi(reaches: list, kept: tuple[bool, bool], width: int, height: int) -> tup
     return (int(np.floor(x0)), int(np.floor(y0)), int(np.ceil(x1)), int(np.ceil(y1)))
 
 
-def _planar_depth(mesh: MorphMesh, size: tuple[int, int], *depths: np.ndarray) -> np.ndarray:
-    """(H, W, 2 len(depths)) float32: for each vertex depth (V,) given (this side's own pair depths, then the
-    partners'), the least and then the greatest of each triangle's three corner depths, at every pixel of this
-    side's own image (channels: min of each, then max of each); 0 in triangles with a border point (no depth
-    there) and where no triangle is. Warped with the side's map: the depth range its sample should lie in if it is
-    on the surface between the pairs, and the range its partner's should lie in."""
-    width, height = size
-    own = mesh.own_xy
-    planar = np.zeros((height, width, 2 * len(depths)), np.float32)
-    if len(mesh.triangles) == 0:
-        return planar
-    tid = rasterize(TriangleWarp(own, own, mesh.triangles), (0, 0, width, height))
-    corners = np.stack([z[mesh.triangles] for z in depths], axis=-1)  # (T, 3, C)
-    known = (np.isfinite(corners) & (corners > 0)).all(axis=(1, 2))
-    rows, cols = np.nonzero(tid < len(mesh.triangles))
-    t = tid[rows, cols]
-    good = known[t]
-    rows, cols, t = rows[good], cols[good], t[good]
-    planar[rows, cols] = np.concatenate([corners.min(axis=1), corners.max(axis=1)], axis=1)[t]
-    return planar
+def _depth_ranges(mesh: MorphMesh, *depths: np.ndarray) -> np.ndarray:
+    """(T + 1, 2 C) float32 for C vertex depths (V,) (this side's own pair depths, then the partners'): per
+    triangle the least of its three corner depths of each, then the greatest of each; 0 for triangles with a
+    border point (no depth there) and in the last row (pixels no triangle covers)."""
+    count = len(mesh.triangles)
+    table = np.zeros((count + 1, 2 * len(depths)), np.float32)
+    if count:
+        corners = np.stack([z[mesh.triangles] for z in depths], axis=-1)  # (T, 3, C)
+        known = (np.isfinite(corners) & (corners > 0)).all(axis=(1, 2))
+        table[:count][known] = np.concatenate([corners.min(axis=1), corners.max(axis=1)], axis=1)[known]
+    return table
 
 
 def _warp_side(
-    warp: TriangleWarp, roi: tuple[int, int, int, int], packed: tuple, surface_tolerance: float | None = None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, tuple[np.ndarray, np.ndarray] | None]:
+    warp: TriangleWarp,
+    roi: tuple[int, int, int, int],
+    packed: tuple,
+    surface_tolerance: float | None = None,
+    slot: str = "",
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray] | None]:
     """Warp one target's colour and depth into the roi: (BGRA (h, w, 4) uint8, depth (h, w) float32, contributes
-    (h, w) uint8 255/0). A pixel contributes where at least half of its bilinear sample's weight falls on surface;
-    its depth is the bilinear depth over the surface taps alone (no mixing with the background's 0)."""
-    bgra, surface, planar = packed
-    coords = warp_map(warp, roi, _workspace()).map  # this thread's buffers: used up before its next call
+    (h, w) uint8 255/0, bounds). A pixel contributes where at least half of its bilinear sample's weight falls on
+    surface; its depth is the bilinear depth over the surface taps alone (no mixing with the background's 0).
+    bounds (with a surface_tolerance): (low, high), each (h, w, 2) float32, the depth range (widened by the
+    tolerance) of the triangle each pixel's map came from, for this side's sample (channel 0) and for its partner
+    in the other target (channel 1); ±inf where unknown. They live in this thread's workspace under `slot`."""
+    bgra, surface, ranges = packed
+    space = _workspace()
+    warped = warp_map(warp, roi, space)  # this thread's buffers: used up before its next call
+    coords = warped.map
     # float maps: measured faster here than cv2.convertMaps to fixed point plus the fixed-point remap
     colour = cv2.remap(bgra, coords, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     depth = cv2.remap(surface, coords, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
@@ -536,22 +535,20 @@ def _warp_side(
         share, renormalised = _surface_taps(surface, coords.reshape(-1, 2)[partial])
         valid.reshape(-1)[partial] = np.where(share >= 0.5, np.uint8(255), np.uint8(0))
         depth.reshape(-1)[partial] = renormalised
-    partner = off = None
+    bounds = None
     if surface_tolerance is not None:
-        # a sample far outside the depth range of its triangle's pair points is another surface than the pairs': the
-        # far side seen through a hole, or an occluder in front of partially occluded pairs; it does not contribute
-        expected = cv2.remap(planar, coords, None, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        low, partner_low, high, partner_high = cv2.split(expected)
-        off = cv2.bitwise_and(_outside(depth, low, high, surface_tolerance), valid)
-        partner = (partner_low, partner_high)
-    return colour, depth, valid, off, partner
-
-
-def _outside(values: np.ndarray, low: np.ndarray, high: np.ndarray, tolerance: float) -> np.ndarray:
-    """(h, w) uint8 255 where a range is known (low > 0) and `values` lie below low (1 - tolerance) or above
-    high (1 + tolerance); all (h, w) float32. In OpenCV: the NumPy comparisons cost half the 2D morph's time."""
-    inside = cv2.inRange(values, low * np.float32(1 - tolerance), high * np.float32(1 + tolerance))
-    return cv2.bitwise_and(cv2.compare(low, 0, cv2.CMP_GT), cv2.bitwise_not(inside))
+        # looked up by the triangle each output pixel's map came from, as (channel 0, channel 1) pairs of float32
+        # in one float64 word: one gather per bound
+        unknown = ranges[:, 0] <= 0
+        low = ranges[:, :2] * np.float32(1 - surface_tolerance)
+        high = ranges[:, 2:] * np.float32(1 + surface_tolerance)
+        low[unknown], high[unknown] = -np.inf, np.inf
+        h, w = coords.shape[:2]
+        bounds = (space.get(slot + "low", (h, w, 2), np.float32), space.get(slot + "high", (h, w, 2), np.float32))
+        for table, out in zip((low, high), bounds, strict=True):
+            words = np.ascontiguousarray(table).view(np.float64).reshape(-1)
+            np.take(words, warped.triangle, out=out.view(np.float64).reshape(h, w), mode="clip")
+    return colour, depth, valid, bounds
 
 
 def _surface_taps(surface: np.ndarray, coords: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

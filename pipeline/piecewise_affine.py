@@ -103,11 +103,14 @@ def barycentric_matrices(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 class WarpMap:
     """map: (h, w, 2) float32 input sample positions (x, y) of the output pixels of `roi`, OUTSIDE where no
     triangle covers a pixel. roi: (x0, y0, x1, y1), the half-open pixel ranges [x0, x1) x [y0, y1) of the output
-    image. stats: triangles, folded (count), uncovered (pixels)."""
+    image. stats: triangles, folded (count), uncovered (pixels). triangle: (h, w) intp the triangle whose map each
+    pixel took (`rasterize`: len(triangles) where none; for per-triangle lookups with np.take), None for an empty
+    roi."""
 
     map: np.ndarray
     roi: tuple[int, int, int, int]
     stats: dict
+    triangle: np.ndarray | None = None
 
 
 class Workspace:
@@ -160,7 +163,8 @@ def warp_map(
     warp: TriangleWarp, roi: tuple[int, int, int, int], workspace: Workspace | None = None, slot: str = ""
 ) -> WarpMap:
     """The dense backward map of `warp` over the output pixels of `roi` (see the module doc). With a `workspace`
-    the map lives in its buffer `slot + "map"` (valid until the next call with that slot)."""
+    the map and the triangle ids live in its buffers `slot + "map"` and `slot + "tid"` (valid until the next call
+    with that slot)."""
     x0, y0, x1, y1 = roi
     h, w = max(y1 - y0, 0), max(x1 - x0, 0)
     space = workspace if workspace is not None else Workspace()
@@ -188,7 +192,7 @@ def warp_map(
     np.take(np.ascontiguousarray(words[:, 2]), index, out=term.view(np.float64).reshape(h, w), mode="clip")
     result += term
     stats["uncovered"] = int(np.count_nonzero(tid == count))
-    return WarpMap(result, roi, stats)
+    return WarpMap(result, roi, stats, index)
 
 
 def _columns(x0: int, width: int) -> np.ndarray:

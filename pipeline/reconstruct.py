@@ -180,14 +180,14 @@ def point_cloud_views(
         kept.append(keep)
     stride = _pixel_stride(sum(int(np.count_nonzero(k)) for k in kept))
     for index, (camera, image, depth, keep) in enumerate(zip(cameras, images, depths, kept, strict=True)):
-        if stride > 1:  # every stride-th pixel of each axis, each view on its own lattice offset
-            dy, dx = divmod((index * 7) % (stride * stride), stride)
-            lattice = np.zeros_like(keep)
-            lattice[dy::stride, dx::stride] = True
-            keep = keep & lattice
-        rows, cols = np.nonzero(keep)
+        # every stride-th pixel of each axis, each view on its own lattice offset; rays for the lattice only (the
+        # views of a large lumigraph have 55 intrinsics, too many full ray fields to cache)
+        dy, dx = divmod((index * 7) % (stride * stride), stride)
+        lattice = (slice(dy, None, stride), slice(dx, None, stride))
+        rows, cols = np.nonzero(keep[lattice])
+        rays = camera.pixel_rays_grid(*lattice)[rows, cols].astype(np.float64)
+        rows, cols = dy + stride * rows, dx + stride * cols
         z = depth[rows, cols].astype(np.float64)
-        rays = camera.pixel_rays()[rows, cols].astype(np.float64)
         points_cam = rays * (z / rays[:, 2])[:, None]
         T_rig_cam = camera.T_cam_rig.inverse()
         centre = T_rig_cam.t
@@ -207,7 +207,7 @@ def point_cloud_views(
     return PointCloud(points, colours, viewpoints, footprint, stats)
 
 
-MAX_RAW_POINTS = 4_000_000
+MAX_RAW_POINTS = 2_000_000
 
 
 def _pixel_stride(pixels: int) -> int:
@@ -219,22 +219,28 @@ def _pixel_stride(pixels: int) -> int:
 
 
 def _kept_pixels(depth: np.ndarray, mask: np.ndarray | None, settings: ReconstructSettings) -> tuple[np.ndarray, int]:
-    """(H, W) bool pixels to unproject and the number rejected at depth edges."""
-    depth = np.nan_to_num(depth, nan=0.0)
-    valid = depth > 0
+    """(H, W) bool pixels to unproject and the number rejected at depth edges (worked out in the box around the
+    valid pixels)."""
+    valid_full = depth > 0  # NaN is no depth
     if mask is not None:
-        valid &= np.asarray(mask, bool)
+        valid_full &= np.asarray(mask, bool)
+    keep_full = np.zeros_like(valid_full)
+    x, y, w, h = cv2.boundingRect(valid_full.astype(np.uint8))
+    band = max(settings.edge_erosion_px, 1) + 1
+    box = slice(max(y - band, 0), y + h + band), slice(max(x - band, 0), x + w + band)
+    valid, depth = valid_full[box], np.where(valid_full[box], depth[box], np.float32(0)).astype(np.float32)
     kernel = np.ones((3, 3), np.uint8)
     if settings.edge_erosion_px > 0:
         size = 2 * settings.edge_erosion_px + 1
         inner = cv2.erode(valid.astype(np.uint8), np.ones((size, size), np.uint8), borderValue=0).astype(bool)
     else:
         inner = valid
-    highest = cv2.dilate(np.where(valid, depth, 0).astype(np.float32), kernel)
-    lowest = cv2.erode(np.where(valid, depth, np.inf).astype(np.float32), kernel)
+    highest = cv2.dilate(depth, kernel)
+    lowest = cv2.erode(np.where(valid, depth, np.float32(np.inf)), kernel)
     smooth = (highest - lowest) <= settings.edge_threshold * np.maximum(depth, 1e-12)
-    keep = inner & smooth
-    return keep, int(valid.sum() - keep.sum())
+    keep = keep_full[box]
+    np.logical_and(inner, smooth, out=keep)
+    return keep_full, int(valid.sum() - keep.sum())
 
 
 # --- reconstruction -------------------------------------------------------------------------------------------------
@@ -361,39 +367,77 @@ def consistent_points(
     are made independently, so between the correspondence pairs their surfaces disagree by millimetres and their
     silhouettes by pixels (on steep and grazing surfaces a small offset along the normal is a large one along the
     ray); a point that more than `max_share` of its views (and at least 2) see through is a floater, and floaters
-    are what give Poisson spurious handles. margin_px 0: the pixel and its 8 neighbours."""
-    points = np.asarray(points, dtype=np.float64)
-    votes = np.zeros(len(points), np.int32)
-    seen = np.zeros(len(points), np.int32)
+    are what give Poisson spurious handles. margin_px 0: the pixel and its 8 neighbours.
+
+    Each view's verdict is one (H, W) float32 image, the depth a point must reach there not to be voted against
+    (+inf where the view saw free space), and the points go through it in chunks of `_VOTE_CHUNK`, so that the
+    temporaries stay small and are reused (see `_view_votes`)."""
+    columns = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3).T)  # (3, N): see _view_votes
+    votes = np.zeros(columns.shape[1], np.int32)
+    seen = np.zeros(columns.shape[1], np.int32)
     kernel = np.ones((3, 3), np.uint8)
     if margin_px > 0:
         reach = int(np.ceil(margin_px))
         window = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * reach + 1, 2 * reach + 1))
     else:  # the pixel and its 8 neighbours (a 3x3 ellipse would be a cross)
         window = kernel
+    limits: dict[tuple[int, int], np.ndarray] = {}
+    band = int(np.ceil(max(margin_px, 1.0))) + 1  # how far from the surface a pixel's verdict can depend on it
     for camera, depth in zip(cameras, depths, strict=True):
-        depth = np.nan_to_num(np.asarray(depth, np.float32), nan=0.0)
+        depth = np.asarray(depth, np.float32)
+        # the verdicts are worked out in the box around the view's surface: beyond it is free space
+        x, y, w, h = cv2.boundingRect((depth > 0).astype(np.uint8))  # NaN is no surface
+        x0, y0 = max(x - band, 0), max(y - band, 0)
+        x1, y1 = min(x + w + band, camera.width), min(y + h + band, camera.height)
+        crop = depth[y0:y1, x0:x1]
+        surface = crop > 0
         # a view votes only against what it contradicts everywhere within margin_px of the point's projection: in
         # front of the nearest surface it saw there (on steep and grazing surfaces a small offset along the normal
         # is a large one along the ray, and the views' silhouettes differ by pixels), or no surface there at all
-        nearest = cv2.erode(np.where(depth > 0, depth, np.inf).astype(np.float32), window)
+        nearest = cv2.erode(np.where(surface, crop, np.float32(np.inf)), window)
         if margin_px > 0:  # pixels within margin_px of the surface count as covered
-            gap = cv2.distanceTransform((depth <= 0).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+            gap = cv2.distanceTransform((~surface).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
             covered = gap <= margin_px
         else:
-            covered = cv2.dilate((depth > 0).astype(np.uint8), kernel).astype(bool)
-        pixels, z = camera.project(points)
-        with np.errstate(invalid="ignore"):
-            u, v = np.rint(pixels[:, 0]), np.rint(pixels[:, 1])
-            inside = np.isfinite(u) & np.isfinite(v) & (z > 0) & (u >= 0) & (v >= 0)
-            inside &= (u < camera.width) & (v < camera.height)
-        index = np.flatnonzero(inside)
-        rows, cols = v[index].astype(np.intp), u[index].astype(np.intp)
-        in_front = z[index] < nearest[rows, cols] * (1.0 - tolerance)
-        outside = ~covered[rows, cols]
-        seen[index] += 1
-        votes[index] += (in_front | outside).astype(np.int32) if silhouette else in_front.astype(np.int32)
+            covered = cv2.dilate(surface.astype(np.uint8), kernel).astype(bool)
+        # a point at depth z is voted against where z < limit: in front of the surface by more than the tolerance,
+        # or anywhere in the free space outside the covered pixels
+        limit = limits.get((camera.height, camera.width))
+        if limit is None:
+            limit = limits[(camera.height, camera.width)] = np.empty((camera.height, camera.width), np.float32)
+        limit.fill(np.inf)
+        box = limit[y0:y1, x0:x1]
+        np.multiply(nearest, np.float32(1.0 - tolerance), out=box)
+        if silhouette:
+            box[~covered] = np.inf
+        _view_votes(columns, camera, limit.reshape(-1), votes, seen)
     return votes <= np.maximum(1, np.floor(max_share * seen))
+
+
+_VOTE_CHUNK = 1 << 16
+
+
+def _view_votes(
+    columns: np.ndarray, camera: CameraModel, limit: np.ndarray, votes: np.ndarray, seen: np.ndarray
+) -> None:
+    """One view's votes on points given as (3, N) coordinate rows: `seen` += 1 where a point projects into the image
+    in front of the camera, `votes` += 1 where its depth is also below `limit` ((H W,) float32) at its nearest
+    pixel. In chunks of `_VOTE_CHUNK` points: with whole-cloud (N, 3) temporaries a gnome-sized stage (2.5 M points)
+    took 1.8 s a view, most of it the page faults of fresh 60 MB arrays and (N, 3) @ (3, 3) products."""
+    R, t = camera.T_cam_rig.R, camera.T_cam_rig.t[:, None]
+    width, height = camera.width, camera.height
+    for begin in range(0, columns.shape[1], _VOTE_CHUNK):
+        points_cam = R @ columns[:, begin : begin + _VOTE_CHUNK]
+        points_cam += t
+        front = np.flatnonzero(points_cam[2] > 0)
+        x, y, z = points_cam[:, front]
+        u, v = camera.project_rows(x, y, z)
+        u, v = np.rint(u, out=u), np.rint(v, out=v)
+        inside = (u >= 0) & (v >= 0) & (u < width) & (v < height)
+        index = front[inside]
+        flat = v[inside].astype(np.intp) * width + u[inside].astype(np.intp)
+        seen[begin + index] += 1
+        votes[begin + index] += z[inside] < limit[flat]
 
 
 def _merge(
@@ -517,14 +561,24 @@ def _smooth(points: np.ndarray, settings: ReconstructSettings) -> np.ndarray:
     k = min(settings.smooth_neighbours, len(points))
     for _ in range(settings.smooth_iterations if k >= 4 else 0):
         _, neighbours = cKDTree(points).query(points, k)
-        local = points[neighbours]  # (N, k, 3)
-        centre = local.mean(axis=1)
-        offsets = local - centre[:, None]
-        covariance = np.einsum("nki,nkj->nij", offsets, offsets)
-        _, vectors = np.linalg.eigh(covariance)
-        normal = vectors[:, :, 0]  # smallest eigenvalue's eigenvector
-        points = points - np.einsum("ij,ij->i", points - centre, normal)[:, None] * normal
+        moved = np.empty_like(points)
+        # in chunks: the (N, k, 3) neighbourhoods of a gnome-sized stage are 390 MB, and working through them
+        # whole took 12 s of page faults and cache misses against 1.7 s
+        for begin in range(0, len(points), _SMOOTH_CHUNK):
+            end = begin + _SMOOTH_CHUNK
+            local = points[neighbours[begin:end]]  # (n, k, 3)
+            centre = local.mean(axis=1)
+            offsets = local - centre[:, None]
+            covariance = np.einsum("nki,nkj->nij", offsets, offsets)
+            _, vectors = np.linalg.eigh(covariance)
+            normal = vectors[:, :, 0]  # smallest eigenvalue's eigenvector
+            own = points[begin:end]
+            moved[begin:end] = own - np.einsum("ij,ij->i", own - centre, normal)[:, None] * normal
+        points = moved
     return points
+
+
+_SMOOTH_CHUNK = 1 << 15
 
 
 def _trim(

@@ -93,11 +93,21 @@ class CameraModel:
     def project_cam(self, points_cam: np.ndarray) -> np.ndarray:
         """Project camera-frame points (N, 3) metres to pixels (N, 2); NaN for points with z <= 0."""
         points_cam = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
-        pixels = np.full((len(points_cam), 2), np.nan)
         front = points_cam[:, 2] > 0
+        if front.all():
+            return _distort_project(points_cam, self.K, self.dist)
+        pixels = np.full((len(points_cam), 2), np.nan)
         if front.any():
             pixels[front] = _distort_project(points_cam[front], self.K, self.dist)
         return pixels
+
+    def project_rows(self, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`project_cam` for camera-frame points given as three (N,) coordinate arrays, all with z > 0 (the caller
+        selects them): pixel coordinates u, v (N,). For large clouds in (3, N) layout, which transform faster."""
+        if len(self.dist) == 14 and (self.dist[12] or self.dist[13]):
+            pixels = _distort_project(np.stack([x, y, z], axis=1), self.K, self.dist)
+            return pixels[:, 0], pixels[:, 1]
+        return _project_rows(x, y, z, self.K, self.dist)
 
     def undistort_points(self, pixels: np.ndarray) -> np.ndarray:
         """Normalised image coordinates (N, 2) (x/z, y/z in the camera frame) of distorted pixels (N, 2)."""
@@ -131,9 +141,30 @@ class CameraModel:
             if rays is not None:
                 _RAYS.move_to_end(key)
                 return rays
+        rays = self._rays_on_grid(slice(None), slice(None))
+        rays.flags.writeable = False  # shared by every camera with these intrinsics
+        with _RAYS_LOCK:
+            _RAYS[key] = rays
+            while len(_RAYS) > 1 and sum(r.nbytes for r in _RAYS.values()) > _RAYS_BUDGET_BYTES:
+                _RAYS.popitem(last=False)
+        return rays
+
+    def pixel_rays_grid(self, rows: slice, cols: slice) -> np.ndarray:
+        """pixel_rays()[rows, cols] for slices of pixel rows and columns, computed for those pixels only (not
+        cached) unless the whole field is cached already: the many views of a large lumigraph, each with its own
+        intrinsics, sampled on a pixel lattice."""
+        key = (self.image_size, self.K.tobytes(), self.dist.tobytes())
+        with _RAYS_LOCK:
+            rays = _RAYS.get(key)
+        if rays is not None:
+            return rays[rows, cols]
+        return self._rays_on_grid(rows, cols)
+
+    def _rays_on_grid(self, rows: slice, cols: slice) -> np.ndarray:
+        """(h, w, 3) float32 unit rays at the pixel centres rows x cols: the spline of `pixel_rays`."""
         xs, ys, normalized = self._normalized_knots()
-        weights_x = _cubic_spline_weights(xs, self.width)  # (W, nx)
-        weights_y = _cubic_spline_weights(ys, self.height)  # (H, ny)
+        weights_x = _cubic_spline_weights(xs, self.width)[cols]  # (w, nx)
+        weights_y = _cubic_spline_weights(ys, self.height)[rows]  # (h, ny)
         x = (weights_y @ (normalized[..., 0] @ weights_x.T)).astype(np.float32)
         y = (weights_y @ (normalized[..., 1] @ weights_x.T)).astype(np.float32)
         inverse_length = x * x
@@ -141,15 +172,10 @@ class CameraModel:
         inverse_length += np.float32(1.0)
         np.sqrt(inverse_length, out=inverse_length)
         np.reciprocal(inverse_length, out=inverse_length)
-        rays = np.empty((self.height, self.width, 3), dtype=np.float32)
+        rays = np.empty((*x.shape, 3), dtype=np.float32)
         np.multiply(x, inverse_length, out=rays[..., 0])
         np.multiply(y, inverse_length, out=rays[..., 1])
         rays[..., 2] = inverse_length
-        rays.flags.writeable = False  # shared by every camera with these intrinsics
-        with _RAYS_LOCK:
-            _RAYS[key] = rays
-            while len(_RAYS) > 1 and sum(r.nbytes for r in _RAYS.values()) > _RAYS_BUDGET_BYTES:
-                _RAYS.popitem(last=False)
         return rays
 
     def rays_at(self, pixels: np.ndarray) -> np.ndarray:
@@ -231,21 +257,50 @@ def _cubic_spline_weights_cached(first: float, step: float, n_knots: int, count:
 
 def _distort_project(points_cam: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
     """Pixels (N, 2) of camera-frame points (N, 3) in front of the camera: OpenCV's model (cv2.projectPoints, which
-    uses fx, fy, cx, cy of K, not its skew) in numpy. cv2.projectPoints also computes the (2N, 15) Jacobian, 3 us a
-    point (7.6 s for the 2.5 M points of a gnome-sized morph stage, per view); this took 0.37 s for them. The tilted
-    model (14 coefficients with a non-zero tilt) goes to OpenCV."""
-    d = np.zeros(14)
-    d[: len(dist)] = dist
-    if d[12] or d[13]:
+    uses fx, fy, cx, cy of K, not its skew) in numpy (`_project_rows`). cv2.projectPoints also computes the (2N, 15)
+    Jacobian, 3 us a point (7.6 s for the 2.5 M points of a gnome-sized morph stage, per view); this took 0.37 s for
+    them. The tilted model (14 coefficients with a non-zero tilt) goes to OpenCV."""
+    if len(dist) == 14 and (dist[12] or dist[13]):
         projected, _ = cv2.projectPoints(points_cam, np.zeros(3), np.zeros(3), K, np.asarray(dist, np.float64))
         return projected.reshape(-1, 2)
+    pixels = np.empty((len(points_cam), 2))
+    pixels[:, 0], pixels[:, 1] = _project_rows(points_cam[:, 0], points_cam[:, 1], points_cam[:, 2], K, dist)
+    return pixels
+
+
+def _project_rows(
+    x: np.ndarray, y: np.ndarray, z: np.ndarray, K: np.ndarray, dist: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates (u, v) of camera-frame points given as coordinate arrays (z > 0), OpenCV's untilted model.
+    Terms whose coefficients are all zero are skipped (they add exact zeros, so the result is the same)."""
+    d = np.zeros(14)
+    d[: len(dist)] = dist
     k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = d[:12]
-    x = points_cam[:, 0] / points_cam[:, 2]
-    y = points_cam[:, 1] / points_cam[:, 2]
-    r2 = x * x + y * y
-    r4 = r2 * r2
-    radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
-    xy2 = 2 * x * y
-    xd = x * radial + p1 * xy2 + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r4
-    yd = y * radial + p1 * (r2 + 2 * y * y) + p2 * xy2 + s3 * r2 + s4 * r4
-    return np.stack([K[0, 0] * xd + K[0, 2], K[1, 1] * yd + K[1, 2]], axis=1)
+    x = x / z
+    y = y / z
+    r2 = x * x
+    r2 += y * y
+    xd, yd = x.copy(), y.copy()
+    if k1 or k2 or k3 or k4 or k5 or k6:
+        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        if k4 or k5 or k6:
+            radial /= 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
+        xd *= radial
+        yd *= radial
+    if p1 or p2:
+        xy2 = 2 * x * y
+        xd += p1 * xy2
+        xd += p2 * (r2 + 2 * x * x)
+        yd += p1 * (r2 + 2 * y * y)
+        yd += p2 * xy2
+    if s1 or s2 or s3 or s4:
+        r4 = r2 * r2
+        xd += s1 * r2
+        xd += s2 * r4
+        yd += s3 * r2
+        yd += s4 * r4
+    xd *= K[0, 0]
+    xd += K[0, 2]
+    yd *= K[1, 1]
+    yd += K[1, 2]
+    return xd, yd

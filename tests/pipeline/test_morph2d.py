@@ -391,7 +391,7 @@ def test_samples_that_are_not_partners_are_discarded() -> None:
     assert pairs.counts["source-only"] > 0
     image = np.full((HEIGHT, WIDTH, 3), 100, np.uint8)
     result = morph_view(pairs, image, source_depth, image, target_depth, 0.5)
-    assert result.info["not_partners"] + result.info["off_surface"] > 0.9 * (40 * 60 + 50 * 60)
+    assert result.info["range_rejected"] > 0.9 * (40 * 60 + 50 * 60)
     kept = result.depth[result.mask]
     np.testing.assert_allclose(kept, 1.0, atol=1e-4)  # only the surface both targets share is left
     assert not result.mask[45:85, 45:95].any() and not result.mask[105:145, 155:205].any()

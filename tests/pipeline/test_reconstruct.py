@@ -4,6 +4,7 @@ the true meshes (Chamfer distance, topology, colour)."""
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -193,3 +194,74 @@ def test_consistency_filter_tolerates_small_disagreement_and_drops_floaters(came
     # kept); the true surface is kept either way
     assert consistent_points(near, cameras, depths, 0.01, 0.1, True, 0.0).mean() < 0.3
     assert consistent_points(0.1 * directions, cameras, depths, 0.01, 0.1, True, 0.0).all()
+
+
+def _reference_votes(points, cameras, depths, tolerance, max_share, silhouette, margin_px):
+    """consistent_points written point by point from its definition: the views a point projects into (in front,
+    nearest pixel inside the image) and those that contradict it everywhere within margin_px (OpenCV's digital
+    disc for the depth, the Euclidean distance for the silhouette; the 3x3 square at 0) of that pixel."""
+    reach = int(np.ceil(margin_px)) if margin_px > 0 else 1
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * reach + 1, 2 * reach + 1))  # OpenCV's digital disc
+    offsets = [
+        (dy, dx)
+        for dy in range(-reach, reach + 1)
+        for dx in range(-reach, reach + 1)
+        if margin_px <= 0 or disc[dy + reach, dx + reach]
+    ]
+    keep = []
+    for point in points:
+        seen = votes = 0
+        for camera, depth in zip(cameras, depths, strict=True):
+            pixel, z = camera.project(point[None])
+            if not (z[0] > 0 and np.isfinite(pixel).all()):
+                continue
+            u, v = int(np.rint(pixel[0, 0])), int(np.rint(pixel[0, 1]))
+            if not (0 <= u < camera.width and 0 <= v < camera.height):
+                continue
+            seen += 1
+            window = [
+                depth[v + dy, u + dx]
+                for dy, dx in offsets
+                if 0 <= v + dy < camera.height and 0 <= u + dx < camera.width
+            ]
+            surface = [d for d in window if d > 0]
+            if margin_px > 0:
+                rows, cols = np.nonzero(depth > 0)
+                covered = len(rows) and np.min(np.hypot(rows - v, cols - u)) <= margin_px
+            else:
+                covered = bool(surface)
+            in_front = z[0] < (min(surface) if surface else np.inf) * np.float32(1 - tolerance)
+            votes += bool(in_front or (silhouette and not covered))
+        keep.append(votes <= max(1, np.floor(max_share * seen)))
+    return np.array(keep)
+
+
+@pytest.mark.parametrize(("silhouette", "margin_px"), [(True, 4.0), (True, 0.0), (False, 2.0)])
+def test_consistency_votes_match_their_definition(silhouette, margin_px) -> None:
+    """The vote (per-view verdict images worked out around each view's surface, points in chunks) against a
+    point-by-point reading of its definition: points on, in front of, behind and beside a small sphere's depth,
+    behind a camera and outside its image, with NaN in one depth image."""
+    size = (64, 48)
+    K = intrinsics_from_fov(size, 50.0)
+    cameras = [
+        CameraModel(size, K, np.array([0.05, -0.01, 0.001, 0.0, 0.0]), look_at(np.array(eye), np.zeros(3), up))
+        for eye, up in (
+            ([0.6, 0.0, 0.1], [0, 0, 1.0]),
+            ([0.0, 0.6, -0.1], [0, 0, 1.0]),
+            ([-0.6, 0.1, 0.0], [0, 0, 1.0]),
+            ([0.1, -0.6, 0.2], [0, 0, 1.0]),
+            ([0.0, 0.05, 0.6], [0, 1.0, 0]),
+        )
+    ]
+    caster = RayCaster(make_sphere(0.1).surfaces[0].mesh)
+    depths = [caster.render(camera, camera.T_cam_rig).depth.copy() for camera in cameras]
+    depths[1][10:20, 30:40] = np.nan
+    rng = np.random.default_rng(3)
+    directions = rng.normal(size=(400, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    radii = rng.choice([0.1, 0.098, 0.103, 0.115, 0.14, 0.3, 0.7], size=len(directions))
+    points = directions * radii[:, None]
+    kept = consistent_points(points, cameras, depths, 0.01, 0.25, silhouette, margin_px)
+    expected = _reference_votes(points, cameras, depths, 0.01, 0.25, silhouette, margin_px)
+    assert 0.1 < expected.mean() < 0.95  # both verdicts occur
+    np.testing.assert_array_equal(kept, expected)

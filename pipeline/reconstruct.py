@@ -212,9 +212,10 @@ MAX_RAW_POINTS = 2_000_000
 
 def _pixel_stride(pixels: int) -> int:
     """The pixel step per axis that keeps a cloud of `pixels` depth samples within MAX_RAW_POINTS: 1 for the sim's
-    working sizes; a gnome-sized lumigraph (110 views of 1170x1762) has ~60 M, which would need ~8 GB and make the
-    cross-view vote (every point against every view) minutes per stage. The many views overlap, so the lattices
-    (offset per view) still sample the surface more finely than a Poisson cell at depth 10."""
+    working sizes (54 views of 320x240: 0.3-0.8 M); a gnome-sized stage (110 views of 1170x1762) has ~10 M kept
+    pixels, and stride 3 takes 1.1 M of them. The views overlap many times and each has its own lattice offset:
+    merged into voxels of one pixel's footprint that made 398 k points for Poisson, against 505 k at stride 2,
+    for a third of the time of the vote, the merge and the smoothing."""
     return max(1, int(np.ceil(np.sqrt(pixels / MAX_RAW_POINTS))))
 
 

@@ -22,7 +22,9 @@ Steps of `reconstruct` (all parameters in `ReconstructSettings`, constant for al
    threshold (spurious shells; keeps the surface closed, so an open-bottom object comes out watertight as in the
    paper's section 5.1), "faces" also drops every face whose corners are all below it (opens the surface where there
    was no data, as PoissonRecon's SurfaceTrimmer), "none";
-7. colour: inverse-distance blend of the `colour_neighbours` nearest points.
+7. closing (`close_radius_cells`, on in `ReconstructSettings.for_morph`): tunnels and perforations thinner than
+   about twice that many Poisson cells are filled by a morphological closing of the solid (`_close_handles`);
+8. colour: inverse-distance blend of the `colour_neighbours` nearest points.
 
 `point_cloud` does the unprojection with depth-edge rejection: a pixel is kept where its 3x3 neighbourhood's depth
 range is below `edge_threshold` of its depth and it is at least `edge_erosion_px` inside the valid region (mixed
@@ -72,6 +74,8 @@ class ReconstructSettings:
         cap closing a hole); min_component_fraction: components with fewer faces than this fraction of the largest
         are dropped in every mode but "none".
     colour_neighbours: points blended for a vertex colour.
+    close_radius_cells: the radius (Poisson cells) of a morphological closing of the trimmed closed mesh's solid
+        (`_close_handles`): tunnels and perforations thinner than about twice it are filled; 0: off.
     consistency_tolerance / consistency_max_share: `consistent_points` in `reconstruct_views` drops a point that, in
         more than this share of the views it projects into (and at least 2), lies in front of what the view saw there
         by more than the tolerance (relative depth) or (consistency_silhouette) where the view saw no surface, more than
@@ -99,6 +103,7 @@ class ReconstructSettings:
     trim_density_drop: float = 2.0
     min_component_fraction: float = 0.01
     colour_neighbours: int = 4
+    close_radius_cells: float = 0.0
     consistency_tolerance: float = 0.01
     consistency_max_share: float = 0.1
     consistency_silhouette: bool = True
@@ -110,7 +115,8 @@ class ReconstructSettings:
         surfaces disagree by a few millimetres (several Poisson cells at depth 8) between the correspondences, and
         Poisson fits those layers with handles. More samples per octree node (8: PoissonRecon's advice for noisy
         samples is 15-20) keep its cells coarser where the layers are."""
-        return cls(poisson_depth=poisson_depth, **{"poisson_samples_per_node": 8.0, **changes})
+        settings = {"poisson_samples_per_node": 8.0, "close_radius_cells": 1.5, **changes}
+        return cls(poisson_depth=poisson_depth, **settings)
 
     def __post_init__(self) -> None:
         if self.trim not in TRIM_MODES:
@@ -305,6 +311,10 @@ def reconstruct(
     stats["poisson_s"] = round(time.perf_counter() - began, 3)
     vertices, faces, trimmed = _trim(vertices, faces, density, settings)
     stats["trimmed_faces"] = trimmed
+    if settings.close_radius_cells > 0 and len(faces) and _closed(faces):
+        stats["genus_before_close"] = mesh_metrics.topology(TriangleMesh(vertices, faces))["genus"]
+        cell = float(np.ptp(merged, axis=0).max()) * stats["poisson_scale"] / 2**settings.poisson_depth
+        vertices, faces = _close_handles(vertices, faces, cell, settings, stats)
     vertex_colours = _transfer_colours(vertices, merged, merged_colours, settings.colour_neighbours)
     mesh = TriangleMesh(vertices, faces, (vertex_colours / 255.0).astype(np.float32))
     topology = mesh_metrics.topology(mesh)
@@ -580,6 +590,105 @@ def _smooth(points: np.ndarray, settings: ReconstructSettings) -> np.ndarray:
 
 
 _SMOOTH_CHUNK = 1 << 15
+
+
+def _close_handles(
+    vertices: np.ndarray, faces: np.ndarray, cell: float, settings: ReconstructSettings, stats: dict
+) -> tuple[np.ndarray, np.ndarray]:
+    """A morphological closing of the solid a closed mesh bounds, by `close_radius_cells` Poisson cells: tunnels and
+    perforations thinner than about twice that are filled. Where two surfaces of a morph stage come closer than a
+    Poisson cell or two (the front and back of the membrane across a torus's opening while it thins, the two sides
+    of a chair's thin walls), the indicator function dips below its iso-value in scattered places and the mesh gets
+    handles that are noise at this resolution. The solid is sampled on a grid of `cell` (at most
+    `_CLOSE_GRID_CELLS` cells along its longest side, else coarser): inside or outside by the parity of the mesh's
+    crossings along grid rows, and the distance to dense surface samples in a band about the surface; closed by a
+    digital ball (dilation, then erosion); where the closing added no voxel the Poisson mesh is kept as it is, else
+    the surface is extracted again by marching cubes (the original signed distance wherever the closing left the
+    solid as it was, so the unchanged surface moves by a fraction of a cell) and components smaller than
+    `min_component_fraction` of the largest are dropped. Stats: close_s, closed_voxels, close_cell,
+    genus_before_close."""
+    from scipy import ndimage
+    from skimage.measure import marching_cubes
+
+    began = time.perf_counter()
+    radius = settings.close_radius_cells
+    extent = float(np.ptp(vertices, axis=0).max())
+    cell = max(cell, extent / _CLOSE_GRID_CELLS)
+    pad = int(np.ceil(radius)) + 3
+    origin = vertices.min(axis=0) - pad * cell
+    shape = tuple(np.ceil((vertices.max(axis=0) - origin) / cell).astype(int) + pad + 1)
+    triangles = vertices[faces]
+    # samples every ~0.3 cells: a barycentric lattice of each face
+    edge = float(np.median(np.linalg.norm(triangles[:, 1] - triangles[:, 0], axis=1)))
+    steps = int(np.clip(np.ceil(edge / (0.3 * cell)), 1, 4))
+    weights = np.array([(i, j, steps - i - j) for i in range(steps + 1) for j in range(steps + 1 - i)]) / steps
+    samples = np.einsum("wk,fkd->fwd", weights, triangles).reshape(-1, 3)
+    index = np.floor((samples - origin) / cell).astype(np.intp)
+    shell = np.zeros(shape, bool)
+    shell[index[:, 0], index[:, 1], index[:, 2]] = True
+    inside = _inside_voxels(triangles, origin, cell, shape)
+    # signed distance (cells, > 0 inside): to the nearest surface sample in a band about the surface, ±3 beyond it
+    field = np.where(inside, np.float32(3.0), np.float32(-3.0))
+    at = np.argwhere(ndimage.binary_dilation(shell, iterations=2))
+    distance, _ = cKDTree(samples).query(origin + (at + 0.5) * cell)
+    field[tuple(at.T)] = np.where(inside[tuple(at.T)], distance, -distance) / cell
+    reach = int(np.floor(radius))
+    offsets = np.indices((2 * reach + 1,) * 3) - reach
+    ball = (offsets**2).sum(axis=0) <= radius * radius  # the digital ball of the radius
+    closed = ndimage.binary_erosion(ndimage.binary_dilation(inside, ball), ball)
+    added = closed & ~inside
+    stats.update(close_cell=cell, closed_voxels=int(added.sum()))
+    if added.any():
+        field[added] = 0.5
+        surface, triangles_out, _, _ = marching_cubes(field, 0.0)
+        faces_out = triangles_out[:, ::-1].astype(np.int32)  # outward, as the Poisson mesh's faces
+        vertices_out = origin + (surface + 0.5) * cell
+        corners = vertices_out[faces_out]
+        cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        if np.einsum("ij,ij->", corners[:, 0], cross) < 0:
+            faces_out = faces_out[:, ::-1].copy()
+        # bubbles where a sample of the surface's other side was the nearest (a sign error): small components
+        labels = _face_components(faces_out, len(vertices_out))
+        sizes = np.bincount(labels)
+        faces_out = faces_out[sizes[labels] >= settings.min_component_fraction * sizes.max()]
+        used = np.zeros(len(vertices_out), bool)
+        used[faces_out.ravel()] = True
+        remap = np.cumsum(used) - 1
+        vertices, faces = vertices_out[used], remap[faces_out].astype(np.int32)
+    stats["close_s"] = round(time.perf_counter() - began, 3)
+    return vertices, faces
+
+
+_CLOSE_GRID_CELLS = 320
+
+
+def _inside_voxels(triangles: np.ndarray, origin: np.ndarray, cell: float, shape: tuple[int, int, int]) -> np.ndarray:
+    """(shape) bool: the voxel centres inside a closed triangle mesh (T, 3, 3), by the parity of its crossings with
+    lines along x through every (y, z) row of centres (each crossing toggles the voxels beyond it)."""
+    toggles = np.zeros(shape, np.int8)
+    grid = (triangles - origin) / cell - 0.5  # voxel-centre units: centre (i, j, k) at (i, j, k)
+    # rays at irrational-ish offsets from the centres would move the centres; instead the triangles move by a tiny
+    # amount so that no row passes exactly through a vertex or an edge
+    grid[..., 1:] += np.array([1.1e-6, 1.7e-6])
+    a, b, c = grid[:, 0], grid[:, 1], grid[:, 2]
+    low = np.ceil(np.minimum(np.minimum(a[:, 1:], b[:, 1:]), c[:, 1:])).astype(np.intp)
+    high = np.floor(np.maximum(np.maximum(a[:, 1:], b[:, 1:]), c[:, 1:])).astype(np.intp)
+    span = high - low
+    for dy in range(int(span[:, 0].max(initial=-1)) + 1):
+        for dz in range(int(span[:, 1].max(initial=-1)) + 1):
+            pick = np.flatnonzero((span[:, 0] >= dy) & (span[:, 1] >= dz))
+            y, z = low[pick, 0] + dy, low[pick, 1] + dz
+            pa, pb, pc = a[pick], b[pick], c[pick]
+            # barycentric coordinates of (y, z) in the triangle's yz projection
+            det = (pb[:, 1] - pa[:, 1]) * (pc[:, 2] - pa[:, 2]) - (pc[:, 1] - pa[:, 1]) * (pb[:, 2] - pa[:, 2])
+            with np.errstate(divide="ignore", invalid="ignore"):
+                u = ((y - pa[:, 1]) * (pc[:, 2] - pa[:, 2]) - (pc[:, 1] - pa[:, 1]) * (z - pa[:, 2])) / det
+                v = ((pb[:, 1] - pa[:, 1]) * (z - pa[:, 2]) - (y - pa[:, 1]) * (pb[:, 2] - pa[:, 2])) / det
+            hit = (det != 0) & (u >= 0) & (v >= 0) & (u + v <= 1)
+            x = pa[hit, 0] + u[hit] * (pb[hit, 0] - pa[hit, 0]) + v[hit] * (pc[hit, 0] - pa[hit, 0])
+            start = np.clip(np.ceil(x).astype(np.intp), 0, shape[0] - 1)
+            np.add.at(toggles, (start, y[hit], z[hit]), 1)
+    return (np.cumsum(toggles, axis=0, dtype=np.int16) & 1).astype(bool)
 
 
 def _trim(

@@ -20,6 +20,7 @@ from pipeline.reconstruct import (
 from pipeline.surface_distance import chamfer_distance, point_mesh_distance
 from rig.errors import ConfigError
 from rig.geometry.camera import CameraModel, intrinsics_from_fov
+from rig.geometry.mesh import TriangleMesh
 from rig.geometry.raycast import RayCaster, interpolate_vertex_attribute
 from rig.geometry.transforms import look_at
 from sim.objects import make_chair, make_sphere, make_torus
@@ -265,3 +266,52 @@ def test_consistency_votes_match_their_definition(silhouette, margin_px) -> None
     expected = _reference_votes(points, cameras, depths, 0.01, 0.25, silhouette, margin_px)
     assert 0.1 < expected.mean() < 0.95  # both verdicts occur
     np.testing.assert_array_equal(kept, expected)
+
+
+def _plate_with_hole(hole_cells: float, cell: float) -> TriangleMesh:
+    """A closed mesh (marching cubes of an analytic signed distance, 0.5-cell samples): a square plate 40 cells wide
+    and 4 cells thick, its edges rounded, with a round hole of `hole_cells` radius through its middle (genus 1)."""
+    from skimage.measure import marching_cubes
+
+    step = 0.5 * cell
+    axis = np.arange(-24 * cell, 24 * cell + step, step) + 0.13 * step  # no sample exactly on the surface
+    x, y, z = np.meshgrid(axis, axis, axis, indexing="ij")
+    # a box's signed distance (> 0 outside), rounded by a cell: no sharp edges
+    q = np.stack([np.abs(x) - 19 * cell, np.abs(y) - 19 * cell, np.abs(z) - 1 * cell])
+    box = np.linalg.norm(np.maximum(q, 0), axis=0) + np.minimum(q.max(axis=0), 0)
+    field = np.maximum(box - cell, hole_cells * cell - np.hypot(x, y))
+    vertices, faces, _, _ = marching_cubes(-field, 0.0, spacing=(step, step, step))
+    return TriangleMesh(vertices + axis[0], faces[:, ::-1].astype(np.int32))
+
+
+@pytest.mark.parametrize(("hole_cells", "genus"), [(1.0, 0), (6.0, 1)])
+def test_closing_fills_tunnels_thinner_than_its_radius_only(hole_cells, genus) -> None:
+    """A morph stage's thin membranes get pin-hole tunnels from Poisson; the closing (radius 1.5 cells) fills a
+    1-cell hole through a 4-cell plate and keeps a 6-cell one, and the rest of the surface stays within a tenth of a
+    cell of where it was."""
+    from pipeline.reconstruct import _close_handles
+
+    cell = 0.001
+    mesh = _plate_with_hole(hole_cells, cell)
+    assert topology(mesh)["genus"] == 1
+    stats: dict = {}
+    vertices, faces = _close_handles(
+        mesh.vertices, mesh.faces, cell, ReconstructSettings(close_radius_cells=1.5), stats
+    )
+    closed = TriangleMesh(vertices, faces)
+    shape = topology(closed)
+    assert shape["watertight"] and shape["components"] == 1 and shape["genus"] == genus, (shape, stats)
+    # away from the hole the surface has not moved
+    far = vertices[np.hypot(vertices[:, 0], vertices[:, 1]) > hole_cells * cell + 4 * cell]
+    assert np.percentile(point_mesh_distance(far, mesh), 99) < 0.1 * cell
+
+
+def test_closing_leaves_a_mesh_without_thin_tunnels_as_it_is(cameras, sphere) -> None:
+    from pipeline.reconstruct import _close_handles
+
+    mesh = sphere["mesh"]
+    stats: dict = {}
+    vertices, faces = _close_handles(
+        mesh.vertices, mesh.faces, 0.004, ReconstructSettings(close_radius_cells=1.5), stats
+    )
+    assert stats["closed_voxels"] == 0 and vertices is mesh.vertices and faces is mesh.faces

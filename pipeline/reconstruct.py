@@ -599,12 +599,15 @@ def _close_handles(
     perforations thinner than about twice that are filled. Where two surfaces of a morph stage come closer than a
     Poisson cell or two (the front and back of the membrane across a torus's opening while it thins, the two sides
     of a chair's thin walls), the indicator function dips below its iso-value in scattered places and the mesh gets
-    handles that are noise at this resolution. The solid is sampled on a grid of `cell` (at most
-    `_CLOSE_GRID_CELLS` cells along its longest side, else coarser): inside or outside by the parity of the mesh's
-    crossings along grid rows, and the distance to dense surface samples in a band about the surface; closed by a
-    digital ball (dilation, then erosion); where the closing added no voxel the Poisson mesh is kept as it is, else
-    the surface is extracted again by marching cubes (the original signed distance wherever the closing left the
-    solid as it was, so the unchanged surface moves by a fraction of a cell) and components smaller than
+    handles that are noise at this resolution.
+
+    The solid is sampled on a grid of `cell`, the Poisson cell (skipped, with stats close_skipped, when that takes
+    more than `_CLOSE_GRID_CELLS` cells along the longest side, as Poisson depth 10 on a gnome-sized stage does:
+    re-extracted on a coarser grid the whole surface would lose its detail): inside or outside by the parity of the
+    mesh's crossings along grid rows, and the distance to dense surface samples in a band about the surface; closed
+    by a digital ball (dilation, then erosion). Where the closing added no voxel the Poisson mesh is kept as it is,
+    else the surface is extracted again by marching cubes (the original signed distance wherever the closing left
+    the solid as it was, so the unchanged surface moves by a fraction of a cell) and components smaller than
     `min_component_fraction` of the largest are dropped. Stats: close_s, closed_voxels, close_cell,
     genus_before_close."""
     from scipy import ndimage
@@ -613,7 +616,9 @@ def _close_handles(
     began = time.perf_counter()
     radius = settings.close_radius_cells
     extent = float(np.ptp(vertices, axis=0).max())
-    cell = max(cell, extent / _CLOSE_GRID_CELLS)
+    if extent / cell > _CLOSE_GRID_CELLS:  # a coarser grid would lose the Poisson mesh's detail everywhere
+        stats["close_skipped"] = f"{extent / cell:.0f} Poisson cells along the longest side (> {_CLOSE_GRID_CELLS})"
+        return vertices, faces
     pad = int(np.ceil(radius)) + 3
     origin = vertices.min(axis=0) - pad * cell
     shape = tuple(np.ceil((vertices.max(axis=0) - origin) / cell).astype(int) + pad + 1)

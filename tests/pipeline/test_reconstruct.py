@@ -315,3 +315,9 @@ def test_closing_leaves_a_mesh_without_thin_tunnels_as_it_is(cameras, sphere) ->
         mesh.vertices, mesh.faces, 0.004, ReconstructSettings(close_radius_cells=1.5), stats
     )
     assert stats["closed_voxels"] == 0 and vertices is mesh.vertices and faces is mesh.faces
+    # finer than 320 cells along the sphere's 0.2 m: not sampled on a coarser grid, skipped
+    skipped: dict = {}
+    vertices, faces = _close_handles(
+        mesh.vertices, mesh.faces, 0.0005, ReconstructSettings(close_radius_cells=1.5), skipped
+    )
+    assert "close_skipped" in skipped and vertices is mesh.vertices and faces is mesh.faces

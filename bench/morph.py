@@ -116,6 +116,23 @@ def true_mesh(capture_dir: Path):
     return TriangleMesh(T_table_scene.apply(np.asarray(loaded.vertices)), np.asarray(loaded.faces))
 
 
+def stage_figures(document: dict) -> dict:
+    """Per-stage lists from morph.json: points into Poisson, Poisson time, raw points, pixel stride, point-cloud,
+    reconstruction and read times, genus and watertightness."""
+    fields = {
+        "points": "points",
+        "poisson_s": "poisson_s",
+        "points_raw": "points_raw",
+        "pixel_stride": "pixel_stride",
+        "point_cloud_s": "point_cloud_s",
+        "reconstruct_s": "total_s",
+        "read_s": "read_s",
+        "genus": "genus",
+        "watertight": "watertight",
+    }
+    return {f"stage_{name}": [stage.get(key) for stage in document["stages"]] for name, key in fields.items()}
+
+
 def held_out_psnr(stage, truth_lumigraph, other=None, alpha: float | None = None) -> dict:
     """Mean PSNR over the held-out views: ULR of `stage`, and (with `other` and `alpha`) the cross-dissolve
     (1 − α) ULR(stage) + α ULR(other), both inside the pixels both renderings and the true silhouette cover."""
@@ -165,15 +182,7 @@ def morph_case(name: str, source_dir: Path, target_dir: Path, out: Path, args, t
         "lumigraph_build_s": build_s,
         "timings": document["timings"],
         "fallback_views": len(document["fallback_views"]),
-        "stage_points": [s.get("points") for s in document["stages"]],
-        "stage_poisson_s": [s.get("poisson_s") for s in document["stages"]],
-        "stage_points_raw": [s.get("points_raw") for s in document["stages"]],
-        "stage_pixel_stride": [s.get("pixel_stride") for s in document["stages"]],
-        "stage_point_cloud_s": [s.get("point_cloud_s") for s in document["stages"]],
-        "stage_reconstruct_s": [s.get("total_s") for s in document["stages"]],
-        "stage_read_s": [round(s.get("read_s", 0.0), 3) for s in document["stages"]],
-        "stage_genus": [s.get("genus") for s in document["stages"]],
-        "stage_watertight": [s.get("watertight") for s in document["stages"]],
+        **stage_figures(document),
         "topology": [topology(s.proxy) for s in stages],
         "chamfer_alpha0": chamfer(stages[0].proxy, truths["source"]),
         "chamfer_alpha1": chamfer(stages[last].proxy, truths["target"]),
@@ -312,15 +321,7 @@ def speed_case(args, root: Path) -> dict:
         "lumigraph_build_s": build_s,
         "morph_wall_s": morph_s,
         "timings": document["timings"],
-        "stage_points": [s.get("points") for s in document["stages"]],
-        "stage_poisson_s": [s.get("poisson_s") for s in document["stages"]],
-        "stage_points_raw": [s.get("points_raw") for s in document["stages"]],
-        "stage_pixel_stride": [s.get("pixel_stride") for s in document["stages"]],
-        "stage_point_cloud_s": [s.get("point_cloud_s") for s in document["stages"]],
-        "stage_reconstruct_s": [s.get("total_s") for s in document["stages"]],
-        "stage_read_s": [round(s.get("read_s", 0.0), 3) for s in document["stages"]],
-        "stage_genus": [s.get("genus") for s in document["stages"]],
-        "stage_watertight": [s.get("watertight") for s in document["stages"]],
+        **stage_figures(document),
         "targets": {"per_view_stage_ms": 50, "whole_morph_s": 900},
     }
 

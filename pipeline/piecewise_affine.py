@@ -163,7 +163,7 @@ def warp_map(
     warp: TriangleWarp, roi: tuple[int, int, int, int], workspace: Workspace | None = None, slot: str = ""
 ) -> WarpMap:
     """The dense backward map of `warp` over the output pixels of `roi` (see the module doc). With a `workspace`
-    the map and the triangle ids live in its buffers `slot + "map"` and `slot + "tid"` (valid until the next call
+    the map and the triangle ids live in its buffers `slot + "map"` and `slot + "index"` (valid until the next call
     with that slot)."""
     x0, y0, x1, y1 = roi
     h, w = max(y1 - y0, 0), max(x1 - x0, 0)

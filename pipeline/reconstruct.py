@@ -311,8 +311,7 @@ def reconstruct(
     stats["poisson_s"] = round(time.perf_counter() - began, 3)
     vertices, faces, trimmed = _trim(vertices, faces, density, settings)
     stats["trimmed_faces"] = trimmed
-    if settings.close_radius_cells > 0 and len(faces) and _closed(faces):
-        stats["genus_before_close"] = mesh_metrics.topology(TriangleMesh(vertices, faces))["genus"]
+    if settings.close_radius_cells > 0 and len(faces):
         cell = float(np.ptp(merged, axis=0).max()) * stats["poisson_scale"] / 2**settings.poisson_depth
         vertices, faces = _close_handles(vertices, faces, cell, settings, stats)
     vertex_colours = _transfer_colours(vertices, merged, merged_colours, settings.colour_neighbours)
@@ -619,6 +618,9 @@ def _close_handles(
     if extent / cell > _CLOSE_GRID_CELLS:  # a coarser grid would lose the Poisson mesh's detail everywhere
         stats["close_skipped"] = f"{extent / cell:.0f} Poisson cells along the longest side (> {_CLOSE_GRID_CELLS})"
         return vertices, faces
+    if not _closed(faces):
+        stats["close_skipped"] = "the mesh is not closed"
+        return vertices, faces
     pad = int(np.ceil(radius)) + 3
     origin = vertices.min(axis=0) - pad * cell
     shape = tuple(np.ceil((vertices.max(axis=0) - origin) / cell).astype(int) + pad + 1)
@@ -644,6 +646,7 @@ def _close_handles(
     added = closed & ~inside
     stats.update(close_cell=cell, closed_voxels=int(added.sum()))
     if added.any():
+        stats["genus_before_close"] = mesh_metrics.topology(TriangleMesh(vertices, faces))["genus"]
         field[added] = 0.5
         surface, triangles_out, _, _ = marching_cubes(field, 0.0)
         faces_out = triangles_out[:, ::-1].astype(np.int32)  # outward, as the Poisson mesh's faces
@@ -652,14 +655,12 @@ def _close_handles(
         cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
         if np.einsum("ij,ij->", corners[:, 0], cross) < 0:
             faces_out = faces_out[:, ::-1].copy()
-        # bubbles where a sample of the surface's other side was the nearest (a sign error): small components
+        # specks the re-extraction may leave (isolated voxels): dropped as `_trim` drops tiny components
         labels = _face_components(faces_out, len(vertices_out))
         sizes = np.bincount(labels)
-        faces_out = faces_out[sizes[labels] >= settings.min_component_fraction * sizes.max()]
-        used = np.zeros(len(vertices_out), bool)
-        used[faces_out.ravel()] = True
-        remap = np.cumsum(used) - 1
-        vertices, faces = vertices_out[used], remap[faces_out].astype(np.int32)
+        vertices, faces = _compact(
+            vertices_out, faces_out, sizes[labels] >= settings.min_component_fraction * sizes.max()
+        )
     stats["close_s"] = round(time.perf_counter() - began, 3)
     return vertices, faces
 
@@ -713,10 +714,15 @@ def _trim(
     np.logical_or.at(dense, labels, ~low[faces].all(axis=1))
     component_ok = (sizes >= settings.min_component_fraction * sizes.max()) & dense
     keep &= component_ok[labels]
+    return (*_compact(vertices, faces, keep), int((~keep).sum()))
+
+
+def _compact(vertices: np.ndarray, faces: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The faces `keep` (F,) bool selects and the vertices they use, renumbered."""
     used = np.zeros(len(vertices), bool)
     used[faces[keep].ravel()] = True
     remap = np.cumsum(used) - 1
-    return vertices[used], remap[faces[keep]].astype(np.int32), int((~keep).sum())
+    return vertices[used], remap[faces[keep]].astype(np.int32)
 
 
 def _face_components(faces: np.ndarray, vertex_count: int) -> np.ndarray:

@@ -299,7 +299,7 @@ def reconstruct(
     stats["normals_s"] = round(time.perf_counter() - began, 3)
     samples, sample_normals = merged, oriented
     if two_sided.any():
-        cell = float(np.ptp(merged, axis=0).max()) * settings.poisson_scale / 2**settings.poisson_depth
+        cell = _poisson_cell(merged, settings.poisson_scale, settings.poisson_depth)
         shift = settings.two_sided_offset_cells * cell * oriented[two_sided]
         samples = np.concatenate([merged, merged[two_sided] - shift])
         sample_normals = np.concatenate([oriented, -oriented[two_sided]])
@@ -312,7 +312,7 @@ def reconstruct(
     vertices, faces, trimmed = _trim(vertices, faces, density, settings)
     stats["trimmed_faces"] = trimmed
     if settings.close_radius_cells > 0 and len(faces):
-        cell = float(np.ptp(merged, axis=0).max()) * stats["poisson_scale"] / 2**settings.poisson_depth
+        cell = _poisson_cell(merged, stats["poisson_scale"], settings.poisson_depth)  # the box Poisson solved in
         vertices, faces = _close_handles(vertices, faces, cell, settings, stats)
     vertex_colours = _transfer_colours(vertices, merged, merged_colours, settings.colour_neighbours)
     mesh = TriangleMesh(vertices, faces, (vertex_colours / 255.0).astype(np.float32))
@@ -591,6 +591,11 @@ def _smooth(points: np.ndarray, settings: ReconstructSettings) -> np.ndarray:
 _SMOOTH_CHUNK = 1 << 15
 
 
+def _poisson_cell(points: np.ndarray, scale: float, depth: int) -> float:
+    """The finest octree cell of screened Poisson: the points' largest extent times the box scale over 2^depth."""
+    return float(np.ptp(points, axis=0).max()) * scale / 2**depth
+
+
 def _close_handles(
     vertices: np.ndarray, faces: np.ndarray, cell: float, settings: ReconstructSettings, stats: dict
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -625,20 +630,7 @@ def _close_handles(
     origin = vertices.min(axis=0) - pad * cell
     shape = tuple(np.ceil((vertices.max(axis=0) - origin) / cell).astype(int) + pad + 1)
     triangles = vertices[faces]
-    # samples every ~0.3 cells: a barycentric lattice of each face
-    edge = float(np.median(np.linalg.norm(triangles[:, 1] - triangles[:, 0], axis=1)))
-    steps = int(np.clip(np.ceil(edge / (0.3 * cell)), 1, 4))
-    weights = np.array([(i, j, steps - i - j) for i in range(steps + 1) for j in range(steps + 1 - i)]) / steps
-    samples = np.einsum("wk,fkd->fwd", weights, triangles).reshape(-1, 3)
-    index = np.floor((samples - origin) / cell).astype(np.intp)
-    shell = np.zeros(shape, bool)
-    shell[index[:, 0], index[:, 1], index[:, 2]] = True
     inside = _inside_voxels(triangles, origin, cell, shape)
-    # signed distance (cells, > 0 inside): to the nearest surface sample in a band about the surface, ±3 beyond it
-    field = np.where(inside, np.float32(3.0), np.float32(-3.0))
-    at = np.argwhere(ndimage.binary_dilation(shell, iterations=2))
-    distance, _ = cKDTree(samples).query(origin + (at + 0.5) * cell)
-    field[tuple(at.T)] = np.where(inside[tuple(at.T)], distance, -distance) / cell
     reach = int(np.floor(radius))
     offsets = np.indices((2 * reach + 1,) * 3) - reach
     ball = (offsets**2).sum(axis=0) <= radius * radius  # the digital ball of the radius
@@ -647,6 +639,19 @@ def _close_handles(
     stats.update(close_cell=cell, closed_voxels=int(added.sum()))
     if added.any():
         stats["genus_before_close"] = mesh_metrics.topology(TriangleMesh(vertices, faces))["genus"]
+        # samples every ~0.3 cells: a barycentric lattice of each face
+        edge = float(np.median(np.linalg.norm(triangles[:, 1] - triangles[:, 0], axis=1)))
+        steps = int(np.clip(np.ceil(edge / (0.3 * cell)), 1, 4))
+        weights = np.array([(i, j, steps - i - j) for i in range(steps + 1) for j in range(steps + 1 - i)]) / steps
+        samples = np.einsum("wk,fkd->fwd", weights, triangles).reshape(-1, 3)
+        index = np.floor((samples - origin) / cell).astype(np.intp)
+        shell = np.zeros(shape, bool)
+        shell[index[:, 0], index[:, 1], index[:, 2]] = True
+        # signed distance (cells, > 0 inside): to the nearest surface sample in a band about the surface, ±3 beyond
+        field = np.where(inside, np.float32(3.0), np.float32(-3.0))
+        at = np.argwhere(ndimage.binary_dilation(shell, iterations=2))
+        distance, _ = cKDTree(samples).query(origin + (at + 0.5) * cell)
+        field[tuple(at.T)] = np.where(inside[tuple(at.T)], distance, -distance) / cell
         field[added] = 0.5
         surface, triangles_out, _, _ = marching_cubes(field, 0.0)
         faces_out = triangles_out[:, ::-1].astype(np.int32)  # outward, as the Poisson mesh's faces

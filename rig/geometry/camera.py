@@ -104,7 +104,7 @@ class CameraModel:
     def project_rows(self, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """`project_cam` for camera-frame points given as three (N,) coordinate arrays, all with z > 0 (the caller
         selects them): pixel coordinates u, v (N,). For large clouds in (3, N) layout, which transform faster."""
-        if len(self.dist) == 14 and (self.dist[12] or self.dist[13]):
+        if _tilted(self.dist):
             pixels = _distort_project(np.stack([x, y, z], axis=1), self.K, self.dist)
             return pixels[:, 0], pixels[:, 1]
         return _project_rows(x, y, z, self.K, self.dist)
@@ -135,7 +135,7 @@ class CameraModel:
         (as separable weight matrices, so the whole grid is two matrix products); the distortion model is a smooth
         polynomial, so the interpolation error stays far below 1e-3 px (tested).
         """
-        key = (self.image_size, self.K.tobytes(), self.dist.tobytes())
+        key = self._rays_key()
         with _RAYS_LOCK:
             rays = _RAYS.get(key)
             if rays is not None:
@@ -153,12 +153,16 @@ class CameraModel:
         """pixel_rays()[rows, cols] for slices of pixel rows and columns, computed for those pixels only (not
         cached) unless the whole field is cached already: the many views of a large lumigraph, each with its own
         intrinsics, sampled on a pixel lattice."""
-        key = (self.image_size, self.K.tobytes(), self.dist.tobytes())
+        key = self._rays_key()
         with _RAYS_LOCK:
             rays = _RAYS.get(key)
         if rays is not None:
             return rays[rows, cols]
         return self._rays_on_grid(rows, cols)
+
+    def _rays_key(self) -> tuple:
+        """What the shared ray fields are cached by: the intrinsics."""
+        return (self.image_size, self.K.tobytes(), self.dist.tobytes())
 
     def _rays_on_grid(self, rows: slice, cols: slice) -> np.ndarray:
         """(h, w, 3) float32 unit rays at the pixel centres rows x cols: the spline of `pixel_rays`."""
@@ -255,12 +259,17 @@ def _cubic_spline_weights_cached(first: float, step: float, n_knots: int, count:
     return make_interp_spline(knots, np.eye(n_knots), k=3)(np.arange(count, dtype=np.float64))
 
 
+def _tilted(dist: np.ndarray) -> bool:
+    """The 14-coefficient model with a non-zero sensor tilt (tau_x, tau_y), which only OpenCV projects here."""
+    return len(dist) == 14 and bool(dist[12] or dist[13])
+
+
 def _distort_project(points_cam: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
     """Pixels (N, 2) of camera-frame points (N, 3) in front of the camera: OpenCV's model (cv2.projectPoints, which
     uses fx, fy, cx, cy of K, not its skew) in numpy (`_project_rows`). cv2.projectPoints also computes the (2N, 15)
     Jacobian, 3 us a point (7.6 s for the 2.5 M points of a gnome-sized morph stage, per view); this took 0.37 s for
     them. The tilted model (14 coefficients with a non-zero tilt) goes to OpenCV."""
-    if len(dist) == 14 and (dist[12] or dist[13]):
+    if _tilted(dist):
         projected, _ = cv2.projectPoints(points_cam, np.zeros(3), np.zeros(3), K, np.asarray(dist, np.float64))
         return projected.reshape(-1, 2)
     pixels = np.empty((len(points_cam), 2))

@@ -73,6 +73,8 @@ def test_projection_matches_opencv_for_every_distortion_model(count: int) -> Non
     points = rng.uniform([-0.5, -0.4, 0.6], [0.5, 0.4, 2.0], (5000, 3))
     expected, _ = cv2.projectPoints(points, np.zeros(3), np.zeros(3), K, cam.dist)
     np.testing.assert_allclose(cam.project_cam(points), expected.reshape(-1, 2), atol=1e-9)
+    u, v = cam.project_rows(*points.T)  # the (3, N) form the cross-view vote uses
+    np.testing.assert_allclose(np.stack([u, v], axis=1), expected.reshape(-1, 2), atol=1e-9)
 
 
 def test_points_behind_the_camera_project_to_nan() -> None:

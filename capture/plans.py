@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from rig import values
 from rig.errors import ConfigError
 
 
@@ -108,30 +108,12 @@ def background_plan(sweep: tuple[float, float, float] | None = None) -> CaptureP
 
 
 def parse_sweep(spec: str) -> tuple[float, float, float]:
-    """Parse START:STOP:STEP in degrees (STOP excluded, like Python's range: 0:360:10 gives 36 angles)."""
-    parts = str(spec).split(":")
-    if len(parts) != 3:
-        raise ConfigError(f"--sweep {spec!r}: expected START:STOP:STEP in degrees, e.g. 0:360:10")
-    try:
-        start, stop, step = (float(p) for p in parts)
-    except ValueError:
-        raise ConfigError(f"--sweep {spec!r}: START, STOP and STEP must be numbers (degrees), e.g. 0:360:10") from None
-    expected = "expected START:STOP:STEP in degrees, e.g. 0:360:10"
-    if not all(math.isfinite(v) for v in (start, stop, step)):
-        raise ConfigError(f"--sweep {spec!r}: values must be finite ({expected})")
-    if step == 0 or (stop - start) / step <= 0:
-        raise ConfigError(f"--sweep {spec!r}: STEP must be non-zero and move from START towards STOP ({expected})")
-    count = _sweep_count(start, stop, step)
-    if count > 3600:
-        raise ConfigError(f"--sweep {spec!r}: {count} framesets is more than 3600; use a larger STEP ({expected})")
-    return start, stop, step
+    """Parse START:STOP:STEP in degrees (STOP excluded, like Python's range: 0:360:10 gives 36 angles); the shared
+    check of rig.values (finite, |deg| <= 3600, STEP towards STOP, at most 3600 framesets), ConfigError otherwise."""
+    return values.parse_sweep(spec, "--sweep")
 
 
-def _sweep_count(start: float, stop: float, step: float) -> int:
-    """How many angles start + i * step lie before stop (Python's range rule, with a little float tolerance so that
-    0:360:10 stops at 350); a non-empty span always holds its start."""
-    span = (stop - start) / step
-    return max(1, math.ceil(span - 1e-9)) if span > 0 else 0
+_sweep_count = values.sweep_count
 
 
 def sweep_plan(start: float, stop: float, step: float) -> CapturePlan:

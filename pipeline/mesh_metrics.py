@@ -1,5 +1,6 @@
-"""Mesh accuracy and topology: Chamfer distance between surfaces, Euler characteristic, genus, watertightness. Used by
-the morph's benchmark and tests to compare reconstructed stages with the sim's true meshes."""
+"""Mesh accuracy and topology: Chamfer distance between surfaces, Euler characteristic, genus, watertightness, and the
+edge and connectivity helpers they are made of (shared with the reconstruction's Poisson retry and mesh repair). Used
+by the morph's benchmark and tests to compare reconstructed stages with the sim's true meshes."""
 
 from __future__ import annotations
 
@@ -49,34 +50,58 @@ def chamfer(a: TriangleMesh, b: TriangleMesh, count: int = 50_000, seed: int = 0
     }
 
 
+def unique_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The undirected edges of triangles `faces` (F, 3) int, each once as (E, 2) int64 (lower vertex first, sorted
+    lexicographically), and how many faces share each (E,) int64."""
+    faces = np.asarray(faces, dtype=np.int64)
+    if len(faces) == 0:
+        return np.zeros((0, 2), np.int64), np.zeros(0, np.int64)
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    stride = int(faces.max()) + 1
+    keys, counts = np.unique(edges[:, 0] * stride + edges[:, 1], return_counts=True)
+    return np.stack([keys // stride, keys % stride], axis=1), counts
+
+
+def is_closed(faces: np.ndarray) -> bool:
+    """Every edge of triangles `faces` (F, 3) int shared by exactly two faces (watertight); False without faces."""
+    _, counts = unique_edges(faces)
+    return bool(len(counts) > 0 and np.all(counts == 2))
+
+
+def vertex_components(faces: np.ndarray, vertex_count: int) -> np.ndarray:
+    """(vertex_count,) connected-component label of each vertex, vertices connected through the edges of `faces`
+    (F, 3) int (an unused vertex is a component of its own)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    edges, _ = unique_edges(faces)
+    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(vertex_count, vertex_count))
+    _, labels = connected_components(graph, directed=False)
+    return labels
+
+
+def face_components(faces: np.ndarray, vertex_count: int) -> np.ndarray:
+    """(F,) connected-component label of each face of `faces` (F, 3) int (faces connected through shared
+    vertices)."""
+    return vertex_components(faces, vertex_count)[np.asarray(faces)[:, 0]]
+
+
 def topology(mesh: TriangleMesh) -> dict[str, Any]:
     """Vertices V, edges E, faces F of the used part of the mesh, the Euler characteristic V − E + F, the number of
     connected components, whether every edge has exactly two faces (watertight), and the genus of a watertight
     orientable mesh: components − χ/2 summed over components (a sphere 0, a torus 1); None when not watertight."""
     faces = np.asarray(mesh.faces, dtype=np.int64)
     used = np.unique(faces)
-    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    unique_edges, counts = np.unique(edges, axis=0, return_counts=True)
-    euler = len(used) - len(unique_edges) + len(faces)
-    components = _components(len(mesh.vertices), unique_edges, used)
+    unique, counts = unique_edges(faces)
+    euler = len(used) - len(unique) + len(faces)
+    components = len(np.unique(vertex_components(faces, len(mesh.vertices))[used])) if len(used) else 0
     watertight = bool(len(faces) > 0 and np.all(counts == 2))
     return {
         "vertices": len(used),
-        "edges": len(unique_edges),
+        "edges": len(unique),
         "faces": len(faces),
         "euler": int(euler),
         "components": components,
         "watertight": watertight,
         "genus": int(components - euler // 2) if watertight and euler % 2 == 0 else None,
     }
-
-
-def _components(vertex_count: int, edges: np.ndarray, used: np.ndarray) -> int:
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    if len(used) == 0:
-        return 0
-    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(vertex_count, vertex_count))
-    _, labels = connected_components(graph, directed=False)
-    return len(np.unique(labels[used]))

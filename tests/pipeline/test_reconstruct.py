@@ -8,15 +8,11 @@ import cv2
 import numpy as np
 import pytest
 
+from pipeline.consistency import consistent_points
 from pipeline.mesh_metrics import topology
-from pipeline.reconstruct import (
-    ReconstructSettings,
-    consistent_points,
-    point_cloud,
-    point_cloud_views,
-    reconstruct,
-    reconstruct_views,
-)
+from pipeline.reconstruct import reconstruct, reconstruct_views
+from pipeline.reconstruct_settings import ReconstructSettings
+from pipeline.stage_points import point_cloud, point_cloud_views
 from pipeline.surface_distance import chamfer_distance, point_mesh_distance
 from rig.errors import ConfigError
 from rig.geometry.camera import CameraModel, intrinsics_from_fov
@@ -289,15 +285,13 @@ def test_closing_fills_tunnels_thinner_than_its_radius_only(hole_cells, genus) -
     """A morph stage's thin membranes get pin-hole tunnels from Poisson; the closing (radius 1.5 cells) fills a
     1-cell hole through a 4-cell plate and keeps a 6-cell one, and the rest of the surface stays within a tenth of a
     cell of where it was."""
-    from pipeline.reconstruct import _close_handles
+    from pipeline.mesh_repair import close_handles
 
     cell = 0.001
     mesh = _plate_with_hole(hole_cells, cell)
     assert topology(mesh)["genus"] == 1
     stats: dict = {}
-    vertices, faces = _close_handles(
-        mesh.vertices, mesh.faces, cell, ReconstructSettings(close_radius_cells=1.5), stats
-    )
+    vertices, faces = close_handles(mesh.vertices, mesh.faces, cell, ReconstructSettings(close_radius_cells=1.5), stats)
     closed = TriangleMesh(vertices, faces)
     shape = topology(closed)
     assert shape["watertight"] and shape["components"] == 1 and shape["genus"] == genus, (shape, stats)
@@ -307,17 +301,17 @@ def test_closing_fills_tunnels_thinner_than_its_radius_only(hole_cells, genus) -
 
 
 def test_closing_leaves_a_mesh_without_thin_tunnels_as_it_is(cameras, sphere) -> None:
-    from pipeline.reconstruct import _close_handles
+    from pipeline.mesh_repair import close_handles
 
     mesh = sphere["mesh"]
     stats: dict = {}
-    vertices, faces = _close_handles(
+    vertices, faces = close_handles(
         mesh.vertices, mesh.faces, 0.004, ReconstructSettings(close_radius_cells=1.5), stats
     )
     assert stats["closed_voxels"] == 0 and vertices is mesh.vertices and faces is mesh.faces
     # finer than 320 cells along the sphere's 0.2 m: not sampled on a coarser grid, skipped
     skipped: dict = {}
-    vertices, faces = _close_handles(
+    vertices, faces = close_handles(
         mesh.vertices, mesh.faces, 0.0005, ReconstructSettings(close_radius_cells=1.5), skipped
     )
     assert "close_skipped" in skipped and vertices is mesh.vertices and faces is mesh.faces

@@ -5,9 +5,12 @@
     background-captures/<capture-id>/...      the empty rig (background plates), kind "background"
 
 A capture directory is created new (never reused or overwritten). Its manifest is written at once with
-`complete: false` and rewritten atomically (temp file, fsync, rename) as the last act of a successful capture, so a
-capture on disk is either complete or visibly incomplete. Every file is written to a temp name and renamed, and its
-sha256 recorded in the manifest.
+`complete: false`, rewritten atomically (temp file, fsync, rename, directory fsync) each time a frameset is whole
+(every camera's frame stored), and a last time when the capture ends, so a capture on disk is either complete or
+visibly incomplete, and a process killed at any point leaves a manifest that lists exactly the framesets that were
+whole, each file with its sha256. Every file is written to a temp name and renamed. `journal.jsonl` records each
+stored frame as it lands (for `recover_capture` to restore a killed capture's partial frameset); it is removed when
+the capture ends.
 """
 
 from __future__ import annotations
@@ -21,8 +24,10 @@ import os
 import re
 import secrets
 import shutil
+import socket
 import sys
 import threading
+import time
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -30,13 +35,16 @@ import cv2
 import numpy as np
 
 import rig
-from capture.catalog import Catalog, capture_row
-from rig.errors import CaptureExists, DiskFull, StorageError
+from capture.catalog import Catalog, CatalogCorrupt, capture_row
+from rig.errors import CaptureExists, ConfigError, DiskFull, StorageError
 from rig.types import CameraId, Frame
 
 MANIFEST_FORMAT = "rig-capture/1"
 BACKGROUND_KIND = "background"  # manifest kind of an empty-rig capture (background plates for segmentation)
 _CAPTURE_ID = re.compile(r"^\d{8}T\d{6}-[0-9a-f]{6}$")
+MAX_SUBJECT = 9999  # subjects/<NNNN>/: four digits
+JOURNAL = "journal.jsonl"
+_PIECES, _FILES = "\x00framesets", "\x00files"  # placeholders in the JSON of a frameset-by-frameset manifest
 DEPTH_SCALE_M = 1e-4  # uint16 depth PNGs: value * DEPTH_SCALE_M = metres (0.1 mm steps, up to 6.55 m)
 # Fast PNG settings, measured on 640x480 sim frames of a person: colour with the Up filter and Huffman-only coding
 # (17 ms, 444 KB; zlib level 1 with adaptive filters took 43 ms on noisy frames, no filter 18 ms at 621 KB); depth
@@ -161,6 +169,8 @@ class CaptureStore:
             if self._catalog is None:
                 try:
                     self._catalog = Catalog(self.root / "catalog.sqlite")
+                except CatalogCorrupt:
+                    raise
                 except Exception as exc:
                     raise StorageError(f"cannot open the catalog {self.root / 'catalog.sqlite'}: {exc}") from None
             return self._catalog
@@ -195,7 +205,15 @@ class CaptureStore:
         background capture when `kind` is "background".
 
         `info` adds keys to the manifest (rig, scene, plan, camera_settings, ...); it cannot override the ones the
-        store owns (ids, status, timestamps)."""
+        store owns (ids, status, timestamps). ConfigError for a subject outside 1..9999; StorageError (CatalogCorrupt)
+        before anything is created when the catalog cannot record the capture."""
+        if subject is not None and (isinstance(subject, bool) or not isinstance(subject, int)):
+            raise ConfigError(f"subject {subject!r} is not a whole number; subjects are 1 to {MAX_SUBJECT}")
+        if subject is not None and not 1 <= subject <= MAX_SUBJECT:
+            raise ConfigError(
+                f"subject {subject} is out of range: subjects are 1 to {MAX_SUBJECT} (subjects/<NNNN>/, four digits)"
+            )
+        catalog = self.catalog  # opened (and checked) before the directory exists: never an orphan directory
         info = dict(info)
         created = now_iso()
         capture_id = f"{created[:19].replace('-', '').replace(':', '')}-{secrets.token_hex(3)}"
@@ -223,12 +241,17 @@ class CaptureStore:
             "calibration_id": info.pop("calibration_id", None),
             "software": {"name": "rig", "version": rig.__version__, "python": sys.version.split()[0]},
             "depth_scale_m": DEPTH_SCALE_M,
+            "writer": {"host": socket.gethostname(), "pid": os.getpid()},  # recover_capture leaves a live one alone
         }
         manifest.update({key: value for key, value in info.items() if key not in manifest and key != "framesets"})
         manifest["framesets"] = []
         writer = CaptureWriter(self, directory, manifest)
-        writer.write_manifest()
-        self.catalog.record_capture(capture_row(manifest, directory.relative_to(self.root)))
+        try:
+            writer.write_manifest()
+            catalog.record_capture(capture_row(manifest, directory.relative_to(self.root)))
+        except BaseException:
+            shutil.rmtree(directory, ignore_errors=True)  # it holds only the first manifest: nothing is lost
+            raise
         return writer
 
     def find(self, capture_id: str) -> Path:
@@ -273,10 +296,21 @@ class CaptureWriter:
         self.directory = directory
         self.manifest = manifest
         self._lock = threading.Lock()
+        self._manifest_lock = threading.Lock()  # one manifest write at a time, the newest snapshot last
         self._framesets: dict[int, dict[str, Any]] = {}
         self._truth_files: dict[str, str] = {}
+        self._truth_of: dict[int, dict[str, str]] = {}  # per frameset: its masks and depth (a subset of the above)
+        self._encoded: dict[int, tuple[str, list[str]]] = {}  # whole framesets' JSON, encoded once
         self._made_dirs: set[Path] = set()
         self.bytes_written = 0
+        # A frameset is whole once every camera of camera_settings has a stored frame and its info is set; without
+        # camera_settings the cameras are unknown and only the end of the capture writes the manifest.
+        self._cameras = set(manifest.get("camera_settings") or {})
+        self._info_set: set[int] = set()
+        self._whole: set[int] = set()
+        self._ended = False
+        self._journal: int | None = None
+        self.checkpoint_s = 0.0  # time spent rewriting the manifest after framesets (for the benchmark)
 
     # --- files ------------------------------------------------------------------------------------------------------
     def _write(self, relative: str, data: bytes) -> str:
@@ -319,6 +353,8 @@ class CaptureWriter:
         with self._lock:
             frameset = self._framesets.setdefault(index, {"index": index, "turntable_deg": turntable_deg, "views": {}})
             frameset["views"][view] = entry
+            self._append_journal({"frame": index, "turntable_deg": turntable_deg, "view": view, "entry": entry})
+        self._record_if_whole(index)
         return entry
 
     def _add_truth(self, index: int, view: str, truth: dict[str, np.ndarray]) -> None:
@@ -332,6 +368,7 @@ class CaptureWriter:
             digest = self._write(relative, data)
             with self._lock:
                 self._truth_files[relative] = digest
+                self._truth_of.setdefault(index, {})[relative] = digest
 
     def write_json(self, relative: str, content: Any) -> str:
         """Store a JSON file inside the capture; returns its sha256."""
@@ -349,9 +386,51 @@ class CaptureWriter:
         return digest
 
     def set_frameset_info(self, index: int, turntable_deg: float | None, **info: Any) -> None:
+        """Facts of frameset `index` as a whole (spread_ns, retries, sync, ...), set once its frames are exposed."""
         with self._lock:
             frameset = self._framesets.setdefault(index, {"index": index, "turntable_deg": turntable_deg, "views": {}})
             frameset.update(info)
+            self._info_set.add(index)
+            self._append_journal({"frameset": index, "turntable_deg": turntable_deg, "info": info})
+        self._record_if_whole(index)
+
+    # --- recording each whole frameset ------------------------------------------------------------------------------
+    def _append_journal(self, record: dict[str, Any]) -> None:
+        """One line of journal.jsonl (under self._lock). Best effort: the manifest is the record, the journal only
+        lets recover_capture restore the timestamps of a frameset the process did not finish."""
+        try:
+            if self._journal is None:
+                self._journal = os.open(self.directory / JOURNAL, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+            os.write(self._journal, (json.dumps(record, separators=(",", ":"), default=str) + "\n").encode())
+        except (OSError, TypeError, ValueError):
+            pass
+
+    def _close_journal(self, remove: bool) -> None:
+        with self._lock:
+            if self._journal is not None:
+                os.close(self._journal)
+                self._journal = None
+        if remove:
+            with contextlib.suppress(OSError):
+                (self.directory / JOURNAL).unlink(missing_ok=True)
+
+    def _record_if_whole(self, index: int) -> None:
+        """Rewrite the manifest once frameset `index` is whole, so that a killed process leaves it listed."""
+        with self._lock:
+            views = self._framesets.get(index, {}).get("views", {})
+            ready = index in self._info_set and self._cameras and self._cameras <= views.keys()
+            if index in self._whole or not ready:
+                return
+            self._whole.add(index)
+        started = time.perf_counter()
+        with self._manifest_lock:
+            if self._ended:
+                return
+            if self.store.durable:  # the frames' directory entries on disk before the manifest names them
+                for folder in ("frames", "ground_truth/masks", "ground_truth/depth"):
+                    _fsync_directory(self.directory / folder / f"{index:03d}")
+            self._write_manifest_locked(whole_only=True)
+        self.checkpoint_s += time.perf_counter() - started
 
     def missing_frames(self, framesets: int, views: list[str]) -> list[str]:
         """`kkk/view` of every expected frame that has not been stored."""
@@ -364,27 +443,70 @@ class CaptureWriter:
             ]
 
     # --- manifest ---------------------------------------------------------------------------------------------------
-    def _snapshot(self) -> dict[str, Any]:
+    def _frameset(self, index: int) -> dict[str, Any]:
+        """Frameset `index` as the manifest lists it (views row-major; `whole` and `missing_views` when the cameras
+        are known). Under self._lock."""
+        frameset = dict(self._framesets[index])
+        frameset["views"] = {v: frameset["views"][v] for v in sorted(frameset["views"], key=CameraId.parse)}
+        if self._cameras:
+            missing = sorted(self._cameras - frameset["views"].keys(), key=CameraId.parse)
+            frameset["whole"] = not missing
+            if missing:
+                frameset["missing_views"] = missing
+        return frameset
+
+    def _snapshot(self, whole_only: bool = False) -> dict[str, Any]:
+        """The manifest as known now: every frameset, or (whole_only) only those recorded whole."""
         with self._lock:
-            framesets = []
-            for index in sorted(self._framesets):
-                frameset = dict(self._framesets[index])
-                frameset["views"] = {
-                    v: frameset["views"][v] for v in sorted(frameset["views"], key=lambda s: CameraId.parse(s))
-                }
-                framesets.append(frameset)
+            framesets = [self._frameset(i) for i in sorted(self._framesets) if not whole_only or i in self._whole]
             manifest = {**self.manifest, "framesets": framesets}
+            truth = self._truth_files
+            if whole_only:  # the ground truth of framesets not yet whole is left out with them
+                partial = {path for i, files in self._truth_of.items() if i not in self._whole for path in files}
+                truth = {path: digest for path, digest in truth.items() if path not in partial}
             if self._truth_files:
                 manifest["ground_truth"] = {
                     **self.manifest.get("ground_truth", {}),
-                    "files": dict(sorted(self._truth_files.items())),
+                    "files": dict(sorted(truth.items())),
                 }
         return manifest
 
     def write_manifest(self) -> None:
         """Atomically (re)write manifest.json with what is known now (always durable)."""
+        with self._manifest_lock:
+            self._write_manifest_locked()
+
+    def _checkpoint_bytes(self) -> bytes:
+        """manifest.json listing the whole framesets (the content of `_snapshot(whole_only=True)`), built from pieces:
+        each whole frameset and its ground-truth files are encoded once, so recording the 300th frameset of a sweep
+        costs what the first did."""
+        with self._lock:
+            for index in sorted(self._whole - self._encoded.keys()):
+                truth = self._truth_of.get(index, {})
+                self._encoded[index] = (
+                    json.dumps(self._frameset(index), indent=1).replace("\n", "\n  "),
+                    [f"{json.dumps(path)}: {json.dumps(digest)}" for path, digest in truth.items()],
+                )
+            pieces = [self._encoded[index] for index in sorted(self._whole)]
+            in_framesets = {path for files in self._truth_of.values() for path in files}
+            others = [
+                f"{json.dumps(p)}: {json.dumps(d)}" for p, d in self._truth_files.items() if p not in in_framesets
+            ]
+            header = {**self.manifest, "framesets": _PIECES}
+            if self._truth_files:
+                header["ground_truth"] = {**self.manifest.get("ground_truth", {}), "files": _FILES}
+        framesets = "[\n  " + ",\n  ".join(frameset for frameset, _ in pieces) + "\n ]" if pieces else "[]"
+        files = [line for _, lines in pieces for line in lines] + others
+        text = json.dumps(header, indent=1).replace(json.dumps(_PIECES), framesets, 1)
+        text = text.replace(json.dumps(_FILES), "{\n   " + ",\n   ".join(files) + "\n  }" if files else "{}", 1)
+        return (text + "\n").encode()
+
+    def _write_manifest_locked(self, whole_only: bool = False) -> None:
         path = self.directory / "manifest.json"
-        data = (json.dumps(self._snapshot(), indent=1) + "\n").encode()
+        if whole_only:
+            data = self._checkpoint_bytes()
+        else:
+            data = (json.dumps(self._snapshot(), indent=1) + "\n").encode()
         try:
             self.store.sink.write(path, data, durable=True)
             if self.store.durable:
@@ -395,10 +517,13 @@ class CaptureWriter:
             raise _storage_error(exc, path, self.store.root) from None
 
     def _end(self, status: str, error: str | None) -> dict[str, Any]:
-        self.manifest.update(
-            {"status": status, "complete": status == "complete", "finished": now_iso(), "error": error}
-        )
-        self.write_manifest()
+        with self._manifest_lock:
+            self.manifest.update(
+                {"status": status, "complete": status == "complete", "finished": now_iso(), "error": error}
+            )
+            self._write_manifest_locked()
+            self._ended = True
+        self._close_journal(remove=True)  # the final manifest holds everything the journal did
         snapshot = self._snapshot()
         self.store.catalog.record_capture(capture_row(snapshot, self.directory.relative_to(self.store.root)))
         return snapshot
@@ -415,6 +540,7 @@ class CaptureWriter:
         try:
             return self._end(status, error)
         except Exception:
+            self._close_journal(remove=False)  # the manifest could not be written: the journal is still needed
             row = capture_row(self._snapshot(), self.directory.relative_to(self.store.root))
             with contextlib.suppress(Exception):  # the catalog is an index; the manifest on disk is the truth
                 self.store.catalog.record_capture(

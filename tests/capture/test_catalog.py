@@ -138,6 +138,7 @@ def test_capture_row_from_a_manifest() -> None:
         "path": "subjects/0002/captures/x",
         "backend": "sim",
         "scene": "torus",
+        "scene_kind": "object",
         "created": "c",
         "finished": "f",
         "status": "complete",
@@ -148,6 +149,7 @@ def test_capture_row_from_a_manifest() -> None:
     }
     bare = capture_row({"capture_id": "y", "created": "c"}, Path("calibration-captures/y"))
     assert bare["status"] == "incomplete" and bare["complete"] is False and bare["scene"] is None
+    assert bare["scene_kind"] == "person"  # no sim scene: a hardware capture of a subject is of a person
     assert bare["framesets"] == 0 and bare["views"] == 0
 
 

@@ -1,8 +1,14 @@
 """The daemon's HTTP API and status page (FastAPI; served by uvicorn from `rig daemon`).
 
-Read-only endpoints are open; every mutating one needs `Authorization: Bearer <token>` (the token in
-`<data>/daemon/token`). Request bodies are validated (unknown keys, kinds, subject range, sweep sizes) and refused
-with a 4xx that says what was wrong; bodies over 16 KiB get 413. Path parameters are checked against fixed patterns
+Every endpoint under /api needs `Authorization: Bearer <token>` (the token in `<data>/daemon/token`), reads
+included (frames and thumbnails are photos of people; manifests, jobs, captures and events name subjects), except
+`GET /api/hello` (the challenge by which a client makes the daemon prove it holds the token before sending it) and
+`GET /api/status`, which without the token tells only the state and the rig's grid (no data root, pid, config
+path or job). Every request must name the daemon by its address in its `Host` header (the IP literal it reached, a
+localhost name on loopback, the machine's host name, or an allowed name): anything else gets 421, which stops DNS
+rebinding (a page of attacker.example resolved to 127.0.0.1). Request bodies are validated (unknown keys, kinds,
+strict types: no true for 1, no NaN; the CLI's ranges from rig.values) and refused with a 4xx that says what was
+wrong; bodies over 16 KiB get 413, chunked ones included. Path parameters are checked against fixed patterns
 (a capture id, a view name, a frameset number) and the file they name is resolved inside its capture directory, so
 no request reaches the filesystem unchecked. The schema is at /openapi.json. Endpoints return their JSON directly
 (JSONResponse): the answers are plain dicts already, and skipping FastAPI's response validation and encoder keeps
@@ -13,6 +19,11 @@ name local objects (the bearer scheme).
 """
 
 import hmac
+import ipaddress
+import math
+import secrets
+import socket
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -25,6 +36,7 @@ from fastapi.staticfiles import StaticFiles
 
 import rig
 from capture.daemon.jobs import STATES, JobConflict, JobNotFound
+from capture.daemon.lock import token_proof
 from capture.daemon.specs import MAX_SUBJECT, JobRequest
 from capture.daemon.worker import Daemon
 from capture.store import read_manifest
@@ -35,11 +47,102 @@ MAX_BODY_BYTES = 16 * 1024
 MAX_ID = 2**62  # SQLite integers are 64-bit: larger ids are refused by validation, not by an overflow
 CAPTURE_ID_PATTERN = r"^\d{8}T\d{6}-[0-9a-f]{6}$"
 VIEW_PATTERN = r"^r\d{1,2}c\d{1,2}$"
+NONCE_PATTERN = r"^[0-9a-f]{32,128}$"
+LOCALHOST_NAMES = ("localhost", "localhost.")
 JobId = Annotated[int, PathParam(ge=1, le=MAX_ID, description="Job id.")]
+TOKEN_HELP = (
+    "the token was printed when the daemon first started; it is kept in the daemon's data root (daemon/token), "
+    "readable only by the daemon's user"
+)
+
+
+def exposure_warning(host: str, port: int) -> str | None:
+    """What `rig daemon --host HOST` must print when HOST is not loopback (None on loopback): what is exposed."""
+    if _is_loopback(host):
+        return None
+    return (
+        f"warning: listening on {host}:{port}, beyond loopback: anyone who can reach this port sees the status page "
+        "and the daemon's state (idle/busy/paused/e-stop, the rig's name and camera grid). Frames and thumbnails "
+        "(photos of subjects), manifests, jobs, captures, the event stream and every action need the token, but "
+        "plain HTTP carries it unencrypted: anyone on the network path can read it and the photos. Prefer the "
+        "default 127.0.0.1 and an SSH tunnel (ssh -L 8470:127.0.0.1:8470 this-host). Browsers must name this "
+        "machine by its IP address or host name (other Host headers get 421)."
+    )
+
+
+def _is_loopback(host: str) -> bool:
+    if host.strip("[]").lower() in LOCALHOST_NAMES:
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+class HostCheck:
+    """Pure ASGI middleware: 421 unless the Host header names this daemon (DNS rebinding: a browser that reached
+    127.0.0.1 through attacker.example sends Host: attacker.example). Accepted: the IP literal of the daemon's end
+    of the connection, localhost names when that end is loopback, and `names` (the machine's host name, names the
+    operator allows). The port is not compared: an SSH tunnel's local port differs from the daemon's."""
+
+    def __init__(self, app: Any, names: Iterable[str] = ()):
+        self.app = app
+        self.names = {name.lower().rstrip(".") for name in names if name}
+
+    def allowed(self, host_header: str, server: tuple[str, int] | None) -> bool:
+        name = host_header.strip().lower()
+        if name.startswith("["):  # [v6]:port
+            name = name[1 : name.find("]")] if "]" in name else ""
+        elif name.count(":") == 1:
+            name = name.rsplit(":", 1)[0]
+        elif ":" in name:
+            return False  # an unbracketed IPv6 literal is not a valid Host
+        if not name:
+            return False
+        local = server[0] if server else None
+        try:
+            literal = ipaddress.ip_address(name)
+        except ValueError:
+            literal = None
+        if literal is not None:
+            try:
+                return local is not None and literal == ipaddress.ip_address(local)
+            except ValueError:
+                return False
+        if name.rstrip(".") in ("localhost",):
+            return local is not None and _is_loopback(local)
+        return name.rstrip(".") in self.names
+
+    async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        host = next((value for name, value in scope.get("headers", []) if name == b"host"), None)
+        text = host.decode("latin-1") if host is not None else ""
+        if self.allowed(text, scope.get("server")):
+            return await self.app(scope, receive, send)
+        status = 421 if host is not None else 400
+        message = (
+            f"Host {text!r} does not name this rig daemon: open it by its address (e.g. http://127.0.0.1:PORT/ on "
+            "this machine); requests through other names are refused (DNS rebinding)"
+            if host is not None
+            else "no Host header: name the rig daemon by its address"
+        )
+        await _send_json(send, status, {"error": message})
+
+
+async def _send_json(send: Any, status: int, content: dict[str, Any]) -> None:
+    import json
+
+    body = json.dumps(content).encode()
+    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+    await send({"type": "http.response.start", "status": status, "headers": headers})
+    await send({"type": "http.response.body", "body": body})
 
 
 class BodyLimit:
-    """Pure ASGI middleware: 413 for a request body over `limit` bytes (by Content-Length, or while reading)."""
+    """Pure ASGI middleware: 413 for a request body over `limit` bytes, by Content-Length or (a chunked body) while
+    reading it. The body is read in full here, before the application sees it, so the refusal is never turned into
+    another error by the application's own body parsing."""
 
     def __init__(self, app: Any, limit: int = MAX_BODY_BYTES):
         self.app = app
@@ -56,30 +159,32 @@ class BodyLimit:
                     too_big = False
                 if too_big:
                     return await self._refuse(send)
+        chunks: list[bytes] = []
         received = 0
-
-        async def limited() -> dict:
-            nonlocal received
+        while True:
             message = await receive()
-            if message["type"] == "http.request":
-                received += len(message.get("body", b""))
-                if received > self.limit:
-                    raise _TooLarge
-            return message
+            if message["type"] != "http.request":  # the client went away
+                return
+            chunk = message.get("body", b"")
+            received += len(chunk)
+            if received > self.limit:
+                return await self._refuse(send)
+            chunks.append(chunk)
+            if not message.get("more_body", False):
+                break
+        replayed = False
 
-        try:
-            await self.app(scope, limited, send)
-        except _TooLarge:
-            await self._refuse(send)
+        async def buffered() -> dict:
+            nonlocal replayed
+            if not replayed:
+                replayed = True
+                return {"type": "http.request", "body": b"".join(chunks), "more_body": False}
+            return await receive()  # after the body: http.disconnect, which streaming responses wait for
+
+        await self.app(scope, buffered, send)
 
     async def _refuse(self, send: Any) -> None:
-        body = f'{{"error": "request body over {self.limit} bytes"}}'.encode()
-        await send({"type": "http.response.start", "status": 413, "headers": [(b"content-type", b"application/json")]})
-        await send({"type": "http.response.body", "body": body})
-
-
-class _TooLarge(Exception):
-    pass
+        await _send_json(send, 413, {"error": f"request body over {self.limit} bytes"})
 
 
 def _describe_error(error: dict[str, Any]) -> str:
@@ -90,8 +195,10 @@ def _describe_error(error: dict[str, Any]) -> str:
     return f"{location}: {message}" if location else message
 
 
-def create_app(daemon: Daemon, token: str) -> FastAPI:
-    """The application over a started `daemon`; `token` guards the mutating endpoints."""
+def create_app(daemon: Daemon, token: str, allowed_hosts: Iterable[str] = ()) -> FastAPI:
+    """The application over a started `daemon`; `token` guards every endpoint but the challenge and the public part
+    of the status. `allowed_hosts`: host names besides the IP literals, localhost and this machine's host name that
+    a request's Host header may give (e.g. a DNS alias of the lab machine)."""
     app = FastAPI(
         title="rig daemon",
         version=rig.__version__,
@@ -102,18 +209,28 @@ def create_app(daemon: Daemon, token: str) -> FastAPI:
         redoc_url=None,
     )
     app.add_middleware(BodyLimit)
+    app.add_middleware(HostCheck, names=[socket.gethostname(), *allowed_hosts])  # added last: runs first
     bearer = HTTPBearer(auto_error=False, description="The token in <data>/daemon/token.")
 
-    def authorized(credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> None:
+    def check_token(credentials: HTTPAuthorizationCredentials | None, needed: bool) -> bool:
+        """True for the right token; 401 for a wrong one, and for none where `needed`."""
         given = credentials.credentials if credentials is not None else ""
-        if not given or not hmac.compare_digest(given.encode(), token.encode()):
-            what = "no bearer token" if not given else "a wrong bearer token"
-            raise HTTPException(
-                401,
-                f"this endpoint needs Authorization: Bearer <token> (got {what}); the token is in "
-                f"{daemon.directory / 'token'}",
-                headers={"WWW-Authenticate": "Bearer"},
-            )
+        if given and hmac.compare_digest(given.encode(), token.encode()):
+            return True
+        if not given and not needed:
+            return False
+        what = "no bearer token" if not given else "a wrong bearer token"
+        raise HTTPException(
+            401,
+            f"this endpoint needs Authorization: Bearer <token> (got {what}); {TOKEN_HELP}",
+            headers={"WWW-Authenticate": "Bearer"},
+        )
+
+    def authorized(credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> None:
+        check_token(credentials, needed=True)
+
+    def optional_token(credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> bool:
+        return check_token(credentials, needed=False)
 
     Authorized = Depends(authorized)
 
@@ -143,9 +260,32 @@ def create_app(daemon: Daemon, token: str) -> FastAPI:
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
 
     # --- state ------------------------------------------------------------------------------------------------------
-    @app.get("/api/status", summary="The daemon's state (idle, busy, paused, estop), the running job, the rig")
-    def status() -> JSONResponse:
-        return JSONResponse(daemon.status())
+    @app.get(
+        "/api/hello",
+        summary="A client's challenge: the daemon proves it holds the token (before the client sends it)",
+    )
+    def hello(
+        request: Request,
+        nonce: Annotated[str, Query(pattern=NONCE_PATTERN, description="The client's random nonce, hex.")],
+    ) -> JSONResponse:
+        server = request.scope.get("server") or ("", 0)
+        server_nonce = secrets.token_hex(16)
+        return JSONResponse(
+            {
+                "service": "rig daemon",
+                "version": rig.__version__,
+                "server_nonce": server_nonce,
+                "proof": token_proof(token, nonce, server_nonce, (server[0], server[1])),
+            }
+        )
+
+    @app.get(
+        "/api/status",
+        summary="The daemon's state (idle, busy, paused, estop); with the token also the running job, queue, daemon",
+    )
+    def status(full: Annotated[bool, Depends(optional_token)]) -> JSONResponse:
+        answer = daemon.status()
+        return JSONResponse(answer if full else public_status(answer))
 
     @app.post("/api/pause", dependencies=[Authorized], summary="Hold the queue and the running capture")
     def pause() -> JSONResponse:
@@ -170,7 +310,7 @@ def create_app(daemon: Daemon, token: str) -> FastAPI:
         job = daemon.submit(request)
         return JSONResponse({"id": job.id, "state": job.state, "job": job.to_json(), "event_id": event_id}, 202)
 
-    @app.get("/api/jobs", summary="Jobs in queue order (or newest first)")
+    @app.get("/api/jobs", summary="Jobs in queue order (or newest first)", dependencies=[Authorized])
     def jobs(
         state: Annotated[str | None, Query(pattern="^(" + "|".join(STATES) + ")$")] = None,
         limit: Annotated[int, Query(ge=1, le=1000)] = 200,
@@ -181,7 +321,7 @@ def create_app(daemon: Daemon, token: str) -> FastAPI:
             {"jobs": [daemon.job(j.id).to_json() if j.state == "running" else j.to_json() for j in found]}
         )
 
-    @app.get("/api/jobs/{job_id}", responses={404: {"description": "no such job"}})
+    @app.get("/api/jobs/{job_id}", responses={404: {"description": "no such job"}}, dependencies=[Authorized])
     def job(job_id: JobId) -> JSONResponse:
         return JSONResponse(daemon.job(job_id).to_json())
 
@@ -193,7 +333,7 @@ def create_app(daemon: Daemon, token: str) -> FastAPI:
     def cancel(job_id: JobId) -> JSONResponse:
         return JSONResponse(daemon.cancel(job_id).to_json())
 
-    @app.get("/api/events", summary="Server-Sent Events: status, job, progress, thumbnail")
+    @app.get("/api/events", summary="Server-Sent Events: status, job, progress, thumbnail", dependencies=[Authorized])
     async def events(
         job: Annotated[int | None, Query(ge=1, le=MAX_ID, description="Only this job's events.")] = None,
         since: Annotated[int | None, Query(ge=0, le=MAX_ID, description="Replay the events after this id.")] = None,
@@ -208,18 +348,20 @@ def create_app(daemon: Daemon, token: str) -> FastAPI:
         )
 
     # --- the contact sheet and the captures -------------------------------------------------------------------------
-    @app.get("/api/thumbnails", summary="The version of every view's latest thumbnail")
+    @app.get("/api/thumbnails", summary="The version of every view's latest thumbnail", dependencies=[Authorized])
     def thumbnails() -> JSONResponse:
         return JSONResponse({"views": daemon.thumbnails.versions()})
 
-    @app.get("/api/thumbnails/{view}", responses={200: {"content": {"image/jpeg": {}}}, 404: {}})
+    @app.get(
+        "/api/thumbnails/{view}", responses={200: {"content": {"image/jpeg": {}}}, 404: {}}, dependencies=[Authorized]
+    )
     def thumbnail(view: Annotated[str, PathParam(pattern=VIEW_PATTERN)]) -> Response:
         found = daemon.thumbnails.get(view)
         if found is None:
             raise HTTPException(404, f"no frame from {view} yet")
-        return Response(found.jpeg, media_type="image/jpeg", headers={"Cache-Control": "max-age=3600"})
+        return Response(found.jpeg, media_type="image/jpeg", headers={"Cache-Control": "private, max-age=3600"})
 
-    @app.get("/api/captures", summary="Captures in the catalog, newest first")
+    @app.get("/api/captures", summary="Captures in the catalog, newest first", dependencies=[Authorized])
     def captures(
         limit: Annotated[int, Query(ge=1, le=500)] = 20,
         subject: Annotated[int | None, Query(ge=1, le=MAX_SUBJECT)] = None,
@@ -232,7 +374,9 @@ def create_app(daemon: Daemon, token: str) -> FastAPI:
         except StorageError as exc:
             raise HTTPException(404, str(exc)) from None
 
-    @app.get("/api/captures/{capture_id}", responses={404: {"description": "no such capture"}})
+    @app.get(
+        "/api/captures/{capture_id}", responses={404: {"description": "no such capture"}}, dependencies=[Authorized]
+    )
     def capture(capture_id: Annotated[str, PathParam(pattern=CAPTURE_ID_PATTERN)]) -> JSONResponse:
         directory = capture_dir(capture_id)
         try:
@@ -242,6 +386,7 @@ def create_app(daemon: Daemon, token: str) -> FastAPI:
 
     @app.get(
         "/api/captures/{capture_id}/frames/{index}/{view}",
+        dependencies=[Authorized],
         responses={200: {"content": {"image/png": {}, "image/jpeg": {}}}, 404: {}},
     )
     def frame(
@@ -259,12 +404,30 @@ def create_app(daemon: Daemon, token: str) -> FastAPI:
     return app
 
 
+def public_status(status: dict[str, Any]) -> dict[str, Any]:
+    """What /api/status tells a caller without the token: the state and the rig's grid, nothing that names a file,
+    a process, a subject or a job."""
+    rig_info = status.get("rig", {})
+    return {
+        "state": status.get("state"),
+        "paused": status.get("paused"),
+        "estop": status.get("estop"),
+        "rig": {key: rig_info[key] for key in ("name", "backend", "rows", "cols", "views") if key in rig_info},
+        "daemon": {"version": status.get("daemon", {}).get("version")},
+        "authorized": False,
+    }
+
+
 def jsonable(errors: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Validation errors with their context made JSON-safe (pydantic puts exception objects there)."""
+    """Validation errors with their context made JSON-safe (pydantic puts exception objects there; a NaN or
+    Infinity given is echoed as text: JSON has no such number)."""
     clean = []
     for error in errors:
         item = {k: v for k, v in error.items() if k in ("type", "loc", "msg")}
-        if "input" in error and isinstance(error["input"], str | int | float | bool | None):
-            item["input"] = error["input"]
+        value = error.get("input")
+        if isinstance(value, float) and not math.isfinite(value):
+            item["input"] = repr(value)
+        elif "input" in error and isinstance(value, str | int | float | bool | None):
+            item["input"] = value
         clean.append(item)
     return clean

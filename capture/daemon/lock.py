@@ -5,12 +5,15 @@
   process ends, however it ends (kill -9 included), so a stale lock never blocks a restart.
 - `ensure_token`: the bearer token of the daemon's mutating endpoints, created at first start in
   `<data>/daemon/token` with mode 0600.
+- `token_proof`: the daemon's answer to a client's challenge, proving it holds the token without sending it.
 """
 
 from __future__ import annotations
 
 import contextlib
 import fcntl
+import hashlib
+import hmac
 import json
 import os
 import secrets
@@ -140,3 +143,17 @@ def write_json_atomic(path: Path, content: Any) -> None:
     except BaseException:
         temporary.unlink(missing_ok=True)
         raise
+
+
+PROOF_CONTEXT = b"rig-daemon/1 server proof"
+
+
+def token_proof(token: str, client_nonce: str, server_nonce: str, address: tuple[str, int]) -> str:
+    """HMAC-SHA256(token, context | client nonce | server nonce | the daemon's socket address), hex: what the daemon
+    answers to a client's challenge (GET /api/hello?nonce=...) to prove it holds the token before the client sends
+    it. The address (IP and port of the daemon's end of this very connection) binds the proof to the connection, so a
+    program squatting another port cannot relay the challenge to the real daemon and pass its answer on."""
+    message = b"\n".join(
+        (PROOF_CONTEXT, client_nonce.encode(), server_nonce.encode(), f"{address[0]} {int(address[1])}".encode())
+    )
+    return hmac.new(token.encode(), message, hashlib.sha256).hexdigest()

@@ -13,18 +13,72 @@ from __future__ import annotations
 import math
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, TypeAdapter, field_validator, model_validator
 
-from capture.plans import CapturePlan, background_plan, board_pose_plan, light_field_plan, parse_sweep, sweep_plan
+from capture.plans import CapturePlan, background_plan, board_pose_plan, light_field_plan, sweep_plan
+from rig import values
 
-MAX_SUBJECT = 9999  # subjects/<NNNN>/: four digits
-MAX_SWEEP_FRAMESETS = 3600  # the same bound as `rig capture --sweep`
-MAX_BOARD_POSES = 64  # the sim's board holder knows 64 poses
+MAX_SUBJECT = values.MAX_SUBJECT  # subjects/<NNNN>/: four digits
+MAX_SWEEP_FRAMESETS = values.MAX_SWEEP_FRAMESETS  # the same bound as `rig capture --sweep`
+MAX_BOARD_POSES = values.MAX_BOARD_POSES  # the sim's board holder knows 64 poses
 SCENES = ("person", "sphere", "torus", "chair")  # sim scenes a subject's capture may show (sim backend only)
 
-Subject = Annotated[int, Field(ge=1, le=MAX_SUBJECT, description="Subject number N (sim: synthetic person N).")]
-Degrees = Annotated[float, Field(ge=-3600.0, le=3600.0, allow_inf_nan=False, description="Degrees.")]
-Seed = Annotated[int | None, Field(None, ge=0, le=2**31 - 1, description="Sim backend only: override sim.seed.")]
+
+def _checked(check: Any, name: str) -> AfterValidator:
+    """rig.values' check as a pydantic validator: the CLI's range and message (ConfigError is a ValueError, which
+    pydantic reports at the field as a 422)."""
+    return AfterValidator(lambda value: check(value, name))
+
+
+# Strict types: a JSON true is not subject 1, "12" is not 12, 12.0 is not an integer; NaN and Infinity are refused.
+# The ranges are rig.values' (the schema states them too, for clients and the fuzz test).
+Subject = Annotated[
+    int,
+    Field(
+        strict=True,
+        description="Subject number N (sim: synthetic person N).",
+        json_schema_extra={"minimum": values.MIN_SUBJECT, "maximum": values.MAX_SUBJECT},
+    ),
+    _checked(values.check_subject, "subject"),
+]
+Degrees = Annotated[
+    float,
+    Field(
+        strict=True,
+        allow_inf_nan=False,
+        description="Degrees.",
+        json_schema_extra={"minimum": -values.MAX_ABS_DEG, "maximum": values.MAX_ABS_DEG},
+    ),
+    _checked(values.check_degrees, "turntable_deg"),
+]
+SweepDegrees = Annotated[
+    float,
+    Field(
+        strict=True,
+        allow_inf_nan=False,
+        description="Degrees.",
+        json_schema_extra={"minimum": -values.MAX_ABS_DEG, "maximum": values.MAX_ABS_DEG},
+    ),
+]
+Seed = Annotated[
+    int | None,
+    Field(
+        None,
+        strict=True,
+        description="Sim backend only: override sim.seed.",
+        json_schema_extra={"minimum": 0, "maximum": values.MAX_SEED},
+    ),
+    AfterValidator(lambda value: None if value is None else values.check_seed(value, "seed")),
+]
+Poses = Annotated[
+    int,
+    Field(
+        strict=True,
+        description="Board poses (sim: the board holder's poses 0..N-1).",
+        json_schema_extra={"minimum": values.MIN_BOARD_POSES, "maximum": values.MAX_BOARD_POSES},
+    ),
+    _checked(values.check_board_poses, "poses"),
+]
 
 
 class _Request(BaseModel):
@@ -34,9 +88,9 @@ class _Request(BaseModel):
 class Sweep(_Request):
     """A turntable sweep START:STOP:STEP in degrees, STOP excluded (0:360:10 = 36 framesets)."""
 
-    start_deg: Degrees
-    stop_deg: Degrees
-    step_deg: Degrees
+    start_deg: SweepDegrees
+    stop_deg: SweepDegrees
+    step_deg: SweepDegrees
 
     @model_validator(mode="after")
     def _valid_sweep(self) -> Sweep:
@@ -44,11 +98,8 @@ class Sweep(_Request):
         return self
 
     def angles(self) -> tuple[float, float, float]:
-        spec = f"{self.start_deg!r}:{self.stop_deg!r}:{self.step_deg!r}"  # repr: no digit lost
-        try:
-            return parse_sweep(spec)
-        except ValueError as exc:  # ConfigError is a ValueError: pydantic reports it at this field
-            raise ValueError(str(exc).replace("--sweep ", "sweep ")) from None
+        # rig.values' check, as `rig capture --sweep` does it (ConfigError is a ValueError: a 422 at this field)
+        return values.check_sweep(self.start_deg, self.stop_deg, self.step_deg, "sweep")
 
 
 class CaptureRequest(_Request):
@@ -66,9 +117,9 @@ class SweepRequest(_Request):
 
     kind: Literal["sweep"]
     subject: Subject
-    start_deg: Degrees = 0.0
-    stop_deg: Degrees = 360.0
-    step_deg: Degrees = 10.0
+    start_deg: SweepDegrees = 0.0
+    stop_deg: SweepDegrees = 360.0
+    step_deg: SweepDegrees = 10.0
     scene: Literal[SCENES] = Field("person", description="Sim backend only: what stands on the turntable.")
     seed: Seed = None
 
@@ -83,7 +134,7 @@ class CalibrationRequest(_Request):
     turntable through a sweep (for the table's axis)."""
 
     kind: Literal["calibration"]
-    poses: int = Field(40, ge=3, le=MAX_BOARD_POSES)
+    poses: Poses = 40
     sweep: Sweep | None = None
     seed: Seed = None
 

@@ -15,6 +15,8 @@ from typing import Any
 from capture.daemon.client import DaemonClient, StreamEvent
 
 ROOT = Path(__file__).resolve().parents[2]
+# The `rig` command's module: the composition root `rigctl` (python -m rig before it moved out of rig/cli).
+CLI_MODULE = "rigctl" if (ROOT / "rigctl" / "__main__.py").exists() else "rig"
 
 
 def rig_toml(rows: int = 2, cols: int = 3, width: int = 64, height: int = 48, extra: str = "") -> str:
@@ -50,7 +52,7 @@ class DaemonProcess:
         command = [
             sys.executable,
             "-m",
-            "rig",
+            CLI_MODULE,
             "daemon",
             "--port",
             "0",

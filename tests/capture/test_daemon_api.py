@@ -12,6 +12,7 @@ import threading
 import time
 import urllib.parse
 from pathlib import Path
+from typing import Any
 
 import pytest
 import schemathesis
@@ -25,12 +26,14 @@ from tests.capture.daemon_process import DaemonProcess, EventRecorder, rig_toml,
 SLOW = "[sim.timing]\ndegrees_per_s = 60.0\n"  # a 30 deg move takes 0.5 s: long enough to pause and e-stop in
 
 
-def raw(url: str, method: str, path: str, body: bytes | None = None, headers: dict | None = None) -> tuple:
-    """(status, headers, decoded JSON or bytes) of one request, with exactly the headers given."""
+def raw(url: str, method: str, path: str, body: Any = None, headers: dict | None = None) -> tuple:
+    """(status, headers, decoded JSON or bytes) of one request, with exactly the headers given (an iterable `body`
+    is sent chunked)."""
     parts = urllib.parse.urlsplit(url)
     connection = http.client.HTTPConnection(parts.hostname, parts.port, timeout=30)
     try:
-        connection.request(method, path, body=body, headers=headers or {})
+        chunked = body is not None and not isinstance(body, bytes | str)
+        connection.request(method, path, body=body, headers=headers or {}, encode_chunked=chunked)
         response = connection.getresponse()
         data = response.read()
     finally:
@@ -78,12 +81,13 @@ def test_submit_progress_events_files_on_disk_and_catalog(daemon: DaemonProcess)
     assert {e.data["view"] for e in recorder.of("thumbnail")} >= {f"r{r}c{c}" for r in range(2) for c in range(3)}
     ids = [e.id for e in recorder.events]
     assert ids == sorted(ids) and len(set(ids)) == len(ids)
-    # the thumbnail, the manifest and a frame over HTTP (the frame is the file's bytes)
-    status, headers, body = raw(daemon.url, "GET", "/api/thumbnails/r1c2")
+    # the thumbnail, the manifest and a frame over HTTP with the token (the frame is the file's bytes)
+    auth = {"Authorization": f"Bearer {daemon.token}"}
+    status, headers, body = raw(daemon.url, "GET", "/api/thumbnails/r1c2", headers=auth)
     assert status == 200 and headers["content-type"] == "image/jpeg" and body[:2] == b"\xff\xd8"
     shown = client.request("GET", f"/api/captures/{job['capture_id']}")
     assert shown["manifest"]["capture_id"] == job["capture_id"]
-    status, _, body = raw(daemon.url, "GET", f"/api/captures/{job['capture_id']}/frames/0/r0c1")
+    status, _, body = raw(daemon.url, "GET", f"/api/captures/{job['capture_id']}/frames/0/r0c1", headers=auth)
     assert status == 200 and body == (directory / "frames/000/r0c1.png").read_bytes()
 
 
@@ -108,7 +112,7 @@ def test_every_job_kind_lands_where_the_store_puts_it(daemon: DaemonProcess) -> 
     assert [j["id"] for j in listed] == sorted(j["id"] for j in listed)
 
 
-def test_mutating_endpoints_need_the_token_and_read_only_ones_are_open(daemon: DaemonProcess) -> None:
+def test_every_api_endpoint_needs_the_token_but_the_challenge_and_the_public_status(daemon: DaemonProcess) -> None:
     token_file = daemon.data / "daemon" / "token"
     assert stat.S_IMODE(token_file.stat().st_mode) == 0o600
     assert any(daemon.token in line for line in daemon.stdout_lines)  # printed at the first start
@@ -121,32 +125,44 @@ def test_mutating_endpoints_need_the_token_and_read_only_ones_are_open(daemon: D
             )
             assert status == 401, (path, headers, status)
             assert answer_headers.get("www-authenticate") == "Bearer" and "token" in answer["error"]
+            assert str(daemon.data) not in answer["error"]  # the 401 does not say where the token is
     assert daemon.client().request("GET", "/api/status")["state"] != "estop"  # nothing above got through
-    for path in (
-        "/api/status",
-        "/api/jobs",
-        "/api/thumbnails",
-        "/api/captures",
-        "/openapi.json",
-        "/",
-        "/static/app.js",
-    ):
+    # reads too: subjects' photos, manifests, jobs, captures and events are nobody else's business
+    reads = ["/api/jobs", "/api/jobs/1", "/api/thumbnails", "/api/thumbnails/r0c0", "/api/captures", "/api/events"]
+    reads += ["/api/captures/20200101T000000-abcdef", "/api/captures/20200101T000000-abcdef/frames/0/r0c0"]
+    for path in reads:
+        for headers in ({}, {"Authorization": "Bearer not-the-token"}):
+            status, answer_headers, answer = raw(daemon.url, "GET", path, headers=headers)
+            assert status == 401 and answer_headers.get("www-authenticate") == "Bearer", (path, headers, status)
+    for path in ("/api/status", f"/api/hello?nonce={'ab' * 16}", "/openapi.json", "/", "/static/app.js"):
         assert raw(daemon.url, "GET", path)[0] == 200, path
 
 
 @pytest.mark.parametrize(
     ("body", "status", "words"),
     [
-        ({"kind": "capture", "subject": 0}, 422, ["subject", "greater than or equal to 1"]),
-        ({"kind": "capture", "subject": 10000}, 422, ["subject", "less than or equal to 9999"]),
+        ({"kind": "capture", "subject": 0}, 422, ["capture.subject: subject 0: a subject number is 1..9999"]),
+        ({"kind": "capture", "subject": 10000}, 422, ["subject 10000: a subject number is 1..9999", "four digits"]),
+        ({"kind": "capture", "subject": True}, 422, ["subject", "valid integer", "True"]),
+        ({"kind": "capture", "subject": "12"}, 422, ["subject", "valid integer"]),
+        ({"kind": "capture", "subject": 12.0}, 422, ["subject", "valid integer"]),
+        ({"kind": "capture", "subject": 1, "seed": -1}, 422, ["seed -1: a seed is 0..4294967295"]),
+        ({"kind": "capture", "subject": 1, "seed": 2**32}, 422, ["seed 4294967296"]),
+        ({"kind": "capture", "subject": 1, "turntable_deg": 1e300}, 422, ["turntable_deg", "beyond"]),
+        ({"kind": "sweep", "subject": 1, "start_deg": -1e308, "stop_deg": 1e308, "step_deg": 1e305}, 422, ["beyond"]),
         ({"kind": "capture"}, 422, ["subject", "required"]),
         ({"kind": "teleport", "subject": 1}, 422, ["teleport"]),
         ({"kind": "capture", "subject": 1, "scene": "/etc/passwd"}, 422, ["scene"]),
         ({"kind": "capture", "subject": 1, "path": "/tmp/x"}, 422, ["path", "not permitted"]),
         ({"kind": "sweep", "subject": 1, "step_deg": 0}, 422, ["STEP must be non-zero"]),
         ({"kind": "sweep", "subject": 1, "step_deg": 0.01}, 422, ["more than 3600"]),
-        ({"kind": "calibration", "poses": 2}, 422, ["poses"]),
+        ({"kind": "calibration", "poses": 2}, 422, ["poses 2: a calibration takes 3..64 board poses"]),
+        ({"kind": "calibration", "poses": True}, 422, ["poses", "valid integer"]),
         ("not json", 422, ["JSON"]),
+        ('{"kind": "capture", "subject": 1, "turntable_deg": NaN}', 422, ["turntable_deg", "finite number", "nan"]),
+        ('{"kind": "capture", "subject": 1, "turntable_deg": Infinity}', 422, ["turntable_deg", "finite number"]),
+        ('{"kind": "sweep", "subject": 1, "step_deg": -Infinity}', 422, ["step_deg", "finite number"]),
+        ('{"kind": "capture", "subject": NaN}', 422, ["subject", "valid integer"]),
     ],
 )
 def test_request_bodies_are_validated_with_clear_4xx(daemon: DaemonProcess, body, status: int, words: list) -> None:
@@ -161,7 +177,11 @@ def test_sizes_paths_and_states_are_checked(daemon: DaemonProcess) -> None:
     headers = {"Authorization": f"Bearer {daemon.token}", "Content-Type": "application/json"}
     big = json.dumps({"kind": "capture", "subject": 1, "pad": "x" * 20_000}).encode()
     assert raw(daemon.url, "POST", "/api/jobs", big, headers)[0] == 413
+    # the same body chunked (no Content-Length): 413 as well, not the 400 of a body the application failed to read
+    chunks = iter([big[:8000], big[8000:16000], big[16000:]])
+    assert raw(daemon.url, "POST", "/api/jobs", chunks, {**headers, "Transfer-Encoding": "chunked"})[0] == 413
     refused = (404, 422)  # a traversal attempt matches no route (404) or fails its pattern (422); never a file
+    auth = {"Authorization": f"Bearer {daemon.token}"}
     for path, expected in [
         ("/api/jobs/0", (422,)),
         (f"/api/jobs/{2**63}", (422,)),
@@ -176,7 +196,7 @@ def test_sizes_paths_and_states_are_checked(daemon: DaemonProcess) -> None:
         ("/static/..%2F..%2F..%2Fstore.py", (404,)),
         ("/static/../worker.py", (404,)),
     ]:
-        status, _, body = raw(daemon.url, "GET", path)
+        status, _, body = raw(daemon.url, "GET", path, headers=auth)
         assert status in expected, (path, status)
         assert b"import" not in (body if isinstance(body, bytes) else json.dumps(body).encode())
     assert raw(daemon.url, "POST", "/api/jobs/999999/cancel", b"", headers)[0] == 404
@@ -310,7 +330,8 @@ def test_the_daemon_loads_no_sim_module() -> None:
 
     code = (
         "import sys, capture.daemon.app, capture.daemon.worker, capture.daemon.client, capture.daemon.jobs, "
-        "rig.cli.daemon_cmd; print(sorted(m for m in sys.modules if m == 'sim' or m.startswith('sim.')))"
+        "rigctl.commands.daemon, rigctl.backends; "
+        "print(sorted(m for m in sys.modules if m == 'sim' or m.startswith('sim.')))"
     )
     root = Path(__file__).resolve().parents[2]
     out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, check=True).stdout

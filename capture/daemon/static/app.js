@@ -1,5 +1,8 @@
 // The rig daemon's status page: plain JavaScript, no build step. Reads /api/status, /api/jobs, /api/captures,
 // follows /api/events (Server-Sent Events) and keeps the contact sheet of every camera's latest frame up to date.
+// Every read but the public status needs the token, sent as an Authorization header (never in a URL or a cookie):
+// the event stream is read with fetch() and parsed here, thumbnails, manifests and frames are fetched and shown as
+// blob URLs.
 "use strict";
 
 const TOKEN_KEY = "rig-daemon-token";
@@ -31,16 +34,33 @@ function text(value) {
   return value === null || value === undefined ? "" : String(value);
 }
 
-async function getJSON(path) {
-  const response = await fetch(path, { cache: "no-store" });
+function authHeaders() {
+  return token ? { "Authorization": `Bearer ${token}` } : {};
+}
+
+function askForToken(text) {
+  $("token-box").hidden = false;
+  showMessage(text, true);
+}
+
+async function authFetch(path) {
+  const response = await fetch(path, { cache: "no-store", headers: authHeaders() });
+  if (response.status === 401) {
+    askForToken(token ? "The daemon refused the token; enter the one in <data>/daemon/token." :
+      "Enter the daemon's token to see jobs, captures and the contact sheet (it is in <data>/daemon/token).");
+    throw new Error("unauthorized");
+  }
   if (!response.ok) throw new Error(`${path}: ${response.status}`);
-  return response.json();
+  return response;
+}
+
+async function getJSON(path) {
+  return (await authFetch(path)).json();
 }
 
 async function post(path, body) {
   if (!token) {
-    $("token-box").hidden = false;
-    showMessage("Enter the daemon's token first (it is in <data>/daemon/token).", true);
+    askForToken("Enter the daemon's token first (it is in <data>/daemon/token).");
     throw new Error("no token");
   }
   const response = await fetch(path, {
@@ -50,8 +70,7 @@ async function post(path, body) {
   });
   const answer = await response.json().catch(() => ({}));
   if (response.status === 401) {
-    $("token-box").hidden = false;
-    showMessage("The daemon refused the token; enter the one in <data>/daemon/token.", true);
+    askForToken("The daemon refused the token; enter the one in <data>/daemon/token.");
     throw new Error("unauthorized");
   }
   if (!response.ok) {
@@ -95,6 +114,7 @@ function buildSheet(rig) {
     figure.append(img, caption);
     sheet.append(figure);
   }
+  if (!token) return;
   getJSON("/api/thumbnails").then((answer) => {
     for (const [view, version] of Object.entries(answer.views)) queueThumb(view, version);
   }).catch(() => {});
@@ -111,7 +131,11 @@ function drawThumbs() {
     const img = $(`thumb-${view}`);
     if (!img || Number(img.dataset.version) >= version) continue;
     img.dataset.version = String(version);
-    img.src = `/api/thumbnails/${view}?v=${version}`;
+    authFetch(`/api/thumbnails/${view}?v=${version}`).then((r) => r.blob()).then((blob) => {
+      if (Number(img.dataset.version) !== version) return; // a newer one is on its way
+      if (img.src.startsWith("blob:")) URL.revokeObjectURL(img.src);
+      img.src = URL.createObjectURL(blob);
+    }).catch(() => {});
     const cell = $(`cell-${view}`);
     cell.classList.add("fresh");
     setTimeout(() => cell.classList.remove("fresh"), 600);
@@ -127,8 +151,9 @@ function showStatus(status) {
   const rig = status.rig;
   $("rig-name").textContent = `${rig.name} (${rig.backend}, ${rig.rows}×${rig.cols})`;
   const facts = {
-    backend: rig.backend, cameras: `${rig.rows}×${rig.cols} at ${rig.image_size.join("×")}`, config: rig.config,
-    "data root": status.daemon.data_root, turntable: rig.turntable ? `${rig.turntable.state} at ` +
+    backend: rig.backend, cameras: `${rig.rows}×${rig.cols}` + (rig.image_size ? ` at ${rig.image_size.join("×")}` : ""),
+    config: rig.config,
+    "data root": status.daemon.data_root || "(with the token)", turntable: rig.turntable ? `${rig.turntable.state} at ` +
       `${Number(rig.turntable.position_deg).toFixed(1)}°` : (rig.turntable_enabled ? "idle" : "none"),
     "e-stop": status.estop ? `since ${status.estop.since}: ${status.estop.reason}` : "clear",
   };
@@ -191,6 +216,7 @@ function showRecent(jobs) {
     else if (job.capture_id) {
       const link = document.createElement("a");
       link.href = `/api/captures/${job.capture_id}`;
+      link.dataset.view = "json";
       link.textContent = job.capture_id;
       cell(row, link);
     } else cell(row, "");
@@ -198,17 +224,42 @@ function showRecent(jobs) {
   }));
 }
 
+// Manifests and frames need the token, which a plain link cannot carry: a click fetches them and shows them here.
+function viewer(event) {
+  const link = event.target.closest("a[data-view]");
+  if (!link) return;
+  event.preventDefault();
+  const path = link.getAttribute("href");
+  authFetch(path).then(async (response) => {
+    const box = $("viewer");
+    $("viewer-title").textContent = path;
+    if (link.dataset.view === "image") {
+      const img = document.createElement("img");
+      img.alt = path;
+      img.src = URL.createObjectURL(await response.blob());
+      $("viewer-body").replaceChildren(img);
+    } else {
+      const pre = document.createElement("pre");
+      pre.textContent = JSON.stringify(await response.json(), null, 1);
+      $("viewer-body").replaceChildren(pre);
+    }
+    box.hidden = false;
+  }).catch((error) => showMessage(`${path}: ${error.message}`, true));
+}
+
 function showCaptures(captures) {
   $("captures").replaceChildren(...captures.map((c) => {
     const item = document.createElement("li");
     const link = document.createElement("a");
     link.href = `/api/captures/${c.capture_id}`;
+    link.dataset.view = "json";
     link.textContent = c.capture_id;
     const who = c.subject !== null ? `subject ${c.subject}` : c.kind;
     item.append(link, ` ${who}, ${c.kind}, ${c.status}, ${c.framesets} frameset(s) `);
     if (c.views > 0) {
       const first = document.createElement("a");
       first.href = `/api/captures/${c.capture_id}/frames/0/r0c0`;
+      first.dataset.view = "image";
       first.textContent = "r0c0";
       item.append(first);
     }
@@ -219,18 +270,19 @@ function showCaptures(captures) {
 async function refresh() {
   refreshTimer = null;
   try {
-    const [status, queued, recent, captures] = await Promise.all([
-      getJSON("/api/status"),
+    const status = await getJSON("/api/status");
+    showStatus(status);
+    if (!token) return;
+    const [queued, recent, captures] = await Promise.all([
       getJSON("/api/jobs?state=queued&limit=100"),
       getJSON("/api/jobs?newest_first=true&limit=15"),
       getJSON("/api/captures?limit=10"),
     ]);
-    showStatus(status);
     showQueue([...(status.job ? [status.job] : []), ...queued.jobs]);
     showRecent(recent.jobs.filter((j) => j.state !== "queued" && j.state !== "running"));
     showCaptures(captures.captures);
   } catch (error) {
-    showMessage(`cannot reach the daemon: ${error.message}`, true);
+    if (error.message !== "unauthorized") showMessage(`cannot reach the daemon: ${error.message}`, true);
   }
 }
 
@@ -239,17 +291,63 @@ function scheduleRefresh() {
 }
 
 // --- live events -------------------------------------------------------------------------------------------------
-function listen() {
-  const events = new EventSource("/api/events");
-  events.addEventListener("thumbnail", (e) => {
-    const data = JSON.parse(e.data);
-    queueThumb(data.view, data.version);
-  });
-  events.addEventListener("progress", (e) => showProgress(JSON.parse(e.data)));
-  events.addEventListener("job", scheduleRefresh);
-  events.addEventListener("status", scheduleRefresh);
-  events.addEventListener("open", () => { if ($("message").textContent.startsWith("cannot reach")) showMessage(""); scheduleRefresh(); });
-  events.addEventListener("error", () => showMessage("cannot reach the daemon: reconnecting…", true));
+// An EventSource cannot send the token, so the stream is read with fetch() and parsed here (the text/event-stream
+// format: "field: value" lines, an empty line ends an event); it reconnects after a second with ?since= the last id.
+const handlers = {
+  thumbnail: (data) => queueThumb(data.view, data.version),
+  progress: (data) => showProgress(data),
+  job: () => scheduleRefresh(),
+  status: () => scheduleRefresh(),
+};
+let lastEventId = null;
+let listening = false;
+
+function dispatch(block) {
+  let kind = "message", data = "", id = null;
+  for (const line of block.split("\n")) {
+    if (!line || line.startsWith(":")) continue;
+    const colon = line.indexOf(":");
+    const field = colon < 0 ? line : line.slice(0, colon);
+    const value = colon < 0 ? "" : line.slice(colon + 1).replace(/^ /, "");
+    if (field === "event") kind = value;
+    else if (field === "data") data += (data ? "\n" : "") + value;
+    else if (field === "id") id = value;
+  }
+  if (id !== null) lastEventId = id;
+  if (data && handlers[kind]) handlers[kind](JSON.parse(data));
+}
+
+async function listen() {
+  if (listening || !token) return;
+  listening = true;
+  try {
+    for (;;) {
+      try {
+        const query = lastEventId === null ? "" : `?since=${encodeURIComponent(lastEventId)}`;
+        const response = await authFetch(`/api/events${query}`);
+        if ($("message").textContent.startsWith("cannot reach")) showMessage("");
+        scheduleRefresh();
+        const reader = response.body.pipeThrough(new TextDecoderStream()).getReader();
+        let buffer = "";
+        for (;;) {
+          const { value, done } = await reader.read();
+          if (done) break;
+          buffer = (buffer + value).replace(/\r\n?/g, "\n");
+          let end;
+          while ((end = buffer.indexOf("\n\n")) >= 0) {
+            dispatch(buffer.slice(0, end));
+            buffer = buffer.slice(end + 2);
+          }
+        }
+      } catch (error) {
+        if (error.message === "unauthorized") return;
+        showMessage("cannot reach the daemon: reconnecting…", true);
+      }
+      await new Promise((resolve) => setTimeout(resolve, 1000));
+    }
+  } finally {
+    listening = false;
+  }
 }
 
 // --- controls ----------------------------------------------------------------------------------------------------
@@ -279,7 +377,12 @@ $("token-save").addEventListener("click", () => {
   localStorage.setItem(TOKEN_KEY, token);
   $("token-box").hidden = true;
   showMessage("");
+  gridKey = ""; // fetch the thumbnails again, with the token
+  refresh();
+  listen();
 });
+document.addEventListener("click", viewer);
+$("viewer-close").addEventListener("click", () => { $("viewer").hidden = true; });
 control("estop", "/api/estop");
 control("estop-clear", "/api/estop/clear");
 control("pause", "/api/pause");

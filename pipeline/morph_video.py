@@ -82,7 +82,7 @@ def morph_video(
 ) -> dict[str, Any]:
     """The morph video of a finished morph: the camera circles the first stage's cameras once while α goes 0 → 1."""
     from pipeline.lumigraph import load
-    from pipeline.render import write_video
+    from pipeline.video import write_video
 
     if len(stage_dirs) < 2:
         raise ConfigError(f"a morph video needs at least 2 stages, got {len(stage_dirs)}")

@@ -14,21 +14,21 @@ import pytest
 from capture.plans import light_field_plan
 from capture.runner import Runner
 from capture.store import CaptureStore
-from pipeline import render
+from pipeline import video
 from pipeline.evaluate import masked_psnr
 from pipeline.lightfield import CaptureViews, capture_views, load_view
+from pipeline.match_output import MatchSettings, read_match, write_match
 from pipeline.model import BuildSettings, LightFieldModel, build_model
 from pipeline.render import (
     blend_view,
     cell_weights,
     render_view,
     texture_from_views,
-    to_uint8,
     traversal,
     traversal_plan,
-    write_video,
 )
-from rig.cli.render_cmd import parse_camera_path, run_render, run_traversal
+from pipeline.render_output import TraversalSettings, parse_camera_path, write_rendered_view, write_traversal
+from pipeline.video import to_uint8, write_video
 from rig.errors import ConfigError, StorageError
 from rig.geometry.camera import CameraModel
 from rig.geometry.transforms import Transform
@@ -298,7 +298,7 @@ def test_write_video_refuses_bad_output(tmp_path: Path, monkeypatch: pytest.Monk
         write_video([frame], tmp_path / "full")
     with pytest.raises(StorageError, match="cannot create"):
         write_video([frame], tmp_path / "taken.mp4" / "inside.mp4")
-    monkeypatch.setattr(render, "VIDEO_FOURCC", "ZZZZ")  # what a build without the codec does
+    monkeypatch.setattr(video, "VIDEO_FOURCC", "ZZZZ")  # what a build without the codec does
     with pytest.raises(StorageError, match="give a folder instead"):
         write_video([frame], tmp_path / "nocodec.mp4")
     assert not (tmp_path / "nocodec.mp4").exists() and not list(tmp_path.glob("*.partial*"))
@@ -320,11 +320,11 @@ def test_render_rejects_bad_input(model: LightFieldModel) -> None:
         traversal_plan(model, [0, 1], [(0, 0), (3, 0)], 3)
 
 
-# --- the command-line functions ------------------------------------------------------------------------------------
+# --- renders and matches written to files ----------------------------------------------------------------------------
 
 
-def test_run_render_of_a_subject_a_match_and_the_average(model: LightFieldModel, tmp_path: Path) -> None:
-    summary = run_render(model.directory, tmp_path / "s3.png", 0.5, 1.5, subject=3)
+def test_write_rendered_view_of_a_subject_a_match_and_the_average(model: LightFieldModel, tmp_path: Path) -> None:
+    summary = write_rendered_view(model.directory, tmp_path / "s3.png", 0.5, 1.5, subject=3)
     assert (
         summary["ok"]
         and summary["subject"] == 3
@@ -341,59 +341,61 @@ def test_run_render_of_a_subject_a_match_and_the_average(model: LightFieldModel,
     match.mkdir()
     b = [0.1, 0.2, 0.3, 0.2, 0.2]
     (match / "match.json").write_text(json.dumps({"b": b, "c": b[::-1]}))
-    summary = run_render(model.directory, tmp_path / "match.png", 1, 1, match_dir=match)
+    summary = write_rendered_view(model.directory, tmp_path / "match.png", 1, 1, match_dir=match)
     expected, _ = model.synthesize_view(model.view_index("r1c1"), b, b[::-1])
     assert summary["match"] == str(match)
     assert np.array_equal(cv2.imread(str(tmp_path / "match.png")), to_uint8(expected))
-    average = run_render(model.directory, tmp_path / "avg.png", 2, 2)
+    average = write_rendered_view(model.directory, tmp_path / "avg.png", 2, 2)
     assert average["average"] is True and Path(average["out"]).is_file()
 
 
-def test_run_traversal(model: LightFieldModel, tmp_path: Path) -> None:
-    summary = run_traversal(model.directory, tmp_path / "loop", [5, 1], 6, 12)
+def test_write_traversal(model: LightFieldModel, tmp_path: Path) -> None:
+    summary = write_traversal(model.directory, tmp_path / "loop", TraversalSettings([5, 1], 6, 12))
     assert summary["format"] == "png-sequence" and summary["frames"] == 6 and summary["subjects"] == [5, 1]
     assert summary["camera_path"] == [[0, 0], [0, 2], [2, 2], [2, 0], [0, 0]]
     assert len(list((tmp_path / "loop").glob("frame_*.png"))) == 6
-    summary = run_traversal(model.directory, tmp_path / "all.mp4", [], 3, 24, "0,0; 1.5,1.5")
+    summary = write_traversal(
+        model.directory, tmp_path / "all.mp4", TraversalSettings([], 3, 24, parse_camera_path("0,0; 1.5,1.5"))
+    )
     assert summary["subjects"] == SUBJECTS and summary["camera_path"] == [[0, 0], [1.5, 1.5]]
     assert summary["format"] == "mp4" and (tmp_path / "all.mp4").stat().st_size > 0
     json.dumps(summary)
 
 
-def test_cli_functions_reject_bad_input(model: LightFieldModel, tmp_path: Path) -> None:
+def test_file_writers_reject_bad_input(model: LightFieldModel, tmp_path: Path) -> None:
     directory = model.directory
     with pytest.raises(ConfigError, match=r"subject 9 is not in the model .*\(its subjects: 1, 2, 3, 4, 5\)"):
-        run_render(directory, tmp_path / "x.png", 1, 1, subject=9)
+        write_rendered_view(directory, tmp_path / "x.png", 1, 1, subject=9)
     with pytest.raises(ConfigError, match="outside the 3x3 grid"):
-        run_render(directory, tmp_path / "x.png", 1, 3.5, subject=1)
+        write_rendered_view(directory, tmp_path / "x.png", 1, 3.5, subject=1)
     with pytest.raises(ConfigError, match="not both"):
-        run_render(directory, tmp_path / "x.png", 1, 1, subject=1, match_dir=tmp_path)
+        write_rendered_view(directory, tmp_path / "x.png", 1, 1, subject=1, match_dir=tmp_path)
     with pytest.raises(ConfigError, match="must end in"):
-        run_render(directory, tmp_path / "x.gif", 1, 1)
+        write_rendered_view(directory, tmp_path / "x.gif", 1, 1)
     (tmp_path / "file").write_text("")
     with pytest.raises(StorageError, match="cannot create"):
-        run_render(directory, tmp_path / "file" / "x.png", 1, 1, subject=1)
+        write_rendered_view(directory, tmp_path / "file" / "x.png", 1, 1, subject=1)
     (tmp_path / "taken.png").write_text("")
     with pytest.raises(StorageError, match="already exists"):
-        run_render(directory, tmp_path / "taken.png", 1, 1)
+        write_rendered_view(directory, tmp_path / "taken.png", 1, 1)
     with pytest.raises(StorageError, match=r"no match\.json"):
-        run_render(directory, tmp_path / "x.png", 1, 1, match_dir=tmp_path)
+        write_rendered_view(directory, tmp_path / "x.png", 1, 1, match_dir=tmp_path)
     (tmp_path / "match.json").write_text(json.dumps({"b": [1, 0], "c": [1, 0]}))
     with pytest.raises(ConfigError, match="another model"):
-        run_render(directory, tmp_path / "x.png", 1, 1, match_dir=tmp_path)
+        write_rendered_view(directory, tmp_path / "x.png", 1, 1, match_dir=tmp_path)
     with pytest.raises(StorageError, match="not a model directory"):
-        run_render(tmp_path, tmp_path / "x.png", 1, 1)
+        write_rendered_view(tmp_path, tmp_path / "x.png", 1, 1)
     with pytest.raises(ConfigError, match="subject 7 is not in the model"):
-        run_traversal(directory, tmp_path / "t", [1, 7], 4, 24)
+        write_traversal(directory, tmp_path / "t", TraversalSettings([1, 7], 4, 24))
     with pytest.raises(ConfigError, match="'x' is not a grid position"):
         parse_camera_path("0,0;x")
     with pytest.raises(ConfigError, match="outside the 3x3 grid"):
-        run_traversal(directory, tmp_path / "t", [1, 2], 4, 24, "0,0;4,0")
+        write_traversal(directory, tmp_path / "t", TraversalSettings([1, 2], 4, 24, parse_camera_path("0,0;4,0")))
     with pytest.raises(ConfigError, match="at least one frame"):
-        run_traversal(directory, tmp_path / "t", [1, 2], 0, 24)
+        write_traversal(directory, tmp_path / "t", TraversalSettings([1, 2], 0, 24))
     (tmp_path / "taken.mp4").write_text("")
     with pytest.raises(StorageError, match="already exists"):
-        run_traversal(directory, tmp_path / "taken.mp4", [1], 2, 24)
+        write_traversal(directory, tmp_path / "taken.mp4", TraversalSettings([1], 2, 24))
     assert not (tmp_path / "t").exists() and not (tmp_path / "x.png").exists()
 
 
@@ -407,3 +409,41 @@ def test_match_refines_the_pose_between_the_views(model: LightFieldModel, true_v
     assert result.view in ("r1c0", "r1c1")
     position = result.position
     assert position["refined"] and abs(position["row"] - 1.0) <= 0.25 and abs(position["col"] - 0.5) <= 0.25, position
+
+
+def test_write_match_writes_every_view_and_match_json_atomically(
+    model: LightFieldModel, true_views, tmp_path: Path
+) -> None:
+    """`write_match` writes what `match_image` infers (the same pixels), match.json as `read_match` reads it, and
+    nothing where it refuses."""
+    from pipeline.match import match_image
+
+    image, mask = true_views[SUBJECTS[2], 1.0, 1.0]
+    pixels = (image * 255 + 0.5).astype(np.uint8)
+    image_path, mask_path = tmp_path / "input.png", tmp_path / "input.mask.png"
+    cv2.imwrite(str(image_path), pixels)
+    cv2.imwrite(str(mask_path), mask.astype(np.uint8) * 255)
+    out = tmp_path / "match"
+    summary = write_match(image_path, model.directory, out, mask_path, MatchSettings(solver="pca"))
+    assert summary["ok"] and summary["out"] == str(out) and summary["pose"]["view"] in model.views
+    assert set(summary) == {"ok", "out", "pose", "low_confidence", "reasons", "timings_s"}
+    json.dumps(summary)
+    assert not out.with_name("match.partial").exists()
+    expected = match_image(model, pixels, mask, None, "pca")
+    for k, view in enumerate(model.views):
+        written = cv2.imread(str(out / "views" / f"{view}.png"))
+        assert np.array_equal(written, (np.clip(expected.images[k], 0, 1) * 255 + 0.5).astype(np.uint8)), view
+        written_mask = cv2.imread(str(out / "views" / f"{view}.mask.png"), cv2.IMREAD_GRAYSCALE)
+        assert np.array_equal(written_mask > 127, expected.masks[k]), view
+    document = json.loads((out / "match.json").read_text())
+    assert document["input"] == str(image_path) and document["solver"] == "pca"
+    assert document["pose"]["view"] == expected.view == summary["pose"]["view"]
+    b, c, texture_at = read_match(model, out)
+    assert b == document["b"] and c == document["c"] and len(b) == model.prototypes and texture_at is not None
+    with pytest.raises(StorageError, match="exists and is not empty"):
+        write_match(image_path, model.directory, out, mask_path)
+    small = tmp_path / "small.mask.png"
+    cv2.imwrite(str(small), np.zeros((60, 80), np.uint8))
+    with pytest.raises(ConfigError, match=r"--mask .*\(80, 60\) but the image is \(160, 120\)"):
+        write_match(image_path, model.directory, tmp_path / "refused", small)
+    assert not (tmp_path / "refused").exists() and not (tmp_path / "refused.partial").exists()

@@ -3,6 +3,7 @@ held-out photo, and a sim sphere seen from a ring of cameras with a held-out in-
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -15,6 +16,7 @@ from capture.store import DEPTH_SCALE_M
 from pipeline import ulr
 from pipeline.evaluate import masked_psnr
 from pipeline.lumigraph import Lumigraph, import_colmap, load, render_depth, resize, save
+from pipeline.lumigraph_render import LumigraphRenderSettings, render_lumigraph
 from rig.errors import ConfigError, StorageError
 from rig.geometry.camera import CameraModel, intrinsics_from_fov
 from rig.geometry.transforms import look_at
@@ -150,6 +152,51 @@ def test_rendered_depth_matches_true_depth(sphere: tuple[Lumigraph, SceneRendere
         both = (true_depth > 0) & (depth > 0)
         assert ((true_depth > 0) == (depth > 0)).mean() > 0.999
         assert np.abs(true_depth - depth)[both].max() < 1e-5
+
+
+def test_render_lumigraph_writes_a_held_out_view_a_camera_and_a_video(
+    sphere: tuple[Lumigraph, SceneRenderer], tmp_path: Path
+) -> None:
+    """`render_lumigraph` writes what ULR renders from the stored lumigraph: a view held out (and compared against
+    with the equal-weights baseline), a camera from a JSON file, an orbit video; and names what it refuses."""
+    directory = save(sphere[0], tmp_path / "stage")
+    stored = load(directory)
+    view = "a090"
+    result = render_lumigraph(directory, tmp_path / "held.png", LumigraphRenderSettings(view=view, hold_out=True))
+    sources = stored.subset([n for n in stored.names if n != view])
+    camera = stored.cameras[stored.index(view)]
+    image, mask = ulr.render(sources, camera, k=4)
+    assert np.array_equal(cv2.imread(str(tmp_path / "held.png")), np.where(mask[..., None], image, 0))
+    assert np.array_equal(cv2.imread(str(tmp_path / "held.mask.png"), cv2.IMREAD_GRAYSCALE) > 127, mask)
+    assert result["ok"] and result["view"] == view and result["covered"] == pytest.approx(mask.mean())
+    # ULR's weights beat equal ones on the held-out view as on the in-between camera above
+    assert result["held_out_psnr_db"] > result["equal_blend_psnr_db"], result
+    json.dumps(result)
+
+    novel = _ring_camera(HELD_OUT_DEG)
+    (tmp_path / "camera.json").write_text(json.dumps(novel.to_json()))
+    settings = LumigraphRenderSettings(camera_file=tmp_path / "camera.json", k=3)
+    result = render_lumigraph(directory, tmp_path / "novel.png", settings)
+    image, mask = ulr.render(stored, novel, k=3)
+    assert np.array_equal(cv2.imread(str(tmp_path / "novel.png")), np.where(mask[..., None], image, 0))
+    assert "held_out_psnr_db" not in result and result["view"] is None
+
+    result = render_lumigraph(directory, tmp_path / "orbit", LumigraphRenderSettings(frames=3, fps=12))
+    assert result["format"] == "png-sequence" and result["frames"] == 3 and result["size"] == [128, 96]
+    assert len(list((tmp_path / "orbit").glob("frame_*.png"))) == 3
+
+    with pytest.raises(ConfigError, match="not both"):
+        render_lumigraph(directory, tmp_path / "x.png", LumigraphRenderSettings(view=view, camera_file=tmp_path))
+    with pytest.raises(StorageError, match="no such file"):
+        render_lumigraph(directory, tmp_path / "x.png", LumigraphRenderSettings(camera_file=tmp_path / "none.json"))
+    (tmp_path / "bad.json").write_text(json.dumps({"K": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]}))
+    with pytest.raises(ConfigError, match="not a camera"):
+        render_lumigraph(directory, tmp_path / "x.png", LumigraphRenderSettings(camera_file=tmp_path / "bad.json"))
+    (tmp_path / "morph").mkdir()
+    (tmp_path / "morph" / "morph.json").write_text("{}")
+    with pytest.raises(ConfigError, match="is a morph"):
+        render_lumigraph(tmp_path / "morph", tmp_path / "x.png", LumigraphRenderSettings(view=view))
+    assert not (tmp_path / "x.png").exists()
 
 
 # --- storage and COLMAP import --------------------------------------------------------------------------------------

@@ -22,10 +22,9 @@ import cv2
 import numpy as np
 
 from pipeline.lumigraph import Lumigraph, render_depth
+from pipeline.warp import sample_points
 from rig.errors import ConfigError
 from rig.geometry.camera import CameraModel
-
-_REMAP_COLUMNS = 1024  # cv2.remap maps must stay below 32767 per side: lay N samples out as (N / 1024, 1024)
 
 
 @dataclass(frozen=True)
@@ -193,22 +192,13 @@ def _blend(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Normalised blend of the source colours sampled at `pixels` with `weights` (M, N) into the hit pixels."""
     n = weights.shape[1]
-    rows = -(-n // _REMAP_COLUMNS) if n else 0
     accumulated = np.zeros((n, 3), np.float32)
     total = weights.sum(axis=0)
     for index, image in enumerate(lumigraph.images):
         used = weights[index] > 0
         if not used.any():
             continue
-        grid = np.full((rows * _REMAP_COLUMNS, 2), -1.0, np.float32)
-        grid[:n] = pixels[index]
-        sampled = cv2.remap(
-            image,
-            grid[:, 0].reshape(rows, _REMAP_COLUMNS),
-            grid[:, 1].reshape(rows, _REMAP_COLUMNS),
-            cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_REPLICATE,
-        ).reshape(-1, 3)[:n]
+        sampled = sample_points(image, pixels[index])
         accumulated[used] += weights[index, used, None] * sampled[used].astype(np.float32)
     covered = total > 0
     colors = np.zeros((n, 3), np.float32)

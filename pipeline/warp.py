@@ -65,6 +65,29 @@ def sample(image: np.ndarray, map_x: np.ndarray, map_y: np.ndarray | None = None
     return out
 
 
+_POINT_COLUMNS = 1024  # cv2.remap maps stay below 32767 per side: N samples are laid out as (N / 1024, 1024)
+
+
+def sample_points(image: np.ndarray, pixels: np.ndarray) -> np.ndarray:
+    """(N[, C]) bilinear samples of `image` (h, w[, C], at most 4 channels) at the pixel positions `pixels` (N, 2)
+    (x, y), in the image's dtype; beyond the image the nearest edge pixel's value (BORDER_REPLICATE)."""
+    image = np.asarray(image)
+    n = len(pixels)
+    if n == 0:
+        return np.zeros((0, *image.shape[2:]), image.dtype)
+    rows = -(-n // _POINT_COLUMNS)
+    grid = np.zeros((rows * _POINT_COLUMNS, 2), np.float32)
+    grid[:n] = pixels
+    sampled = cv2.remap(
+        image,
+        grid[:, 0].reshape(rows, _POINT_COLUMNS),
+        grid[:, 1].reshape(rows, _POINT_COLUMNS),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
+    return sampled.reshape(rows * _POINT_COLUMNS, *image.shape[2:])[:n]
+
+
 def backward_warp(image: np.ndarray, flow: np.ndarray, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """`image` (H', W'[, C]) brought onto the flow's source grid: out(x) = image(x + F(x)).
 

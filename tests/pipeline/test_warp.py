@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.warp import backward_warp, compose, forward_warp, invert_flow, weighted_mean
+from pipeline.warp import backward_warp, compose, forward_warp, invert_flow, sample_points, weighted_mean
 
 H, W = 120, 160
 
@@ -70,3 +70,29 @@ def test_weighted_mean_ignores_zero_weights() -> None:
 def test_bad_flow_shape() -> None:
     with pytest.raises(ValueError, match=r"\(H, W, 2\)"):
         backward_warp(texture(), np.zeros((H, W, 3), np.float32))
+
+
+def test_sample_points_is_bilinear_with_the_edge_replicated() -> None:
+    """More samples than one row of the remap layout (1024), a 3-channel float image and a 1-channel one, against
+    the bilinear formula with coordinates clamped to the image (BORDER_REPLICATE)."""
+    rng = np.random.default_rng(5)
+    image = rng.random((H, W, 3)).astype(np.float32)
+    pixels = np.column_stack([rng.uniform(-3, W + 2, 2500), rng.uniform(-3, H + 2, 2500)]).astype(np.float32)
+
+    def bilinear(values: np.ndarray) -> np.ndarray:
+        x0, y0 = np.floor(pixels[:, 0]).astype(int), np.floor(pixels[:, 1]).astype(int)
+        fx, fy = pixels[:, 0] - x0, pixels[:, 1] - y0
+        at = lambda dx, dy: values[np.clip(y0 + dy, 0, H - 1), np.clip(x0 + dx, 0, W - 1)]  # noqa: E731
+        wx, wy = (fx[:, None], fy[:, None]) if values.ndim == 3 else (fx, fy)
+        return (1 - wy) * ((1 - wx) * at(0, 0) + wx * at(1, 0)) + wy * ((1 - wx) * at(0, 1) + wx * at(1, 1))
+
+    sampled = sample_points(image, pixels)
+    assert sampled.shape == (2500, 3) and sampled.dtype == np.float32
+    # OpenCV's bilinear weights are fixed point (1/32 of a pixel): within 1/32 of the values' range of the formula
+    assert np.abs(sampled - bilinear(image)).max() < 1 / 32
+    grey = image[..., 0].copy()
+    assert sample_points(grey, pixels).shape == (2500,)
+    assert np.abs(sample_points(grey, pixels) - bilinear(grey)).max() < 1 / 32
+    at_centres = np.column_stack([np.arange(W, dtype=np.float32), np.full(W, 7.0, np.float32)])
+    assert np.array_equal(sample_points(image, at_centres), image[7])
+    assert sample_points(image, np.zeros((0, 2), np.float32)).shape == (0, 3)

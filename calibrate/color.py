@@ -6,13 +6,19 @@ per channel, in [0, 1] units. Between two cameras seeing the same (unsaturated) 
 per channel with g = g_ref / g_cam and o = o_ref - g * o_cam; `fit_gain_offset` estimates (g, o) by least squares over
 corresponding board squares, `apply_color_correction` applies them to 8-bit images.
 
-Sampling (`square_samples`): the board's layout (OpenCV's ChArUco image, `spec.opencv_board().generateImage`, inverted
-when `spec.inverted`) is mapped into the image by the homography from the detected corners. In OpenCV's layout the
+Sampling (`square_samples`): the board's layout (`board_layout`: drawn from the board's exact geometry, inverted when
+`spec.inverted`) is mapped into the image by the homography from the detected corners. In OpenCV's layout the
 squares without a marker are the dark ones (the top-left square is dark; the markers sit in the light squares). Every
 square contributes one sample of its own colour: the pixels of that colour in the square, eroded by `ERODE_PX` image
 pixels away from every colour edge (for a plain square its interior, for a marker square the ring around the marker
 and the marker's light cells). A square is sampled only if all of its neighbouring inner corners were detected (so
 nothing is extrapolated beyond the seen board).
+
+The layout is not OpenCV's `CharucoBoard.generateImage`: that fails an assertion (cv2.error ... roi) for some sizes
+(60, 130, 200, ... px per square, every 70, for the 9x6 35/26 mm calibration board; measured on OpenCV 5.1) because it
+takes every marker's side from its x scale and rounds each marker's origin and side separately, so where the marker
+zone's y scale is smaller than its x scale (its two ends are rounded independently) the last row's markers end one
+pixel below the zone. It also snaps every marker to whole pixels, up to a pixel off the printed geometry.
 
 Robust mean: the grouped (interpolated) median per channel of the 8-bit values. It is insensitive to stray edge pixels,
 continuous (not quantised to grey levels) and unaffected by clipping at 0 or 255 as long as fewer than half the pixels
@@ -47,21 +53,54 @@ class ColorCalibrationError(ConfigError):
 
 
 def square_colors(spec: BoardSpec) -> np.ndarray:
-    """(squares_y, squares_x) bool: True where the square is light (white) as printed (inversion applied)."""
-    size = 16
-    image = spec.opencv_board().generateImage(
-        (spec.squares_x * size, spec.squares_y * size), marginSize=0, borderBits=1
-    )
-    if spec.inverted:
-        image = 255 - image
-    # The corner pixel of a square is never part of its marker (the marker is centred and smaller than the square).
-    return image[1::size, 1::size] > 127
+    """(squares_y, squares_x) bool: True where the square is light (white) as printed (inversion applied).
+
+    The squares holding a marker are the light ones (OpenCV's layout)."""
+    light = np.zeros((spec.squares_y, spec.squares_x), bool)
+    for (column, row), _ in _marker_squares(spec).items():
+        light[row, column] = True
+    return ~light if spec.inverted else light
 
 
-def _layout_template(spec: BoardSpec, px_per_square: int) -> np.ndarray:
-    """(squares_y * s, squares_x * s) uint8 layout of the chessboard area as printed (0 dark, 255 light)."""
-    size = (spec.squares_x * px_per_square, spec.squares_y * px_per_square)
-    image = spec.opencv_board().generateImage(size, marginSize=0, borderBits=1)
+def _marker_squares(spec: BoardSpec) -> dict[tuple[int, int], int]:
+    """(column, row) of each square holding a marker -> the marker's id (from OpenCV's board geometry)."""
+    board = spec.opencv_board()
+    squares = {}
+    for marker_id, corners in zip(np.asarray(board.getIds()).ravel(), board.getObjPoints(), strict=True):
+        centre = np.asarray(corners, np.float64).reshape(4, 3)[:, :2].mean(axis=0)
+        column, row = (centre // spec.square_m).astype(int)
+        squares[(int(column), int(row))] = int(marker_id)
+    return squares
+
+
+def board_layout(spec: BoardSpec, px_per_square: int) -> np.ndarray:
+    """(squares_y * p, squares_x * p) uint8 layout of the chessboard area as printed (0 dark, 255 light), p pixels a
+    square; inversion applied. Every pixel has the colour of the board at its centre, board point
+    ((u + 0.5, v + 0.5) * square_m / p), from the exact geometry: markers of marker_m centred in their squares, each
+    of markerSize + 2 cells (a one-cell black border), as `calibrate.targets` prints them. Any p >= 1 works."""
+    p = int(px_per_square)
+    if p < 1:
+        raise ValueError(f"board_layout needs at least 1 pixel per square, got {px_per_square}")
+    dictionary = spec.opencv_board().getDictionary()
+    cells = dictionary.markerSize + 2
+    # table[row, column, cell_y, cell_x]: 255 light, 0 dark; cell index `cells` is the square outside its marker.
+    table = np.zeros((spec.squares_y, spec.squares_x, cells + 1, cells + 1), np.uint8)
+    for (column, row), marker_id in _marker_squares(spec).items():
+        table[row, column] = 255
+        table[row, column, :cells, :cells] = cv2.aruco.generateImageMarker(dictionary, marker_id, cells, borderBits=1)
+
+    def along(squares: int) -> tuple[np.ndarray, np.ndarray]:
+        """Per pixel along one axis: (square index, marker cell index or `cells` outside the marker)."""
+        centres = (np.arange(squares * p) + 0.5) / p  # pixel centres, in squares
+        square = np.floor(centres).astype(np.intp)
+        offset = ((centres - square) * spec.square_m - (spec.square_m - spec.marker_m) / 2) / spec.marker_m * cells
+        cell = np.floor(offset).astype(np.intp)
+        cell[(cell < 0) | (cell >= cells)] = cells
+        return square, cell
+
+    row, cell_y = along(spec.squares_y)
+    column, cell_x = along(spec.squares_x)
+    image = table[row[:, None], column[None, :], cell_y[:, None], cell_x[None, :]]
     return 255 - image if spec.inverted else image
 
 
@@ -134,7 +173,7 @@ def square_samples(
         np.linalg.norm(np.diff(board_xy, axis=0), axis=1) / spec.square_m, 1e-9
     )
     px_per_square = int(np.clip(np.ceil(np.median(spacing) * TEMPLATE_OVERSAMPLING), 16, 1024))
-    template = _layout_template(spec, px_per_square)
+    template = board_layout(spec, px_per_square)
     # Template pixel (u, v) has its centre at board (u + 0.5, v + 0.5) * square_m / px_per_square.
     template_xy = board_xy * (px_per_square / spec.square_m) - 0.5
     H, _ = cv2.findHomography(template_xy, detection.corners, 0)

@@ -4,19 +4,23 @@ from __future__ import annotations
 
 import json
 
+import cv2
 import numpy as np
 import pytest
 
 from calibrate.color import (
+    ERODE_PX,
     ColorCalibrationError,
     apply_color_correction,
+    board_layout,
     color_json,
     fit_gain_offset,
     square_colors,
     square_samples,
 )
-from calibrate.detect import detect_board
-from rig.boards import BoardSpec
+from calibrate.detect import BoardDetection, detect_board
+from rig.boards import CALIBRATION_BOARD, BoardSpec
+from sim.board import board_texture
 from sim.rig import build_sim_rig
 from tests.conftest import small_config
 
@@ -154,3 +158,111 @@ def test_color_json_is_the_calibration_entry(captured) -> None:
     assert entry["reference"] == REFERENCE and entry["model"] == "gain_offset"
     assert set(entry["cameras"]) == set(fit)
     assert all(len(c["gain_bgr"]) == 3 and len(c["offset_bgr"]) == 3 for c in entry["cameras"].values())
+
+
+# Boards for the layout sweep: the calibration board, the default, inverted, other dictionaries and odd/even sizes.
+LAYOUT_BOARDS = [
+    BoardSpec(**CALIBRATION_BOARD),
+    BoardSpec(),
+    BoardSpec(inverted=True),
+    BoardSpec(squares_x=5, squares_y=8, square_m=0.04, marker_m=0.03, dictionary="5x5_1000"),
+    BoardSpec(squares_x=11, squares_y=7, square_m=0.02, marker_m=0.015, dictionary="4x4_1000"),
+    BoardSpec(squares_x=6, squares_y=5, square_m=0.05, marker_m=0.037, dictionary="apriltag_25h9"),
+]
+
+
+def _opencv_layout(spec: BoardSpec, px_per_square: int) -> np.ndarray:
+    """OpenCV's drawing of the board sampled at the layout's pixel centres: generateImage at k times the size (the
+    first odd k for which it does not assert), its pixel k*u + (k-1)/2 centred on the layout's pixel u."""
+    board = spec.opencv_board()
+    for k in (1, 3, 5, 7):
+        size = (spec.squares_x * k * px_per_square, spec.squares_y * k * px_per_square)
+        try:
+            image = board.generateImage(size, marginSize=0, borderBits=1)[(k - 1) // 2 :: k, (k - 1) // 2 :: k]
+        except cv2.error:
+            continue
+        return 255 - image if spec.inverted else image
+    raise AssertionError(f"OpenCV draws {spec} at none of 1, 3, 5, 7 x {px_per_square} px per square")
+
+
+def _board_id(spec: BoardSpec) -> str:
+    return f"{spec.squares_x}x{spec.squares_y}-{spec.dictionary}{'-inverted' if spec.inverted else ''}"
+
+
+@pytest.mark.parametrize("spec", LAYOUT_BOARDS, ids=_board_id)
+def test_board_layout_agrees_with_opencv_at_every_size(spec: BoardSpec) -> None:
+    """Every size from 8 to 160 px per square and the calibration board's failing ones above: the layout differs from
+    OpenCV's drawing only within 2 px of one of its own colour edges. OpenCV rounds each marker's origin and side to
+    whole pixels (<= 0.5 px each) and resizes the marker's cells by nearest neighbour (<= 0.5 px a cell edge), so its
+    edges lie up to 1.5 px from the true ones; anything farther would be a wrong square, marker or cell."""
+    near_edge = np.ones((5, 5), np.uint8)
+    for px_per_square in [*range(8, 161), 200, 270, 340]:
+        layout = board_layout(spec, px_per_square)
+        assert layout.shape == (spec.squares_y * px_per_square, spec.squares_x * px_per_square)
+        assert layout.dtype == np.uint8 and set(np.unique(layout)) <= {0, 255}
+        edges = cv2.morphologyEx(layout, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
+        allowed = cv2.dilate(edges.astype(np.uint8), near_edge) > 0
+        wrong = (layout != _opencv_layout(spec, px_per_square)) & ~allowed
+        assert not wrong.any(), f"{px_per_square} px per square: {int(wrong.sum())} pixels off OpenCV's layout"
+
+
+def test_board_layout_is_the_exact_geometry() -> None:
+    """At 140 px per square the calibration board's edges fall on pixel edges (4 px/mm: 18 px margin around a 104 px
+    marker of 8 cells of 13 px), so the layout must equal the geometry pixel for pixel."""
+    spec = BoardSpec(**CALIBRATION_BOARD)
+    layout = board_layout(spec, 140)
+    dictionary = spec.opencv_board().getDictionary()
+    colors = square_colors(spec)
+    ids = iter(np.asarray(spec.opencv_board().getIds()).ravel())
+    for row in range(spec.squares_y):
+        for column in range(spec.squares_x):
+            square = layout[row * 140 : (row + 1) * 140, column * 140 : (column + 1) * 140]
+            if not colors[row, column]:
+                assert (square == 0).all(), (row, column)
+                continue
+            bits = cv2.aruco.generateImageMarker(dictionary, int(next(ids)), 8, borderBits=1)
+            expected = np.full((140, 140), 255, np.uint8)
+            expected[18:122, 18:122] = np.kron(bits, np.ones((13, 13), np.uint8))
+            np.testing.assert_array_equal(square, expected, err_msg=f"square ({row}, {column})")
+
+
+@pytest.mark.parametrize("template_px_per_square", [60, 130, 61, 129])
+def test_square_samples_on_the_calibration_board_at_every_scale(template_px_per_square: int) -> None:
+    """The calibration board (9x6, 35/26 mm) seen at (p - 0.5) / 3 image px per square, so that square_samples draws
+    its layout at p px per square: 60 and 130 are sizes at which OpenCV's generateImage asserts (the crash of
+    `rig calibrate solve` on the default sim calibration). The image is the sim's printed texture (OpenCV's drawing at
+    210 px per square) warped to that scale, noise-free: every square is sampled at the texture's exact levels."""
+    spec = BoardSpec(**CALIBRATION_BOARD)
+    texture_px_per_m = 6000.0
+    texture = np.rint(board_texture(spec, texture_px_per_m)[..., 0] * 255).astype(np.uint8)
+    image_px_per_m = (template_px_per_square - 0.5) / 3 / spec.square_m
+    origin = np.array([40.0, 30.0])  # image position of the board frame's origin
+    # image pixel (u, v) -> board (u, v) - origin) / image_px_per_m -> texture pixel (board + margin) * 6000 - 0.5
+    scale = texture_px_per_m / image_px_per_m
+    shift = (spec.margin_m - origin / image_px_per_m) * texture_px_per_m - 0.5
+    to_texture = np.array([[scale, 0, shift[0]], [0, scale, shift[1]]])
+    width = int(origin[0] * 2 + spec.size_m[0] * image_px_per_m)
+    height = int(origin[1] * 2 + spec.size_m[1] * image_px_per_m)
+    gray = cv2.warpAffine(
+        texture, to_texture, (width, height), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderValue=255
+    )
+    image = cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR)
+    board_xy = spec.chessboard_corners()[:, :2]
+    ids = np.arange(len(board_xy), dtype=np.int32)
+    detection = BoardDetection(ids, origin + board_xy * image_px_per_m, 0, False, (width, height))
+
+    black, white = square_samples(image, detection, spec, "r0c0")
+
+    black_level, white_level = np.rint(0.04 * 255), np.rint(0.9 * 255)  # the texture's albedo, 8-bit
+    black_level, white_level = np.rint(0.04 * 255), np.rint(0.9 * 255)  # the texture's albedo, 8-bit
+    assert np.isfinite(black).all()  # every dark square sampled (all corners "detected")
+    np.testing.assert_allclose(black * 255, black_level, atol=0.5)
+    # A light square's pure pixels are the ring around its marker (4.5 mm) and the marker's light cells (3.25 mm),
+    # eroded by ERODE_PX from both edges: at ~20 px per square (2.6 px ring, 1.9 px cells) nothing is left, so no light
+    # square can be sampled; at ~43 px per square (5.6 px ring) every one is.
+    ring_px = (spec.square_m - spec.marker_m) / 2 * image_px_per_m
+    if ring_px > 2 * ERODE_PX + 1:
+        assert np.isfinite(white).all()
+        np.testing.assert_allclose(white * 255, white_level, atol=0.5)
+    else:
+        assert np.isnan(white).all()

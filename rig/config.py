@@ -72,9 +72,21 @@ class TurntableSection(_Strict):
     enabled: bool = True
     port: str = "sim://"  # a serial device (/dev/ttyUSB0), a pyserial URL, or sim:// for the simulated table
     baudrate: int = Field(115200, gt=0)
-    axis: str = "A"
+    # The rotary axis's letter on the GRBL controller, or auto: A when it reports four or more axes, else X (stock
+    # GRBL 1.1 has X, Y, Z only; an A word there is error:20).
+    axis: str = "auto"
     tolerance_deg: float = Field(0.05, gt=0)
     move_timeout_s: float = Field(60.0, gt=0)
+
+    @field_validator("axis")
+    @classmethod
+    def _axis(cls, value: str) -> str:
+        text = value.strip()
+        if text.lower() == "auto":
+            return "auto"
+        if len(text) != 1 or text.upper() not in "XYZABC":
+            raise ValueError(f"{value!r} is not a GRBL axis: use auto or one of X, Y, Z, A, B, C")
+        return text.upper()
 
 
 class SimTiming(_Strict):
@@ -155,6 +167,22 @@ class RigConfig(_Strict):
         if override is not None:
             settings.update({k: v for k, v in override.model_dump().items() if v is not None})
         return settings
+
+    def rig_info(self) -> dict[str, Any]:
+        """The rig as a capture's manifest records it (`rig`): name, grid, config file, views, image size, turntable,
+        and how the cameras are synchronized."""
+        return {
+            "name": self.rig.name,
+            "backend": self.rig.backend,
+            "rows": self.rig.rows,
+            "cols": self.rig.cols,
+            "config": self.source,
+            "views": [str(v) for v in self.views],
+            "image_size": [self.cameras.width, self.cameras.height],
+            "turntable_enabled": self.turntable.enabled,
+            "move_timeout_s": self.turntable.move_timeout_s,
+            "sync": "simulated synchronous trigger" if self.rig.backend == "sim" else "software trigger",
+        }
 
     def with_updates(self, **sections: dict[str, Any]) -> RigConfig:
         """A copy with some keys of some sections replaced, validated again (e.g. with_updates(sim={"seed": 3}))."""

@@ -3,8 +3,9 @@
 The host sends ASCII lines ending in a newline, each answered by exactly one `ok` or `error:N` (in order), and
 single-byte realtime commands (`?` status, `!` feed hold, `~` resume, 0x18 soft reset) that are never answered with
 `ok`. GRBL pushes, at any time: status reports `<Idle|MPos:...|...>` (only after `?`), `ALARM:N`, `[MSG:...]` and
-other `[...]` feedback, `$N=value` settings, and the welcome banner `Grbl 1.1h ['$' for help]` after every reset.
-Reference: the GRBL 1.1 interface document (gnea/grbl doc/markdown/interface.md and doc/csv/*.csv).
+other `[...]` feedback, `$N=value` settings, and the welcome banner `Grbl 1.1h ['$' for help]` after every reset
+(grblHAL: `GrblHAL 1.1f ['$' or '$HELP' for help]`).
+Reference: the GRBL 1.1 interface document (third_party/grbl-1.1h/doc/markdown/interface.md and doc/csv/*.csv).
 """
 
 from __future__ import annotations
@@ -132,9 +133,11 @@ class Feedback:
 
 @dataclass(frozen=True)
 class Banner:
-    """`Grbl 1.1h ['$' for help]`: GRBL has (re)initialised; the parser state is back to its defaults."""
+    """`Grbl 1.1h ['$' for help]` (or grblHAL's `GrblHAL 1.1f ['$' or '$HELP' for help]`): the controller has
+    (re)initialised; the parser state is back to its defaults."""
 
     version: str
+    flavour: str = "Grbl"  # "Grbl" or "GrblHAL"
 
 
 @dataclass(frozen=True)
@@ -199,7 +202,7 @@ class Unparsed:
 
 Reply = Ok | Error | Alarm | Message | Feedback | Banner | Setting | StartupLine | StatusReport | Unparsed
 
-_BANNER = re.compile(r"^Grbl (\d+\.\d+[a-z]?)\s+\['\$' for help\]$")
+_BANNER = re.compile(r"^(Grbl|GrblHAL) (\d+\.\d+[a-z]?)\s+\['\$' (?:or '\$HELP' )?for help\]$")
 _ERROR = re.compile(r"^error:(\d+)$")
 _ALARM = re.compile(r"^ALARM:(\d+)$")
 _FEEDBACK = re.compile(r"^\[([A-Za-z0-9.]+):(.*)\]$")
@@ -232,7 +235,7 @@ def parse_line(line: str | bytes) -> Reply:
         kind, body = match.groups()
         return Message(body) if kind == "MSG" else Feedback(kind, body)
     if match := _BANNER.match(text):
-        return Banner(match.group(1))
+        return Banner(match.group(2), match.group(1))
     if match := _SETTING.match(text):
         return Setting(int(match.group(1)), match.group(2))
     if match := _STARTUP.match(text):
@@ -331,8 +334,44 @@ def format_number(value: float) -> str:
 
 
 def move_command(axis: str, degrees: float) -> str:
-    """An absolute rapid move of one axis: `G90 G0 A<deg>` (the rotary axis is configured in steps per degree)."""
-    return f"G90 G0 {axis.strip().upper()}{format_number(degrees)}"
+    """An absolute rapid move of one axis: `G21 G90 G0 X<deg>`. The rotary axis is configured in steps per degree,
+    which GRBL calls millimetres: G21 makes sure a G20 (inches) left by another program does not scale it by 25.4."""
+    return f"G21 G90 G0 {axis.strip().upper()}{format_number(degrees)}"
+
+
+def set_work_zero_command(axis: str) -> str:
+    """`G10 L20 P1 X0`: make the current position 0 of the G54 work coordinates (kept in GRBL's EEPROM)."""
+    return f"G10 L20 P1 {axis.strip().upper()}0"
+
+
+def parse_settings(replies: list[Reply]) -> dict[int, str]:
+    """The `$N=value` lines of a `$$` dump -> {N: value}."""
+    return {reply.number: reply.value for reply in replies if isinstance(reply, Setting)}
+
+
+WORK_SYSTEMS = ("G54", "G55", "G56", "G57", "G58", "G59")
+
+
+def parse_parameters(replies: list[Reply]) -> dict[str, tuple[float, ...]]:
+    """The `[G54:0.000,0.000,0.000]` ... `[G92:...]`, `[TLO:0.000]` lines of a `$#` dump -> {"G54": (x, y, z),
+    ...}. The probe line `[PRB:x,y,z:1]` keeps its position only."""
+    parameters: dict[str, tuple[float, ...]] = {}
+    for reply in replies:
+        if isinstance(reply, Feedback) and reply.kind in (*WORK_SYSTEMS, "G28", "G30", "G92", "TLO", "PRB"):
+            vector = _vector(reply.text.split(":", 1)[0])
+            if vector is not None:
+                parameters[reply.kind] = vector
+    return parameters
+
+
+def active_work_system(replies: list[Reply]) -> str:
+    """The active work coordinate system (G54..G59) from a `$G` reply's `[GC:...]` line; G54 if it names none."""
+    for reply in replies:
+        if isinstance(reply, Feedback) and reply.kind == "GC":
+            for word in reply.text.split():
+                if word in WORK_SYSTEMS:
+                    return word
+    return "G54"
 
 
 def dwell_command(seconds: float = 0.001) -> str:
@@ -347,3 +386,4 @@ UNLOCK = "$X"
 BUILD_INFO = "$I"
 PARSER_STATE = "$G"
 SETTINGS = "$$"
+PARAMETERS = "$#"

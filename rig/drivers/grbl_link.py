@@ -80,7 +80,9 @@ class GrblLink:
         self.homed = False
         self.held = False
         self.version = ""
-        self._line = LineLink(port, baudrate, self._on_line, self._on_lost, what="turntable")
+        self.flavour = "Grbl"
+        self.banner_seen = False  # connect() saw the banner: the board reset when the port opened
+        self._line = LineLink(port, baudrate, self._on_line, self._on_lost, what="turntable", keep_dtr=True)
 
     @property
     def serial(self) -> Any:
@@ -103,15 +105,17 @@ class GrblLink:
 
     def connect(self, axis: str) -> grbl.StatusReport:
         """Wait for the banner (or, from a controller that does not reset on open, a status report) and check it is
-        GRBL 1.1 with `axis`; returns the first status report. DeviceError naming the port otherwise."""
+        GRBL 1.1 with `axis` ("auto": A when the controller reports four or more axes, else X, which every GRBL has;
+        `axis_index` is set to it); returns the first status report. DeviceError naming the port otherwise."""
         with self.cond:
             self.cond.wait_for(lambda: self._resets > 0 or self.lost is not None, self.banner_timeout_s)
             self.raise_if_lost()
             banner = self._resets > 0
+            self.banner_seen = banner
         if banner and not self.version.startswith("1."):
             raise DeviceError(
-                f"turntable port {self.port!r}: GRBL {self.version} is not supported; flash GRBL 1.1 (its status "
-                "report format is the one this driver reads)"
+                f"turntable port {self.port!r}: {self.flavour} {self.version} is not supported; flash GRBL 1.1 (its "
+                "status report format is the one this driver reads)"
             )
         try:
             report = self.query_status(self.command_timeout_s)
@@ -126,14 +130,31 @@ class GrblLink:
                 f"Check that it is the turntable's port (ls /dev/serial/by-id/), the baud rate (turntable.baudrate "
                 f"= {self.serial.baudrate}) and that the controller runs GRBL 1.1"
             ) from None
-        if len(report.machine_position()) <= self.axis_index:
-            axes = grbl.AXES[: len(report.machine_position())]
+        count = len(report.machine_position())
+        if axis.strip().lower() == "auto":
+            self.axis_index = grbl.AXES.index("A" if count >= 4 else "X")
+        if count <= self.axis_index:
+            axes = grbl.AXES[:count]
             raise ConfigError(
                 f"turntable.axis = {axis!r}, but the controller on {self.port} reports only the axes {axes} "
                 f"(status {report.raw}); set turntable.axis to the rotary axis or flash a build with that axis"
             )
-        log.info("turntable on %s: Grbl %s, %s", self.port, self.version or "?", report.raw)
+        log.info("turntable on %s: %s %s, %s", self.port, self.flavour, self.version or "?", report.raw)
         return report
+
+    @property
+    def axis(self) -> str:
+        return grbl.AXES[self.axis_index]
+
+    @property
+    def wco(self) -> tuple[float, ...] | None:
+        """The last known work coordinate offset (MPos - WPos); None until a report or `$#` gave one."""
+        return self._wco
+
+    def set_wco(self, wco: tuple[float, ...]) -> None:
+        """The work coordinate offset (MPos - WPos) as read from `$#`, until a report brings its own `WCO:`."""
+        with self.cond:
+            self._wco = wco
 
     # --- the reader thread --------------------------------------------------------------------------------------------
     def _on_line(self, raw: bytes, _stamp_ns: int) -> None:
@@ -163,7 +184,7 @@ class GrblLink:
                 elif reply.text == grbl.MSG_UNLOCK:
                     self.homed = False
             elif isinstance(reply, grbl.Banner):
-                self.version = reply.version
+                self.version, self.flavour = reply.version, reply.flavour
                 self._resets += 1
                 self.critical = False
                 self._wco = None

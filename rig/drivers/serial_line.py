@@ -22,13 +22,16 @@ _READ_TIMEOUT_S = 0.02
 _SAMPLE_BYTES = 120
 
 
-def open_serial(url: str, baudrate: int, what: str) -> Any:
+def open_serial(url: str, baudrate: int, what: str, *, keep_dtr: bool = False) -> Any:
     """Open `url` (a device path such as /dev/ttyUSB0, or a pyserial URL such as loop:// or grbl-emu://) at
-    `baudrate`, 8N1. ConfigError for an unknown URL scheme, DeviceError (with what to do) when it cannot be opened."""
+    `baudrate`, 8N1, exclusively (a second program opening the port would reset an Arduino mid-move: it gets "busy").
+    `keep_dtr`: clear the terminal's HUPCL flag, so that DTR stays up when the port is closed and the next open does
+    not reset a board that resets on DTR (an Uno); the first open after plugging in still does.
+    ConfigError for an unknown URL scheme, DeviceError (with what to do) when it cannot be opened."""
     import serial
 
     try:
-        return serial.serial_for_url(url, baudrate=baudrate, timeout=_READ_TIMEOUT_S, write_timeout=2.0)
+        port = serial.serial_for_url(url, baudrate=baudrate, timeout=_READ_TIMEOUT_S, write_timeout=2.0, exclusive=True)
     except ValueError as exc:
         raise ConfigError(f"{what} port {url!r}: {exc}; use a device path (/dev/ttyUSB0) or a pyserial URL") from None
     except serial.SerialException as exc:
@@ -37,11 +40,30 @@ def open_serial(url: str, baudrate: int, what: str) -> Any:
             hint = "is it plugged in and powered? `ls /dev/serial/by-id/` lists the serial devices"
         elif "Permission denied" in text or "Errno 13" in text:
             hint = "add your user to the dialout group (sudo usermod -aG dialout $USER, then log in again)"
-        elif "busy" in text.lower() or "Errno 16" in text:
-            hint = "another program has the port open; close it"
+        elif "busy" in text.lower() or "Errno 16" in text or "exclusively lock" in text or "Errno 11" in text:
+            hint = "another program (another rig command, the rig daemon, a terminal) has the port open; close it"
         else:
             hint = "check the port name and the cable"
         raise DeviceError(f"{what} port {url!r} could not be opened ({text}); {hint}") from None
+    if keep_dtr:
+        _clear_hupcl(port)
+    return port
+
+
+def _clear_hupcl(port: Any) -> None:
+    """Clear HUPCL on a real terminal device (a no-op for URL handlers, which have no file descriptor)."""
+    fd = getattr(port, "fd", None)
+    if not isinstance(fd, int):
+        return
+    import termios
+
+    try:
+        attributes = termios.tcgetattr(fd)
+        if attributes[2] & termios.HUPCL:
+            attributes[2] &= ~termios.HUPCL
+            termios.tcsetattr(fd, termios.TCSANOW, attributes)
+    except termios.error as exc:
+        log.debug("clearing HUPCL on fd %d failed: %s", fd, exc)
 
 
 class LineLink:
@@ -55,10 +77,11 @@ class LineLink:
         on_line: Callable[[bytes, int], None],
         on_lost: Callable[[Exception], None],
         what: str = "serial",
+        keep_dtr: bool = False,
     ):
         self.url = url
         self.what = what
-        self.serial = open_serial(url, baudrate, what)
+        self.serial = open_serial(url, baudrate, what, keep_dtr=keep_dtr)
         self._on_line = on_line
         self._on_lost = on_lost
         self._write_lock = threading.Lock()

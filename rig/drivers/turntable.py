@@ -1,8 +1,16 @@
 """The turntable on a GRBL 1.1 controller (implements rig.protocols.Turntable) over pyserial.
 
 Connecting waits for GRBL's banner (the board resets when the port opens) or, from a controller that does not reset,
-an answer to `?`; anything else is "not a GRBL device". The table moves only once `$H` has homed it in this session.
-A move is `G90 G0 <axis><deg>` then `G4 P0.001`: the first `ok` only means queued, the dwell's `ok` comes once the
+an answer to `?`; anything else is "not a GRBL device". It then reads the settings (`$$`) and the work offsets
+(`$#`). The port is opened exclusively and with HUPCL cleared, so DTR stays up between commands: an Uno resets on the
+first open only, and a later command finds it as the last one left it. The table moves only once it is homed: by `$H`
+in this session, or, on a board that did not reset when the port opened, when GRBL is Idle with homing enabled
+(`$22=1`: after any reset GRBL is locked in Alarm until it is homed, so Idle means homed, or unlocked on purpose with
+`$X`). After `$H` the driver makes the homed position 0 of the work coordinates (`G10 L20 P1 X0`, kept in GRBL's
+EEPROM; GRBL itself leaves MPos at -$27, the pull-off). With soft limits (`$20=1`) a target outside GRBL's machine
+travel, and with hard limits (`$21=1`) a move whose path passes the home switch again, are refused before anything is
+sent (GRBL would raise ALARM:2 / ALARM:1): `rig turntable setup` gives the settings a rotary table needs.
+A move is `G21 G90 G0 <axis><deg>` then `G4 P0.001`: the first `ok` only means queued, the dwell's `ok` comes once the
 motion has finished, and the driver then polls `?` (at most 5 Hz) until the controller is Idle with the axis within
 `tolerance_deg` of the target. Every line waits for its `ok`/`error:N`, every wait has a timeout, `ALARM:N` and
 `[MSG:Reset to continue]` become TurntableAlarm with how to recover. `hold()` (`!`) and `resume()` (`~`) pause and
@@ -20,6 +28,7 @@ from typing import Any
 
 from rig.drivers import grbl
 from rig.drivers.grbl_link import MIN_POLL_INTERVAL_S, ControllerReset, GrblLink
+from rig.drivers.grbl_setup import SetupCheck, check_rotary_settings
 from rig.errors import CaptureAborted, ConfigError, DeviceError, DeviceTimeout, RigError, TurntableAlarm
 from rig.protocols import Status
 
@@ -30,6 +39,7 @@ class GrblTurntable:
     """The rotary stage on a GRBL controller, in degrees (the axis configured so that one unit is one degree).
 
     port: a device (/dev/ttyUSB0, /dev/serial/by-id/...) or a pyserial URL (grbl-emu://, socket://host:port, ...).
+    axis: the rotary axis's letter, or "auto": A on a controller that reports four or more axes, else X.
     The constructor connects (DeviceError naming the port when it is not a GRBL 1.1 controller); close() releases.
     """
 
@@ -38,7 +48,7 @@ class GrblTurntable:
         port: str,
         *,
         baudrate: int = 115200,
-        axis: str = "A",
+        axis: str = "auto",
         tolerance_deg: float = 0.05,
         move_timeout_s: float = 60.0,
         command_timeout_s: float = 2.0,
@@ -46,12 +56,13 @@ class GrblTurntable:
         poll_interval_s: float = MIN_POLL_INTERVAL_S,
         stop_timeout_s: float = 5.0,
     ):
+        auto = axis.strip().lower() == "auto"
         try:
-            axis_index = grbl.axis_index(axis)
+            axis_index = 0 if auto else grbl.axis_index(axis)
         except ValueError as exc:
-            raise ConfigError(f"turntable.axis: {exc}") from None
+            raise ConfigError(f"turntable.axis: {exc} (or auto)") from None
         self.port = port
-        self.axis = axis.strip().upper()
+        self.axis = "auto" if auto else axis.strip().upper()
         self.tolerance_deg = tolerance_deg
         self.move_timeout_s = move_timeout_s
         self.command_timeout_s = command_timeout_s
@@ -69,8 +80,15 @@ class GrblTurntable:
             poll_interval_s=poll_interval_s,
         )
         self._cond = self._link.cond
+        self.settings: dict[int, str] = {}
         try:
-            self._link.connect(self.axis)
+            report = self._link.connect(self.axis)
+            self.axis = self._link.axis
+            self.settings = self._read_settings()
+            self._read_offsets()
+            if not self._link.banner_seen and report.state == "Idle" and self.settings.get(22) == "1":
+                # No reset on this open, homing enabled, and Idle: GRBL is homed (or was unlocked with $X on purpose).
+                self._link.homed = True
         except BaseException:
             self._link.close()
             raise
@@ -85,6 +103,81 @@ class GrblTurntable:
             tolerance_deg=section.tolerance_deg,
             move_timeout_s=section.move_timeout_s,
         )
+
+    # --- settings and offsets ----------------------------------------------------------------------------------
+    def _read_settings(self) -> dict[int, str]:
+        """`$$` -> {N: value}; {} when GRBL refuses it (error:8: only while it is moving)."""
+        try:
+            return grbl.parse_settings(self._link.command(grbl.SETTINGS, self.command_timeout_s))
+        except DeviceError as exc:
+            if "error:8" not in str(exc):
+                raise
+            log.warning("turntable on %s: settings not readable now: %s", self.port, exc)
+            return {}
+
+    def _read_offsets(self) -> dict[str, tuple[float, ...]]:
+        """`$G` and `$#`: the active work system's offset plus G92's, given to the link as the WCO."""
+        system = grbl.active_work_system(self._link.command(grbl.PARSER_STATE, self.command_timeout_s))
+        parameters = grbl.parse_parameters(self._link.command(grbl.PARAMETERS, self.command_timeout_s))
+        if system in parameters:
+            g92 = parameters.get("G92", (0.0,) * len(parameters[system]))
+            wco = [a + b for a, b in zip(parameters[system], g92, strict=False)]
+            if len(wco) > 2 and "TLO" in parameters:
+                wco[2] += parameters["TLO"][0]  # GRBL's tool length offset applies to Z
+            self._link.set_wco(tuple(wco))
+        parameters["active"] = (float(grbl.WORK_SYSTEMS.index(system) + 1),)
+        return parameters
+
+    def check_setup(self, steps_per_degree: float | None = None) -> SetupCheck:
+        """The board's `$$` settings checked for a rotary table on this axis (rig turntable setup)."""
+        self.settings = self._read_settings() or self.settings
+        return check_rotary_settings(self.settings, self.axis, steps_per_degree=steps_per_degree)
+
+    def write_settings(self, lines: list[str]) -> dict[int, str]:
+        """Send `$N=value` lines (GRBL stores each in EEPROM; only while Idle or in Alarm), then read the settings
+        back. DeviceError naming the line GRBL rejected."""
+        for line in lines:
+            if not line.startswith("$") or "=" not in line:
+                raise ConfigError(f"{line!r} is not a GRBL setting line ($N=value)")
+            self._link.command(line, self.command_timeout_s)
+        self.settings = self._read_settings()
+        return self.settings
+
+    def _limit_refusal(self, target: float) -> RigError | None:
+        """Why GRBL would alarm on a move to `target` with this board's limits (None: it would not)."""
+        index = self._link.axis_index
+        settings = self.settings
+        with self._cond:
+            wco = self._link.wco
+            report = self._link.report
+        offset = wco[index] if wco is not None and len(wco) > index else 0.0
+        try:
+            travel = abs(float(settings.get(130 + index, "nan")))
+            pull_off = float(settings.get(27, "nan"))
+            homing_negative = bool(int(settings.get(23, "0")) & (1 << min(index, 7)))
+        except ValueError:
+            return None
+        setup = "run rig turntable setup to see the settings a rotary table needs"
+        if settings.get(20) == "1" and math.isfinite(travel):
+            low, high = -travel - offset, 0.0 - offset  # GRBL's machine travel [-$13x, 0] in work coordinates
+            if not low - 1e-6 <= target <= high + 1e-6:
+                return ConfigError(
+                    f"turntable on {self.port}: {target:g} deg is outside GRBL's soft limits on this board "
+                    f"($20=1: machine travel -${130 + index}..0, which is {low:.3f}..{high:.3f} deg here); GRBL would "
+                    f"stop with ALARM:2. A rotary table needs soft limits off ($20=0): {setup}"
+                )
+        if settings.get(21) == "1" and report is not None and math.isfinite(travel) and math.isfinite(pull_off):
+            here = self._link.axis_position(report)
+            switch = (-travel if homing_negative else 0.0) - offset  # where homing found the switch, work coordinates
+            low, high = min(here, target), max(here, target)
+            k = math.ceil((low - switch) / 360.0)
+            if switch + 360.0 * k <= high:
+                return ConfigError(
+                    f"turntable on {self.port}: the move from {here:.3f} to {target:g} deg passes the home switch "
+                    f"(at {switch + 360.0 * k:.3f} deg) with hard limits on ($21=1); GRBL would stop with ALARM:1. A "
+                    f"table with one switch needs hard limits off ($21=0): {setup}"
+                )
+        return None
 
     # --- rig.protocols.Turntable -------------------------------------------------------------------------------
     @property
@@ -136,7 +229,7 @@ class GrblTurntable:
                 "grbl_state": None if report is None else report.raw[1:].split("|", 1)[0],
                 "port": self.port,
                 "axis": self.axis,
-                "firmware": f"Grbl {self._link.version}" if self._link.version else None,
+                "firmware": f"{self._link.flavour} {self._link.version}" if self._link.version else None,
                 "alarm": None
                 if self._link.alarm is None
                 else f"ALARM:{self._link.alarm.code} ({self._link.alarm.text})",
@@ -155,7 +248,7 @@ class GrblTurntable:
         target = float(value)
         if not math.isfinite(target):
             return _failed(ConfigError(f"turntable target {value!r} is not a finite angle"))
-        refusal = self._refusal()
+        refusal = self._refusal() or self._limit_refusal(target)
         if refusal is not None:
             return _failed(refusal)
         status = Status(f"turntable move to {target:g} deg", on_cancel=self.stop)
@@ -306,10 +399,29 @@ class GrblTurntable:
             with self._cond:
                 self._homing = False
         with self._cond:
-            self._link.homed, self._link.alarm = True, None
+            self._link.alarm = None
+        self._zero_at_home()
+        with self._cond:
+            self._link.homed = True
         self._link.forget_report()
         report = self._link.query_status(self.command_timeout_s)
         status.set_finished(self._link.axis_position(report))
+
+    def _zero_at_home(self) -> None:
+        """Make the homed position 0 deg of the work coordinates. GRBL leaves MPos at -$27 (the pull-off) after homing
+        (0 only in a HOMING_FORCE_SET_ORIGIN build); the G54 offset is kept in EEPROM, so this writes only when the
+        offset is not already right (the first homing of a board, or after someone changed it)."""
+        parameters = self._read_offsets()
+        self._link.forget_report()
+        report = self._link.query_status(self.command_timeout_s)
+        if abs(self._link.axis_position(report)) <= 0.0005:
+            return
+        index = self._link.axis_index
+        if any(abs(v) > 0 for v in parameters.get("G92", ())) and len(parameters["G92"]) > index:
+            self._link.command("G92.1", self.command_timeout_s)  # a G92 offset would hide the work zero
+        system = int(parameters["active"][0])
+        self._link.command(f"G10 L20 P{system} {self.axis}0", self.command_timeout_s)
+        self._read_offsets()
 
     def _move_worker(self, status: Status, target: float) -> None:
         refusal = self._refusal()
@@ -317,6 +429,9 @@ class GrblTurntable:
             raise refusal
         started = time.monotonic()
         during = f"the move to {target:g} deg"
+        refusal = self._limit_refusal(target)
+        if refusal is not None:
+            raise refusal
         self._link.command(grbl.move_command(self.axis, target), self.command_timeout_s, during=during)  # ok: queued
         self._link.command(grbl.dwell_command(), self.move_timeout_s, pausable=True, during=during)  # ok: arrived
         idle_off_target = 0

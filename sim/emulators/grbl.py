@@ -2,7 +2,10 @@
 
 It behaves as GRBL 1.1h does on an Arduino with homing enabled ($22=1): the welcome banner on open (the board resets
 when the port opens) and after a soft reset, starting in Alarm with `[MSG:'$H'|'$X' to unlock]`; `$H` homes (its `ok`
-comes when homing is done), `$X` unlocks; G-code is locked (error:9) in Alarm; `ok` for a motion means queued (a
+comes when homing is done; the axis is then at MPos = -pull-off, $27, as on the firmware), `$X` unlocks; work
+coordinates as GRBL keeps them: G54..G59 (set by `G10 L2/L20`, kept across resets like GRBL's EEPROM) plus G92 (`G92`,
+`G92.1`; cleared by a reset), shown by `$#` and as `WCO:` in the reports (the first after a reset or a change, then
+every 10th); G-code is locked (error:9) in Alarm; `ok` for a motion means queued (a
 16-block planner), moves run at a finite speed with positions quantised to whole steps; `G4 P<s>` answers only after
 every queued motion has finished; `?` reports `<State|MPos:...|FS:...>` (WCO every 10th report); `!` holds (Hold:1
 while decelerating, then Hold:0), `~` resumes; 0x18 resets (ALARM:3 when it interrupts motion, position kept when
@@ -14,12 +17,13 @@ URL options (all optional):
     axes=XYZA            axes in the position reports          axis=A      the rotary axis the faults refer to
     speed=360            rapid rate, degrees (units) per second steps=53.333 steps per degree ($103)
     home_s=0.1           homing duration                        hold_s=0.05 feed-hold deceleration time
+    pulloff=1            homing pull-off ($27): MPos after $H
     boot_s=0             bootloader delay before the banner     reset_on_open=1  0: no banner on open (no DTR reset)
     homing=1             0: homing disabled ($22=0, $H gives error:5; starts Idle)
     baud=115200          the controller's baud rate (another host rate turns the line into noise)
     mute=1               not a GRBL at all: never answers
 Fault injection (each fires once; LINE is a 1-based line count or a prefix such as G4):
-    alarm_at=DEG         hard limit (ALARM:1) when a move of the axis crosses DEG
+    alarm_at=DEG         hard limit (ALARM:1) when a move of the axis crosses DEG (work coordinates)
     lose_ok=LINE         the ok (or error) for that line is never sent
     garble=LINE          the reply to that line arrives as noise
     garble_status=N      the N-th status report arrives as noise
@@ -51,8 +55,8 @@ UNLOCK_MESSAGE = b"[MSG:'$H'|'$X' to unlock]\r\n"
 PLANNER_BLOCKS = 16
 LINE_LIMIT = 80
 OPTIONS = (
-    "axes, axis, speed, steps, home_s, hold_s, boot_s, reset_on_open, homing, baud, mute, seed, alarm_at, lose_ok, "
-    "garble, garble_status, vanish, vanish_after_s"
+    "axes, axis, speed, steps, home_s, hold_s, pulloff, boot_s, reset_on_open, homing, baud, mute, seed, alarm_at, "
+    "lose_ok, garble, garble_status, vanish, vanish_after_s"
 )
 
 
@@ -92,6 +96,7 @@ class GrblEmulator(EmulatedDevice):
         steps: float = 200 * 16 * 6 / 360,  # 1.8 deg motor, 1/16 microsteps, 6:1 belt: 53.3 steps per table degree
         home_s: float = 0.1,
         hold_s: float = 0.05,
+        pulloff: float = 1.0,
         boot_s: float = 0.0,
         reset_on_open: bool = True,
         homing: bool = True,
@@ -114,6 +119,7 @@ class GrblEmulator(EmulatedDevice):
         self.axis = self.axes.index(axis.upper())
         self.speed, self.steps_per_unit = speed, steps
         self.home_s, self.hold_s, self.boot_s = home_s, hold_s, boot_s
+        self.pulloff = pulloff
         self.reset_on_open, self.homing_enabled, self.mute = reset_on_open, homing, mute
         self.baudrate = baudrate
         self.alarm_at = alarm_at
@@ -132,12 +138,17 @@ class GrblEmulator(EmulatedDevice):
         self.absolute = True  # G90 (G91: relative)
         self.motion_mode = 0.0  # G0 (G1: feed motion)
         self.feed: float | None = None
+        self.work_offsets = [[0.0] * len(self.axes) for _ in range(6)]  # G54..G59, units (EEPROM: survive resets)
+        self.g92 = [0.0] * len(self.axes)
+        self.work_system = 0  # G54
+        self._wco_due = True  # the next report carries WCO (after a reset or an offset change)
         self._segment: _Segment | None = None
         self._hold_end = 0.0
         self._hold_stop = 0.0  # fraction where a hold comes to rest
         self._planner: deque[tuple[list[int], float]] = deque()
         self._blocked: tuple[str, float, _Reply] | None = None  # ("sync"|"dwell"|"home"|"planner", value, reply)
         self._blocked_target: tuple[list[int], float] | None = None
+        self._blocked_block: Any = None  # the G10/G92 block waiting for the motion to finish
         self._rx = bytearray()
         self._lines: deque[str] = deque()
         self._booted_at = 0.0
@@ -250,7 +261,7 @@ class GrblEmulator(EmulatedDevice):
         if self.alarm_at is None or self._segment is None:
             return None
         a, b = self._segment.start[self.axis], self._segment.end[self.axis]
-        limit = self.alarm_at * self.steps_per_unit
+        limit = (self.alarm_at + self._wco()[self.axis]) * self.steps_per_unit
         if a == b or not min(a, b) <= limit <= max(a, b) or limit == a:
             return None
         return (limit - a) / (b - a)
@@ -280,7 +291,7 @@ class GrblEmulator(EmulatedDevice):
         if self.state == "Home" and self._blocked is not None and now >= self._blocked[1]:
             reply = self._blocked[2]
             self._blocked = None
-            self.position = [0] * len(self.axes)
+            self.position[self.axis] = round(-self.pulloff * self.steps_per_unit)  # MPos = -$27, GRBL's homed spot
             self.state = "Idle"
             self._reply("ok", reply)
             return True
@@ -307,6 +318,11 @@ class GrblEmulator(EmulatedDevice):
             kind, value, reply = self._blocked
             if kind == "sync" and self._segment is None and not self._planner and self.state == "Idle":
                 self._blocked = ("dwell", now + value, reply)
+                return True
+            if kind == "offset" and self._segment is None and not self._planner and self.state == "Idle":
+                self._blocked = None
+                self._apply_offsets(self._blocked_block)
+                self._reply("ok", reply)
                 return True
             if kind == "dwell" and now >= value:
                 self._blocked = None
@@ -347,10 +363,15 @@ class GrblEmulator(EmulatedDevice):
         position = ",".join(f"{s / self.steps_per_unit:.3f}" for s in steps)
         feed = self.speed * 60 if self.state == "Run" else 0.0
         text = f"<{state}|MPos:{position}|FS:{feed:.0f},0"
-        if self.reports_sent % 10 == 1:
-            text += "|WCO:" + ",".join("0.000" for _ in self.axes)
+        if self._wco_due or self.reports_sent % 10 == 1:
+            self._wco_due = False
+            text += "|WCO:" + ",".join(f"{v:.3f}" for v in self._wco())
         garble = self._garble_status is not None and self.reports_sent == self._garble_status
         self._send(text + ">", garble)
+
+    def _wco(self) -> list[float]:
+        """MPos - WPos: the active work system's offset plus G92's, units."""
+        return [a + b for a, b in zip(self.work_offsets[self.work_system], self.g92, strict=True)]
 
     def _feed_hold(self, now: float) -> None:
         if self.state == "Run" and self._segment is not None:
@@ -391,6 +412,7 @@ class GrblEmulator(EmulatedDevice):
         self._lines.clear()
         self._rx.clear()
         self.absolute, self.motion_mode, self.feed = True, 0.0, None
+        self.g92, self.work_system, self._wco_due = [0.0] * len(self.axes), 0, True
         self.hold_sub = 0
         self.critical = False
         if alarm is not None:
@@ -449,8 +471,21 @@ class GrblEmulator(EmulatedDevice):
             self._send("[VER:1.1h.20190825:]")
             self._send("[OPT:V,15,128]")
             return self._reply("ok", reply)
+        if line == "$#":
+            if self.state not in ("Idle", "Alarm"):
+                return self._reply("error:8", reply)
+            zeros = ",".join("0.000" for _ in self.axes)
+            for number, offsets in enumerate(self.work_offsets):
+                self._send(f"[G{54 + number}:" + ",".join(f"{v:.3f}" for v in offsets) + "]")
+            self._send(f"[G28:{zeros}]")
+            self._send(f"[G30:{zeros}]")
+            self._send("[G92:" + ",".join(f"{v:.3f}" for v in self.g92) + "]")
+            self._send("[TLO:0.000]")
+            self._send(f"[PRB:{zeros}:0]")
+            return self._reply("ok", reply)
         if line == "$G":
-            self._send(f"[GC:G0 G54 G17 G21 {'G90' if self.absolute else 'G91'} G94 M5 M9 T0 F0 S0]")
+            distance = "G90" if self.absolute else "G91"
+            self._send(f"[GC:G0 G{54 + self.work_system} G17 G21 {distance} G94 M5 M9 T0 F0 S0]")
             return self._reply("ok", reply)
         if line == "$$":
             if not idle:
@@ -465,9 +500,10 @@ class GrblEmulator(EmulatedDevice):
 
     def _settings(self) -> list[tuple[int, str]]:
         rate = f"{self.speed * 60:.3f}"
-        rows = [(10, "1"), (20, "0"), (21, "1"), (22, "1" if self.homing_enabled else "0")]
+        rows = [(1, "255"), (10, "1"), (13, "0"), (20, "0"), (21, "0"), (22, "1" if self.homing_enabled else "0")]
+        rows += [(23, "0"), (27, f"{self.pulloff:.3f}")]
         for index in range(len(self.axes)):
-            rows += [(100 + index, f"{self.steps_per_unit:.3f}"), (110 + index, rate)]
+            rows += [(100 + index, f"{self.steps_per_unit:.3f}"), (110 + index, rate), (130 + index, "360.000")]
         return rows
 
     def _gcode(self, line: str, reply: _Reply, now: float) -> None:
@@ -485,6 +521,10 @@ class GrblEmulator(EmulatedDevice):
         if block.axes and not block.dwell and rate <= 0:
             return self._reply("error:33", reply)
         self.feed, self.motion_mode, self.absolute = feed, motion, absolute
+        if block.work_system is not None:
+            self.work_system, self._wco_due = block.work_system - 1, True
+        if block.non_modal is not None:
+            return self._offsets(block, reply, now)
         if block.dwell:
             self._blocked = ("sync", max(block.p or 0.0, 0.0), reply)
             return None
@@ -492,9 +532,15 @@ class GrblEmulator(EmulatedDevice):
             return self._reply("ok", reply)
         base = self._planner[-1][0] if self._planner else (self._segment.end if self._segment else self.position)
         target = list(base)
+        wco = self._wco()
         for letter, value in block.axes.items():
             index = self.axes.index(letter)
-            units = value if self.absolute or block.machine else base[index] / self.steps_per_unit + value
+            if block.machine:
+                units = value
+            elif self.absolute:
+                units = value + wco[index]
+            else:
+                units = base[index] / self.steps_per_unit + value
             target[index] = round(units * self.steps_per_unit)
         if len(self._planner) >= PLANNER_BLOCKS - 1:
             self._blocked_target = (target, rate)
@@ -504,9 +550,44 @@ class GrblEmulator(EmulatedDevice):
         self._start_next(now)
         return self._reply("ok", reply)
 
+    def _offsets(self, block: Any, reply: _Reply, now: float) -> None:
+        """G10 L2/L20 (a work system's offset), G92 (the G92 offset), G92.1 (clear it): GRBL waits for the planner
+        to empty first (they change where the queued moves end)."""
+        self._advance(now)
+        if self._segment is not None or self._planner:
+            self._blocked, self._blocked_block = ("offset", 0.0, reply), block  # once the motion has finished
+            return None
+        self._apply_offsets(block)
+        return self._reply("ok", reply)
+
+    def _apply_offsets(self, block: Any) -> None:
+        position = [s / self.steps_per_unit for s in self.position]
+        if block.non_modal == 10.0:
+            system = int(block.p) - 1 if block.p else self.work_system
+            for letter, value in block.axes.items():
+                index = self.axes.index(letter)
+                if block.l == 2.0:
+                    self.work_offsets[system][index] = value
+                else:  # L20: the current position becomes `value`
+                    self.work_offsets[system][index] = position[index] - self.g92[index] - value
+        elif block.non_modal == 92.0:
+            for letter, value in block.axes.items():
+                index = self.axes.index(letter)
+                self.g92[index] = position[index] - self.work_offsets[self.work_system][index] - value
+        else:
+            self.g92 = [0.0] * len(self.axes)
+        self._wco_due = True
+
     # --- for tests ---------------------------------------------------------------------------------------------------
     def axis_position(self) -> float:
-        """The rotary axis's true position now, in degrees (machine coordinates)."""
+        """The rotary axis's true position now, in degrees, in the work coordinates the driver confirms (MPos - WCO)."""
+        with self._cond:
+            now = time.monotonic()
+            self._advance(now)
+            return self._current_steps(now)[self.axis] / self.steps_per_unit - self._wco()[self.axis]
+
+    def machine_position(self) -> float:
+        """The rotary axis's true machine position now (MPos), degrees."""
         with self._cond:
             now = time.monotonic()
             self._advance(now)
@@ -523,7 +604,7 @@ class GrblEmulatorSerial(EmulatedSerial):
         for key in ("axes", "axis", "lose_ok", "garble", "vanish"):
             if key in options:
                 kwargs[key] = options.pop(key).upper() if key in ("axes", "axis") else options.pop(key)
-        for key in ("speed", "steps", "home_s", "hold_s", "boot_s", "alarm_at", "vanish_after_s"):
+        for key in ("speed", "steps", "home_s", "hold_s", "pulloff", "boot_s", "alarm_at", "vanish_after_s"):
             value = option_float(options, key, None)
             if value is not None:
                 kwargs[key] = value

@@ -25,6 +25,7 @@ from rig.drivers import grbl
         (b"[OPT:V,15,128]", grbl.Feedback("OPT", "V,15,128")),
         (b"Grbl 1.1h ['$' for help]\r\n", grbl.Banner("1.1h")),
         (b"Grbl 0.9j ['$' for help]", grbl.Banner("0.9j")),
+        (b"GrblHAL 1.1f ['$' or '$HELP' for help]\r\n", grbl.Banner("1.1f", "GrblHAL")),
         (b"$103=53.333", grbl.Setting(103, "53.333")),
         (b">G54G20:ok", grbl.StartupLine("G54G20", "ok")),
         (b">G54G20:error:20", grbl.StartupLine("G54G20", "error:20")),
@@ -96,11 +97,12 @@ def test_noise_and_other_devices_are_unparsed(line: bytes) -> None:
 
 
 def test_commands_encode() -> None:
-    assert grbl.move_command("a", 90) == "G90 G0 A90.000"
-    assert grbl.move_command("A", -12.3456) == "G90 G0 A-12.346"
-    assert grbl.move_command("A", -0.0001) == "G90 G0 A0.000"
+    assert grbl.move_command("a", 90) == "G21 G90 G0 A90.000"  # G21: a G20 left by another program would scale
+    assert grbl.move_command("X", -12.3456) == "G21 G90 G0 X-12.346"
+    assert grbl.move_command("A", -0.0001) == "G21 G90 G0 A0.000"
+    assert grbl.set_work_zero_command("x") == "G10 L20 P1 X0"
     assert grbl.dwell_command() == "G4 P0.001"
-    assert grbl.encode_line(grbl.move_command("A", 10)) == b"G90 G0 A10.000\n"
+    assert grbl.encode_line(grbl.move_command("A", 10)) == b"G21 G90 G0 A10.000\n"
     assert grbl.encode_line(grbl.HOME) == b"$H\n"
     assert grbl.STATUS_QUERY == b"?" and grbl.FEED_HOLD == b"!" and grbl.CYCLE_START == b"~"
     assert grbl.SOFT_RESET == b"\x18"
@@ -122,3 +124,15 @@ def test_commands_encode() -> None:
 def test_bad_commands_are_refused(call, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         call()
+
+
+def test_settings_and_parameters_dumps_parse() -> None:
+    """`$$` and `$#` as GRBL 1.1h prints them (doc/markdown/commands.md), and `$G`'s active work system."""
+    dump = [grbl.parse_line(line) for line in (b"$0=10", b"$22=1", b"$130=360.000", b"ok")]
+    assert grbl.parse_settings(dump) == {0: "10", 22: "1", 130: "360.000"}
+    lines = [b"[G54:4.000,0.000,-1.000]", b"[G55:4.000,6.000,7.000]", b"[G92:0.000,0.000,2.500]", b"[TLO:0.000]"]
+    parameters = grbl.parse_parameters([grbl.parse_line(line) for line in [*lines, b"[PRB:0.000,0.000,1.492:1]"]])
+    assert parameters["G54"] == (4.0, 0.0, -1.0) and parameters["G92"] == (0.0, 0.0, 2.5)
+    assert parameters["TLO"] == (0.0,) and parameters["PRB"] == (0.0, 0.0, 1.492)
+    state = [grbl.parse_line(b"[GC:G0 G55 G17 G21 G90 G94 M5 M9 T0 F0 S0]")]
+    assert grbl.active_work_system(state) == "G55" and grbl.active_work_system([]) == "G54"

@@ -56,11 +56,18 @@ def test_homing_is_required_then_moves_are_confirmed_byte_for_byte() -> None:
         emulator = turntable.serial.device
         assert emulator.axis_position() == pytest.approx(90.0, abs=0.01) and emulator.state == "Idle"
         lines = [data for _, data in writes if data != b"?"]
-        assert lines == [b"$H\n", b"G90 G0 A90.000\n", b"G4 P0.001\n"]  # nothing was sent for the refused move
+        # Nothing was sent for the refused move; after $H (MPos = -$27) the homed spot becomes work zero, once.
+        offsets = [b"$G\n", b"$#\n"]
+        homing = [b"$H\n", *offsets, b"G10 L20 P1 A0\n", *offsets]
+        assert lines == [*homing, b"G21 G90 G0 A90.000\n", b"G4 P0.001\n"]
+        assert emulator.machine_position() == pytest.approx(89.0, abs=0.01)  # GRBL's MPos: 90 - the 1 deg pull-off
         assert all(data == b"?" for _, data in writes if not data.endswith(b"\n"))
         state = turntable.status()
         assert state["state"] == "idle" and state["homed"] and state["position_deg"] == pytest.approx(90.0, abs=0.01)
         assert state["firmware"] == "Grbl 1.1h" and state["port"] == "grbl-emu://"
+        writes.clear()
+        assert turntable.home().wait(5) == 0.0
+        assert [data for _, data in writes if data != b"?"] == [b"$H\n", *offsets]  # the G54 offset is already right
 
 
 def test_ok_only_means_queued_and_status_is_polled_at_most_5_hz() -> None:
@@ -118,18 +125,18 @@ def test_alarm_mid_move_says_how_to_recover_and_rehoming_recovers() -> None:
 
 
 def test_a_lost_ok_times_out_naming_the_port_and_the_command() -> None:
-    with table("grbl-emu://?lose_ok=G90") as turntable:
+    with table("grbl-emu://?lose_ok=G21G90") as turntable:
         turntable.home().wait(5)
         with pytest.raises(DeviceTimeout) as error:
             turntable.set(10.0).wait(5)
-        assert "grbl-emu://" in str(error.value) and "'G90 G0 A10.000'" in str(error.value)
+        assert "grbl-emu://" in str(error.value) and "'G21 G90 G0 A10.000'" in str(error.value)
         assert "0.5 s" in str(error.value)
 
 
 def test_a_garbled_reply_is_a_clear_error_and_a_garbled_status_is_retried() -> None:
-    with table("grbl-emu://?garble=G90") as turntable:
+    with table("grbl-emu://?garble=G21G90") as turntable:
         turntable.home().wait(5)
-        with pytest.raises(DeviceError, match=r"unreadable reply .* to 'G90 G0 A10.000'.*baud rate"):
+        with pytest.raises(DeviceError, match=r"unreadable reply .* to 'G21 G90 G0 A10.000'.*baud rate"):
             turntable.set(10.0).wait(5)
     with table("grbl-emu://?garble_status=3") as turntable:
         turntable.home().wait(5)
@@ -280,8 +287,16 @@ def test_the_emulator_speaks_grbl_at_the_byte_level() -> None:
         assert ask(b"G0 A1\r\n", 2) == [b"ok\r\n", b"ok\r\n"]  # CR LF is two line ends: GRBL answers both
         assert ask(b"G4 P0\n") == [b"ok\r\n"]  # after the motion: $$ needs Idle (error:8 while it runs)
         assert ask(b"$I\n", 3) == [b"[VER:1.1h.20190825:]\r\n", b"[OPT:V,15,128]\r\n", b"ok\r\n"]
-        settings = ask(b"$$\n", 13)
+        settings = ask(b"$$\n", 21)
         assert b"$22=1\r\n" in settings and b"$103=53.333\r\n" in settings and settings[-1] == b"ok\r\n"
+        assert b"$27=1.000\r\n" in settings and b"$133=360.000\r\n" in settings
+        parameters = ask(b"$#\n", 12)
+        assert parameters[0] == b"[G54:0.000,0.000,0.000,0.000]\r\n" and parameters[-1] == b"ok\r\n"
+        assert ask(b"G10 L20 P1 A0\n") == [b"ok\r\n"]  # A is at 0.994: G54's A offset becomes 0.994
+        assert ask(b"$#\n", 12)[0] == b"[G54:0.000,0.000,0.000,0.994]\r\n"
+        assert ask(b"?")[0].endswith(b"|WCO:0.000,0.000,0.000,0.994>\r\n")  # the first report after a change
+        assert ask(b"G10 L2 P1 A0\n") == [b"ok\r\n"]
+        assert ask(b"G10 L20 A0\n") == [b"error:28\r\n"]  # no P word
         report = ask(b"?")[0]
         assert report.startswith(b"<Idle|MPos:0.000,0.000,0.000,0.994|FS:0,0") and report.endswith(b">\r\n")
         assert ask(b"\x18", 2) == [b"\r\n", b"Grbl 1.1h ['$' for help]\r\n"]  # idle: no alarm, no unlock reminder

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.mesh_metrics import chamfer, sample_surface, topology
+from pipeline.mesh_metrics import chamfer, face_components, is_closed, sample_surface, topology, unique_edges
 from rig.geometry.mesh import TriangleMesh
 from sim.objects import make_chair, make_sphere, make_torus
 
@@ -40,3 +40,30 @@ def test_topology_of_sphere_torus_and_open_chair() -> None:
     assert torus["watertight"] and torus["euler"] == 0 and torus["genus"] == 1 and torus["components"] == 1
     assert not chair["watertight"] and chair["genus"] is None
     assert sphere["watertight"] and sphere["euler"] == 2 and sphere["genus"] == 0
+
+
+def test_edges_closedness_and_components_of_two_tetrahedra() -> None:
+    """A closed tetrahedron and, beside it, one with a face missing (vertices 4..7), plus an unused vertex 8."""
+    tetrahedron = np.array([[0, 2, 1], [0, 1, 3], [1, 2, 3], [0, 3, 2]])
+    faces = np.concatenate([tetrahedron, tetrahedron[:3] + 4])
+    edges, counts = unique_edges(faces)
+    assert edges.tolist() == [
+        [0, 1],
+        [0, 2],
+        [0, 3],
+        [1, 2],
+        [1, 3],
+        [2, 3],
+        [4, 5],
+        [4, 6],
+        [4, 7],
+        [5, 6],
+        [5, 7],
+        [6, 7],
+    ]
+    assert counts.tolist() == [2] * 6 + [2, 1, 1, 2, 2, 1]  # the missing face 4-7-6 leaves 4-6, 4-7, 6-7 open
+    assert is_closed(tetrahedron) and not is_closed(faces) and not is_closed(np.zeros((0, 3), int))
+    labels = face_components(faces, 9)
+    assert len(set(labels[:4].tolist())) == 1 and len(set(labels[4:].tolist())) == 1 and labels[0] != labels[4]
+    shape = topology(TriangleMesh(np.zeros((9, 3)), faces))
+    assert shape["components"] == 2 and shape["edges"] == 12 and not shape["watertight"] and shape["genus"] is None

@@ -31,7 +31,7 @@ from capture.daemon.lock import RigLock, daemon_dir, write_json_atomic
 from capture.daemon.specs import describe, parse_request, plan_for, subject_of
 from capture.daemon.thumbnails import Thumbnail, ThumbnailSheet
 from capture.runner import CaptureEvent, Runner
-from capture.store import CaptureStore, now_iso
+from capture.store import CaptureStore, now_iso, recover_capture
 from rig.errors import CaptureAborted, RigError
 from rig.protocols import RigDevices
 
@@ -112,8 +112,33 @@ class Daemon:
             raise
         for job in self.recovered:
             log.warning("job %d was interrupted by the daemon's previous end", job.id)
+            self._recover_capture(job)
         self._thread = threading.Thread(target=self._work, name="daemon-worker", daemon=True)
         self._thread.start()
+
+    def _recover_capture(self, job: Job) -> None:
+        """Re-index an interrupted job's capture from what is on disk (capture.store.recover_capture): the manifest
+        lists every frameset that is whole, hashed, and says which views are missing; the report becomes the job's
+        result["recovery"]. Best effort: a capture that cannot be recovered keeps its incomplete manifest."""
+        if not job.capture_dir:
+            return
+        try:
+            report = recover_capture(self.store, Path(job.capture_dir), force=True)  # its writer was our predecessor
+        except (RigError, OSError) as exc:
+            log.warning("job %d: its capture %s could not be recovered: %s", job.id, job.capture_dir, exc)
+            return
+        except Exception:  # a bug must not keep the daemon from starting
+            log.exception("job %d: recovering its capture %s failed", job.id, job.capture_dir)
+            return
+        job.result = {**(job.result or {}), "recovery": report}
+        self._queue.update(job.id, result=job.result)
+        log.warning(
+            "job %d: capture %s recovered: %d of %s framesets whole",
+            job.id,
+            report["capture_id"],
+            len(report["framesets_whole"]),
+            report["framesets_planned"],
+        )
 
     def announce(self, url: str) -> None:
         """Record where this daemon listens (<data>/daemon/daemon.json), for `rig capture` to find it."""

@@ -1,6 +1,6 @@
 """Benchmark: the joint calibration of a real recording, caliscope's 4-webcam ChArUco video. Prints one JSON object.
 
-    python bench/calibration_real.py [--data ../shared/data/caliscope-4cam-charuco] [--quick] [--seed 0]
+    python bench/calibration_real.py [--data tests/data/caliscope-4cam-charuco] [--quick] [--seed 0]
 
 The board (inverted, DICT_4X4_1000, 4x5 squares of 5.4 cm: 12 corners) is detected in every frame of the four
 extrinsic videos (1280x720, 57 sync groups at 6 fps) and the rig solved jointly, with the figures that locate why a
@@ -35,7 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from machine import machine, peak_rss_mb
 
-DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "caliscope-4cam-charuco"
+DEFAULT_DATA = Path(__file__).resolve().parents[1] / "tests" / "data" / "caliscope-4cam-charuco"
 TARGET_RMS_PX = 0.5
 SYNC_TOLERANCE_S = 0.002
 

@@ -9,7 +9,10 @@ import pytest
 
 from rig.config import RigConfig
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+# The real recordings the tests read, vendored with their licences and checksums (tests/data/README.md, SHA256SUMS).
+TEST_DATA = Path(__file__).resolve().parent / "data"
+# The folder whose data/ holds them, for paths written SHARED / "data" / NAME (they lived in ../shared/data before).
+SHARED = TEST_DATA.parent
 
 
 def small_config(
@@ -36,8 +39,7 @@ def data_root(tmp_path: Path) -> Path:
 
 @pytest.fixture
 def shared() -> Path:
-    if not SHARED.is_dir():
-        pytest.skip(f"../shared is absent ({SHARED}); the real-data tests need it")
+    """The folder whose data/ holds the vendored real recordings (tests/data): always present, never skipped."""
     return SHARED
 
 

@@ -18,7 +18,7 @@ from sim.array import TABLE_AXIS_WORLD, build_array
 from sim.board import T_table_board_default, make_board_scene
 from sim.render import SceneRenderer
 from sim.sensor import expose
-from tests.conftest import SHARED, small_config
+from tests.conftest import TEST_DATA, small_config
 
 READ_NOISE_GREY_LEVELS = 3.0
 # (tilt about the board's y axis, tilt about its x axis, turntable angle), degrees.
@@ -132,7 +132,7 @@ def test_the_wrong_spec_over_a_whole_set_is_a_config_error() -> None:
         require_detections({}, filmed)
 
 
-DATA = SHARED / "data" / "caliscope-4cam-charuco"
+DATA = TEST_DATA / "caliscope-4cam-charuco"
 EXTRINSIC = DATA / "calibration" / "extrinsic"
 
 

@@ -22,6 +22,7 @@ from rig.geometry.camera import CameraModel, intrinsics_from_fov
 from rig.geometry.transforms import look_at
 from sim.objects import make_sphere
 from sim.render import SceneRenderer
+from tests.conftest import TEST_DATA
 
 CUBE_HELD_OUT = "2021-04-30_08.06.40"  # the middle of the 13 photos
 RING_DEG = (-60, -40, -20, 0, 20, 40, 60)
@@ -68,10 +69,7 @@ def _nearest_copy(lumigraph: Lumigraph, camera: CameraModel) -> np.ndarray:
 # --- the real cube --------------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def cube() -> Lumigraph:
-    directory = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "lumigraph-cube"
-    if not directory.is_dir():
-        pytest.skip(f"{directory} is absent; the real-data tests need ../shared")
-    return import_colmap(directory)
+    return import_colmap(TEST_DATA / "lumigraph-cube")
 
 
 def test_cube_imports(cube: Lumigraph) -> None:

@@ -27,7 +27,7 @@ from rig.geometry.camera import CameraModel
 from rig.geometry.transforms import Transform, rotation_about_axis
 from sim.objects import make_torus
 from sim.rig import build_sim_rig
-from tests.conftest import small_config
+from tests.conftest import TEST_DATA, small_config
 
 SIZE = (320, 240)
 RADIUS_M = 0.1  # sim.objects.make_sphere
@@ -222,7 +222,7 @@ def test_visual_hull_of_the_torus_contains_it(captures) -> None:
 
 @pytest.fixture(scope="module")
 def cube() -> object:
-    return resize(import_colmap(Path(__file__).resolve().parents[2].parent / "shared/data/lumigraph-cube"), 0.5)
+    return resize(import_colmap(TEST_DATA / "lumigraph-cube"), 0.5)
 
 
 def test_structure_from_motion_recovers_the_cube_cameras(cube) -> None:

@@ -35,8 +35,14 @@ DEPTH_UNIT_M = 1e-3  # OAK depth frames are uint16 millimetres
 
 
 def _dai() -> Any:
-    import depthai
-
+    """The depthai module; ConfigError naming the extra to install when it is missing (an optional dependency)."""
+    try:
+        import depthai
+    except ImportError:
+        raise ConfigError(
+            "the oak backend (Luxonis OAK cameras) needs depthai, which is not installed; install the extra: "
+            "pip install 'lightfield-rig[oak]' (or 'lightfield-rig[hardware]' for every hardware backend)"
+        ) from None
     return depthai
 
 

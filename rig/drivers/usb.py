@@ -22,7 +22,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from rig.errors import CameraDisconnected, DeviceError, DeviceTimeout, USBBandwidthError
+from rig.errors import CameraDisconnected, ConfigError, DeviceError, DeviceTimeout, USBBandwidthError
 
 # Bytes per pixel of a 640x480 MJPEG webcam frame at the usual quality (75-90): frames of 40-90 KB are 0.13-0.29 B/px;
 # 0.3 is the conservative end (a busy, sharp scene). The bench's encoder at quality 90 on sim frames gives ~0.25.
@@ -166,11 +166,18 @@ def video_nodes(
 def pyusb_devices(backend: Any = None) -> list[dict[str, Any]]:
     """The USB devices libusb sees (through pyusb and libusb-package's bundled libusb unless `backend` is given):
     bus, port chain, address, speed and ids. Empty when libusb cannot enumerate (no /dev/bus/usb in a container)."""
-    import usb.core
+    try:
+        import usb.core
 
+        if backend is None:
+            import libusb_package
+    except ImportError as exc:
+        package = "pyusb" if (exc.name or "").startswith("usb") else "libusb-package"
+        raise ConfigError(
+            f"listing the USB devices needs {package}, which is not installed; install the extra: "
+            "pip install 'lightfield-rig[v4l2]' (or 'lightfield-rig[hardware]')"
+        ) from None
     if backend is None:
-        import libusb_package
-
         backend = libusb_package.get_libusb1_backend()
         if backend is None:
             return []

@@ -369,7 +369,19 @@ def default_source(identity: CameraIdentity, settings: dict[str, Any], api: str,
         return OpenCVSource(identity.path, **kwargs, phase_s=float(rng.uniform(0, 1 / settings["fps"])))
     if api == "opencv":
         return OpenCVSource(identity.path, **kwargs)
+    _require_linuxpy()
     return LinuxpySource(identity.path, **kwargs)
+
+
+def _require_linuxpy() -> None:
+    """ConfigError naming the extra to install when linuxpy (the V4L2 ioctl layer, optional) is missing."""
+    try:
+        import linuxpy.video.device  # noqa: F401
+    except ImportError:
+        raise ConfigError(
+            "the v4l2 backend (USB/V4L2 cameras) needs linuxpy, which is not installed; install the extra: "
+            "pip install 'lightfield-rig[v4l2]' (or 'lightfield-rig[hardware]' for every hardware backend)"
+        ) from None
 
 
 def open_v4l2_cameras(
@@ -422,6 +434,7 @@ def describe_device(path: str) -> dict[str, Any]:
     """Formats (pixel format, size, frame rates) and controls (name, range, value) of one V4L2 device, by ioctl
     through linuxpy; {"error": ...} when the node cannot be queried."""
     try:
+        _require_linuxpy()
         from linuxpy.video.device import Device
 
         from rig.drivers.sources import LinuxpyControls, fourcc_text

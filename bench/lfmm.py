@@ -48,7 +48,7 @@ from machine import machine, peak_rss_mb
 
 def ensure_captures(root: Path, subjects: list[int], background: bool) -> dict:
     from capture.store import CaptureStore
-    from rig.cli.model_cmd import latest_background, latest_captures
+    from pipeline.model_store import latest_background, latest_captures
 
     store = CaptureStore(root)
     made = []
@@ -118,8 +118,8 @@ def main() -> None:
     from pipeline.lightfield import load_view, read_image, view_position
     from pipeline.match import match_image
     from pipeline.model import BuildSettings, LightFieldModel, build_model
+    from pipeline.model_store import latest_background, latest_captures, parse_size, parse_subjects
     from pipeline.render import views_from_input
-    from rig.cli.model_cmd import latest_background, latest_captures, parse_size, parse_subjects
 
     subjects = parse_subjects(args.subjects)
     size = parse_size(args.size)

@@ -53,11 +53,16 @@ def detect_jobs(
 
 
 def observations_from_captures(
-    capture_dirs: list[Path], spec: BoardSpec, on_image: Callable[[int, int], None] | None = None
+    capture_dirs: list[Path],
+    spec: BoardSpec,
+    on_image: Callable[[int, int], None] | None = None,
+    first_frameset: dict[str, BoardDetection] | None = None,
 ) -> tuple[BoardObservations, dict[str, int]]:
     """Detect the board in every frame. Frames are named `<capture-id>/<kkk>`; views are the cameras of the first
     capture (every capture must have the same cameras and image sizes). Returns the observations and a summary:
-    images, images_with_board, and turntable_deg (frames taken on the turntable at a commanded angle, by name)."""
+    images, images_with_board, and turntable_deg (frames taken on the turntable at a commanded angle, by name).
+    `first_frameset`, when given, is filled with the detections of the first capture's first frameset by view (for
+    the colour correction, which samples that frameset's squares)."""
     jobs = []
     turntable: dict[str, float] = {}
     views: list[str] | None = None
@@ -80,6 +85,9 @@ def observations_from_captures(
     frames = sorted({name for name, _, _ in jobs})
     results = detect_jobs(jobs, spec, on_image)
     require_detections({f"{name}/{view}": d for name, view, _, _, d in results}, spec)
+    if first_frameset is not None and results:
+        first_name = results[0][0]
+        first_frameset.update({view: d for name, view, _, _, d in results if name == first_name})
     sizes: dict[str, tuple[int, int]] = {}
     camera, frame, corner, pixel = [], [], [], []
     for name, view, _, size, detection in results:

@@ -111,8 +111,9 @@ def _corrupt(path: Path, detail: object) -> CatalogCorrupt:
 
 
 def _is_corruption(exc: sqlite3.DatabaseError) -> bool:
-    """A damaged file (SQLITE_CORRUPT, SQLITE_NOTADB), not a busy or locked database."""
-    if not isinstance(exc, sqlite3.OperationalError):
+    """A damaged file (SQLITE_CORRUPT, SQLITE_NOTADB), not a busy database, a constraint or a bad parameter."""
+    code = getattr(exc, "sqlite_errorcode", None)
+    if isinstance(code, int) and code & 0xFF in (11, 26):  # SQLITE_CORRUPT, SQLITE_NOTADB (extended codes too)
         return True
     text = str(exc).lower()
     return "malformed" in text or "not a database" in text
@@ -289,6 +290,9 @@ class Catalog:
                 self.record_capture(row)
             except CatalogCorrupt:
                 raise
+            except sqlite3.Error as exc:  # a value of a type or range the catalog cannot hold
+                skipped.append({"path": str(relative), "reason": f"the catalog cannot hold its values ({exc})"})
+                continue
             except (StorageError, OSError, ValueError, KeyError, TypeError, AttributeError, OverflowError) as exc:
                 skipped.append({"path": str(relative), "reason": str(exc) or type(exc).__name__})
                 continue

@@ -268,17 +268,20 @@ class Runner:
         confirmed = self._wait(turntable.set(degrees), timeout, f"turntable move to {degrees:g} deg")
         return float(confirmed) if isinstance(confirmed, int | float) else None
 
-    def _acquire(
-        self, index: int, angle: float | None, writer: CaptureWriter, pool: ThreadPoolExecutor, progress: _Progress
-    ) -> list[Future]:
-        """Trigger all cameras, retry the ones that fail, queue every frame for writing; CameraErrors if some never
-        deliver."""
+    def acquire_frameset(
+        self,
+        index: int,
+        emit: Callable[..., None] | None = None,
+        on_frame: Callable[[Frame], None] | None = None,
+    ) -> tuple[dict[CameraId, Frame], dict[CameraId, int]]:
+        """Trigger every camera at once and collect frameset `index`'s frames, triggering a camera that fails again
+        up to `retries` times; CameraErrors names every camera that never delivered. Returns (frames, retries by
+        view). `on_frame(frame)` is called as each frame arrives; `emit(kind, message, **data)` reports retries."""
         cameras = self.devices.cameras
         statuses = {view: camera.trigger() for view, camera in cameras.items()}
         attempts = dict.fromkeys(cameras, 0)
         frames: dict[CameraId, Frame] = {}
         failures: dict[str, BaseException] = {}
-        futures: list[Future] = []
         queue = list(cameras)
         while queue:
             view = queue.pop(0)
@@ -288,20 +291,33 @@ class Runner:
             except (DeviceError, DeviceTimeout) as exc:
                 if attempts[view] < self.retries and not isinstance(exc, CameraErrors):
                     attempts[view] += 1
-                    progress.emit(
-                        "retry", f"camera {view}: {exc}; retry {attempts[view]}/{self.retries}", view=str(view)
-                    )
+                    if emit is not None:
+                        emit("retry", f"camera {view}: {exc}; retry {attempts[view]}/{self.retries}", view=str(view))
                     statuses[view] = cameras[view].trigger()
                     queue.append(view)
                 else:
                     failures[str(view)] = exc
                 continue
             frames[view] = frame
-            futures.append(pool.submit(self._store_frame, writer, index, angle, frame, progress))
+            if on_frame is not None:
+                on_frame(frame)
         if failures:
             kinds = {type(e) for e in failures.values()}
             hint = " (check the USB cables and hubs)" if CameraDisconnected in kinds else ""
             raise CameraErrors(f"frameset {index}{hint}", failures)
+        return frames, attempts
+
+    def _acquire(
+        self, index: int, angle: float | None, writer: CaptureWriter, pool: ThreadPoolExecutor, progress: _Progress
+    ) -> list[Future]:
+        """Trigger all cameras, retry the ones that fail, queue every frame for writing; CameraErrors if some never
+        deliver."""
+        futures: list[Future] = []
+
+        def store(frame: Frame) -> None:
+            futures.append(pool.submit(self._store_frame, writer, index, angle, frame, progress))
+
+        frames, attempts = self.acquire_frameset(index, progress.emit, store)
         stamps = [f.timestamp_ns for f in frames.values()]
         kinds = sorted({str(f.metadata["sync"]) for f in frames.values() if "sync" in f.metadata})
         extra = {"drops": sum(int(f.metadata.get("drops", 0)) for f in frames.values())} if kinds else {}

@@ -5,10 +5,10 @@ file, or photogrammetry.
 
 Cameras: `calibration` (a calibration.json; None = the sim capture's `ground_truth/cameras.json`, which has the same
 schema) gives K_i and T_cam_rig; its `turntable: {axis_rig, point_rig}` and each frameset's commanded `turntable_deg`
-give the table's pose (`capture.export.T_rig_table`), and T_cam_table = T_cam_rig @ T_rig_table(θ). A capture whose
-framesets all share one angle (or have none) and a calibration without a turntable use the rig frame. Without any
-calibration (a hardware capture with none) only `proxy="colmap"` works: cameras and proxy come from structure from
-motion, in COLMAP's frame and scale.
+give the table's pose (`rig.geometry.calibration.T_rig_table`), and T_cam_table = T_cam_rig @ T_rig_table(θ).
+A capture whose framesets all share one angle (or have none) and a calibration without a turntable use the rig
+frame. Without any calibration (a hardware capture with none) only `proxy="colmap"` works: cameras and proxy come from
+structure from motion, in COLMAP's frame and scale.
 
 Masks (`masks`): "truth" the sim's `ground_truth/masks/`, "segment" `pipeline.segment` against a background capture
 (`background`, the empty rig), "none"; "auto" takes the first available of these. Depth outside the mask is set to 0
@@ -34,10 +34,10 @@ from typing import Any
 import cv2
 import numpy as np
 
-from capture.export import ExportError, calibration_for_capture, world_poses
 from capture.store import read_manifest
 from pipeline.lumigraph import Lumigraph, render_depth, scale_camera
-from rig.errors import ConfigError, RigError, StorageError
+from rig.errors import ConfigError, ExportError, RigError, StorageError
+from rig.geometry.calibration import calibration_for_capture, world_poses
 from rig.geometry.camera import CameraModel
 from rig.geometry.mesh import TriangleMesh
 from rig.geometry.transforms import Transform

@@ -24,6 +24,10 @@ DICTIONARIES = {
     "5x5_1000": cv2.aruco.DICT_5X5_1000,
 }
 
+# The board `rig calibrate capture` shows the cameras when no --board is given (and the daemon's calibration jobs):
+# a 9x6 ChArUco board of 35 mm squares with 26 mm AprilTag 36h11 markers.
+CALIBRATION_BOARD: dict[str, Any] = {"squares_x": 9, "squares_y": 6, "square_m": 0.035, "marker_m": 0.026}
+
 
 @dataclass(frozen=True)
 class BoardSpec:

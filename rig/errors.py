@@ -66,3 +66,11 @@ class CameraErrors(DeviceError):
         self.failures = dict(sorted(failures.items()))
         lines = "; ".join(f"{view}: {error}" for view, error in self.failures.items())
         super().__init__(f"{what} failed on {len(self.failures)} camera(s) [{', '.join(self.failures)}]: {lines}")
+
+
+class DaemonAddressInUse(RigError, OSError):
+    """The daemon's address is taken."""
+
+
+class ExportError(RigError, ValueError):
+    """A capture cannot be exported as asked (incomplete, unrepresentable distortion, an occupied output directory)."""

@@ -13,7 +13,7 @@ import numpy as np
 from scipy.interpolate import PchipInterpolator
 
 if TYPE_CHECKING:
-    from sim.heads import HeadParameters
+    from sim.head_params import HeadParameters
 
 # Display-referred albedos (RGB), ordered pale to dark / by kind.
 _SKIN_TONES = np.array(

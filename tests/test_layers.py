@@ -1,4 +1,6 @@
-"""DESIGN.md's layering: imports only point down, and runtime code never imports `sim` (only the CLI does)."""
+"""DESIGN.md's layering: imports only point down (the import-linter contracts in pyproject.toml, with no
+exemption: the composition root `rigctl` is the top layer), runtime code never imports `sim`, there is no import
+loop, and `rig --help` loads none of the heavy modules."""
 
 from __future__ import annotations
 
@@ -8,13 +10,24 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("rigctl", "pipeline", "calibrate", "capture", "sim", "rig")
 ALLOWED = {
     "rig": set(),
     "sim": {"rig"},
     "capture": {"rig"},
     "calibrate": {"rig", "capture"},
     "pipeline": {"rig", "capture", "calibrate"},
+    "rigctl": {"rig", "sim", "capture", "calibrate", "pipeline"},
 }
+
+
+def test_import_linter_contracts_are_kept() -> None:
+    lint = Path(sys.executable).with_name("lint-imports")
+    result = subprocess.run(
+        [str(lint), "--no-cache"], cwd=ROOT, capture_output=True, text=True, timeout=120, check=False
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "2 kept, 0 broken" in result.stdout
 
 
 def imports_of(path: Path) -> list[tuple[int, str]]:
@@ -28,20 +41,32 @@ def imports_of(path: Path) -> list[tuple[int, str]]:
     return found
 
 
-def test_imports_only_point_down() -> None:
+def test_every_import_points_down_with_no_exemption() -> None:
+    """The same rule read from the source (every `import`, at any depth, TYPE_CHECKING ones included), so that a
+    misconfigured contract cannot hide a violation."""
     violations, files = [], 0
     for package, allowed in ALLOWED.items():
         for path in sorted((ROOT / package).rglob("*.py")):
-            relative = path.relative_to(ROOT)
-            if relative.parts[:2] == ("rig", "cli"):
-                continue  # the composition root may import everything
             files += 1
             for line, name in imports_of(path):
                 top = name.split(".")[0]
                 if top in ALLOWED and top != package and top not in allowed:
-                    violations.append(f"{relative}:{line} imports {name}")
-    assert files > 20
+                    violations.append(f"{path.relative_to(ROOT)}:{line} imports {name}")
+    assert files > 100
     assert violations == []
+
+
+def test_no_import_loop() -> None:
+    import grimp
+
+    graph = grimp.build_graph(*PACKAGES, cache_dir=None)
+    loops = sorted(
+        f"{module} -> {imported}"
+        for module in graph.modules
+        for imported in graph.find_modules_directly_imported_by(module)
+        if graph.find_shortest_chain(importer=imported, imported=module)
+    )
+    assert loops == []
 
 
 def test_runtime_modules_do_not_load_sim() -> None:
@@ -54,7 +79,7 @@ def test_runtime_modules_do_not_load_sim() -> None:
 
 
 def test_cli_help_does_not_load_heavy_modules() -> None:
-    heavy = "('cv2', 'embreex', 'sim', 'capture', 'scipy')"
-    code = f"import sys, rig.cli; print(sorted(m for m in {heavy} if m in sys.modules))"
+    heavy = "('cv2', 'embreex', 'sim', 'capture', 'scipy', 'pipeline', 'calibrate')"
+    code = f"import sys, rigctl.main; print(sorted(m for m in {heavy} if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"

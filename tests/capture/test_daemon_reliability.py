@@ -119,7 +119,7 @@ def test_two_processes_never_drive_the_same_rig(tmp_path: Path) -> None:
     rig, data = _rig(tmp_path, ""), tmp_path / "data"
     with DaemonProcess(data, rig) as daemon:
         second = subprocess.run(
-            [sys.executable, "-m", "rig", "daemon", "--port", "0", "--data", str(data), "--rig", str(rig)],
+            [sys.executable, "-m", "rigctl", "daemon", "--port", "0", "--data", str(data), "--rig", str(rig)],
             env=clean_environment(),
             capture_output=True,
             text=True,
@@ -129,7 +129,7 @@ def test_two_processes_never_drive_the_same_rig(tmp_path: Path) -> None:
         pid = daemon.process.pid
         assert f"in use by rig daemon (pid {pid})" in second.stderr
         in_process = subprocess.run(
-            [sys.executable, "-m", "rig", "capture", "-s", "1", "--data", str(data), "--rig", str(rig), "--json"],
+            [sys.executable, "-m", "rigctl", "capture", "-s", "1", "--data", str(data), "--rig", str(rig), "--json"],
             env=clean_environment(RIG_DAEMON="off"),
             capture_output=True,
             text=True,
@@ -147,8 +147,8 @@ def test_estop_holds_the_turntable_and_unstages_every_camera(tmp_path: Path) -> 
     from capture.daemon.specs import parse_request
     from capture.daemon.worker import Daemon
     from capture.store import CaptureStore
-    from rig.cli.daemon_cmd import BackendRig
     from rig.config import load_config
+    from rigctl.backends import BackendRig
 
     opened: list = []
 

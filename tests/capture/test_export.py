@@ -13,18 +13,12 @@ import numpy as np
 import pycolmap
 import pytest
 
-from capture.export import (
-    ExportError,
-    calibration_for_capture,
-    export_capture,
-    export_colmap,
-    export_nerfstudio,
-    load_calibration,
-)
+from capture.export import export_capture, export_colmap, export_nerfstudio
 from capture.plans import light_field_plan, sweep_plan
 from capture.runner import Runner
 from capture.store import CaptureStore
-from rig.errors import ConfigError
+from rig.errors import ConfigError, ExportError
+from rig.geometry.calibration import calibration_for_capture, load_calibration
 from rig.geometry.camera import CameraModel
 from rig.geometry.transforms import Transform
 from sim.rig import build_sim_rig

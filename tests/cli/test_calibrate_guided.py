@@ -18,10 +18,10 @@ from rich.console import Console
 from calibrate.coverage import GRID_COLUMNS, GRID_ROWS, Coverage, CoverageTargets, grid_cells
 from calibrate.detect import detect_board
 from calibrate.initialize import MIN_CORNERS_PER_VIEW
-from rig.boards import BoardSpec
-from rig.cli.calibrate_cmd import CALIBRATION_BOARD, run_guided_calibration_capture
+from rig.boards import CALIBRATION_BOARD, BoardSpec
 from rig.geometry.camera import CameraModel
 from rig.geometry.transforms import Transform
+from rigctl.commands.calibrate import run_guided_calibration_capture
 from sim.board import T_table_board_default
 
 RIG = """
@@ -176,7 +176,7 @@ def test_interval_mode_takes_framesets_until_the_operator_quits(rig_file: Path, 
 
 def rig_cli(*args: str, stdin: str, cwd: Path) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "rig", *args], input=stdin, cwd=cwd, capture_output=True, text=True, timeout=120
+        [sys.executable, "-m", "rigctl", *args], input=stdin, cwd=cwd, capture_output=True, text=True, timeout=120
     )
 
 

@@ -30,7 +30,7 @@ row_spacing_m = 0.12
 
 def rig(*args: str, cwd: Path, env: dict | None = None, check: bool = True) -> subprocess.CompletedProcess:
     process = subprocess.run(
-        [sys.executable, "-m", "rig", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=300
+        [sys.executable, "-m", "rigctl", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=300
     )
     if check and process.returncode != 0:
         raise AssertionError(f"rig {' '.join(args)} failed ({process.returncode}):\n{process.stderr}")
@@ -178,7 +178,7 @@ def test_ctrl_c_mid_capture_leaves_it_incomplete_and_the_next_capture_works(tmp_
     slow = tmp_path / "slow.toml"
     slow.write_text(SMALL_RIG + "[sim.timing]\ndegrees_per_s = 40.0\n")
     process = subprocess.Popen(
-        [sys.executable, "-m", "rig", "capture", "-s", "5", "--rig", str(slow), "--sweep", "0:360:30", "--json"],
+        [sys.executable, "-m", "rigctl", "capture", "-s", "5", "--rig", str(slow), "--sweep", "0:360:30", "--json"],
         cwd=tmp_path,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -243,7 +243,7 @@ def test_killed_capture_stays_visibly_incomplete(tmp_path: Path, small_rig: Path
     slow = tmp_path / "slow.toml"
     slow.write_text(SMALL_RIG + "[sim.timing]\ndegrees_per_s = 40.0\n")
     process = subprocess.Popen(
-        [sys.executable, "-m", "rig", "capture", "-s", "6", "--rig", str(slow), "--sweep", "0:360:30"],
+        [sys.executable, "-m", "rigctl", "capture", "-s", "6", "--rig", str(slow), "--sweep", "0:360:30"],
         cwd=tmp_path,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,

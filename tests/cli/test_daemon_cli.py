@@ -21,7 +21,7 @@ SLOW = "[sim.timing]\ndegrees_per_s = 60.0\n"
 
 def rig(*args: str, cwd: Path, env: dict, check: bool = True) -> subprocess.CompletedProcess:
     process = subprocess.run(
-        [sys.executable, "-m", "rig", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=180
+        [sys.executable, "-m", "rigctl", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=180
     )
     if check and process.returncode != 0:
         raise AssertionError(f"rig {' '.join(args)} failed ({process.returncode}):\n{process.stderr}")
@@ -45,7 +45,14 @@ def test_rig_capture_submits_to_the_running_daemon_and_prints_the_same_summary(
 ) -> None:
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
-    through = rig("capture", "--subject", "12", "--json", cwd=elsewhere, env=clean_environment(RIG_DAEMON=daemon.url))
+    through = rig(
+        "capture",
+        "--subject",
+        "12",
+        "--json",
+        cwd=elsewhere,
+        env=clean_environment(RIG_DAEMON=daemon.url, RIG_DAEMON_TOKEN=daemon.token),
+    )
     summary = last_json(through)
     assert "submitting to the rig daemon at" in through.stderr
     assert summary["ok"] is True and summary["daemon"] == daemon.url and summary["job"] >= 1
@@ -87,7 +94,7 @@ def test_rig_capture_submits_to_the_running_daemon_and_prints_the_same_summary(
 
 
 def test_what_the_daemon_cannot_take_is_refused_clearly(daemon: DaemonProcess, tmp_path: Path) -> None:
-    env = clean_environment(RIG_DAEMON=daemon.url)
+    env = clean_environment(RIG_DAEMON=daemon.url, RIG_DAEMON_TOKEN=daemon.token)
     other = tmp_path / "other.toml"
     other.write_text(rig_toml(rows=1, cols=2))
     for args, words in [
@@ -104,11 +111,11 @@ def test_what_the_daemon_cannot_take_is_refused_clearly(daemon: DaemonProcess, t
 
 
 def test_ctrl_c_while_following_cancels_the_job(daemon: DaemonProcess, tmp_path: Path) -> None:
-    command = [sys.executable, "-m", "rig", "capture", "-s", "7", "--sweep", "0:360:30", "--json"]
+    command = [sys.executable, "-m", "rigctl", "capture", "-s", "7", "--sweep", "0:360:30", "--json"]
     process = subprocess.Popen(
         command,
         cwd=tmp_path,
-        env=clean_environment(RIG_DAEMON=daemon.url),
+        env=clean_environment(RIG_DAEMON=daemon.url, RIG_DAEMON_TOKEN=daemon.token),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -133,7 +140,13 @@ def test_a_failed_job_fails_the_command_like_an_in_process_capture(tmp_path: Pat
     full.write_text(rig_toml(extra="[sim.faults]\ndisk_full_after_mb = 0.01\n"))
     with DaemonProcess(tmp_path / "data", full) as daemon:
         process = rig(
-            "capture", "-s", "2", "--json", cwd=tmp_path, env=clean_environment(RIG_DAEMON=daemon.url), check=False
+            "capture",
+            "-s",
+            "2",
+            "--json",
+            cwd=tmp_path,
+            env=clean_environment(RIG_DAEMON=daemon.url, RIG_DAEMON_TOKEN=daemon.token),
+            check=False,
         )
     assert process.returncode == 1 and "Traceback" not in process.stderr
     assert "error:" in process.stderr and "is full" in process.stderr

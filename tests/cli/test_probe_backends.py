@@ -19,7 +19,7 @@ from sim.usb_sysfs import FakeCamera, build_tree
 
 def rig(*args: str, cwd: Path, env: dict) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "rig", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=120
+        [sys.executable, "-m", "rigctl", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=120
     )
 
 

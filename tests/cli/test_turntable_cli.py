@@ -10,14 +10,14 @@ from pathlib import Path
 
 import pytest
 
-from rig.cli.turntable_cmd import open_turntable
 from rig.config import TurntableSection
 from rig.errors import ConfigError
+from rigctl.backends import open_turntable
 
 
 def turntable(*args: str, cwd: Path) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "rig", "turntable", *args], cwd=cwd, capture_output=True, text=True, timeout=120
+        [sys.executable, "-m", "rigctl", "turntable", *args], cwd=cwd, capture_output=True, text=True, timeout=120
     )
 
 

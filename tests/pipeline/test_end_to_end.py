@@ -30,7 +30,7 @@ row_spacing_m = 0.08
 
 def rig(*args: str, cwd: Path) -> dict:
     process = subprocess.run(
-        [sys.executable, "-m", "rig", *args, "--json"], capture_output=True, text=True, cwd=cwd, timeout=600
+        [sys.executable, "-m", "rigctl", *args, "--json"], capture_output=True, text=True, cwd=cwd, timeout=600
     )
     assert process.returncode == 0, f"rig {' '.join(args)}:\n{process.stderr}"
     return json.loads(process.stdout.strip().splitlines()[-1])

@@ -14,12 +14,13 @@ import pytest
 from capture.store import CaptureStore
 from pipeline.evaluate import masked_psnr, warp_along_average
 from pipeline.lightfield import capture_views, load_view
-from pipeline.match import camera_candidates, match_image, prepare_image
+from pipeline.match import match_image, prepare_image
 from pipeline.model import BuildSettings, LightFieldModel, ModelError, build_model
+from pipeline.model_store import latest_background, latest_captures, parse_subjects
+from pipeline.pose import camera_candidates
 from pipeline.render import view_colour_gain, views_from_input
-from rig.cli.capture_cmd import run_capture
-from rig.cli.model_cmd import latest_background, latest_captures, parse_subjects
 from rig.errors import ConfigError, StorageError
+from rigctl.commands.capture import run_capture
 
 SIZE = (160, 120)
 RIG_TOML = """
@@ -44,8 +45,8 @@ def sim_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     rig = root.parent / "rig.toml"
     rig.write_text(RIG_TOML)
     for subject in [*TRAINING, HELD_OUT]:
-        run_capture(subject, root, rig, None, "person", None, True)
-    run_capture(None, root, rig, None, "person", None, True, background=True)
+        run_capture(subject, root, rig, None, "person", None)
+    run_capture(None, root, rig, None, "person", None, background=True)
     return root
 
 
@@ -250,7 +251,7 @@ def test_other_rig_layout_refused(sim_root: Path, training, tmp_path: Path) -> N
     captures, background = training
     rig = tmp_path / "rig.toml"
     rig.write_text(RIG_TOML.replace("cols = 3", "cols = 2"))
-    other = run_capture(7, sim_root, rig, None, "person", None, True)
+    other = run_capture(7, sim_root, rig, None, "person", None)
     with pytest.raises(ModelError, match="views differ"):
         build_model(
             [*captures, capture_views(other["capture_dir"])],
@@ -285,7 +286,7 @@ def test_cli_build_and_match(sim_root: Path, tmp_path: Path) -> None:
 
     def rig(*args: str) -> dict:
         process = subprocess.run(
-            [sys.executable, "-m", "rig", *args, "--json"], capture_output=True, text=True, cwd=tmp_path, timeout=300
+            [sys.executable, "-m", "rigctl", *args, "--json"], capture_output=True, text=True, cwd=tmp_path, timeout=300
         )
         assert process.returncode == 0, process.stderr
         return json.loads(process.stdout.strip().splitlines()[-1])
@@ -365,7 +366,7 @@ def test_cli_build_and_match(sim_root: Path, tmp_path: Path) -> None:
     capture.release()
     # a subject without a capture: one clear line, exit 1
     process = subprocess.run(
-        [sys.executable, "-m", "rig", "model", "build", "--subjects", "1-5,40", "--data", str(sim_root)],
+        [sys.executable, "-m", "rigctl", "model", "build", "--subjects", "1-5,40", "--data", str(sim_root)],
         capture_output=True,
         text=True,
         cwd=tmp_path,
@@ -377,7 +378,7 @@ def test_mixed_resolutions_refused(sim_root: Path, training, tmp_path: Path) -> 
     captures, background = training
     rig = tmp_path / "rig.toml"
     rig.write_text(RIG_TOML.replace("width = 160", "width = 200").replace("height = 120", "height = 150"))
-    other = run_capture(8, sim_root, rig, None, "person", None, True)
+    other = run_capture(8, sim_root, rig, None, "person", None)
     with pytest.raises(ModelError, match=r"mixed resolutions \(160x120: .*; 200x150: "):
         build_model(
             [*captures, capture_views(other["capture_dir"])],

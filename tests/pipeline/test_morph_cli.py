@@ -37,7 +37,7 @@ def rig(*args: str, cwd: Path, ok: bool = True) -> tuple[int, dict, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("RIG_")}
     env["RIG_DAEMON"] = "off"  # run in this process tree, never through a daemon someone left running
     process = subprocess.run(
-        [sys.executable, "-m", "rig", *args, "--json"], capture_output=True, text=True, cwd=cwd, timeout=600, env=env
+        [sys.executable, "-m", "rigctl", *args, "--json"], capture_output=True, text=True, cwd=cwd, timeout=600, env=env
     )
     if ok:
         assert process.returncode == 0, f"rig {' '.join(args)}:\n{process.stderr}"

@@ -5,25 +5,34 @@ problems (a missing camera, an over-budget bus, a bad identity) are listed, not 
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from rig.config import RigConfig
 from rig.errors import RigError
 
 
-def probe_hardware(config: RigConfig) -> dict[str, Any]:
-    """The probe report of a v4l2 or oak rig (see the module docstring); `problems` lists what is wrong."""
+def hardware_roots() -> tuple[Path, Path]:
+    """Where the kernel's sysfs and /dev are: /sys and /dev, or $RIG_SYSFS_ROOT and $RIG_DEV_ROOT (a container's
+    bind mounts, or a simulated tree in tests)."""
+    return Path(os.environ.get("RIG_SYSFS_ROOT") or "/sys"), Path(os.environ.get("RIG_DEV_ROOT") or "/dev")
+
+
+def probe_hardware(config: RigConfig, open_turntable: Callable[[Any], Any]) -> dict[str, Any]:
+    """The probe report of a v4l2 or oak rig (see the module docstring); `problems` lists what is wrong.
+    `open_turntable(section)`: the connected turntable of a `[turntable]` section (the composition root's, which
+    knows the emulator URLs)."""
     report: dict[str, Any] = {"backend": config.rig.backend, "cameras": {}, "problems": []}
     if config.rig.backend == "v4l2":
         _probe_v4l2(config, report)
     else:
         _probe_oak(config, report)
-    report["turntable"] = _probe_turntable(config, report["problems"])
+    report["turntable"] = _probe_turntable(config, report["problems"], open_turntable)
     return report
 
 
 def _probe_v4l2(config: RigConfig, report: dict[str, Any]) -> None:
-    from rig.cli.backends import hardware_roots
     from rig.drivers.usb import Stream, bandwidth_plan, match_pyusb, pyusb_devices, video_nodes
     from rig.drivers.v4l2 import describe_device, resolve_identities
     from rig.errors import ConfigError
@@ -110,10 +119,9 @@ def _probe_oak(config: RigConfig, report: dict[str, Any]) -> None:
         }
 
 
-def _probe_turntable(config: RigConfig, problems: list[str]) -> Any:
+def _probe_turntable(config: RigConfig, problems: list[str], open_turntable: Callable[[Any], Any]) -> Any:
     if not config.turntable.enabled:
         return None
-    from rig.cli.turntable_cmd import open_turntable
 
     try:
         table = open_turntable(config.turntable)
@@ -125,37 +133,3 @@ def _probe_turntable(config: RigConfig, problems: list[str]) -> Any:
     finally:
         if hasattr(table, "close"):
             table.close()
-
-
-def probe_lines(config: RigConfig, report: dict[str, Any]) -> list[str]:
-    """The human-readable probe report."""
-    lines = [
-        f"rig {config.rig.name!r}: backend {config.rig.backend}, {config.rig.rows}x{config.rig.cols} cameras, "
-        f"config {config.source}"
-    ]
-    for view, entry in report["cameras"].items():
-        usb = entry.get("usb")
-        where = f"USB {usb['bus_port']} on {usb['controller']} ({usb['speed_mbps']:g} Mbit/s)" if usb else ""
-        lines.append(f"  {view:6s} {entry['state']:8s} {entry.get('device') or '?'}  {where}")
-        if entry.get("formats"):
-            lines.append(
-                "         formats: " + "; ".join(f"{k} {', '.join(v[:4])}" for k, v in entry["formats"].items())
-            )
-        if entry.get("controls"):
-            shown = [f"{k}={c['value']}" for k, c in entry["controls"].items()]
-            lines.append("         controls: " + ", ".join(shown))
-        if entry.get("error"):
-            lines.append(f"         {entry['error']}")
-    for load in report.get("bandwidth", []):
-        flag = "  OVER BUDGET" if load["over"] else ""
-        lines.append(
-            f"  {load['bus']}: {load['load_mbit_s']:g} of {load['limit_mbit_s']:g} Mbit/s "
-            f"({len(load['views'])} cameras){flag}"
-        )
-    for node in report.get("unconfigured", []):
-        lines.append(f"  not configured: {node['device']} {node['name']}")
-    for device in report.get("oak_devices", []):
-        lines.append(f"  OAK found: {device['device_id']} ({device['name']}, {device['state']})")
-    lines.append(f"  turntable: {report['turntable'] if report['turntable'] is not None else 'none'}")
-    lines += [f"  problem: {p}" for p in report["problems"]]
-    return lines

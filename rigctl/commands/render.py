@@ -6,9 +6,71 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
+
+import typer
 
 from rig.errors import ConfigError, StorageError
+from rigctl.options import JsonOption, emit, run
+
+app = typer.Typer(
+    help="Render a model's light field from a virtual camera anywhere inside the grid, or a traversal video.",
+    no_args_is_help=True,
+)
+
+
+@app.command("view")
+def render_view_command(
+    model: Annotated[Path, typer.Option("--model", help="Model directory.", show_default=False)],
+    out: Annotated[Path, typer.Option("--out", help="Output image (.png); a .mask.png is written beside it.")],
+    row: Annotated[float, typer.Option("--row", help="Virtual camera row, 0..rows-1 (fractions between views).")],
+    col: Annotated[float, typer.Option("--col", help="Virtual camera column, 0..cols-1.")],
+    subject: Annotated[
+        int | None, typer.Option("--subject", help="A subject of the model (default: the average).", show_default=False)
+    ] = None,
+    match_dir: Annotated[
+        Path | None, typer.Option("--match", help="A `rig match` output directory to render.", show_default=False)
+    ] = None,
+    as_json: JsonOption = False,
+) -> None:
+    """One virtual view, interpolated through the model's correspondences (not a blend of the nearest views)."""
+
+    def body() -> None:
+        result = run_render(model, out, row, col, subject, match_dir)
+        emit(result, as_json, f"rendered {out}")
+
+    run(as_json, body)
+
+
+@app.command("traversal")
+def render_traversal_command(
+    model: Annotated[Path, typer.Option("--model", help="Model directory.", show_default=False)],
+    out: Annotated[Path, typer.Option("--out", help="Output .mp4, or a directory for numbered PNGs.")],
+    subjects: Annotated[
+        str | None,
+        typer.Option("--subjects", help="Subjects to travel through, in order (default: all).", show_default=False),
+    ] = None,
+    frames: Annotated[int, typer.Option("--frames", help="Frames in the video.")] = 120,
+    fps: Annotated[int, typer.Option("--fps", help="Frames per second.")] = 24,
+    path: Annotated[
+        str | None,
+        typer.Option(
+            "--path", help="Camera path 'ROW,COL;ROW,COL;...' (default: once around the grid).", show_default=False
+        ),
+    ] = None,
+    as_json: JsonOption = False,
+) -> None:
+    """A traversal along the manifold between subjects while the virtual camera moves (the paper's Figure 5)."""
+
+    def body() -> None:
+        from pipeline.model_store import parse_subjects
+
+        chosen = parse_subjects(subjects) if subjects else []
+        result = run_traversal(model, out, chosen, frames, fps, path)
+        emit(result, as_json, f"traversal: {out}")
+
+    run(as_json, body)
+
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 
@@ -180,3 +242,7 @@ def run_traversal(
         "camera_path": [list(p) for p in camera_path],
         "elapsed_s": round(time.perf_counter() - started, 3),
     }
+
+
+def register(root: typer.Typer) -> None:
+    root.add_typer(app, name="render")

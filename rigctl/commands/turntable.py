@@ -1,4 +1,4 @@
-"""`rig turntable home|move DEG|status|stop`: the turntable on its own, and `open_turntable` for the backends.
+"""`rig turntable home|move DEG|status|stop`: the turntable on its own.
 
 With `--port` (a serial device, a pyserial URL, or an emulator URL such as `grbl-emu://`) the command talks GRBL;
 otherwise it uses the rig config's `[turntable]` section, where `port = "sim://"` is the simulated table. Each run is
@@ -15,15 +15,13 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from rig.cli import JsonOption, RigOption, _emit, _run
+from rigctl.options import JsonOption, RigOption, emit, run
 
 if TYPE_CHECKING:
     from rig.config import RigConfig, TurntableSection
-    from rig.protocols import Turntable
 
-EMULATOR_SCHEMES = ("grbl-emu", "trigger-emu")
 
-turntable_app = typer.Typer(
+app = typer.Typer(
     help="Home, move, stop or query the turntable (GRBL 1.1 on a serial port, an emulator URL, or the sim table).",
     no_args_is_help=True,
 )
@@ -39,35 +37,6 @@ PortOption = Annotated[
 
 
 # --- for the composition root ---------------------------------------------------------------------------------------
-def register_emulators_if_needed(port: str) -> None:
-    """Make pyserial accept the emulator URLs (grbl-emu://, trigger-emu://) when `port` is one; the emulators are
-    simulated hardware in `sim`, which only the composition root may load."""
-    if "://" in port and port.split("://", 1)[0].lower() in EMULATOR_SCHEMES:
-        from sim.emulators import register
-
-        register()
-
-
-def open_turntable(section: TurntableSection) -> Turntable | None:
-    """The hardware turntable of a `[turntable]` section: None when it is disabled, else a connected GrblTurntable
-    on `section.port` (device path or pyserial URL, emulator URLs included) with its baudrate, axis,
-    tolerance_deg and move_timeout_s. ConfigError for `sim://`: the simulated table exists only on the sim backend.
-    DeviceError when the port is not a GRBL controller."""
-    from rig.drivers.turntable import GrblTurntable
-    from rig.errors import ConfigError
-
-    if not section.enabled:
-        return None
-    if section.port.strip().lower().startswith("sim://"):
-        raise ConfigError(
-            "turntable.port = 'sim://' is the simulated table, which exists only with rig.backend = 'sim'; set "
-            "turntable.port to the controller's serial device (e.g. /dev/serial/by-id/usb-...), or enabled = false"
-        )
-    register_emulators_if_needed(section.port)
-    return GrblTurntable.from_section(section)
-
-
-# --- the commands ---------------------------------------------------------------------------------------------------
 def _section(config: RigConfig, port: str | None) -> TurntableSection:
     from rig.errors import ConfigError
 
@@ -85,17 +54,11 @@ def _section(config: RigConfig, port: str | None) -> TurntableSection:
 def _with_turntable(rig_file: Path | None, port: str | None, work: Callable[[Any, Any], dict[str, Any]]) -> dict:
     """Open the table (sim or GRBL), run `work(turntable, section)`, close it; returns work's JSON fields."""
     from rig.config import resolve_config
+    from rigctl.backends import open_table
 
     config = resolve_config(rig_file)
     section = _section(config, port)
-    if section.port.strip().lower().startswith("sim://"):
-        from sim.rig import build_sim_rig
-
-        devices = build_sim_rig(config.with_updates(turntable={"enabled": True}), "empty")
-        table, close = devices.turntable, devices.close
-    else:
-        table = open_turntable(section)
-        close = table.close  # type: ignore[union-attr]
+    table, close = open_table(config, section)
     try:
         return {"ok": True, "port": section.port, **work(table, section)}
     finally:
@@ -128,7 +91,7 @@ def _text(result: dict[str, Any]) -> str:
     return f"turntable {where} ({result.get('state')}, {homed}) on {result['port']}"
 
 
-@turntable_app.command("home")
+@app.command("home")
 def home(rig_file: RigOption = None, port: PortOption = None, as_json: JsonOption = False) -> None:
     """Home the table ($H on GRBL; after a soft reset if an alarm needs one)."""
 
@@ -139,12 +102,12 @@ def home(rig_file: RigOption = None, port: PortOption = None, as_json: JsonOptio
 
     def body() -> None:
         result = _with_turntable(rig_file, port, work)
-        _emit(result, as_json, _text(result))
+        emit(result, as_json, _text(result))
 
-    _run(as_json, body)
+    run(as_json, body)
 
 
-@turntable_app.command("move", context_settings={"ignore_unknown_options": True})
+@app.command("move", context_settings={"ignore_unknown_options": True})
 def move(
     degrees: Annotated[float, typer.Argument(help="Target angle in degrees (absolute; negative values allowed).")],
     home_first: Annotated[bool, typer.Option("--home", help="Home the table first (in this same run).")] = False,
@@ -170,23 +133,23 @@ def move(
 
     def body() -> None:
         result = _with_turntable(rig_file, port, work)
-        _emit(result, as_json, _text(result))
+        emit(result, as_json, _text(result))
 
-    _run(as_json, body)
+    run(as_json, body)
 
 
-@turntable_app.command("status")
+@app.command("status")
 def status(rig_file: RigOption = None, port: PortOption = None, as_json: JsonOption = False) -> None:
     """Report the table's state, angle, homing and (GRBL) alarm and firmware."""
 
     def body() -> None:
         result = _with_turntable(rig_file, port, lambda table, section: {"command": "status", **_summary(table)})
-        _emit(result, as_json, _text(result))
+        emit(result, as_json, _text(result))
 
-    _run(as_json, body)
+    run(as_json, body)
 
 
-@turntable_app.command("stop")
+@app.command("stop")
 def stop(
     emergency: Annotated[
         bool,
@@ -204,6 +167,10 @@ def stop(
 
     def body() -> None:
         result = _with_turntable(rig_file, port, work)
-        _emit(result, as_json, _text(result))
+        emit(result, as_json, _text(result))
 
-    _run(as_json, body)
+    run(as_json, body)
+
+
+def register(root: typer.Typer) -> None:
+    root.add_typer(app, name="turntable")

@@ -1,5 +1,0 @@
-"""`python -m rig` = the `rig` command."""
-
-from rig.cli import main
-
-main()

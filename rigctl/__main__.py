@@ -1,0 +1,5 @@
+"""`python -m rigctl`: the `rig` command."""
+
+from rigctl.main import main
+
+main()

@@ -1,0 +1,168 @@
+"""The backends by name: the devices of a rig config (sim, v4l2, oak), its turntable, the store, and the daemon's
+provider of opened rigs. The one runtime importer of `sim`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from rig.config import RigConfig
+from rig.errors import ConfigError
+from rig.protocols import RigDevices
+
+if TYPE_CHECKING:
+    from rig.config import TurntableSection
+    from rig.protocols import Turntable
+
+
+def open_devices(config: RigConfig, scene: Any = None, subject: int | None = None) -> RigDevices:
+    """The devices of `config`'s backend. `scene` (sim only): person, sphere, torus, chair, board, empty or a mesh
+    path; None for an empty table (probing)."""
+    backend = config.rig.backend
+    if backend == "sim":
+        from sim.rig import build_sim_rig
+
+        return build_sim_rig(config, scene if scene is not None else "empty", subject)
+    if scene is not None and scene != "person":  # a name or a sim Scene object
+        raise ConfigError(f"--sim-scene applies to the sim backend only; {config.source} selects backend {backend!r}")
+    if backend == "v4l2":
+        from rig.drivers.probe import hardware_roots
+        from rig.drivers.usb import video_nodes
+        from rig.drivers.v4l2 import open_v4l2_cameras
+
+        sysfs_root, dev_root = hardware_roots()
+        cameras: dict = open_v4l2_cameras(config, video_nodes(sysfs_root, dev_root), sysfs_root)
+        return _hardware_rig(config, cameras)
+    if backend == "oak":
+        from rig.drivers.oak import open_oak_cameras
+
+        return _hardware_rig(config, open_oak_cameras(config))
+    raise ConfigError(f"backend {backend!r} (rig.backend in {config.source}) has no driver; use sim, v4l2 or oak")
+
+
+def _hardware_rig(config: RigConfig, cameras: dict) -> RigDevices:
+    """Free-running cameras plus the turntable of [turntable] (None when disabled); closing unstages the cameras
+    and closes the table's port."""
+    turntable = None
+    if config.turntable.enabled:
+        turntable = open_turntable(config.turntable)
+
+    def close() -> None:
+        for camera in cameras.values():
+            camera.unstage()
+        if turntable is not None and hasattr(turntable, "close"):
+            turntable.close()
+
+    return RigDevices(config.rig.backend, cameras, turntable, on_close=close)
+
+
+def open_store(config: RigConfig, data_root: Path) -> Any:
+    """The capture store at `data_root`, with the sim's disk-full fault wired in when the config asks for it."""
+    from capture.store import CaptureStore, LocalSink
+
+    sink: Any = LocalSink()
+    limit_mb = config.sim.faults.disk_full_after_mb
+    if config.rig.backend == "sim" and limit_mb is not None:
+        from sim.faults import QuotaSink
+
+        sink = QuotaSink(sink, int(limit_mb * 1e6))
+    return CaptureStore(data_root, sink=sink)
+
+
+def open_store_and_devices(config: RigConfig, data_root: Path, scene: Any = None, subject: int | None = None) -> tuple:
+    """The store, then the devices (a bad data root fails before any device is opened); the store is closed again
+    if the devices cannot be opened."""
+    store = open_store(config, data_root)
+    try:
+        return store, open_devices(config, scene, subject)
+    except BaseException:
+        store.close()
+        raise
+
+
+EMULATOR_SCHEMES = ("grbl-emu", "trigger-emu")
+
+
+def register_emulators_if_needed(port: str) -> None:
+    """Make pyserial accept the emulator URLs (grbl-emu://, trigger-emu://) when `port` is one; the emulators are
+    simulated hardware in `sim`, which only the composition root may load."""
+    if "://" in port and port.split("://", 1)[0].lower() in EMULATOR_SCHEMES:
+        from sim.emulators import register
+
+        register()
+
+
+def open_turntable(section: TurntableSection) -> Turntable | None:
+    """The hardware turntable of a `[turntable]` section: None when it is disabled, else a connected GrblTurntable
+    on `section.port` (device path or pyserial URL, emulator URLs included) with its baudrate, axis,
+    tolerance_deg and move_timeout_s. ConfigError for `sim://`: the simulated table exists only on the sim backend.
+    DeviceError when the port is not a GRBL controller."""
+    from rig.drivers.turntable import GrblTurntable
+    from rig.errors import ConfigError
+
+    if not section.enabled:
+        return None
+    if section.port.strip().lower().startswith("sim://"):
+        raise ConfigError(
+            "turntable.port = 'sim://' is the simulated table, which exists only with rig.backend = 'sim'; set "
+            "turntable.port to the controller's serial device (e.g. /dev/serial/by-id/usb-...), or enabled = false"
+        )
+    register_emulators_if_needed(section.port)
+    return GrblTurntable.from_section(section)
+
+
+class BackendRig:
+    """The daemon's RigProvider for `config`'s backend: opens the devices of each job (the sim builds the subject's
+    scene; a board for calibration jobs, the empty rig for background jobs)."""
+
+    def __init__(self, config: RigConfig):
+        self.config = config
+        self.rig_info: dict[str, Any] = config.rig_info()
+
+    def open(self, request: Any) -> Any:
+        from capture.daemon.worker import OpenedRig
+
+        config = self.config
+        sim = config.rig.backend == "sim"
+        seed = getattr(request, "seed", None)
+        if seed is not None:
+            if not sim:
+                raise ConfigError(f"seed applies to the sim backend only ({config.source}: {config.rig.backend})")
+            config = config.with_updates(sim={"seed": seed})
+        info: dict[str, Any] = {}
+        subject = getattr(request, "subject", None)
+        if request.kind == "calibration":
+            if not sim:
+                raise ConfigError(
+                    "calibration jobs drive the sim's board holder; for a hardware rig capture board images and use "
+                    "rig calibrate solve --images"
+                )
+            from rig.boards import CALIBRATION_BOARD, BoardSpec
+            from sim.board import make_board_scene
+
+            spec = BoardSpec(**CALIBRATION_BOARD)
+            devices = open_devices(config, make_board_scene(spec))
+            info["board"] = spec.to_json()
+            scene_name = "board"
+        else:
+            scene_name = "empty" if request.kind == "background" else getattr(request, "scene", "person")
+            if not sim and scene_name not in ("person", "empty"):
+                raise ConfigError(f"scene {scene_name!r} applies to the sim backend only")
+            devices = open_devices(config, scene_name if sim else None, subject)
+        if devices.ground_truth is not None:
+            info["scene"] = devices.ground_truth.scene_info()
+        if sim:
+            info["sim"] = {"seed": config.sim.seed, "scene": scene_name}
+        return OpenedRig(devices, info)
+
+
+def open_table(config: RigConfig, section: TurntableSection) -> tuple[Any, Any]:
+    """(turntable, close) for `rig turntable`: the sim's table for `sim://` (on an empty sim rig), else the GRBL
+    controller on `section.port`."""
+    if section.port.strip().lower().startswith("sim://"):
+        from sim.rig import build_sim_rig
+
+        devices = build_sim_rig(config.with_updates(turntable={"enabled": True}), "empty")
+        return devices.turntable, devices.close
+    table = open_turntable(section)
+    return table, table.close  # type: ignore[union-attr]

@@ -1,0 +1,243 @@
+"""`rig calibrate capture` and `rig calibrate solve`: board captures (the sim's board holder, or the operator guide)
+and the joint solve of every camera (calibrate.workflow), recorded in the catalog."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from rigctl.options import DataOption, JsonOption, RigOption, SeedOption, emit, run
+
+app = typer.Typer(help="Calibrate the camera array from board captures.", no_args_is_help=True)
+
+
+@app.command("capture")
+def calibrate_capture(
+    data: DataOption = None,
+    rig_file: RigOption = None,
+    poses: Annotated[int, typer.Option("--poses", help="Board poses (framesets).")] = 40,
+    board: Annotated[
+        Path | None, typer.Option("--board", help="Board spec file (JSON/TOML); default 9x6 ChArUco, 35 mm squares.")
+    ] = None,
+    seed: SeedOption = None,
+    sweep: Annotated[
+        str | None,
+        typer.Option(
+            "--sweep",
+            help="Then turn the table START:STOP:STEP deg with the board on it, for the axis (e.g. -45:60:15).",
+        ),
+    ] = None,
+    guided: Annotated[
+        bool,
+        typer.Option(
+            "--guided",
+            help="The operator guide with live coverage (always on hardware): Enter takes a frameset, q finishes.",
+        ),
+    ] = False,
+    interval: Annotated[
+        float | None, typer.Option("--interval", help="Guided: take a frameset every SECONDS instead of on Enter.")
+    ] = None,
+    fov: Annotated[
+        float | None,
+        typer.Option("--fov", help="Guided: nominal horizontal field of view (deg) for the live tilt; default 60."),
+    ] = None,
+    as_json: JsonOption = False,
+) -> None:
+    """Capture a ChArUco board in many poses that every camera sees (sim: a board holder moves it; hardware, or
+    --guided: the operator moves it, guided by live coverage), into DATA/calibration-captures/<capture-id>/."""
+
+    def body() -> None:
+        result = run_calibration_capture(data, rig_file, poses, board, seed, sweep, guided, interval, fov)
+        emit(result, as_json, f"calibration capture complete: {result['capture_dir']}")
+
+    run(as_json, body)
+
+
+@app.command("solve")
+def calibrate_solve(
+    captures: Annotated[list[Path] | None, typer.Argument(help="Calibration capture directories.")] = None,
+    images: Annotated[
+        Path | None,
+        typer.Option("--images", help="Instead of captures: a folder DIR/<camera-name>/<frame>.png|jpg (any rig)."),
+    ] = None,
+    board: Annotated[
+        Path | None, typer.Option("--board", help="Board spec file (default: the one a sim capture records).")
+    ] = None,
+    distortion: Annotated[int, typer.Option("--distortion", help="Distortion coefficients: 5, 8 or 12.")] = 5,
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Output directory (default DATA/calibrations/<id>).")
+    ] = None,
+    caliscope: Annotated[
+        Path | None,
+        typer.Option(
+            "--caliscope",
+            help="Instead of captures: a caliscope project (free-running cameras; solved with the moving-board "
+            "model from its frame times).",
+            show_default=False,
+        ),
+    ] = None,
+    data: DataOption = None,
+    as_json: JsonOption = False,
+) -> None:
+    """Detect the board in every frame and solve all cameras jointly (and the turntable axis from frames taken on
+    the turntable); writes calibration.json, a report and, from the board's squares, colour corrections."""
+
+    def body() -> None:
+        result = run_calibration_solve(captures or [], board, distortion, out, data, images, caliscope)
+        emit(result, as_json, f"calibration: {result['calibration_dir']} (RMS {result['rms_px']:.3f} px)")
+
+    run(as_json, body)
+
+
+def run_calibration_capture(
+    data: Path | None,
+    rig_file: Path | None,
+    poses: int,
+    board_file: Path | None,
+    seed: int | None,
+    sweep: str | None = None,
+    guided: bool = False,
+    interval_s: float | None = None,
+    fov_deg: float | None = None,
+) -> dict[str, Any]:
+    """Sim: the board holder moves a ChArUco board through `poses` poses that every camera sees. Hardware (or
+    `guided`): the operator guide, `run_guided_calibration_capture`."""
+    from capture.plans import board_pose_plan, parse_sweep
+    from rig.boards import CALIBRATION_BOARD, BoardSpec
+    from rig.config import default_data_root, resolve_config
+    from rig.errors import ConfigError
+    from rigctl.backends import open_store_and_devices
+    from rigctl.commands.capture import capture_plan
+    from sim.board import make_board_scene
+
+    config = resolve_config(rig_file)
+    if guided or config.rig.backend != "sim":
+        if sweep:
+            raise ConfigError("--sweep drives the sim's board holder and turntable; the guided capture takes no sweep")
+        return run_guided_calibration_capture(data, rig_file, board_file, seed, interval_s, fov_deg)
+    if interval_s is not None or fov_deg is not None:
+        raise ConfigError("--interval and --fov apply to the guided capture (--guided, or any hardware backend)")
+    if seed is not None:
+        config = config.with_updates(sim={"seed": seed})
+    spec = BoardSpec.load(board_file) if board_file else BoardSpec(**CALIBRATION_BOARD)
+    plan = board_pose_plan(poses, parse_sweep(sweep) if sweep else None)
+    store, devices = open_store_and_devices(config, data or default_data_root(), make_board_scene(spec))
+    info = {"scene": devices.ground_truth.scene_info(), "board": spec.to_json()}
+    summary = capture_plan(config, store, devices, plan, None, info)
+    return {"ok": True, **{k: v for k, v in summary.items() if k not in ("subject", "complete")}}
+
+
+def run_guided_calibration_capture(
+    data: Path | None,
+    rig_file: Path | None,
+    board_file: Path | None,
+    seed: int | None = None,
+    interval_s: float | None = None,
+    fov_deg: float | None = None,
+    targets: Any = None,
+    commands: Any = None,
+    operator: Any = None,
+    console: Any = None,
+) -> dict[str, Any]:
+    """The operator guide (calibrate.guided) on the configured rig, under the rig lock; `console`: a rich Console
+    for the display (default stderr)."""
+    from calibrate.coverage import CoverageTargets
+    from calibrate.guided import DEFAULT_FOV_DEG, GuidedSettings, guided_capture
+    from capture.daemon.lock import RigLock
+    from rig.boards import CALIBRATION_BOARD, BoardSpec
+    from rig.config import default_data_root, resolve_config
+    from rig.errors import ConfigError
+    from rigctl.backends import open_store_and_devices
+    from rigctl.display import GuidedConsole
+
+    config = resolve_config(rig_file)
+    sim = config.rig.backend == "sim"
+    if seed is not None:
+        if not sim:
+            raise ConfigError(f"--seed applies to the sim backend only ({config.source}: {config.rig.backend})")
+        config = config.with_updates(sim={"seed": seed})
+    if interval_s is not None and interval_s <= 0:
+        raise ConfigError(f"--interval {interval_s:g}: give a positive number of seconds between framesets")
+    spec = BoardSpec.load(board_file) if board_file else BoardSpec(**CALIBRATION_BOARD)
+    scene = None
+    if sim:
+        from sim.board import make_board_scene
+
+        scene = make_board_scene(spec)
+    settings = GuidedSettings(
+        interval_s=interval_s,
+        fov_deg=fov_deg or (config.sim.horizontal_fov_deg if sim else DEFAULT_FOV_DEG),
+        targets=targets or CoverageTargets(),
+    )
+    root = data or default_data_root()
+    lock = RigLock(root, holder="rig calibrate capture --guided").acquire()  # before any device
+    try:
+        store, devices = open_store_and_devices(config, root, scene)
+    except BaseException:
+        lock.release()
+        raise
+    rig_info = config.rig_info()
+    info: dict[str, Any] = {
+        "rig": {key: rig_info[key] for key in ("name", "rows", "cols", "config")},
+        "plan": {"kind": "calibration", "description": "guided board capture", "guided": True},
+        "sync": rig_info["sync"],
+    }
+    try:
+        if devices.ground_truth is not None:
+            info["scene"] = devices.ground_truth.scene_info()
+        display = GuidedConsole(console)
+        return guided_capture(store, devices, spec, info, display, settings, commands, operator)
+    finally:
+        devices.close()
+        store.close()
+        lock.release()
+
+
+def run_calibration_solve(
+    capture_dirs: list[Path],
+    board_file: Path | None,
+    distortion: int,
+    out: Path | None,
+    data: Path | None,
+    images: Path | None = None,
+    caliscope: Path | None = None,
+) -> dict[str, Any]:
+    """Solve (calibrate.workflow), write the calibration directory, record it in the catalog; the JSON summary."""
+    from calibrate.workflow import CalibrationInputs, solve_calibration, write_calibration
+    from capture.store import CaptureStore
+    from rig.config import default_data_root
+    from rigctl.display import phase_progress
+
+    inputs = CalibrationInputs(tuple(Path(d) for d in capture_dirs), images, caliscope, board_file)
+    inputs.check()
+    store = CaptureStore(data or default_data_root())
+    try:
+        document, result = solve_calibration(inputs, distortion, phase_progress())
+        calibration_id = document["calibration_id"]
+        directory = Path(out) if out else store.root / "calibrations" / calibration_id
+        report = str(write_calibration(document, result, directory))
+        info = {"cameras": len(result.cameras)}
+        store.catalog.record_calibration(calibration_id, str(directory), document["created"], result.rms_px, info)
+    finally:
+        store.close()
+    counts = {key: document[key] for key in ("images", "images_with_board") if key in document}
+    truth = document.get("vs_ground_truth")
+    return {
+        "ok": True,
+        "calibration_dir": str(directory),
+        "calibration_id": calibration_id,
+        "rms_px": round(result.rms_px, 4),
+        "cameras": len(result.cameras),
+        "observations": result.observations.count,
+        "outliers": int((~result.inlier).sum()),
+        "warnings": document["warnings"],
+        "report": report,
+        **counts,
+        **({"vs_ground_truth": truth} if truth else {}),
+    }
+
+
+def register(root: typer.Typer) -> None:
+    root.add_typer(app, name="calibrate")

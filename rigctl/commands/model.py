@@ -1,0 +1,145 @@
+"""`rig model build` and `rig match`: the light field morphable model over the capture store (pipeline.model_store)
+and one image matched to it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from rigctl.options import DataOption, JsonOption, SchedulerOption, WorkersOption, emit, run
+
+app = typer.Typer(help="Light field morphable models built from captured subjects.", no_args_is_help=True)
+
+
+@app.command("build")
+def model_build(
+    subjects: Annotated[str, typer.Option("--subjects", help="Subjects, e.g. 1-50 or 1,3,7-9.", show_default=False)],
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Model directory (default DATA/models/<model-id>).", show_default=False)
+    ] = None,
+    calibration: Annotated[
+        str | None,
+        typer.Option(
+            "--calibration",
+            help="calibration.json, its directory or its id (default: the newest in DATA/calibrations); its colour "
+            "correction is applied.",
+            show_default=False,
+        ),
+    ] = None,
+    background: Annotated[
+        Path | None,
+        typer.Option("--background", help="Background (empty rig) capture (default: the newest).", show_default=False),
+    ] = None,
+    size: Annotated[str, typer.Option("--size", help="Working resolution WIDTHxHEIGHT.")] = "320x240",
+    flow: Annotated[str, typer.Option("--flow", help="Optical flow: dis, deepflow, lk or farneback.")] = "dis",
+    masks: Annotated[
+        str,
+        typer.Option("--masks", help="Subject masks: segment (against the background capture) or truth (sim)."),
+    ] = "segment",
+    pca: Annotated[float, typer.Option("--pca", help="Share of variance the principal components keep.")] = 0.98,
+    workers: WorkersOption = None,
+    scheduler: SchedulerOption = None,
+    data: DataOption = None,
+    as_json: JsonOption = False,
+) -> None:
+    """Build a light field morphable model from each subject's newest light-field capture: per view, the average
+    light field by bootstrapping, then every subject's shape (flow from the average) and texture."""
+
+    def body() -> None:
+        from capture.store import CaptureStore
+        from pipeline.model import BuildSettings
+        from pipeline.model_store import StoreBuild, build_model_from_store, parse_size, parse_subjects
+        from rig.config import default_data_root
+        from rigctl.display import phase_progress
+
+        settings = BuildSettings(size=parse_size(size), method=flow, mask_source=masks, pca_variance=pca)
+        build = StoreBuild(tuple(parse_subjects(subjects)), settings, out, calibration, background, workers, scheduler)
+        store = CaptureStore(data or default_data_root())
+        try:
+            result = build_model_from_store(store, build, phase_progress())
+        finally:
+            store.close()
+        emit(result, as_json, f"model: {result['model_dir']} ({len(result['subjects'])} subjects)")
+
+    run(as_json, body)
+
+
+def match(
+    image: Annotated[Path, typer.Argument(help="An image of a person in front of the rig (PNG or JPEG).")],
+    model: Annotated[Path, typer.Option("--model", help="Model directory.", show_default=False)],
+    out: Annotated[Path, typer.Option("--out", help="Output directory (new or empty).", show_default=False)],
+    view: Annotated[str, typer.Option("--view", help="The input's view (r<row>c<col>) or auto.")] = "auto",
+    mask: Annotated[
+        Path | None,
+        typer.Option("--mask", help="The person's mask (white on black); default: segmented.", show_default=False),
+    ] = None,
+    solver: Annotated[str, typer.Option("--solver", help="linear, pca or lm (texture refined by LM).")] = "lm",
+    synthesis: Annotated[
+        str,
+        typer.Option(
+            "--synthesis",
+            help="input: every view drawn from the image along the model's correspondences, in the view's colour "
+            "response from the matched texture; model: the paper's (sum b_i T_i) o (sum c_i S_i).",
+        ),
+    ] = "input",
+    as_json: JsonOption = False,
+) -> None:
+    """Match one image to the model and infer every view of the person: writes views/r<row>c<col>.png (and
+    .mask.png) and match.json (pose, b, c, timings, confidence)."""
+
+    def body() -> None:
+        result = run_match(image, model, view, out, mask, solver, synthesis)
+        flag = " (LOW CONFIDENCE: " + "; ".join(result["reasons"]) + ")" if result["low_confidence"] else ""
+        emit(result, as_json, f"matched at {result['pose']['view']}: {out}{flag}")
+
+    run(as_json, body)
+
+
+def run_match(
+    image_path: Path,
+    model_dir: Path,
+    view: str,
+    out: Path,
+    mask_path: Path | None,
+    solver: str,
+    synthesis: str = "input",
+) -> dict[str, Any]:
+    import json
+
+    import cv2
+    import numpy as np
+
+    from pipeline.lightfield import read_image
+    from pipeline.match import match_image
+    from pipeline.model import LightFieldModel
+    from rig.errors import ConfigError, StorageError
+
+    if out.exists() and any(out.iterdir()):
+        raise StorageError(f"--out {out} exists and is not empty; matches are never overwritten")
+    model = LightFieldModel(model_dir)
+    image = read_image(image_path)
+    mask = None
+    if mask_path is not None:
+        mask = read_image(mask_path)[..., 0] > 127
+        if mask.shape != image.shape[:2]:
+            raise ConfigError(f"--mask {mask_path}: {mask.shape[::-1]} but the image is {image.shape[1::-1]}")
+    result = match_image(model, image, mask, None if view == "auto" else view, solver, synthesis=synthesis)
+    partial = out.with_name(out.name + ".partial")
+    (partial / "views").mkdir(parents=True, exist_ok=True)
+    for name, picture, picture_mask in zip(model.views, result.images, result.masks, strict=True):
+        pixels = (np.clip(picture, 0, 1) * 255 + 0.5).astype(np.uint8)
+        cv2.imwrite(str(partial / "views" / f"{name}.png"), pixels)
+        cv2.imwrite(str(partial / "views" / f"{name}.mask.png"), picture_mask.astype(np.uint8) * 255)
+    document = {"input": str(image_path), **result.to_json(model)}
+    (partial / "match.json").write_text(json.dumps(document, indent=2))
+    if out.exists():
+        out.rmdir()
+    partial.rename(out)
+    return {"ok": True, "out": str(out), **{k: document[k] for k in ("pose", "low_confidence", "reasons", "timings_s")}}
+
+
+def register(root: typer.Typer) -> None:
+    root.add_typer(app, name="model")
+    root.command("match")(match)

@@ -1,0 +1,221 @@
+"""`rig morph` and `rig lumigraph build|import|render`: 3D morphs of lumigraphs (seed 001) and the lumigraphs
+themselves (built from captures, imported from COLMAP, rendered by unstructured lumigraph rendering)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from rig.errors import ConfigError, StorageError
+from rigctl.options import JsonOption, SchedulerOption, WorkersOption, emit, run
+
+
+def morph(
+    source: Annotated[Path, typer.Argument(help="Source: a capture (turntable sweep), a lumigraph or a COLMAP model.")],
+    target: Annotated[Path, typer.Argument(help="Target, the same kinds as the source.")],
+    correspondences: Annotated[
+        str,
+        typer.Option(
+            "--correspondences",
+            help="A correspondence file (docs/morph.md), or auto: pairs proposed from image features.",
+            show_default=False,
+        ),
+    ],
+    out: Annotated[Path, typer.Option("--out", help="Morph directory (new): stages/<kk>/ and morph.json.")],
+    stages: Annotated[int, typer.Option("--stages", help="Stages M, alpha = k/(M-1).")] = 15,
+    calibration: Annotated[
+        Path | None,
+        typer.Option(
+            "--calibration", help="calibration.json for captures (default: sim ground truth).", show_default=False
+        ),
+    ] = None,
+    proxy: Annotated[
+        str, typer.Option("--proxy", help="Proxy of captures: auto, ground-truth, hull, colmap or a mesh file.")
+    ] = "auto",
+    scale: Annotated[float, typer.Option("--scale", help="Resample every view by this factor (0, 1].")] = 1.0,
+    poisson_depth: Annotated[int, typer.Option("--poisson-depth", help="Screened Poisson octree depth.")] = 8,
+    max_pairs: Annotated[int, typer.Option("--max-pairs", help="At most this many automatic pairs.")] = 400,
+    workers: WorkersOption = None,
+    scheduler: SchedulerOption = None,
+    as_json: JsonOption = False,
+) -> None:
+    """Morph one lumigraph into another (3D shape and texture, seed 001): per view 2D morphs of colour and depth,
+    then a screened Poisson mesh per stage; every stage is a complete lumigraph."""
+
+    def body() -> None:
+        from pipeline.lumigraph_jobs import LumigraphSource, morph_paths
+        from pipeline.morph import MorphSettings
+        from rigctl.display import phase_progress
+
+        settings = MorphSettings(
+            stages=stages, poisson_depth=poisson_depth, max_pairs=max_pairs, scheduler=scheduler, workers=workers
+        )
+        opening = LumigraphSource(calibration, proxy, scale)
+        result = morph_paths(source, target, correspondences, out, settings, opening, phase_progress(as_json))
+        emit(result, as_json, f"morph: {out} ({result['stages']} stages, {result['views']} views)")
+
+    run(as_json, body)
+
+
+lumigraph_app = typer.Typer(
+    help="Lumigraphs (proxy mesh, cameras, colour and depth images): build, import, render.", no_args_is_help=True
+)
+
+
+@lumigraph_app.command("build")
+def lumigraph_build(
+    capture_dir: Annotated[Path, typer.Argument(help="A capture directory (a turntable sweep).")],
+    out: Annotated[Path, typer.Option("--out", help="Lumigraph directory (new).")],
+    calibration: Annotated[
+        Path | None,
+        typer.Option("--calibration", help="calibration.json (default: sim ground truth).", show_default=False),
+    ] = None,
+    proxy: Annotated[
+        str, typer.Option("--proxy", help="auto, ground-truth (sim), hull (visual hull), colmap, or a mesh file.")
+    ] = "auto",
+    scale: Annotated[float, typer.Option("--scale", help="Resample every view by this factor (0, 1].")] = 1.0,
+    as_json: JsonOption = False,
+) -> None:
+    """A lumigraph from a capture: one view per camera and table angle, cameras in the table frame."""
+
+    def body() -> None:
+        from pipeline.lumigraph_jobs import build_lumigraph
+
+        result = build_lumigraph(capture_dir, out, calibration, proxy, scale)
+        emit(result, as_json, f"lumigraph: {out} ({result['views']} views)")
+
+    run(as_json, body)
+
+
+@lumigraph_app.command("import")
+def lumigraph_import(
+    directory: Annotated[Path, typer.Argument(help="A COLMAP text model: cameras.txt, images.txt, images/, proxy.")],
+    out: Annotated[Path, typer.Option("--out", help="Lumigraph directory (new).")],
+    images: Annotated[str, typer.Option("--images", help="The photos' folder inside the model.")] = "images",
+    scale: Annotated[float, typer.Option("--scale", help="Resample every view by this factor.")] = 1.0,
+    as_json: JsonOption = False,
+) -> None:
+    """Import a COLMAP text model with its photos and proxy mesh; depth is rendered from the proxy."""
+
+    def body() -> None:
+        from pipeline.lumigraph_jobs import import_lumigraph
+
+        result = import_lumigraph(directory, out, images, scale)
+        emit(result, as_json, f"lumigraph: {out} ({result['views']} views)")
+
+    run(as_json, body)
+
+
+@lumigraph_app.command("render")
+def lumigraph_render(
+    directory: Annotated[Path, typer.Argument(help="A lumigraph directory, or a morph directory (a video).")],
+    out: Annotated[Path, typer.Option("--out", help="Output .png for one camera; .mp4 or a folder for a video.")],
+    view: Annotated[
+        str | None, typer.Option("--view", help="Render from this view's camera.", show_default=False)
+    ] = None,
+    camera: Annotated[
+        Path | None,
+        typer.Option("--camera", help="A camera JSON (one calibration.json camera entry).", show_default=False),
+    ] = None,
+    hold_out: Annotated[
+        bool, typer.Option("--hold-out", help="With --view: leave that view out and compare against it (PSNR).")
+    ] = False,
+    k: Annotated[int, typer.Option("--k", help="Blend the k best cameras per pixel.")] = 4,
+    frames: Annotated[int, typer.Option("--frames", help="Video frames (no --view/--camera).")] = 120,
+    fps: Annotated[int, typer.Option("--fps", help="Video frames per second.")] = 24,
+    as_json: JsonOption = False,
+) -> None:
+    """Unstructured lumigraph rendering (Buehler et al. 2001) from a camera, or a video from a camera moving
+    around the object (for a morph directory, alpha goes from 0 to 1 during the video)."""
+
+    def body() -> None:
+        result = run_lumigraph_render(directory, out, view, camera, hold_out, k, frames, fps)
+        emit(result, as_json, f"rendered {out}")
+
+    run(as_json, body)
+
+
+def run_lumigraph_render(
+    directory: Path,
+    out: Path,
+    view: str | None,
+    camera_file: Path | None,
+    hold_out: bool,
+    k: int,
+    frames: int,
+    fps: int,
+) -> dict[str, Any]:
+    """One image from a camera (a view's own camera, optionally held out, or a camera JSON), or a video (a morph
+    directory, or `out` with a video suffix): see docs/morph.md."""
+    import json
+    import time
+
+    import numpy as np
+
+    from capture.store import encode_png
+    from pipeline.evaluate import region_psnr
+    from pipeline.lumigraph import load
+    from pipeline.morph import stage_directories
+    from pipeline.morph_video import camera_path, morph_video, orbit_keys
+    from pipeline.render import write_video
+    from pipeline.ulr import blend_equal, render
+    from rig.geometry.camera import CameraModel
+
+    started = time.perf_counter()
+    if (directory / "morph.json").is_file():
+        if view or camera_file:
+            raise ConfigError(f"{directory} is a morph: it renders as a video (--out FILE.mp4), not from one camera")
+        info = morph_video(stage_directories(directory), out, frames, fps, k)
+        return {"ok": True, **info, "elapsed_s": time.perf_counter() - started}
+    lumigraph = load(directory)
+    if view is None and camera_file is None:
+        keys = [lumigraph.cameras[i] for i in orbit_keys(lumigraph.cameras, lumigraph.proxy.vertices.mean(axis=0))]
+        from pipeline.morph_video import morph_frames
+
+        info = write_video(morph_frames(lambda _: lumigraph, 1, camera_path(keys, frames), k), out, fps)
+        return {"ok": True, **info, "elapsed_s": time.perf_counter() - started}
+    if view is not None and camera_file is not None:
+        raise ConfigError("give --view or --camera, not both")
+    truth = None
+    if camera_file is not None:
+        try:
+            camera = CameraModel.from_json(json.loads(Path(camera_file).read_text()))
+        except FileNotFoundError:
+            raise StorageError(f"--camera {camera_file}: no such file") from None
+        except (ValueError, KeyError, TypeError) as exc:
+            raise ConfigError(
+                f"--camera {camera_file}: not a camera ({type(exc).__name__}: {exc}); give one entry of "
+                "calibration.json's cameras (image_size, K, dist, R_cam_rig, t_cam_rig)"
+            ) from None
+        sources = lumigraph
+    else:
+        index = lumigraph.index(view)
+        camera = lumigraph.cameras[index]
+        if hold_out:
+            truth = lumigraph.images[index]
+            sources = lumigraph.subset([n for n in lumigraph.names if n != view])
+        else:
+            sources = lumigraph
+    image, mask = render(sources, camera, k=k)
+    image = np.where(mask[..., None], image, 0).astype(np.uint8)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        out.write_bytes(encode_png(image))
+        out.with_suffix(".mask.png").write_bytes(encode_png(mask.astype(np.uint8) * 255))
+    except OSError as exc:
+        raise StorageError(f"cannot write {out}: {exc}") from None
+    result: dict[str, Any] = {"ok": True, "out": str(out), "view": view, "covered": float(mask.mean())}
+    if truth is not None:
+        baseline, baseline_mask = blend_equal(sources, camera)
+        both = mask & baseline_mask
+        result["held_out_psnr_db"] = region_psnr(image, truth, both)
+        result["equal_blend_psnr_db"] = region_psnr(baseline, truth, both)
+    result["elapsed_s"] = time.perf_counter() - started
+    return result
+
+
+def register(root: typer.Typer) -> None:
+    root.command("morph")(morph)
+    root.add_typer(lumigraph_app, name="lumigraph")

@@ -1,0 +1,89 @@
+"""What every command shares: the options declared once, the JSON output and the one-line error handling.
+
+Every command takes `--json` and then prints one JSON object as its last line of standard output; progress and
+messages go to standard error. Errors print without a traceback and exit non-zero (1; 130 when interrupted).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+DataOption = Annotated[
+    Path | None,
+    typer.Option("--data", help="Data root (default: $RIG_DATA, else ./rig-data).", show_default=False, metavar="DIR"),
+]
+RigOption = Annotated[
+    Path | None,
+    typer.Option(
+        "--rig",
+        help="Rig config (default: $RIG_CONFIG, else ./rig.toml, else the built-in simulated 6x8 rig).",
+        show_default=False,
+        metavar="FILE",
+    ),
+]
+JsonOption = Annotated[bool, typer.Option("--json", help="Print one JSON object as the last line of output.")]
+SeedOption = Annotated[
+    int | None, typer.Option("--seed", help="Sim backend only: override sim.seed.", show_default=False, metavar="N")
+]
+WorkersOption = Annotated[
+    int | None,
+    typer.Option("--workers", help="Local worker processes (default: one per core).", show_default=False, metavar="N"),
+]
+SchedulerOption = Annotated[
+    str | None,
+    typer.Option(
+        "--scheduler", help="dask.distributed scheduler address, tcp://host:port.", show_default=False, metavar="URL"
+    ),
+]
+
+
+def emit(payload: dict[str, Any], as_json: bool, text: str | None = None) -> None:
+    """Print the command's result: `payload` as one JSON line with --json, else `text` (when given)."""
+    if as_json:
+        typer.echo(json.dumps(payload, default=str))
+    elif text is not None:
+        typer.echo(text)
+
+
+def run(as_json: bool, body: Callable[[], None]) -> None:
+    """Run a command body, turning the project's errors into a one-line message and an exit code."""
+    from rig.errors import CaptureAborted, RigError
+
+    try:
+        body()
+    except CaptureAborted as exc:
+        fail(as_json, exc, 130)
+    except KeyboardInterrupt:
+        fail(as_json, CaptureAborted("interrupted"), 130)
+    except RigError as exc:
+        fail(as_json, exc, 1)
+
+
+def fail(as_json: bool, exc: BaseException, code: int) -> None:
+    """Print `exc` as one line on stderr (and as the JSON result with --json) and exit with `code`."""
+    typer.echo(f"error: {exc}", err=True)
+    if as_json:
+        payload: dict[str, Any] = {"ok": False, "error": str(exc), "error_type": type(exc).__name__}
+        if getattr(exc, "capture_dir", None) is not None:
+            payload["capture_dir"] = str(exc.capture_dir)
+        if getattr(exc, "failures", None):
+            payload["failed_views"] = sorted(exc.failures)
+        typer.echo(json.dumps(payload))
+    raise typer.Exit(code)
+
+
+def parse_subject(text: str | None) -> int | None:
+    """A subject id: a positive integer. ConfigError naming the value otherwise."""
+    from rig.errors import ConfigError
+
+    if text is None:
+        return None
+    value = text.strip()
+    if not (value.isascii() and value.isdigit()) or int(value) < 1:
+        raise ConfigError(f"--subject {text!r}: a subject id is a positive integer (1, 2, 3, ...)")
+    return int(value)

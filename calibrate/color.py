@@ -38,7 +38,7 @@ import numpy as np
 
 from calibrate.detect import MIN_CORNERS_FOR_A_BOARD, BoardDetection
 from rig.boards import BoardSpec
-from rig.errors import ConfigError
+from rig.errors import ColorCalibrationError
 
 ERODE_PX = 2  # image pixels kept clear of every colour edge (render blur, homography and lens-distortion error)
 MIN_PIXELS_PER_SQUARE = 12  # fewer pure pixels than this: the square is not sampled
@@ -46,10 +46,6 @@ TEMPLATE_OVERSAMPLING = 3  # layout template pixels per image pixel (across one 
 MAX_CLIPPED_FRACTION = 0.85  # a square channel with more of its pixels at 0 or 255 is not measurable
 MIN_LEVEL_SPREAD = 0.2  # [0, 1] units: black and white must differ by this much in a channel to fit gain and offset
 MODEL = "gain_offset"
-
-
-class ColorCalibrationError(ConfigError):
-    """Colour calibration cannot be done from the given images (no board, too few samples)."""
 
 
 def square_colors(spec: BoardSpec) -> np.ndarray:

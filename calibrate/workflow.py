@@ -20,8 +20,8 @@ from typing import Any
 from calibrate.detect import BoardDetection
 from calibrate.observations import BoardObservations
 from rig.boards import BoardSpec
-from rig.geometry.calibration import write_calibration_file
 from rig.errors import ConfigError
+from rig.geometry.calibration import write_calibration_file
 
 Progress = Callable[[str, int, int], None]  # (phase, done, total)
 

@@ -18,7 +18,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from rig.errors import StorageError
+from rig.errors import CatalogCorrupt, StorageError
 
 SCHEMA_VERSION = 2  # 2: captures.scene_kind (person / object / board / empty), filled in place for older catalogs
 SQLITE_INTEGER_MAX = 2**63 - 1
@@ -97,10 +97,6 @@ UPDATE captures SET scene_kind = CASE
     ELSE 'object' END
 WHERE scene_kind IS NULL
 """
-
-
-class CatalogCorrupt(StorageError):
-    """The catalog file is damaged (not a database, a malformed page); `rig catalog rebuild` replaces it."""
 
 
 def _corrupt(path: Path, detail: object) -> CatalogCorrupt:

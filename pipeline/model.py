@@ -48,7 +48,7 @@ from pipeline.lightfield import (
     view_position,
 )
 from pipeline.warp import forward_warp
-from rig.errors import ConfigError, RigError, StorageError
+from rig.errors import ConfigError, ModelError, StorageError
 
 log = logging.getLogger(__name__)
 
@@ -57,10 +57,6 @@ MIN_SUBJECTS = 3
 BOX_MARGIN_PX = 4
 # (d_row, d_col) of the 8 neighbours a view keeps flows of the average light field to
 NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
-
-
-class ModelError(RigError, ValueError):
-    """A model cannot be built or used as asked."""
 
 
 def software_version() -> str:

@@ -140,7 +140,8 @@ class _StageTask:
 
 
 def _reconstruct_stage_task(task: _StageTask) -> dict[str, Any]:
-    from pipeline.reconstruct import ReconstructSettings, reconstruct_views
+    from pipeline.reconstruct import reconstruct_views
+    from pipeline.reconstruct_settings import ReconstructSettings
 
     started = time.perf_counter()
     stage = Path(task.directory)

@@ -23,7 +23,8 @@ import cv2
 import numpy as np
 
 from pipeline.lumigraph import _camera_from_colmap
-from pipeline.reconstruct import ReconstructSettings, reconstruct
+from pipeline.reconstruct import reconstruct
+from pipeline.reconstruct_settings import ReconstructSettings
 from rig.errors import ConfigError
 from rig.geometry.camera import CameraModel
 from rig.geometry.mesh import TriangleMesh

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
+from typing import Any
 
 
 class RigError(Exception):
@@ -74,3 +75,41 @@ class DaemonAddressInUse(RigError, OSError):
 
 class ExportError(RigError, ValueError):
     """A capture cannot be exported as asked (incomplete, unrepresentable distortion, an occupied output directory)."""
+
+
+class RigBusy(RigError, BlockingIOError):
+    """Another process holds the rig lock (the daemon, or another capture); the message names it."""
+
+
+class DaemonError(RigError, ConnectionError):
+    """The daemon could not be reached, or answered with an error (the message has its answer)."""
+
+    def __init__(self, message: str, status: int | None = None, body: dict[str, Any] | None = None):
+        super().__init__(message)
+        self.status = status
+        self.body = body or {}
+
+
+class DaemonNotProven(DaemonError):
+    """The server did not prove that it holds the token (an impostor on the port, a stale daemon.json, or the daemon
+    of another data root); the token was not sent."""
+
+
+class JobNotFound(RigError, LookupError):
+    """No job has this id."""
+
+
+class JobConflict(RigError, ValueError):
+    """The job is in a state that does not allow the operation (e.g. cancelling a finished job)."""
+
+
+class CatalogCorrupt(StorageError):
+    """The catalog file is damaged (not a database, a malformed page); `rig catalog rebuild` replaces it."""
+
+
+class ColorCalibrationError(ConfigError):
+    """Colour calibration cannot be done from the given images (no board, too few samples)."""
+
+
+class ModelError(RigError, ValueError):
+    """A model cannot be built or used as asked."""

@@ -30,24 +30,10 @@ from pathlib import Path
 from typing import Any
 
 from capture.daemon.lock import token_proof
-from rig.errors import ConfigError, RigError
+from rig.errors import ConfigError, DaemonError, DaemonNotProven
 
 DEFAULT_URL = "http://127.0.0.1:8470"  # what `rig daemon` listens on by default (never asked without daemon.json)
 OFF = ("off", "none", "0", "no", "false")
-
-
-class DaemonError(RigError, ConnectionError):
-    """The daemon could not be reached, or answered with an error (the message has its answer)."""
-
-    def __init__(self, message: str, status: int | None = None, body: dict[str, Any] | None = None):
-        super().__init__(message)
-        self.status = status
-        self.body = body or {}
-
-
-class DaemonNotProven(DaemonError):
-    """The server did not prove that it holds the token (an impostor on the port, a stale daemon.json, or the daemon
-    of another data root); the token was not sent."""
 
 
 @dataclass(frozen=True)

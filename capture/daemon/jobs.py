@@ -25,7 +25,7 @@ from typing import Any
 
 from capture.catalog import Catalog, capture_row
 from capture.store import LocalSink, now_iso, read_manifest
-from rig.errors import RigError, StorageError
+from rig.errors import JobNotFound, StorageError
 
 STATES = ("queued", "running", "succeeded", "failed", "interrupted", "cancelled")
 FINAL_STATES = ("succeeded", "failed", "interrupted", "cancelled")
@@ -37,14 +37,6 @@ _ADDED_COLUMNS = {
     "started": "TEXT",
     "finished": "TEXT",
 }
-
-
-class JobNotFound(RigError, LookupError):
-    """No job has this id."""
-
-
-class JobConflict(RigError, ValueError):
-    """The job is in a state that does not allow the operation (e.g. cancelling a finished job)."""
 
 
 @dataclass

@@ -21,13 +21,9 @@ import stat
 from pathlib import Path
 from typing import Any
 
-from rig.errors import ConfigError, RigError, StorageError
+from rig.errors import ConfigError, RigBusy, StorageError
 
 DAEMON_DIR = "daemon"
-
-
-class RigBusy(RigError, BlockingIOError):
-    """Another process holds the rig lock (the daemon, or another capture); the message names it."""
 
 
 def daemon_dir(data_root: str | Path) -> Path:

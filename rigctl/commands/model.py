@@ -4,7 +4,7 @@ and one image matched to it."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated
 
 import typer
 
@@ -90,54 +90,13 @@ def match(
     .mask.png) and match.json (pose, b, c, timings, confidence)."""
 
     def body() -> None:
-        result = run_match(image, model, view, out, mask, solver, synthesis)
+        from pipeline.match_output import MatchSettings, write_match
+
+        result = write_match(image, model, out, mask, MatchSettings(view, solver, synthesis))
         flag = " (LOW CONFIDENCE: " + "; ".join(result["reasons"]) + ")" if result["low_confidence"] else ""
         emit(result, as_json, f"matched at {result['pose']['view']}: {out}{flag}")
 
     run(as_json, body)
-
-
-def run_match(
-    image_path: Path,
-    model_dir: Path,
-    view: str,
-    out: Path,
-    mask_path: Path | None,
-    solver: str,
-    synthesis: str = "input",
-) -> dict[str, Any]:
-    import json
-
-    import cv2
-    import numpy as np
-
-    from pipeline.lightfield import read_image
-    from pipeline.match import match_image
-    from pipeline.model import LightFieldModel
-    from rig.errors import ConfigError, StorageError
-
-    if out.exists() and any(out.iterdir()):
-        raise StorageError(f"--out {out} exists and is not empty; matches are never overwritten")
-    model = LightFieldModel(model_dir)
-    image = read_image(image_path)
-    mask = None
-    if mask_path is not None:
-        mask = read_image(mask_path)[..., 0] > 127
-        if mask.shape != image.shape[:2]:
-            raise ConfigError(f"--mask {mask_path}: {mask.shape[::-1]} but the image is {image.shape[1::-1]}")
-    result = match_image(model, image, mask, None if view == "auto" else view, solver, synthesis=synthesis)
-    partial = out.with_name(out.name + ".partial")
-    (partial / "views").mkdir(parents=True, exist_ok=True)
-    for name, picture, picture_mask in zip(model.views, result.images, result.masks, strict=True):
-        pixels = (np.clip(picture, 0, 1) * 255 + 0.5).astype(np.uint8)
-        cv2.imwrite(str(partial / "views" / f"{name}.png"), pixels)
-        cv2.imwrite(str(partial / "views" / f"{name}.mask.png"), picture_mask.astype(np.uint8) * 255)
-    document = {"input": str(image_path), **result.to_json(model)}
-    (partial / "match.json").write_text(json.dumps(document, indent=2))
-    if out.exists():
-        out.rmdir()
-    partial.rename(out)
-    return {"ok": True, "out": str(out), **{k: document[k] for k in ("pose", "low_confidence", "reasons", "timings_s")}}
 
 
 def register(root: typer.Typer) -> None:

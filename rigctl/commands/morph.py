@@ -4,11 +4,10 @@ themselves (built from captures, imported from COLMAP, rendered by unstructured 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated
 
 import typer
 
-from rig.errors import ConfigError, StorageError
 from rigctl.options import JsonOption, SchedulerOption, WorkersOption, emit, run
 
 
@@ -131,89 +130,13 @@ def lumigraph_render(
     around the object (for a morph directory, alpha goes from 0 to 1 during the video)."""
 
     def body() -> None:
-        result = run_lumigraph_render(directory, out, view, camera, hold_out, k, frames, fps)
+        from pipeline.lumigraph_render import LumigraphRenderSettings, render_lumigraph
+
+        settings = LumigraphRenderSettings(view, camera, hold_out, k, frames, fps)
+        result = render_lumigraph(directory, out, settings)
         emit(result, as_json, f"rendered {out}")
 
     run(as_json, body)
-
-
-def run_lumigraph_render(
-    directory: Path,
-    out: Path,
-    view: str | None,
-    camera_file: Path | None,
-    hold_out: bool,
-    k: int,
-    frames: int,
-    fps: int,
-) -> dict[str, Any]:
-    """One image from a camera (a view's own camera, optionally held out, or a camera JSON), or a video (a morph
-    directory, or `out` with a video suffix): see docs/morph.md."""
-    import json
-    import time
-
-    import numpy as np
-
-    from capture.store import encode_png
-    from pipeline.evaluate import region_psnr
-    from pipeline.lumigraph import load
-    from pipeline.morph import stage_directories
-    from pipeline.morph_video import camera_path, morph_video, orbit_keys
-    from pipeline.render import write_video
-    from pipeline.ulr import blend_equal, render
-    from rig.geometry.camera import CameraModel
-
-    started = time.perf_counter()
-    if (directory / "morph.json").is_file():
-        if view or camera_file:
-            raise ConfigError(f"{directory} is a morph: it renders as a video (--out FILE.mp4), not from one camera")
-        info = morph_video(stage_directories(directory), out, frames, fps, k)
-        return {"ok": True, **info, "elapsed_s": time.perf_counter() - started}
-    lumigraph = load(directory)
-    if view is None and camera_file is None:
-        keys = [lumigraph.cameras[i] for i in orbit_keys(lumigraph.cameras, lumigraph.proxy.vertices.mean(axis=0))]
-        from pipeline.morph_video import morph_frames
-
-        info = write_video(morph_frames(lambda _: lumigraph, 1, camera_path(keys, frames), k), out, fps)
-        return {"ok": True, **info, "elapsed_s": time.perf_counter() - started}
-    if view is not None and camera_file is not None:
-        raise ConfigError("give --view or --camera, not both")
-    truth = None
-    if camera_file is not None:
-        try:
-            camera = CameraModel.from_json(json.loads(Path(camera_file).read_text()))
-        except FileNotFoundError:
-            raise StorageError(f"--camera {camera_file}: no such file") from None
-        except (ValueError, KeyError, TypeError) as exc:
-            raise ConfigError(
-                f"--camera {camera_file}: not a camera ({type(exc).__name__}: {exc}); give one entry of "
-                "calibration.json's cameras (image_size, K, dist, R_cam_rig, t_cam_rig)"
-            ) from None
-        sources = lumigraph
-    else:
-        index = lumigraph.index(view)
-        camera = lumigraph.cameras[index]
-        if hold_out:
-            truth = lumigraph.images[index]
-            sources = lumigraph.subset([n for n in lumigraph.names if n != view])
-        else:
-            sources = lumigraph
-    image, mask = render(sources, camera, k=k)
-    image = np.where(mask[..., None], image, 0).astype(np.uint8)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        out.write_bytes(encode_png(image))
-        out.with_suffix(".mask.png").write_bytes(encode_png(mask.astype(np.uint8) * 255))
-    except OSError as exc:
-        raise StorageError(f"cannot write {out}: {exc}") from None
-    result: dict[str, Any] = {"ok": True, "out": str(out), "view": view, "covered": float(mask.mean())}
-    if truth is not None:
-        baseline, baseline_mask = blend_equal(sources, camera)
-        both = mask & baseline_mask
-        result["held_out_psnr_db"] = region_psnr(image, truth, both)
-        result["equal_blend_psnr_db"] = region_psnr(baseline, truth, both)
-    result["elapsed_s"] = time.perf_counter() - started
-    return result
 
 
 def register(root: typer.Typer) -> None:

@@ -20,27 +20,6 @@ from rig.geometry.calibration import find_calibration
 log = logging.getLogger(__name__)
 
 
-def parse_subjects(text: str) -> list[int]:
-    """'1-50', '1,3,7-9' -> sorted unique subject ids (positive). ConfigError naming the bad part."""
-    subjects: set[int] = set()
-    for part in text.replace(" ", "").split(","):
-        if not part:
-            continue
-        try:
-            if "-" in part:
-                low, high = (int(v) for v in part.split("-", 1))
-                if low > high:
-                    raise ValueError
-                subjects.update(range(low, high + 1))
-            else:
-                subjects.add(int(part))
-        except ValueError:
-            raise ConfigError(f"--subjects {text!r}: {part!r} is not a subject id or a range like 1-50") from None
-    if not subjects or min(subjects) < 1:
-        raise ConfigError(f"--subjects {text!r}: give positive subject ids, e.g. 1-50 or 1,3,7-9")
-    return sorted(subjects)
-
-
 def parse_size(text: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in text.lower().split("x"))

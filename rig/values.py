@@ -127,3 +127,23 @@ def check_board_poses(value: Any, name: str = "--poses") -> int:
             f"{name} {number}: a calibration takes {MIN_BOARD_POSES}..{MAX_BOARD_POSES} board poses (30-40 is typical)"
         )
     return number
+
+
+def parse_subjects(text: str, name: str = "--subjects") -> list[int]:
+    """'1-50', '1,3,7-9' -> sorted unique subject numbers, each 1..9999 (checked before a range is expanded).
+    ConfigError naming the bad part."""
+    subjects: set[int] = set()
+    for part in str(text).replace(" ", "").split(","):
+        if not part:
+            continue
+        low_text, dash, high_text = part.partition("-")
+        if not low_text.isdigit() or (dash and not high_text.isdigit()):
+            raise ConfigError(f"{name} {text!r}: {part!r} is not a subject id or a range like 1-50")
+        low = check_subject(low_text, name)
+        high = check_subject(high_text, name) if dash else low
+        if low > high:
+            raise ConfigError(f"{name} {text!r}: the range {part!r} runs backwards; write it as {high}-{low}")
+        subjects.update(range(low, high + 1))
+    if not subjects:
+        raise ConfigError(f"{name} {text!r}: give subject numbers, e.g. 1-50 or 1,3,7-9")
+    return sorted(subjects)

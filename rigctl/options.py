@@ -78,12 +78,7 @@ def fail(as_json: bool, exc: BaseException, code: int) -> None:
 
 
 def parse_subject(text: str | None) -> int | None:
-    """A subject id: a positive integer. ConfigError naming the value otherwise."""
-    from rig.errors import ConfigError
+    """A subject number (rig.values.check_subject: 1..9999), or None when not given."""
+    from rig.values import check_subject
 
-    if text is None:
-        return None
-    value = text.strip()
-    if not (value.isascii() and value.isdigit()) or int(value) < 1:
-        raise ConfigError(f"--subject {text!r}: a subject id is a positive integer (1, 2, 3, ...)")
-    return int(value)
+    return None if text is None else check_subject(text)

@@ -108,10 +108,12 @@ def run_calibration_capture(
     from rig.boards import CALIBRATION_BOARD, BoardSpec
     from rig.config import default_data_root, resolve_config
     from rig.errors import ConfigError
+    from rig.values import check_board_poses, check_seed
     from rigctl.backends import open_store_and_devices
     from rigctl.commands.capture import capture_plan
     from sim.board import make_board_scene
 
+    seed = None if seed is None else check_seed(seed)
     config = resolve_config(rig_file)
     if guided or config.rig.backend != "sim":
         if sweep:
@@ -122,7 +124,7 @@ def run_calibration_capture(
     if seed is not None:
         config = config.with_updates(sim={"seed": seed})
     spec = BoardSpec.load(board_file) if board_file else BoardSpec(**CALIBRATION_BOARD)
-    plan = board_pose_plan(poses, parse_sweep(sweep) if sweep else None)
+    plan = board_pose_plan(check_board_poses(poses), parse_sweep(sweep) if sweep else None)
     store, devices = open_store_and_devices(config, data or default_data_root(), make_board_scene(spec))
     info = {"scene": devices.ground_truth.scene_info(), "board": spec.to_json()}
     summary = capture_plan(config, store, devices, plan, None, info)

@@ -78,9 +78,11 @@ def run_capture(
     from capture.session import IN_PROCESS_HOLDER
     from rig.config import default_data_root, resolve_config
     from rig.errors import ConfigError
+    from rig.values import check_seed
     from rigctl.backends import open_store_and_devices
     from rigctl.display import ProgressDisplay
 
+    seed = None if seed is None else check_seed(seed)
     config = resolve_config(rig_file)
     if config.rig.backend != "sim" and (sim_scene != "person" or seed is not None):
         raise ConfigError(

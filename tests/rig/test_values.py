@@ -99,3 +99,20 @@ def test_board_poses() -> None:
     for bad in (2, 65, -1, True):
         with pytest.raises(ConfigError, match="--poses"):
             values.check_board_poses(bad)
+
+
+def test_subject_lists_are_bounded_before_a_range_is_expanded() -> None:
+    from rig.values import parse_subjects
+
+    assert parse_subjects("1,3,7-9") == [1, 3, 7, 8, 9]
+    assert parse_subjects(" 2 , 2-3") == [2, 3]
+    for bad, message in [
+        ("1-3000000", "1..9999"),
+        ("0", "1..9999"),
+        ("5-2", "runs backwards"),
+        ("1-x", "subject id or a range"),
+        ("-1", "subject id or a range"),
+        ("", "give subject numbers"),
+    ]:
+        with pytest.raises(ConfigError, match=message):
+            parse_subjects(bad)

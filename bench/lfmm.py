@@ -118,8 +118,9 @@ def main() -> None:
     from pipeline.lightfield import load_view, read_image, view_position
     from pipeline.match import match_image
     from pipeline.model import BuildSettings, LightFieldModel, build_model
-    from pipeline.model_store import latest_background, latest_captures, parse_size, parse_subjects
+    from pipeline.model_store import latest_background, latest_captures, parse_size
     from pipeline.render import views_from_input
+    from rig.values import parse_subjects
 
     subjects = parse_subjects(args.subjects)
     size = parse_size(args.size)

@@ -113,8 +113,9 @@ def color_correction(
     (board not seen by all, clipped whites)."""
     import cv2
 
-    from calibrate.color import ColorCalibrationError, color_json, fit_gain_offset, square_samples
+    from calibrate.color import color_json, fit_gain_offset, square_samples
     from capture.store import read_manifest
+    from rig.errors import ColorCalibrationError
 
     frameset = read_manifest(capture_dir)["framesets"][0]
     samples = {}

@@ -35,8 +35,8 @@ import cv2
 import numpy as np
 
 import rig
-from capture.catalog import Catalog, CatalogCorrupt, capture_row
-from rig.errors import CaptureExists, ConfigError, DiskFull, StorageError
+from capture.catalog import Catalog, capture_row
+from rig.errors import CaptureExists, CatalogCorrupt, ConfigError, DiskFull, StorageError
 from rig.types import CameraId, Frame
 
 MANIFEST_FORMAT = "rig-capture/1"

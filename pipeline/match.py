@@ -49,9 +49,10 @@ from pipeline.match_solvers import (
     pca_solve,
     refine_texture,
 )
-from pipeline.model import LightFieldModel, ModelError
+from pipeline.model import LightFieldModel
 from pipeline.pose import corrected, estimate_pose, refine_pose, segment_against, segmentation_image
 from pipeline.warp import backward_warp
+from rig.errors import ModelError
 
 SOLVERS = ("linear", "pca", "lm")
 DEFAULT_SOLVER = "lm"

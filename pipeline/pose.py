@@ -18,7 +18,8 @@ import numpy as np
 
 from pipeline.bootstrap import masked
 from pipeline.lightfield import resize_image, resize_mask
-from pipeline.model import LightFieldModel, ModelError
+from pipeline.model import LightFieldModel
+from rig.errors import ModelError
 
 
 def corrected(model: LightFieldModel, image: np.ndarray, index: int) -> np.ndarray:

@@ -35,12 +35,12 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.staticfiles import StaticFiles
 
 import rig
-from capture.daemon.jobs import STATES, JobConflict, JobNotFound
+from capture.daemon.jobs import STATES
 from capture.daemon.lock import token_proof
 from capture.daemon.specs import MAX_SUBJECT, JobRequest
 from capture.daemon.worker import Daemon
 from capture.store import read_manifest
-from rig.errors import RigError, StorageError
+from rig.errors import JobConflict, JobNotFound, RigError, StorageError
 
 STATIC = Path(__file__).resolve().parent / "static"
 MAX_BODY_BYTES = 16 * 1024

@@ -98,8 +98,8 @@ def follow_job(client: Any, request: dict[str, Any], total: int, display_class: 
     """Submit `request`, show its progress (display_class(total): a progress display with on_event), return
     the capture summary; raise the job's error (its RigError class where it has one) when it does not succeed.
     Ctrl-C cancels the job."""
-    from capture.daemon.client import DaemonError
     from rig import errors
+    from rig.errors import DaemonError
 
     answer = client.submit(request)
     job_id, since = int(answer["id"]), int(answer.get("event_id", 0))
@@ -136,8 +136,8 @@ def _follow(client: Any, job_id: int, since: int, display: Any) -> dict[str, Any
     """Draw the job's progress events until it ends; returns its final record."""
     import time
 
-    from capture.daemon.client import DaemonError
     from capture.runner import CaptureEvent
+    from rig.errors import DaemonError
 
     failures = 0
     while True:

@@ -26,13 +26,13 @@ from typing import Any, Protocol
 
 import rig
 from capture.daemon.events import EventHub
-from capture.daemon.jobs import Job, JobConflict, JobQueue
+from capture.daemon.jobs import Job, JobQueue
 from capture.daemon.lock import RigLock, daemon_dir, write_json_atomic
 from capture.daemon.specs import describe, parse_request, plan_for, subject_of
 from capture.daemon.thumbnails import Thumbnail, ThumbnailSheet
 from capture.runner import CaptureEvent, Runner
 from capture.store import CaptureStore, now_iso, recover_capture
-from rig.errors import CaptureAborted, RigError
+from rig.errors import CaptureAborted, JobConflict, RigError
 from rig.protocols import RigDevices
 
 log = logging.getLogger(__name__)

@@ -50,8 +50,9 @@ def model_build(
     def body() -> None:
         from capture.store import CaptureStore
         from pipeline.model import BuildSettings
-        from pipeline.model_store import StoreBuild, build_model_from_store, parse_size, parse_subjects
+        from pipeline.model_store import StoreBuild, build_model_from_store, parse_size
         from rig.config import default_data_root
+        from rig.values import parse_subjects
         from rigctl.display import phase_progress
 
         settings = BuildSettings(size=parse_size(size), method=flow, mask_source=masks, pca_variance=pca)

@@ -62,8 +62,8 @@ def render_traversal_command(
     """A traversal along the manifold between subjects while the virtual camera moves (the paper's Figure 5)."""
 
     def body() -> None:
-        from pipeline.model_store import parse_subjects
         from pipeline.render_output import TraversalSettings, parse_camera_path, write_traversal
+        from rig.values import parse_subjects
 
         chosen = tuple(parse_subjects(subjects)) if subjects else ()
         camera_path = parse_camera_path(path) if path else None

@@ -10,7 +10,6 @@ import pytest
 
 from calibrate.color import (
     ERODE_PX,
-    ColorCalibrationError,
     apply_color_correction,
     board_layout,
     color_json,
@@ -20,6 +19,7 @@ from calibrate.color import (
 )
 from calibrate.detect import BoardDetection, detect_board
 from rig.boards import CALIBRATION_BOARD, BoardSpec
+from rig.errors import ColorCalibrationError
 from sim.board import board_texture
 from sim.rig import build_sim_rig
 from tests.conftest import small_config

@@ -21,8 +21,9 @@ from hypothesis import strategies as st
 
 from capture.daemon import client as client_module
 from capture.daemon.app import HostCheck, exposure_warning
-from capture.daemon.client import DaemonClient, DaemonNotProven, find_daemon
+from capture.daemon.client import DaemonClient, find_daemon
 from capture.daemon.lock import ensure_token, write_json_atomic
+from rig.errors import DaemonNotProven
 from tests.capture.daemon_process import DaemonProcess, rig_toml
 
 CLEAN: dict[str, str] = {}  # an environment without RIG_DAEMON / RIG_DAEMON_TOKEN

@@ -18,11 +18,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from capture.catalog import Catalog, CatalogCorrupt, rebuild_catalog
+from capture.catalog import Catalog, rebuild_catalog
 from capture.daemon.jobs import JobQueue
 from capture.daemon.worker import Daemon
 from capture.store import JOURNAL, CaptureStore, read_manifest, recover_capture, verify_capture
-from rig.errors import ConfigError, StorageError
+from rig.errors import CatalogCorrupt, ConfigError, StorageError
 from rig.types import CameraId, Frame, grid_ids
 
 RIG_TOML = """
@@ -489,6 +489,11 @@ BAD_MANIFESTS = {
     ),
     "20300101T000006-00000f": (None, "no manifest.json"),
     "20300101T000007-000010": (b'{"capture_id": "20300101T000099-ffffff", "created": "c"}', "not its directory"),
+    "20300101T000009-000012": (
+        b'{"capture_id": "20300101T000009-000012", "created": "c", "status": {"a": 1}}',
+        "cannot hold its values",
+    ),
+    "20300101T000010-000013": (b'{"capture_id": "20300101T000010-000013", "created": "c", "kind": null}', "NOT NULL"),
 }
 
 

@@ -15,11 +15,12 @@ from capture.store import CaptureStore
 from pipeline.evaluate import masked_psnr, warp_along_average
 from pipeline.lightfield import capture_views, load_view
 from pipeline.match import match_image, prepare_image
-from pipeline.model import BuildSettings, LightFieldModel, ModelError, build_model
-from pipeline.model_store import latest_background, latest_captures, parse_subjects
+from pipeline.model import BuildSettings, LightFieldModel, build_model
+from pipeline.model_store import latest_background, latest_captures
 from pipeline.pose import camera_candidates
 from pipeline.render import view_colour_gain, views_from_input
-from rig.errors import ConfigError, StorageError
+from rig.errors import ConfigError, ModelError, StorageError
+from rig.values import parse_subjects
 from rigctl.commands.capture import run_capture
 
 SIZE = (160, 120)

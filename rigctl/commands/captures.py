@@ -79,5 +79,63 @@ def captures_show(
     run(as_json, body)
 
 
+@app.command("recover")
+def captures_recover(
+    capture: Annotated[str, typer.Argument(help="A capture id or a capture directory.", metavar="ID|DIR")],
+    data: DataOption = None,
+    force: Annotated[
+        bool, typer.Option("--force", help="Recover even if the capture's writer still seems to be running.")
+    ] = False,
+    as_json: JsonOption = False,
+) -> None:
+    """Re-index a capture that was killed (kill -9, power loss): hash every whole frame, mark the framesets and views
+    that are missing, rewrite its manifest and update the catalog. Complete only when truly complete."""
+
+    def body() -> None:
+        from capture.store import CaptureStore, recover_capture
+        from rig.config import default_data_root
+
+        store = CaptureStore(data or default_data_root())
+        try:
+            report = recover_capture(store, capture, force=force)
+        finally:
+            store.close()
+        partial = report.get("framesets_partial") or {}
+        text = (
+            f"{report['capture_dir']}: {len(report['framesets_whole'])} of {report['framesets_planned']} framesets whole, "
+            f"{len(partial)} partial, {len(report.get('framesets_missing') or [])} missing; status {report['status']}"
+            f"{' (complete)' if report['complete'] else ''}"
+        )
+        emit({"ok": True, **report}, as_json, text)
+
+    run(as_json, body)
+
+
+catalog_app = typer.Typer(help="The catalog (catalog.sqlite) of the data root.", no_args_is_help=True)
+
+
+@catalog_app.command("rebuild")
+def catalog_rebuild(data: DataOption = None, as_json: JsonOption = False) -> None:
+    """Rebuild DATA/catalog.sqlite from the capture directories (a damaged catalog is moved aside first); says what
+    it indexed and what it skipped and why. Run it with no capture or daemon using the data root."""
+
+    def body() -> None:
+        from capture.catalog import rebuild_catalog
+        from rig.config import default_data_root
+
+        report = rebuild_catalog(data or default_data_root())
+        skipped = report.get("skipped") or []
+        lines = [
+            f"catalog rebuilt: {report['catalog']} ({len(report.get('indexed') or [])} indexed, {len(skipped)} skipped)"
+        ]
+        if report.get("moved_aside"):
+            lines.append(f"the damaged catalog was moved aside to {report['moved_aside']}")
+        lines += [f"  skipped {entry}" for entry in skipped[:20]]
+        emit({"ok": True, **report}, as_json, "\n".join(lines))
+
+    run(as_json, body)
+
+
 def register(root: typer.Typer) -> None:
     root.add_typer(app, name="captures")
+    root.add_typer(catalog_app, name="catalog")

@@ -101,8 +101,9 @@ def captures_recover(
         finally:
             store.close()
         partial = report.get("framesets_partial") or {}
+        whole = len(report["framesets_whole"])
         text = (
-            f"{report['capture_dir']}: {len(report['framesets_whole'])} of {report['framesets_planned']} framesets whole, "
+            f"{report['capture_dir']}: {whole} of {report['framesets_planned']} framesets whole, "
             f"{len(partial)} partial, {len(report.get('framesets_missing') or [])} missing; status {report['status']}"
             f"{' (complete)' if report['complete'] else ''}"
         )

@@ -31,17 +31,26 @@ def parse_size(text: str) -> tuple[int, int]:
 
 
 def latest_captures(store: Any, subjects: list[int]) -> list[Any]:
-    """The newest complete light-field capture of each subject, as CaptureViews. ConfigError naming the subjects
-    without one."""
+    """The newest complete light-field capture of each subject that shows a person (object captures under the same
+    subject number, e.g. `--sim-scene torus`, are skipped with a warning naming them), as CaptureViews. ConfigError
+    naming the subjects without one."""
     from pipeline.lightfield import capture_views
 
     found, missing = [], []
     for subject in subjects:
         rows = [
             r
-            for r in store.catalog.captures(subject=subject, kind="lightfield", complete=True)
+            for r in store.catalog.captures(subject=subject, kind="lightfield", complete=True, scene="person")
             if (store.root / r["path"]).is_dir()
         ]
+        objects = store.catalog.captures(subject=subject, kind="lightfield", complete=True, scene="object")
+        if objects:
+            log.warning(
+                "subject %d: skipping %d object capture(s) (%s): a model is built from persons only",
+                subject,
+                len(objects),
+                ", ".join(r["capture_id"] for r in objects[:3]),
+            )
         if not rows:
             missing.append(subject)
             continue
@@ -49,7 +58,7 @@ def latest_captures(store: Any, subjects: list[int]) -> list[Any]:
     if missing:
         listed = ", ".join(str(s) for s in missing)
         raise ConfigError(
-            f"no complete light-field capture of subject(s) {listed} in {store.root}; capture them first "
+            f"no complete light-field capture of a person for subject(s) {listed} in {store.root}; capture them first "
             f"(rig capture --subject N)"
         )
     return found

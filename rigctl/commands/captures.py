@@ -122,9 +122,15 @@ def catalog_rebuild(data: DataOption = None, as_json: JsonOption = False) -> Non
 
     def body() -> None:
         from capture.catalog import rebuild_catalog
+        from capture.daemon.lock import RigLock
         from rig.config import default_data_root
 
-        report = rebuild_catalog(data or default_data_root())
+        root = data or default_data_root()
+        lock = RigLock(root, holder="rig catalog rebuild").acquire()  # no daemon or capture has the catalog open
+        try:
+            report = rebuild_catalog(root)
+        finally:
+            lock.release()
         skipped = report.get("skipped") or []
         lines = [
             f"catalog rebuilt: {report['catalog']} ({len(report.get('indexed') or [])} indexed, {len(skipped)} skipped)"

@@ -36,6 +36,7 @@ import numpy as np
 
 import rig
 from capture.catalog import Catalog, capture_row
+from rig.atomic import write_atomic
 from rig.errors import CaptureExists, CatalogCorrupt, ConfigError, DiskFull, StorageError
 from rig.types import CameraId, Frame
 
@@ -79,17 +80,7 @@ class LocalSink:
     """Write to a temp name beside the target, optionally fsync, then rename over it (atomic on POSIX)."""
 
     def write(self, path: Path, data: bytes, durable: bool) -> None:
-        temporary = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
-        try:
-            with open(temporary, "wb") as handle:
-                handle.write(data)
-                if durable:
-                    handle.flush()
-                    os.fsync(handle.fileno())
-            os.replace(temporary, path)
-        except BaseException:
-            temporary.unlink(missing_ok=True)
-            raise
+        write_atomic(path, data, durable=durable)
 
 
 def now_iso() -> str:

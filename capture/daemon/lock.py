@@ -21,6 +21,7 @@ import stat
 from pathlib import Path
 from typing import Any
 
+from rig.atomic import write_atomic
 from rig.errors import ConfigError, RigBusy, StorageError
 
 DAEMON_DIR = "daemon"
@@ -128,17 +129,7 @@ def _read_token(path: Path) -> str:
 
 def write_json_atomic(path: Path, content: Any) -> None:
     """Write JSON to a temp file beside `path`, fsync, rename over it (mode 0600)."""
-    temporary = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
-    fd = os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-    try:
-        with os.fdopen(fd, "w") as handle:
-            json.dump(content, handle, indent=1)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(temporary, path)
-    except BaseException:
-        temporary.unlink(missing_ok=True)
-        raise
+    write_atomic(path, json.dumps(content, indent=1).encode(), mode=0o600)
 
 
 PROOF_CONTEXT = b"rig-daemon/1 server proof"

@@ -12,14 +12,13 @@ T_rig_table(θ) = T_rig_table(0) @ Rz(θ).
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from rig.atomic import write_atomic
 from rig.errors import ConfigError, ExportError, StorageError
 from rig.geometry.transforms import Transform, rotation_about_axis
 from rig.types import CameraId
@@ -150,16 +149,9 @@ def write_calibration_file(path: str | Path, document: Mapping[str, Any]) -> Pat
     the old file or the whole new one. (Cameras of an image-folder solve keep their folder names, so the rig's view
     names are checked where a calibration is read for the rig, not here.)"""
     path = Path(path)
-    text = json.dumps(document, indent=1) + "\n"
-    descriptor, temporary = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:
-        with os.fdopen(descriptor, "w") as handle:
-            handle.write(text)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(temporary, path)
+        write_atomic(path, (json.dumps(document, indent=1) + "\n").encode())
     except OSError as exc:
-        Path(temporary).unlink(missing_ok=True)
         raise StorageError(f"cannot write {path}: {exc}") from None
     return path
 

@@ -91,7 +91,8 @@ def check_rotary_settings(
             steps_key,
             f"{steps_per_degree:.3f}",
             "one unit of the axis must be one degree (motor steps x microsteps x gear ratio / 360)",
-            ok=steps is not None and abs(steps - steps_per_degree) < 0.0005,
+            # GRBL keeps a 32-bit float and prints it truncated to 3 decimals: 53.333 reads back as 53.332
+            ok=steps is not None and abs(steps - steps_per_degree) <= 0.0015,
         )
     elif steps is None or steps <= 0 or steps == GRBL_DEFAULT_STEPS:
         problems.append(

@@ -41,12 +41,15 @@ def _integer(value: Any, name: str, what: str) -> int:
 
 
 def check_subject(value: Any, name: str = "--subject") -> int:
-    """A subject number, 1..9999."""
-    number = _integer(value, name, "a subject number")
+    """A subject number: a positive integer, 1..9999."""
+    try:
+        number = _integer(value, name, "a subject number")
+    except ConfigError as exc:
+        raise ConfigError(f"{exc} (a positive integer, {MIN_SUBJECT}..{MAX_SUBJECT})") from None
     if not MIN_SUBJECT <= number <= MAX_SUBJECT:
         raise ConfigError(
-            f"{name} {number}: a subject number is {MIN_SUBJECT}..{MAX_SUBJECT} (its folder is subjects/<NNNN>/, "
-            "four digits)"
+            f"{name} {number}: a subject number is {MIN_SUBJECT}..{MAX_SUBJECT}, a positive integer (its folder is "
+            "subjects/<NNNN>/, four digits)"
         )
     return number
 

@@ -90,9 +90,8 @@ def caliscope_recording(project: Path, spec: BoardSpec | None = None) -> Calisco
     camera_ids = sorted({int(row["cam_id"]) for row in rows})
     views = tuple(f"cam_{n}" for n in camera_ids)
     syncs = sorted({int(row["sync_index"]) for row in rows})
-    frame_index = {s: i for i, s in enumerate(syncs)}
     view_times: dict[tuple[str, str], float] = {}
-    camera, frame, corner, pixel, sizes = [], [], [], [], {}
+    detections, sizes = [], {}
     images = with_board = 0
     for c, n in enumerate(camera_ids):
         mine = [row for row in rows if int(row["cam_id"]) == n]
@@ -108,26 +107,16 @@ def caliscope_recording(project: Path, spec: BoardSpec | None = None) -> Calisco
                 detection = detect_board(image, spec)
                 if len(detection):
                     with_board += 1
-                    camera += [c] * len(detection)
-                    frame += [frame_index[int(row["sync_index"])]] * len(detection)
-                    corner += detection.ids.tolist()
-                    pixel.append(detection.corners)
+                    detections.append((views[c], str(int(row["sync_index"])), detection))
         finally:
             video.release()
-    if not pixel:
+    if not detections:
         raise ConfigError(f"no board found in the videos of {extrinsic} (or OpenCV cannot decode them)")
     per_frame = defaultdict(list)
     for (_, name), t in view_times.items():
         per_frame[name].append(t)
-    observations = BoardObservations(
-        views,
-        tuple(str(s) for s in syncs),
-        sizes,
-        spec.chessboard_corners(),
-        np.array(camera, dtype=np.int64),
-        np.array(frame, dtype=np.int64),
-        np.array(corner, dtype=np.int64),
-        np.concatenate(pixel),
+    observations = BoardObservations.from_detections(
+        views, tuple(str(s) for s in syncs), sizes, spec.chessboard_corners(), detections
     )
     times = {name: float(np.mean(values)) for name, values in per_frame.items()}
     return CaliscopeRecording(observations, times, view_times, images, with_board)

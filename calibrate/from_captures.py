@@ -8,7 +8,6 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
-import numpy as np
 
 from calibrate.detect import BoardDetection, detect_board, require_detections
 from calibrate.observations import BoardObservations
@@ -89,24 +88,11 @@ def observations_from_captures(
         first_name = results[0][0]
         first_frameset.update({view: d for name, view, _, _, d in results if name == first_name})
     sizes: dict[str, tuple[int, int]] = {}
-    camera, frame, corner, pixel = [], [], [], []
-    for name, view, _, size, detection in results:
+    for _, view, _, size, _ in results:
         if sizes.setdefault(view, size) != size:
             raise ConfigError(f"camera {view}: images of different sizes ({sizes[view]} and {size}); one size a camera")
-        if len(detection.ids):
-            camera += [views.index(view)] * len(detection.ids)
-            frame += [frames.index(name)] * len(detection.ids)
-            corner += detection.ids.tolist()
-            pixel.append(detection.corners)
-    observations = BoardObservations(
-        tuple(views),
-        tuple(frames),
-        sizes,
-        spec.chessboard_corners(),
-        np.array(camera),
-        np.array(frame),
-        np.array(corner),
-        np.concatenate(pixel),
+    observations = BoardObservations.from_detections(
+        tuple(views), tuple(frames), sizes, spec.chessboard_corners(), ((v, n, d) for n, v, _, _, d in results)
     )
-    with_board = len({(f, c) for f, c in zip(frame, camera, strict=True)})
+    with_board = sum(1 for *_, detection in results if len(detection.ids))
     return observations, {"images": len(jobs), "images_with_board": with_board, "turntable_deg": turntable}

@@ -10,8 +10,6 @@ import re
 from collections.abc import Callable
 from pathlib import Path
 
-import numpy as np
-
 from calibrate.detect import require_detections
 from calibrate.from_captures import detect_jobs
 from calibrate.observations import BoardObservations
@@ -68,8 +66,6 @@ def observations_from_image_folder(
     views = list(cameras)
     jobs = [(frame_name, view, path) for view, images in cameras.items() for frame_name, path in images.items()]
     frames = sorted({name for name, _, _ in jobs}, key=natural_key)
-    frame_index = {name: i for i, name in enumerate(frames)}
-    view_index = {view: i for i, view in enumerate(views)}
     results = detect_jobs(jobs, spec, on_image)
     sizes: dict[str, tuple[int, int]] = {}
     first_of_size: dict[str, Path] = {}
@@ -82,29 +78,17 @@ def observations_from_image_folder(
         first_of_size.setdefault(view, path)
     require_detections({f"{view}/{name}": d for name, view, _, _, d in results}, spec)
     per_camera = {view: {"images": len(images), "images_with_board": 0} for view, images in cameras.items()}
-    camera, frame, corner, pixel = [], [], [], []
-    for name, view, _, _, detection in results:
+    for _, view, _, _, detection in results:
         if len(detection.ids):
             per_camera[view]["images_with_board"] += 1
-            camera += [view_index[view]] * len(detection.ids)
-            frame += [frame_index[name]] * len(detection.ids)
-            corner += detection.ids.tolist()
-            pixel.append(detection.corners)
     blind = [view for view, counts in per_camera.items() if counts["images_with_board"] == 0]
     if blind:
         raise ConfigError(
             f"camera{'s' if len(blind) > 1 else ''} {', '.join(blind)}: the calibration board was found in none of "
             f"{'their' if len(blind) > 1 else 'its'} images; check that camera's images (or leave its folder out)"
         )
-    observations = BoardObservations(
-        tuple(views),
-        tuple(frames),
-        sizes,
-        spec.chessboard_corners(),
-        np.array(camera, dtype=np.int64),
-        np.array(frame, dtype=np.int64),
-        np.array(corner, dtype=np.int64),
-        np.concatenate(pixel),
+    observations = BoardObservations.from_detections(
+        tuple(views), tuple(frames), sizes, spec.chessboard_corners(), ((v, n, d) for n, v, _, _, d in results)
     )
     with_board = sum(counts["images_with_board"] for counts in per_camera.values())
     return observations, {"images": len(jobs), "images_with_board": with_board, "cameras": per_camera}

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -33,6 +35,40 @@ class BoardObservations:
                 raise ValueError(f"observations: {name} has {len(getattr(self, name))} entries, camera has {n}")
         if np.asarray(self.pixel).shape != (n, 2):
             raise ValueError(f"observations: pixel must be ({n}, 2), got {np.asarray(self.pixel).shape}")
+
+    @classmethod
+    def from_detections(
+        cls,
+        views: tuple[str, ...],
+        frames: tuple[str, ...],
+        image_sizes: dict[str, tuple[int, int]],
+        board_points: np.ndarray,
+        detections: Iterable[tuple[str, str, Any]],
+    ) -> BoardObservations:
+        """The observations of `detections`: (view name, frame name, detection) with the detection's `ids` (K,) and
+        `corners` (K, 2) px (calibrate.detect.BoardDetection); views and frames index the names."""
+        view_index = {view: i for i, view in enumerate(views)}
+        frame_index = {frame: i for i, frame in enumerate(frames)}
+        camera: list[int] = []
+        frame: list[int] = []
+        corner: list[int] = []
+        pixel: list[np.ndarray] = []
+        for view, frame_name, detection in detections:
+            if len(detection.ids):
+                camera += [view_index[view]] * len(detection.ids)
+                frame += [frame_index[frame_name]] * len(detection.ids)
+                corner += np.asarray(detection.ids).tolist()
+                pixel.append(np.asarray(detection.corners, dtype=np.float64).reshape(-1, 2))
+        return cls(
+            views,
+            frames,
+            image_sizes,
+            board_points,
+            np.array(camera, dtype=np.int64),
+            np.array(frame, dtype=np.int64),
+            np.array(corner, dtype=np.int64),
+            np.concatenate(pixel) if pixel else np.zeros((0, 2)),
+        )
 
     @property
     def count(self) -> int:

@@ -19,6 +19,7 @@ import numpy as np
 
 from capture.store import depth_from_png, read_manifest
 from rig.errors import ConfigError, StorageError
+from rig.image_files import read_image
 
 DEFAULT_SIZE = (320, 240)  # working (width, height)
 MASK_SOURCES = ("segment", "truth", "none")
@@ -102,15 +103,6 @@ def capture_views(capture_dir: str | Path, frameset: int = 0, require_complete: 
         depth_scale_m=float(manifest.get("depth_scale_m", 1e-4)),
         scene=(manifest.get("scene") or {}).get("name") if isinstance(manifest.get("scene"), dict) else None,
     )
-
-
-def read_image(path: Path) -> np.ndarray:
-    """(H, W, 3) uint8 BGR; StorageError naming the file when it cannot be decoded."""
-    data = np.fromfile(path, np.uint8) if path.exists() else None
-    image = cv2.imdecode(data, cv2.IMREAD_COLOR) if data is not None and data.size else None
-    if image is None:
-        raise StorageError(f"cannot read the image {path}")
-    return image
 
 
 def resize_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:

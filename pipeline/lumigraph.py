@@ -30,6 +30,7 @@ from rig.geometry.camera import CameraModel
 from rig.geometry.mesh import TriangleMesh
 from rig.geometry.raycast import RayCaster
 from rig.geometry.transforms import Transform
+from rig.image_files import read_image
 
 # COLMAP camera models we convert: name -> number of parameters.
 _COLMAP_MODELS = {"SIMPLE_PINHOLE": 3, "PINHOLE": 4, "SIMPLE_RADIAL": 4, "RADIAL": 5, "OPENCV": 8, "FULL_OPENCV": 12}
@@ -295,12 +296,7 @@ def _view_name(image_name: str) -> str:
 
 
 def _read_photo(path: Path, where: str) -> np.ndarray:
-    if not path.is_file():
-        raise StorageError(f"{where}: image {path} does not exist; put the photo there or remove its lines")
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        raise StorageError(f"{where}: image {path} could not be decoded")
-    return image
+    return read_image(path, where=where, hint="put the photo there or remove its lines")
 
 
 def _fit_to_photo(camera: CameraModel, image: np.ndarray, where: str) -> CameraModel:
@@ -466,9 +462,4 @@ def load(directory: str | Path) -> Lumigraph:
 
 def read_png(path: Path, flags: int) -> np.ndarray:
     """An image file read with cv2 `flags`; StorageError naming a missing or undecodable file."""
-    if not path.is_file():
-        raise StorageError(f"{path} does not exist")
-    image = cv2.imread(str(path), flags)
-    if image is None:
-        raise StorageError(f"{path} could not be decoded")
-    return image
+    return read_image(path, flags)

@@ -41,6 +41,7 @@ from rig.geometry.calibration import calibration_for_capture, world_poses
 from rig.geometry.camera import CameraModel
 from rig.geometry.mesh import TriangleMesh
 from rig.geometry.transforms import Transform
+from rig.image_files import read_image
 
 log = logging.getLogger(__name__)
 
@@ -459,12 +460,7 @@ def _read_mesh(path: Path, capture_dir: Path) -> TriangleMesh:
 
 
 def _read(path: Path, flags: int, capture_dir: Path) -> np.ndarray:
-    if not path.is_file():
-        raise StorageError(f"capture {capture_dir}: {path.relative_to(capture_dir)} is missing")
-    image = cv2.imread(str(path), flags)
-    if image is None:
-        raise StorageError(f"capture {capture_dir}: {path.relative_to(capture_dir)} could not be decoded")
-    return image
+    return read_image(path, flags, where=f"capture {capture_dir}")
 
 
 def parse_view_name(name: str) -> tuple[int, str]:

@@ -29,6 +29,7 @@ import numpy as np
 from pipeline.model import LightFieldModel
 from pipeline.warp import backward_warp, flow_map, invert_flow, pixel_grid, sample
 from rig.errors import ConfigError, StorageError
+from rig.image_files import read_image
 
 TextureAt = Callable[[int], np.ndarray]  # view index -> (H, W, 3) float32 texture on the average's grid there
 Keyframe = int | tuple[Sequence[float], Sequence[float]]  # a prototype index, or (b, c)
@@ -277,9 +278,7 @@ def texture_from_views(
     w, h = model.size
 
     def read(path: Path) -> np.ndarray:
-        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if image is None:
-            raise StorageError(f"cannot read {path}")
+        image = read_image(path)
         if image.shape[:2] != (h, w):
             raise StorageError(f"{path} is {image.shape[1]}x{image.shape[0]}, the model's views {w}x{h}")
         return image

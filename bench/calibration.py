@@ -122,6 +122,7 @@ def synthetic_observations(config, poses: int, noise_px: float, seed: int, drop:
     from calibrate.observations import BoardObservations
     from rig.boards import BoardSpec
     from sim.array import build_array
+    from sim.board_views import observe_board
 
     rng = np.random.default_rng(seed)
     array = build_array(config)
@@ -129,47 +130,42 @@ def synthetic_observations(config, poses: int, noise_px: float, seed: int, drop:
     board = spec.chessboard_corners()
     centre = board.mean(axis=0)
     views = [str(v) for v in array.cameras]
-    cams, frames, corners, pixels = [], [], [], []
     complete: dict[tuple[int, int], np.ndarray] = {}
+    seen = []
     tilts = []
-    skipped_thin = 0
+    thin = [0]
+
+    def spans_enough(ids: np.ndarray) -> bool:  # corners on at least this many distinct board rows and columns
+        spans = min(len(np.unique(np.round(board[ids, 0], 6))), len(np.unique(np.round(board[ids, 1], 6))))
+        thin[0] += spans < POSE_DESIGN["min_rows_cols_per_view"]
+        return spans >= POSE_DESIGN["min_rows_cols_per_view"]
+
+    cameras = [truth.camera for truth in array.cameras.values()]
     for f in range(poses):
         T_rig_board, tilt = board_pose(rng, centre)
         tilts.append(tilt)
-        points_rig = T_rig_board.apply(board)
-        for c, truth in enumerate(array.cameras.values()):
-            camera = truth.camera
-            pixel, z = camera.project(points_rig)
-            normal_cam = (camera.T_cam_rig.R @ T_rig_board.R)[:, 2]
-            if normal_cam[2] < POSE_DESIGN["facing_threshold"]:
-                continue
-            w, h = camera.image_size
-            visible = (z > 0) & (pixel[:, 0] > 2) & (pixel[:, 0] < w - 3) & (pixel[:, 1] > 2) & (pixel[:, 1] < h - 3)
-            if drop > 0:
-                visible &= rng.random(len(board)) > drop
-            ids = np.nonzero(visible)[0]
-            if len(ids) < POSE_DESIGN["min_corners_per_view"]:
-                continue
-            spans = min(len(np.unique(np.round(board[ids, 0], 6))), len(np.unique(np.round(board[ids, 1], 6))))
-            if spans < POSE_DESIGN["min_rows_cols_per_view"]:
-                skipped_thin += 1
-                continue
-            noisy = pixel[ids] + rng.normal(0, noise_px, (len(ids), 2))
-            cams += [c] * len(ids)
-            frames += [f] * len(ids)
-            corners += ids.tolist()
-            pixels.append(noisy)
+        views_seen = observe_board(
+            cameras,
+            T_rig_board,
+            board,
+            rng,
+            noise_px,
+            drop,
+            POSE_DESIGN["facing_threshold"],
+            POSE_DESIGN["min_corners_per_view"],
+            spans_enough,
+        )
+        for c, ids, noisy in views_seen:
+            seen.append((c, f, ids, noisy))
             if len(ids) == len(board):
                 complete[(c, f)] = noisy
-    observations = BoardObservations(
+    skipped_thin = thin[0]
+    observations = BoardObservations.from_corners(
         tuple(views),
         tuple(f"{f:03d}" for f in range(poses)),
         {v: tuple(t.camera.image_size) for v, t in zip(views, array.cameras.values(), strict=True)},
         board,
-        np.array(cams),
-        np.array(frames),
-        np.array(corners),
-        np.concatenate(pixels),
+        seen,
     )
     return observations, array, board, complete, tilts, skipped_thin
 

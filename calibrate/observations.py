@@ -49,16 +49,32 @@ class BoardObservations:
         `corners` (K, 2) px (calibrate.detect.BoardDetection); views and frames index the names."""
         view_index = {view: i for i, view in enumerate(views)}
         frame_index = {frame: i for i, frame in enumerate(frames)}
+        corners = (
+            (view_index[view], frame_index[name], detection.ids, detection.corners)
+            for view, name, detection in detections
+        )
+        return cls.from_corners(views, frames, image_sizes, board_points, corners)
+
+    @classmethod
+    def from_corners(
+        cls,
+        views: tuple[str, ...],
+        frames: tuple[str, ...],
+        image_sizes: dict[str, tuple[int, int]],
+        board_points: np.ndarray,
+        corners: Iterable[tuple[int, int, np.ndarray, np.ndarray]],
+    ) -> BoardObservations:
+        """The observations of `corners`: (camera index, frame index, corner ids (K,), pixels (K, 2) px)."""
         camera: list[int] = []
         frame: list[int] = []
         corner: list[int] = []
         pixel: list[np.ndarray] = []
-        for view, frame_name, detection in detections:
-            if len(detection.ids):
-                camera += [view_index[view]] * len(detection.ids)
-                frame += [frame_index[frame_name]] * len(detection.ids)
-                corner += np.asarray(detection.ids).tolist()
-                pixel.append(np.asarray(detection.corners, dtype=np.float64).reshape(-1, 2))
+        for c, f, ids, pixels in corners:
+            if len(ids):
+                camera += [c] * len(ids)
+                frame += [f] * len(ids)
+                corner += np.asarray(ids).tolist()
+                pixel.append(np.asarray(pixels, dtype=np.float64).reshape(-1, 2))
         return cls(
             views,
             frames,

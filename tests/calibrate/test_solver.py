@@ -14,6 +14,7 @@ from rig.boards import BoardSpec
 from rig.errors import ConfigError
 from rig.geometry.transforms import Transform, angle_between_rotations_rad, rotation_from_rvec
 from sim.array import build_array
+from sim.board_views import observe_board
 from tests.conftest import small_config
 
 NOISE_PX = 0.2
@@ -29,44 +30,25 @@ def synthetic_observations(
     board = spec.chessboard_corners()
     centre = board.mean(axis=0)
     views = [str(v) for v in array.cameras]
-    cams, frames, corners, pixels = [], [], [], []
-    board_poses = []
+    cameras = [truth.camera for truth in array.cameras.values()]
+    seen = []
     for f in range(poses):
         R = rotation_from_rvec(rng.normal(0, np.radians(tilt_deg) / 1.5, 3))
         position = np.array([rng.uniform(-0.2, 0.2), rng.uniform(-0.15, 0.15), rng.uniform(0.7, 1.2)])
         T_rig_board = Transform(R, position - R @ centre)
-        board_poses.append(T_rig_board)
-        points_rig = T_rig_board.apply(board)
-        for c, truth in enumerate(array.cameras.values()):
-            camera = truth.camera
-            pixel, z = camera.project(points_rig)
-            normal_cam = (camera.T_cam_rig.R @ R)[:, 2]
-            if normal_cam[2] < 0.1:  # board z points into the board: the printed side faces away or is edge-on
-                continue
-            w, h = camera.image_size
-            visible = (z > 0) & (pixel[:, 0] > 2) & (pixel[:, 0] < w - 3) & (pixel[:, 1] > 2) & (pixel[:, 1] < h - 3)
-            visible &= rng.random(len(board)) > drop
-            ids = np.nonzero(visible)[0]
-            if len(ids) < 8:
-                continue
-            noisy = pixel[ids] + rng.normal(0, NOISE_PX, (len(ids), 2))
-            cams += [c] * len(ids)
-            frames += [f] * len(ids)
-            corners += ids.tolist()
-            pixels.append(noisy)
-    pixels = np.concatenate(pixels)
-    planted = rng.random(len(pixels)) < outliers
-    pixels[planted] += rng.choice([-1, 1], (planted.sum(), 2)) * rng.uniform(3, 8, (planted.sum(), 2))
-    observations = BoardObservations(
+        seen += [
+            (c, f, ids, noisy) for c, ids, noisy in observe_board(cameras, T_rig_board, board, rng, NOISE_PX, drop)
+        ]
+    observations = BoardObservations.from_corners(
         tuple(views),
         tuple(f"{f:03d}" for f in range(poses)),
         {v: tuple(t.camera.image_size) for v, t in zip(views, array.cameras.values(), strict=True)},
         board,
-        np.array(cams),
-        np.array(frames),
-        np.array(corners),
-        pixels,
+        seen,
     )
+    pixels = observations.pixel
+    planted = rng.random(len(pixels)) < outliers
+    pixels[planted] += rng.choice([-1, 1], (planted.sum(), 2)) * rng.uniform(3, 8, (planted.sum(), 2))
     return observations, array, planted
 
 

@@ -2,6 +2,7 @@
 identity resolution, bandwidth plans and `rig probe` without hardware.
 
     <root>/sys/devices/pci0000:00/<pci>/usb<bus>/<bus>-<chain>/<bus>-<chain>:1.0/video4linux/video<N>/{name,index}
+    <root>/sys/devices/pci0000:00/<pci>/usb<bus>/<bus>-<chain>/descriptors (raw device + configuration descriptors)
     <root>/sys/class/video4linux/video<N> -> ../../devices/.../video4linux/video<N>, and its `device` link
     <root>/dev/video<N> (a plain file standing in for the device node)
     <root>/dev/v4l/by-path/pci-<pci>-usb-0:<chain>:1.0-video-index<i> -> ../../video<N>
@@ -31,6 +32,8 @@ class FakeCamera:
     manufacturer: str = "HD USB Camera"
     product: str = "HD USB Camera"
     metadata_node: bool = True
+    descriptors: bytes = b""  # the raw `descriptors` file (device + configuration descriptors); none when empty
+    controller_class: str = "0x0c0330"  # the host controller's PCI class: 0x0c0330 xHCI, 0x0c0320 EHCI
 
 
 def _write(path: Path, text: str) -> None:
@@ -51,7 +54,7 @@ def build_tree(root: str | os.PathLike[str], cameras: list[FakeCamera]) -> tuple
     sys_root, dev_root = root / "sys", root / "dev"
     for camera in cameras:
         controller = sys_root / "devices" / "pci0000:00" / camera.pci
-        _write(controller / "class", "0x0c0330")
+        _write(controller / "class", camera.controller_class)
         hub = controller / f"usb{camera.bus}"
         _write(hub / "busnum", str(camera.bus))
         _write(hub / "speed", f"{camera.bus_speed_mbps:g}")
@@ -73,6 +76,8 @@ def build_tree(root: str | os.PathLike[str], cameras: list[FakeCamera]) -> tuple
             facts["serial"] = camera.serial
         for name, value in facts.items():
             _write(device / name, value)
+        if camera.descriptors:
+            (device / "descriptors").write_bytes(camera.descriptors)
         interface = device / f"{camera.bus}-{camera.chain}:1.0"
         nodes = [(camera.node, 0)] + ([(camera.node + 1, 1)] if camera.metadata_node else [])
         for number, index in nodes:

@@ -58,6 +58,13 @@ class UsbLocation:
     serial: str = ""
     manufacturer: str = ""
     product: str = ""
+    sysfs_path: str = ""  # the USB device's sysfs directory (its `descriptors` file is read for the plan)
+    controller_class: str = ""  # the controller's PCI class: 0x0c0330 xHCI, 0x0c0320 EHCI ("" when unknown)
+
+    @property
+    def root_port(self) -> str:
+        """The root hub port the device hangs from (the first number of its port chain)."""
+        return self.port_chain.split(".")[0] if self.port_chain else ""
 
     @property
     def bus_port(self) -> str:
@@ -137,6 +144,8 @@ def usb_location(video_node: str, sysfs_root: str | os.PathLike[str] = "/sys") -
         serial=_read(device / "serial"),
         manufacturer=_read(device / "manufacturer"),
         product=_read(device / "product"),
+        sysfs_path=str(device),
+        controller_class=_read(hub.parent / "class"),
     )
 
 
@@ -222,6 +231,7 @@ class Stream:
     fps: float
     pixel_format: str
     location: UsbLocation | None
+    payload_bytes: int | None = None  # the camera's measured dwMaxPayloadTransferSize at this mode, when known
 
     @property
     def bytes_per_s(self) -> float:
@@ -253,6 +263,7 @@ class BusLoad:
             "share": round(self.load_bytes_per_s / self.limit_bytes_per_s, 3) if self.limit_bytes_per_s else None,
             "views": list(self.views),
             "over": self.over,
+            "basis": "estimate (no descriptors)",
         }
 
 
@@ -289,10 +300,21 @@ def bandwidth_plan(streams: Iterable[Stream]) -> list[BusLoad]:
     return sorted(loads.values(), key=lambda load: (load.controller, load.bus))
 
 
-def check_bandwidth(streams: Iterable[Stream]) -> list[BusLoad]:
-    """The plan, or USBBandwidthError naming every over-budget controller and its cameras (and any camera whose own
-    link is too slow for its stream)."""
-    streams = list(streams)
+def check_bandwidth(streams: Iterable[Stream]) -> list[BusLoad | PortLoad]:
+    """The plan (`usb_plan`), or USBBandwidthError naming every over-budget root port or bus with its cameras, every
+    camera whose mode needs more than any of its alternate settings, and any camera whose own link is too slow."""
+    plan = usb_plan(streams)
+    if plan.problems:
+        raise USBBandwidthError(
+            "the USB bandwidth plan is over budget: "
+            + "; ".join(plan.problems)
+            + '. Lower cameras.fps or the size, use pixel_format = "MJPG", or move cameras to another root port or '
+            "host controller (a PCIe USB card); `rig probe --bandwidth` shows the plan and what to re-cable"
+        )
+    return plan.loads
+
+
+def _estimate_problems(streams: list[Stream]) -> tuple[list[BusLoad], list[str]]:
     problems = []
     for stream in streams:
         location = stream.location
@@ -310,14 +332,186 @@ def check_bandwidth(streams: Iterable[Stream]) -> list[BusLoad]:
                 f"{load.load_bytes_per_s * 8e-6:.0f} Mbit/s of its {load.limit_bytes_per_s * 8e-6:.0f} Mbit/s "
                 f"isochronous budget [{', '.join(load.views)}]"
             )
-    if problems:
-        raise USBBandwidthError(
-            "the USB bandwidth plan is over budget: "
-            + "; ".join(problems)
-            + '. Lower cameras.fps or the size, use pixel_format = "MJPG", or move cameras to another host '
-            "controller (a PCIe USB card); `rig probe` shows the topology"
+    return plan, problems
+
+
+# --- the plan by reservation ----------------------------------------------------------------------------------------
+# USB 2.0 5.6.4: at most 80 % of a high-speed microframe for periodic transfers: 0.8 x 7500 B (125 us at 480 Mbit/s).
+HS_PERIODIC_BYTES = 6000
+# Linux EHCI schedules in software by time: 100 us of each 125 us microframe (ehci-hcd.c, uframe_periodic_max = 100,
+# "standard 80% (== 100 usec/uframe) max periodic bandwidth as required by USB 2.0"), an isochronous transaction of
+# N bytes costing HS_USECS_ISO(N) (include/linux/usb/hcd.h, from USB 2.0 5.11.3).
+EHCI_PERIODIC_US = 100
+# Full-speed devices behind a high-speed hub share its transaction translator: at most 1157 B of full-speed payload
+# per 1 ms frame (USB 2.0 11.18.1; drivers/usb/host/xhci-mtk-sch.c FS_BW_BOUNDARY).
+FS_TT_BYTES = 1157
+FS_FRAME_BYTES = 1350  # a full-speed root port: 90 % of the 1500 B of a 1 ms frame at 12 Mbit/s (USB 2.0 5.6.4)
+SS_PERIODIC_BYTES = 56250  # SuperSpeed: 90 % of 4 Gbit/s per 125 us bus interval (USB 3.2 8.12.6)
+
+
+def ehci_iso_us(payload_bytes: int) -> int:
+    """Linux's HS_USECS_ISO: the microseconds EHCI budgets for one isochronous transaction of `payload_bytes`."""
+    bit_time = 7 * 8 * payload_bytes // 6
+    nanoseconds = (38 * 8 * 2083 + 2083 * (3 + bit_time)) // 1000 + 5
+    return -(-nanoseconds // 1000)
+
+
+@dataclass
+class PortLoad:
+    """One bandwidth domain's planned reservations: an xHCI root port (xHCI budgets per root port), an EHCI bus, or
+    a hub's transaction translator for full-speed cameras. `load` and `limit` are in `unit`."""
+
+    domain: str
+    controller: str
+    bus: int
+    kind: str  # "xhci root port", "ehci bus", "transaction translator", "root port"
+    unit: str
+    limit: float
+    load: float = 0.0
+    views: list[str] = field(default_factory=list)
+    cameras: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    @property
+    def over(self) -> bool:
+        return self.load > self.limit
+
+    def to_json(self) -> dict[str, Any]:
+        payload = sum(
+            c["bytes_per_interval"] * (8000 if c["interval_us"] == 125 else 1000) for c in self.cameras.values()
         )
-    return plan
+        return {
+            "bus": self.domain,
+            "controller": self.controller,
+            "kind": self.kind,
+            "unit": self.unit,
+            "load": round(self.load, 1),
+            "limit": self.limit,
+            "share": round(self.load / self.limit, 3) if self.limit else None,
+            "load_mbit_s": round(payload * 8e-6, 1),
+            "views": list(self.views),
+            "cameras": self.cameras,
+            "over": self.over,
+            "basis": "reservation (descriptors)",
+        }
+
+
+@dataclass
+class UsbPlan:
+    """The whole plan: `loads` (reservation domains for cameras with descriptors, estimated buses for the rest),
+    `problems` (each a sentence), `recable` (what to move where, per over-budget domain)."""
+
+    loads: list[BusLoad | PortLoad]
+    problems: list[str]
+    recable: list[str]
+
+    def to_json(self) -> dict[str, Any]:
+        return {"loads": [load.to_json() for load in self.loads], "problems": self.problems, "recable": self.recable}
+
+
+def read_device_descriptors(location: UsbLocation) -> Any:
+    """The parsed `descriptors` file of the device at `location` (rig.drivers.usb_descriptors.UsbDescriptors), or
+    None when sysfs has none."""
+    from rig.drivers.usb_descriptors import parse_descriptors
+
+    path = Path(location.sysfs_path) / "descriptors" if location.sysfs_path else None
+    if path is None or not path.is_file():
+        return None
+    try:
+        data = path.read_bytes()
+    except OSError:
+        return None
+    return parse_descriptors(data, str(path)) if data else None
+
+
+def _domain(location: UsbLocation) -> tuple[tuple[Any, ...], str, str, str, float]:
+    """(key, name, kind, unit, limit) of the bandwidth domain a camera at `location` reserves in."""
+    where = f"{location.controller} bus {location.bus}"
+    if location.speed_mbps < 480 and location.bus_speed_mbps >= 480 and "." in location.port_chain:
+        hub = location.port_chain.rsplit(".", 1)[0]
+        return (location.controller, location.bus, "tt", hub), f"{where} hub {location.bus}-{hub} (full-speed TT)", \
+            "transaction translator", "B/frame", FS_TT_BYTES  # fmt: skip
+    if location.controller_class == "0x0c0320":  # EHCI: one schedule per bus, budgeted by time
+        return (location.controller, location.bus), f"{where} (EHCI, USB 2.0)", "ehci bus", "us/microframe", \
+            EHCI_PERIODIC_US  # fmt: skip
+    limit, unit = (HS_PERIODIC_BYTES, "B/microframe") if location.speed_mbps >= 480 else (FS_FRAME_BYTES, "B/frame")
+    if location.speed_mbps >= 5000:
+        limit = SS_PERIODIC_BYTES
+    port = location.root_port or "0"
+    generation = usb_generation(location.bus_speed_mbps)
+    return (location.controller, location.bus, port), f"{where} root port {port} ({generation})", "xhci root port", \
+        unit, limit  # fmt: skip
+
+
+def usb_plan(streams: Iterable[Stream]) -> UsbPlan:
+    """Plan every stream: a camera whose descriptors sysfs has is planned by the alternate setting it will reserve
+    (rig.drivers.usb_descriptors.reservation) in its domain (`_domain`); the others by the estimate per bus."""
+    from rig.drivers.usb_descriptors import reservation
+
+    streams = list(streams)
+    estimated, problems, recable = [], [], []
+    domains: dict[tuple[Any, ...], PortLoad] = {}
+    for stream in streams:
+        location = stream.location
+        descriptors = read_device_descriptors(location) if location is not None else None
+        if location is None or descriptors is None:
+            estimated.append(stream)
+            continue
+        try:
+            reserved = reservation(descriptors, stream.pixel_format, stream.width, stream.height, stream.fps,
+                                   location.speed_mbps, stream.payload_bytes)  # fmt: skip
+        except ValueError as exc:
+            problems.append(f"camera {stream.view} ({stream.path}, USB {location.bus_port}) cannot stream "
+                            f"{_describe(stream)}: {exc}")  # fmt: skip
+            continue
+        key, name, kind, unit, limit = _domain(location)
+        load = domains.setdefault(key, PortLoad(name, location.controller, location.bus, kind, unit, limit))
+        cost = float(reserved.bytes_per_interval)
+        if kind == "ehci bus" and reserved.bytes_per_interval:
+            cost = float(ehci_iso_us(reserved.bytes_per_interval))
+        load.load += cost
+        load.views.append(stream.view)
+        load.cameras[stream.view] = {
+            "alternate": reserved.alternate,
+            "bytes_per_interval": reserved.bytes_per_interval,
+            "interval_us": reserved.interval_us,
+            "required_bytes": reserved.required_bytes,
+            "cost": cost,
+            "fps": round(reserved.fps, 3),
+            "basis": reserved.basis,
+            "port": location.bus_port,
+        }
+    loads: list[BusLoad | PortLoad] = sorted(domains.values(), key=lambda d: d.domain)
+    for load in loads:
+        if isinstance(load, PortLoad) and load.over:
+            each = ", ".join(
+                f"{view} alt {c['alternate']} {c['bytes_per_interval']} B" for view, c in load.cameras.items()
+            )
+            problems.append(
+                f"{load.domain}: {len(load.views)} camera(s) reserve {load.load:g} of its {load.limit:g} {load.unit} "
+                f"[{each}]"
+            )
+            recable.append(_recable(load))
+    estimate_loads, estimate_problems = _estimate_problems(estimated)
+    return UsbPlan(loads + estimate_loads, problems + estimate_problems, recable)
+
+
+def _recable(load: PortLoad) -> str:
+    """Which cameras to move off an over-budget domain: the first ones that fit stay, the rest move."""
+    kept, used = [], 0.0
+    for view in load.views:
+        cost = load.cameras[view]["cost"]
+        if used + cost <= load.limit:
+            kept.append(view)
+            used += cost
+    moved = [v for v in load.views if v not in kept]
+    target = "another root port or host controller" if load.kind == "xhci root port" else "another host controller"
+    if load.kind == "transaction translator":
+        target = "a multi-TT hub, another hub or a high-speed camera"
+    return (
+        f"{load.domain}: keep {', '.join(kept) or 'none'} ({used:g} of {load.limit:g} {load.unit}); move "
+        + ", ".join(f"{view} (USB {load.cameras[view]['port']})" for view in moved)
+        + f" to {target}"
+    )
 
 
 def _describe(stream: Stream) -> str:

@@ -136,3 +136,22 @@ def test_settings_and_parameters_dumps_parse() -> None:
     assert parameters["TLO"] == (0.0,) and parameters["PRB"] == (0.0, 0.0, 1.492)
     state = [grbl.parse_line(b"[GC:G0 G55 G17 G21 G90 G94 M5 M9 T0 F0 S0]")]
     assert grbl.active_work_system(state) == "G55" and grbl.active_work_system([]) == "G54"
+
+
+def test_rotary_setup_check_of_a_stock_dump_and_of_a_good_one() -> None:
+    from rig.drivers.grbl_setup import check_rotary_settings
+
+    stock = {1: "25", 13: "0", 20: "0", 21: "0", 22: "0", 27: "1.000", 100: "250.000", 130: "200.000"}
+    check = check_rotary_settings(stock, "x")
+    assert not check.ok and check.axis == "X"
+    assert {p.number for p in check.problems} == {1, 22, 100, 130}
+    assert check.fixes == ["$22=1", "$130=360", "$1=255"]  # $100: only the lab knows its steps per degree
+    assert "steps per degree" in str(next(p for p in check.problems if p.number == 100))
+    fixed = check_rotary_settings(stock, "X", steps_per_degree=53.3333)
+    assert "$100=53.333" in fixed.fixes
+    good = {**stock, 1: "255", 22: "1", 100: "53.332", 130: "360.000"}  # 53.332: GRBL's float read back
+    assert check_rotary_settings(good, "X", steps_per_degree=200 * 16 * 6 / 360).ok
+    limits = check_rotary_settings({**good, 20: "1", 21: "1", 103: "53.333", 133: "360"}, "A")
+    assert limits.fixes == ["$20=0", "$21=0"]
+    with pytest.raises(ValueError, match="GRBL axes"):
+        check_rotary_settings(good, "Q")

@@ -45,7 +45,7 @@ def environment(**extra: str) -> dict[str, str]:
 
 def start_daemon(data: Path, cwd: Path) -> tuple[subprocess.Popen, str, str]:
     process = subprocess.Popen(
-        [sys.executable, "-m", "rig", "daemon", "--port", "0", "--data", str(data)],
+        [sys.executable, "-m", "rigctl", "daemon", "--port", "0", "--data", str(data)],
         cwd=cwd,
         env=environment(),
         stdout=subprocess.PIPE,
@@ -168,7 +168,7 @@ def rig_capture(cwd: Path, data: Path, subject: int, daemon_url: str | None) -> 
     env = environment(RIG_DAEMON=daemon_url or "off")
     t0 = time.perf_counter()
     process = subprocess.run(
-        [sys.executable, "-m", "rig", "capture", "--subject", str(subject), "--data", str(data), "--json"],
+        [sys.executable, "-m", "rigctl", "capture", "--subject", str(subject), "--data", str(data), "--json"],
         cwd=cwd,
         env=env,
         capture_output=True,

@@ -64,13 +64,13 @@ def ensure_captures(root: Path, subjects: list[int], background: bool) -> dict:
     started = time.perf_counter()
     for subject in made:
         subprocess.run(
-            [sys.executable, "-m", "rig", "capture", "--subject", str(subject), "--data", str(root), "--json"],
+            [sys.executable, "-m", "rigctl", "capture", "--subject", str(subject), "--data", str(root), "--json"],
             check=True,
             capture_output=True,
         )
     if needs_background:
         subprocess.run(
-            [sys.executable, "-m", "rig", "capture", "--background", "--data", str(root), "--json"],
+            [sys.executable, "-m", "rigctl", "capture", "--background", "--data", str(root), "--json"],
             check=True,
             capture_output=True,
         )

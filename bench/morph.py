@@ -75,7 +75,7 @@ def capture(rig: Path, data: Path, scene: str, sweep: str) -> Path:
         [
             sys.executable,
             "-m",
-            "rig",
+            "rigctl",
             "capture",
             "--rig",
             str(rig),

@@ -16,7 +16,7 @@ from capture.daemon.client import DaemonClient, StreamEvent
 
 ROOT = Path(__file__).resolve().parents[2]
 # The `rig` command's module: the composition root `rigctl` (python -m rig before it moved out of rig/cli).
-CLI_MODULE = "rigctl" if (ROOT / "rigctl" / "__main__.py").exists() else "rig"
+CLI_MODULE = "rigctl"  # the `rig` command: python -m rigctl
 
 
 def rig_toml(rows: int = 2, cols: int = 3, width: int = 64, height: int = 48, extra: str = "") -> str:

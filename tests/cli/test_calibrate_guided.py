@@ -6,7 +6,6 @@ from __future__ import annotations
 import io
 import json
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -23,6 +22,7 @@ from rig.geometry.camera import CameraModel
 from rig.geometry.transforms import Transform
 from rigctl.commands.calibrate import run_guided_calibration_capture
 from sim.board import T_table_board_default
+from tests.rig_command import run_rig
 
 RIG = """
 [rig]
@@ -175,9 +175,7 @@ def test_interval_mode_takes_framesets_until_the_operator_quits(rig_file: Path, 
 
 
 def rig_cli(*args: str, stdin: str, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "rigctl", *args], input=stdin, cwd=cwd, capture_output=True, text=True, timeout=120
-    )
+    return run_rig(*args, cwd=cwd, check=False, timeout=120, stdin=stdin)
 
 
 def test_cli_quit_early_is_complete_with_the_short_cameras_named(rig_file: Path, tmp_path: Path, clean_env) -> None:

@@ -14,6 +14,9 @@ import cv2
 import numpy as np
 import pytest
 
+from tests.rig_command import last_json
+from tests.rig_command import run_rig as rig
+
 SMALL_RIG = """
 [rig]
 name = "cli-test"
@@ -26,19 +29,6 @@ height = 120
 column_spacing_m = 0.12
 row_spacing_m = 0.12
 """
-
-
-def rig(*args: str, cwd: Path, env: dict | None = None, check: bool = True) -> subprocess.CompletedProcess:
-    process = subprocess.run(
-        [sys.executable, "-m", "rigctl", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=300
-    )
-    if check and process.returncode != 0:
-        raise AssertionError(f"rig {' '.join(args)} failed ({process.returncode}):\n{process.stderr}")
-    return process
-
-
-def last_json(process: subprocess.CompletedProcess) -> dict:
-    return json.loads(process.stdout.strip().splitlines()[-1])
 
 
 @pytest.fixture

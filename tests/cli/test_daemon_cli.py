@@ -15,21 +15,10 @@ import pytest
 
 from capture.store import read_manifest
 from tests.capture.daemon_process import DaemonProcess, clean_environment, rig_toml, wait_for, wait_job
+from tests.rig_command import last_json
+from tests.rig_command import run_rig as rig
 
 SLOW = "[sim.timing]\ndegrees_per_s = 60.0\n"
-
-
-def rig(*args: str, cwd: Path, env: dict, check: bool = True) -> subprocess.CompletedProcess:
-    process = subprocess.run(
-        [sys.executable, "-m", "rigctl", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=180
-    )
-    if check and process.returncode != 0:
-        raise AssertionError(f"rig {' '.join(args)} failed ({process.returncode}):\n{process.stderr}")
-    return process
-
-
-def last_json(process: subprocess.CompletedProcess) -> dict:
-    return json.loads(process.stdout.strip().splitlines()[-1])
 
 
 @pytest.fixture(scope="module")

@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 from capture.store import verify_capture
+from tests.rig_command import rig_json as rig
 
 RIG = """
 [rig]
@@ -23,14 +24,6 @@ height = 120
 [sim.timing]
 degrees_per_s = 30.0
 """
-
-
-def rig(*args: str, cwd: Path) -> dict:
-    process = subprocess.run(
-        [sys.executable, "-m", "rigctl", *args, "--json"], cwd=cwd, capture_output=True, text=True, timeout=300
-    )
-    assert process.returncode == 0, process.stderr
-    return json.loads(process.stdout.strip().splitlines()[-1])
 
 
 def test_a_killed_sweep_is_recovered_and_the_catalog_rebuilt(tmp_path: Path) -> None:

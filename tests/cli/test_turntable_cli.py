@@ -3,7 +3,6 @@ the simulated table of the built-in rig, a rig.toml naming a port, and ports tha
 
 from __future__ import annotations
 
-import json
 import subprocess
 import sys
 from pathlib import Path
@@ -13,16 +12,13 @@ import pytest
 from rig.config import TurntableSection
 from rig.errors import ConfigError
 from rigctl.backends import open_turntable
+from tests.rig_command import last_json
 
 
 def turntable(*args: str, cwd: Path) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "-m", "rigctl", "turntable", *args], cwd=cwd, capture_output=True, text=True, timeout=120
     )
-
-
-def last_json(process: subprocess.CompletedProcess) -> dict:
-    return json.loads(process.stdout.strip().splitlines()[-1])
 
 
 def test_help_lists_the_subcommands(tmp_path: Path, clean_env) -> None:

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import cv2
@@ -13,6 +11,7 @@ import numpy as np
 from pipeline.evaluate import masked_psnr
 from pipeline.lightfield import capture_views, load_view
 from pipeline.model import LightFieldModel
+from tests.rig_command import rig_json as rig
 
 RIG = """
 [rig]
@@ -26,14 +25,6 @@ height = 480
 column_spacing_m = 0.08
 row_spacing_m = 0.08
 """
-
-
-def rig(*args: str, cwd: Path) -> dict:
-    process = subprocess.run(
-        [sys.executable, "-m", "rigctl", *args, "--json"], capture_output=True, text=True, cwd=cwd, timeout=600
-    )
-    assert process.returncode == 0, f"rig {' '.join(args)}:\n{process.stderr}"
-    return json.loads(process.stdout.strip().splitlines()[-1])
 
 
 def test_capture_calibrate_model_match(tmp_path: Path, clean_env) -> None:

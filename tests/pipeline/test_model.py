@@ -282,15 +282,10 @@ def test_dask_build_equals_local(model: LightFieldModel, training, tmp_path: Pat
 
 def test_cli_build_and_match(sim_root: Path, tmp_path: Path) -> None:
     """`rig model build` then `rig match` as an operator runs them (real subprocesses)."""
-    import subprocess
-    import sys
+    from tests.rig_command import rig_json, run_rig
 
     def rig(*args: str) -> dict:
-        process = subprocess.run(
-            [sys.executable, "-m", "rigctl", *args, "--json"], capture_output=True, text=True, cwd=tmp_path, timeout=300
-        )
-        assert process.returncode == 0, process.stderr
-        return json.loads(process.stdout.strip().splitlines()[-1])
+        return rig_json(*args, cwd=tmp_path)
 
     built = rig("model", "build", "--subjects", "1-5", "--data", str(sim_root), "--size", "160x120", "--workers", "2")
     model_dir = Path(built["model_dir"])
@@ -312,23 +307,17 @@ def test_cli_build_and_match(sim_root: Path, tmp_path: Path) -> None:
     assert paper["synthesis"] == "model" and paper["b"] == document["b"] and paper["c"] == document["c"]
     drawn, modelled = (cv2.imread(str(d / "views" / "r1c0.png")) for d in (out, paper_out))
     assert np.abs(drawn.astype(int) - modelled.astype(int)).max() > 20
-    refused = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "rig",
-            "match",
-            str(person.image["r0c2"]),
-            "--model",
-            str(model_dir),
-            "--out",
-            str(tmp_path / "bad"),
-            "--synthesis",
-            "paper",
-        ],
-        capture_output=True,
-        text=True,
+    refused = run_rig(
+        "match",
+        str(person.image["r0c2"]),
+        "--model",
+        str(model_dir),
+        "--out",
+        str(tmp_path / "bad"),
+        "--synthesis",
+        "paper",
         cwd=tmp_path,
+        check=False,
         timeout=120,
     )
     assert refused.returncode != 0 and "synthesis must be one of input, model" in refused.stderr
@@ -366,12 +355,7 @@ def test_cli_build_and_match(sim_root: Path, tmp_path: Path) -> None:
     assert int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) == 12
     capture.release()
     # a subject without a capture: one clear line, exit 1
-    process = subprocess.run(
-        [sys.executable, "-m", "rigctl", "model", "build", "--subjects", "1-5,40", "--data", str(sim_root)],
-        capture_output=True,
-        text=True,
-        cwd=tmp_path,
-    )
+    process = run_rig("model", "build", "--subjects", "1-5,40", "--data", str(sim_root), cwd=tmp_path, check=False)
     assert process.returncode == 1 and "subject(s) 40" in process.stderr and "Traceback" not in process.stderr
 
 

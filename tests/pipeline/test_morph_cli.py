@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +16,7 @@ from pipeline.morph_video import camera_path, orbit_keys
 from rig.geometry.camera import CameraModel
 from rig.geometry.mesh import TriangleMesh
 from rig.geometry.transforms import Transform, look_at
+from tests.rig_command import last_json, run_rig
 
 RIG = """
 [rig]
@@ -36,12 +35,8 @@ row_spacing_m = 0.36
 def rig(*args: str, cwd: Path, ok: bool = True) -> tuple[int, dict, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("RIG_")}
     env["RIG_DAEMON"] = "off"  # run in this process tree, never through a daemon someone left running
-    process = subprocess.run(
-        [sys.executable, "-m", "rigctl", *args, "--json"], capture_output=True, text=True, cwd=cwd, timeout=600, env=env
-    )
-    if ok:
-        assert process.returncode == 0, f"rig {' '.join(args)}:\n{process.stderr}"
-    return process.returncode, json.loads(process.stdout.strip().splitlines()[-1]), process.stderr
+    process = run_rig(*args, "--json", cwd=cwd, env=env, check=ok, timeout=600)
+    return process.returncode, last_json(process), process.stderr
 
 
 def true_mesh(capture_dir: Path) -> TriangleMesh:

@@ -58,6 +58,12 @@ class CameraSection(_Strict):
     white_balance_k: float = Field(5000.0, ge=1000, le=15000)
     read_timeout_s: float = Field(5.0, gt=0)
     v4l2_api: Literal["linuxpy", "opencv"] = "linuxpy"  # how V4L2 devices are streamed (docs/drivers-cameras.md)
+    # Autofocus is always turned off where a camera has it; focus_absolute sets the lens (the camera's own units,
+    # its focus_absolute range), None keeps the position it has and records it.
+    focus_absolute: int | None = Field(None, ge=0)
+    fps_tolerance: float = Field(0.001, ge=0, le=0.5)  # relative: a camera running further off the fps is refused
+    discard_frames: int = Field(0, ge=0, le=1000)  # frames each camera drops after every turntable move
+    usb_payload_bytes: int | None = Field(None, gt=0, le=65536)  # measured dwMaxPayloadTransferSize (USB plan)
     views: dict[str, ViewSettings] = Field(default_factory=dict)
 
     @field_validator("views")
@@ -77,6 +83,7 @@ class TurntableSection(_Strict):
     axis: str = "auto"
     tolerance_deg: float = Field(0.05, gt=0)
     move_timeout_s: float = Field(60.0, gt=0)
+    settle_s: float = Field(0.0, ge=0, le=60)  # wait after each move before the next frameset is exposed
 
     @field_validator("axis")
     @classmethod

@@ -102,6 +102,11 @@ CONTROL_NAMES: dict[str, tuple[str, ...]] = {
     "white_balance": ("white_balance_temperature",),
     "gain": ("gain",),
 }
+# Focus, apart from the controls above (a camera without autofocus is not missing anything): newest name first.
+FOCUS_NAMES: dict[str, tuple[str, ...]] = {
+    "auto_focus": ("focus_automatic_continuous", "focus_auto"),
+    "focus": ("focus_absolute",),
+}
 EXPOSURE_UNIT_US = 100.0  # V4L2 exposure_time_absolute counts 100 us steps
 V4L2_EXPOSURE_MANUAL = 1  # auto_exposure menu: 1 manual, 3 aperture priority (UVC)
 
@@ -128,6 +133,18 @@ def control_writes(settings: dict[str, Any], infos: dict[str, ControlInfo], wher
         writes.append((names["dynamic_framerate"], 0))
     if "auto_white_balance" in names:
         writes.append((names["auto_white_balance"], 0))
+    focus = {logical: next(n for n in options if n in infos) for logical, options in FOCUS_NAMES.items()
+             if any(n in infos for n in options)}  # fmt: skip
+    if "auto_focus" in focus:  # autofocus off, so the intrinsics hold
+        writes.append((focus["auto_focus"], 0))
+    wanted_focus = settings.get("focus_absolute")
+    if wanted_focus is not None and "focus" in focus:
+        info = infos[focus["focus"]]
+        if not info.minimum <= wanted_focus <= info.maximum:
+            raise ConfigError(
+                f"{where}: focus_absolute = {wanted_focus} is outside its {info.name} range "
+                f"{info.minimum}..{info.maximum}; set cameras.focus_absolute within it"
+            )
     values = {
         "exposure": round(settings["exposure_us"] / EXPOSURE_UNIT_US),
         "gain": round(settings["gain"]),
@@ -146,6 +163,8 @@ def control_writes(settings: dict[str, Any], infos: dict[str, ControlInfo], wher
                 "within it"
             )
         writes.append((names[logical], value))
+    if wanted_focus is not None and "focus" in focus:
+        writes.append((focus["focus"], int(wanted_focus)))
     return writes
 
 
@@ -165,7 +184,22 @@ def lock_controls(access: ControlAccess, settings: dict[str, Any], where: str) -
             raw[name] = access.get(name)
         except OSError as exc:
             raise DeviceError(f"{where}: reading {name} back failed ({exc.strerror or exc})") from None
+    for options in FOCUS_NAMES.values():
+        name = next((n for n in options if n in infos), None)
+        if name is not None:
+            try:
+                raw[name] = access.get(name)
+            except OSError as exc:
+                raise DeviceError(f"{where}: reading {name} back failed ({exc.strerror or exc})") from None
     readback: dict[str, Any] = {"controls": raw, "unsupported": sorted(set(CONTROL_NAMES) - set(names))}
+    auto_focus = next((raw[n] for n in FOCUS_NAMES["auto_focus"] if n in raw), None)
+    readback["focus"] = {
+        "auto": None if auto_focus is None else bool(auto_focus),
+        "absolute": next((raw[n] for n in FOCUS_NAMES["focus"] if n in raw), None),
+        "locked": auto_focus is None or not auto_focus,
+    }
+    if auto_focus:
+        raise DeviceError(f"{where}: autofocus is still on after turning it off; the intrinsics would drift")
     if "exposure" in names:
         readback["exposure_us"] = raw[names["exposure"]] * EXPOSURE_UNIT_US
     if "gain" in names:
@@ -295,6 +329,7 @@ class V4L2Camera(StreamingCamera):
                     f"{self.where} gave {got[0]} {got[1]}x{got[2]} when {wanted[0]} {wanted[1]}x{wanted[2]} was "
                     "asked: it does not offer that mode (rig probe lists its formats)"
                 )
+            check_frame_rate(self._negotiated.get("fps"), self.settings, self.where)
             controls = self.source.controls()
             self._readback = lock_controls(controls, self.settings, self.where) if controls is not None else {}
         except BaseException:
@@ -331,12 +366,30 @@ class V4L2Camera(StreamingCamera):
             "fps": self._negotiated.get("fps", s["fps"]),
             "pixel_format": self._negotiated.get("pixel_format", s["pixel_format"]),
             "stored_as": "JPEG as received" if s["pixel_format"] == "MJPG" else "PNG (converted to BGR)",
-            "requested": {k: s[k] for k in ("exposure_us", "gain", "white_balance_k")},
+            "requested": {
+                k: s[k] for k in ("exposure_us", "gain", "white_balance_k", "focus_absolute", "fps") if k in s
+            },
+            "discard_frames_after_move": s.get("discard_frames", 0),
         }
         out.update({k: v for k, v in self._readback.items()})
         if self.location is not None:
             out["usb"] = self.location.to_json()
         return out
+
+
+def check_frame_rate(negotiated_fps: float | None, settings: dict[str, Any], where: str) -> None:
+    """DeviceError when the rate read back after S_PARM (UVC runs at the nearest interval the camera offers) is
+    further from `fps` than `fps_tolerance` allows; a device that reports no rate (0 or None) is not judged."""
+    wanted = float(settings["fps"])
+    if not negotiated_fps:
+        return
+    tolerance = float(settings.get("fps_tolerance", 0.001))
+    if abs(negotiated_fps - wanted) > tolerance * wanted:
+        raise DeviceError(
+            f"{where} runs at {negotiated_fps:g} fps, not the {wanted:g} fps configured (UVC picks the nearest frame "
+            f"interval the camera offers at {settings['pixel_format']} {settings['width']}x{settings['height']}); "
+            f"set cameras.fps = {negotiated_fps:g} or a rate it offers (rig probe lists them)"
+        )
 
 
 def _raw_to_bgr(data: bytes, fmt: str, width: int, height: int, where: str) -> np.ndarray:
@@ -406,7 +459,7 @@ def open_v4l2_cameras(
         locations[view] = location
         streams.append(
             Stream(str(view), identity.path, settings["width"], settings["height"], settings["fps"],
-                   settings["pixel_format"], location)
+                   settings["pixel_format"], location, settings.get("usb_payload_bytes"))
         )  # fmt: skip
     check_bandwidth(streams)
     rates = {config.view_settings(v)["fps"] for v in identities}

@@ -28,6 +28,7 @@ from rig.drivers.v4l2 import (
     CameraIdentity,
     CorruptFrame,
     V4L2Camera,
+    check_frame_rate,
     control_writes,
     jpeg_info,
     lock_controls,
@@ -478,6 +479,46 @@ def test_a_mode_the_camera_does_not_offer_is_refused(tmp_path: Path) -> None:
     camera = V4L2Camera(identity, settings, SoftwareSync([CameraId(0, 0)], FPS), Other())
     with pytest.raises(DeviceError, match="gave MJPG 1280x720 when MJPG 160x120 was asked"):
         camera.stage()
+
+
+@pytest.mark.parametrize(
+    ("auto_name", "focus_default"), [("focus_automatic_continuous", 30), ("focus_auto", 45)], ids=["new", "old"]
+)
+def test_autofocus_is_turned_off_and_focus_set_from_config_and_read_back(auto_name: str, focus_default: int) -> None:
+    names = {
+        **NEW_NAMES,
+        auto_name: ControlInfo(auto_name, "bool", 0, 1, 1, 1),
+        "focus_absolute": ControlInfo("focus_absolute", "int", 0, 250, 5, focus_default),
+    }
+    kept = lock_controls(UvcControls(names), SETTINGS, "camera r0c0")
+    assert kept["focus"] == {"auto": False, "absolute": focus_default, "locked": True}  # unset: the lens stays put
+    device = UvcControls(names)
+    readback = lock_controls(device, {**SETTINGS, "focus_absolute": 62}, "camera r0c0")
+    order = [name for name, _ in device.writes]
+    assert order.index(auto_name) < order.index("focus_absolute")  # autofocus off before the focus is written
+    assert device.writes[-1] == ("focus_absolute", 62)
+    assert readback["focus"] == {"auto": False, "absolute": 60, "locked": True}  # the device's step is 5
+    with pytest.raises(ConfigError, match=r"focus_absolute = 900 is outside its focus_absolute range 0\.\.250"):
+        control_writes({**SETTINGS, "focus_absolute": 900}, names, "camera r0c0")
+    assert lock_controls(UvcControls(NEW_NAMES), SETTINGS, "c")["focus"] == {"auto": None, "absolute": None,
+                                                                             "locked": True}  # fmt: skip
+
+
+def test_a_camera_running_at_another_rate_is_refused_at_open(tmp_path: Path) -> None:
+    class Slower(Silent):
+        def negotiated(self):
+            return {"width": W, "height": H, "fps": 25.0, "pixel_format": "MJPG"}
+
+    path = tmp_path / "node"
+    path.write_text("")
+    identity = CameraIdentity(CameraId(0, 0), str(path), "device", str(path), True)
+    settings = {"width": W, "height": H, "fps": FPS, "pixel_format": "MJPG", "read_timeout_s": 1.0,
+                "exposure_us": 1e4, "gain": 1.0, "white_balance_k": 5000.0, "fps_tolerance": 0.001}  # fmt: skip
+    camera = V4L2Camera(identity, settings, SoftwareSync([CameraId(0, 0)], FPS), Slower())
+    with pytest.raises(DeviceError, match=r"runs at 25 fps, not the 30 fps configured .*set cameras.fps = 25"):
+        camera.stage()
+    check_frame_rate(30.00003, settings, "camera r0c0")  # UVC's 333333 x 100 ns interval is 30 fps
+    check_frame_rate(0.0, settings, "camera r0c0")  # a device that reports no rate is not judged
 
 
 # --- the real device ------------------------------------------------------------------------------------------------

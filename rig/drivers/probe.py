@@ -33,7 +33,7 @@ def probe_hardware(config: RigConfig, open_turntable: Callable[[Any], Any]) -> d
 
 
 def _probe_v4l2(config: RigConfig, report: dict[str, Any]) -> None:
-    from rig.drivers.usb import Stream, bandwidth_plan, match_pyusb, pyusb_devices, video_nodes
+    from rig.drivers.usb import BusLoad, Stream, match_pyusb, pyusb_devices, usb_plan, video_nodes
     from rig.drivers.v4l2 import describe_device, resolve_identities
     from rig.errors import ConfigError
 
@@ -75,12 +75,14 @@ def _probe_v4l2(config: RigConfig, report: dict[str, Any]) -> None:
         report["cameras"][str(view)] = entry
         streams.append(
             Stream(str(view), identity.path, settings["width"], settings["height"], settings["fps"],
-                   settings["pixel_format"], location)
+                   settings["pixel_format"], location, settings.get("usb_payload_bytes"))
         )  # fmt: skip
-    plan = bandwidth_plan(streams)
-    report["bandwidth"] = [load.to_json() for load in plan]
-    for load in plan:
-        if load.over:
+    plan = usb_plan(streams)
+    report["bandwidth"] = [load.to_json() for load in plan.loads]
+    report["recable"] = plan.recable
+    problems += plan.reservation_problems
+    for load in plan.loads:
+        if isinstance(load, BusLoad) and load.over:
             problems.append(
                 f"USB host controller {load.bus_name} is over budget: {load.load_bytes_per_s * 8e-6:.0f} of "
                 f"{load.limit_bytes_per_s * 8e-6:.0f} Mbit/s [{', '.join(load.views)}]"

@@ -403,6 +403,7 @@ class UsbPlan:
     loads: list[BusLoad | PortLoad]
     problems: list[str]
     recable: list[str]
+    reservation_problems: list[str] = field(default_factory=list)  # the problems of cameras planned by descriptors
 
     def to_json(self) -> dict[str, Any]:
         return {"loads": [load.to_json() for load in self.loads], "problems": self.problems, "recable": self.recable}
@@ -492,7 +493,7 @@ def usb_plan(streams: Iterable[Stream]) -> UsbPlan:
             )
             recable.append(_recable(load))
     estimate_loads, estimate_problems = _estimate_problems(estimated)
-    return UsbPlan(loads + estimate_loads, problems + estimate_problems, recable)
+    return UsbPlan(loads + estimate_loads, problems + estimate_problems, recable, list(problems))
 
 
 def _recable(load: PortLoad) -> str:

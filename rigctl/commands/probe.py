@@ -3,17 +3,21 @@ and the turntable, with the problems found; the sim: its devices)."""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
 from rigctl.options import JsonOption, RigOption, emit, run
 
+BandwidthOption = Annotated[
+    bool, typer.Option("--bandwidth", help="Print the USB bandwidth plan per root port / bus and what to re-cable.")
+]
+
 if TYPE_CHECKING:
     from rig.config import RigConfig
 
 
-def probe(rig_file: RigOption = None, as_json: JsonOption = False) -> None:
+def probe(rig_file: RigOption = None, bandwidth: BandwidthOption = False, as_json: JsonOption = False) -> None:
     """List the configured devices and their state."""
 
     def body() -> None:
@@ -27,7 +31,8 @@ def probe(rig_file: RigOption = None, as_json: JsonOption = False) -> None:
 
             report = probe_hardware(config, open_turntable)
             payload = {"config": config.source, "rig": config.rig.model_dump(), "ok": not report["problems"], **report}
-            emit(payload, as_json, "\n".join(probe_lines(config, report)))
+            lines = bandwidth_lines(report) if bandwidth else probe_lines(config, report)
+            emit(payload, as_json, "\n".join(lines))
             if report["problems"]:  # the report above is the JSON line; the exit code says it found problems
                 problems = report["problems"]
                 typer.echo(f"error: rig probe found {len(problems)} problem(s): {problems[0]}", err=True)
@@ -84,6 +89,28 @@ def probe_lines(config: RigConfig, report: dict[str, Any]) -> list[str]:
     for device in report.get("oak_devices", []):
         lines.append(f"  OAK found: {device['device_id']} ({device['name']}, {device['state']})")
     lines.append(f"  turntable: {report['turntable'] if report['turntable'] is not None else 'none'}")
+    lines += [f"  problem: {p}" for p in report["problems"]]
+    return lines
+
+
+def bandwidth_lines(report: dict[str, Any]) -> list[str]:
+    """`rig probe --bandwidth`: each domain's load against its limit with every camera's alternate setting, then
+    what to re-cable."""
+    lines = ["USB bandwidth plan (reservations by alternate setting; estimates where sysfs has no descriptors):"]
+    for load in report.get("bandwidth", []):
+        flag = "  OVER BUDGET" if load["over"] else ""
+        if load.get("unit"):
+            lines.append(f"  {load['bus']}: {load['load']:g} of {load['limit']:g} {load['unit']} "
+                         f"({100 * (load['share'] or 0):.0f} %){flag}")  # fmt: skip
+            for view, camera in load["cameras"].items():
+                lines.append(
+                    f"    {view:6s} USB {camera['port']:10s} alt {camera['alternate']} {camera['bytes_per_interval']} B"
+                    f" (needs {camera['required_bytes']} B, {camera['basis']}) at {camera['fps']:g} fps"
+                )
+        else:
+            lines.append(f"  {load['bus']}: {load['load_mbit_s']:g} of {load['limit_mbit_s']:g} Mbit/s "
+                         f"(estimate, no descriptors) [{', '.join(load['views'])}]{flag}")  # fmt: skip
+    lines += [f"  re-cable: {advice}" for advice in report.get("recable", [])]
     lines += [f"  problem: {p}" for p in report["problems"]]
     return lines
 

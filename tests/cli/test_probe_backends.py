@@ -14,6 +14,7 @@ import pytest
 
 from rig.config import load_config
 from rig.drivers.usb import MJPEG_BYTES_PER_PIXEL
+from rig.drivers.usb_descriptors import read_hex_dump
 from sim.usb_sysfs import FakeCamera, build_tree
 
 
@@ -142,3 +143,29 @@ def test_rig_probe_on_the_oak_backend_without_devices(tmp_path: Path, clean_env:
     assert process.returncode == 1 and "Traceback" not in process.stderr
     report = last_json(process)
     assert report["oak_devices"] == [] and report["cameras"]["r0c0"]["state"] == "missing"
+
+
+def test_probe_bandwidth_prints_the_plan_by_reservation_and_what_to_recable(tmp_path: Path, clean_env: dict) -> None:
+    """Three StreamCams (their real descriptors) on one xHCI root port at 640x480 MJPEG 30 fps: each reserves
+    alt 10 (2688 B per microframe), the third does not fit the port's 6000 B and is named to move."""
+    raw = read_hex_dump(
+        (Path(__file__).parent.parent / "data" / "usb" / "logitech-streamcam-046d-0893.hex").read_text()
+    )
+    cameras = [FakeCamera(2 * i, chain=f"2.{i + 1}", serial=f"S{i}", descriptors=raw) for i in range(3)]
+    sys_root, dev_root = build_tree(tmp_path / "host", cameras)
+    env = {**clean_env, "RIG_SYSFS_ROOT": str(sys_root), "RIG_DEV_ROOT": str(dev_root)}
+    config = v4l2_toml(tmp_path / "rig.toml", {f"r0c{i}": str(dev_root / f"video{2 * i}") for i in range(3)}, cols=3)
+    config.write_text(config.read_text().replace("width = 160\nheight = 120", "width = 640\nheight = 480"))
+    process = rig("probe", "--bandwidth", "--rig", str(config), "--json", cwd=tmp_path, env=env)
+    assert process.returncode == 1
+    report = last_json(process)
+    (load,) = report["bandwidth"]
+    assert load["kind"] == "xhci root port" and load["load"] == 8064 and load["limit"] == 6000 and load["over"]
+    assert {c["alternate"] for c in load["cameras"].values()} == {10}
+    assert report["recable"] == [
+        "0000:00:14.0 bus 1 root port 2 (USB 2.0): keep r0c0, r0c1 (5376 of 6000 B/microframe); move r0c2 "
+        "(USB 1-2.3) to another root port or host controller"
+    ]
+    text = rig("probe", "--bandwidth", "--rig", str(config), cwd=tmp_path, env=env).stdout
+    assert "root port 2 (USB 2.0): 8064 of 6000 B/microframe (134 %)  OVER BUDGET" in text
+    assert "r0c2   USB 1-2.3" in text and "alt 10 2688 B (needs 2317 B" in text and "re-cable: " in text

@@ -5,12 +5,15 @@ device (`1-1.2`: bus 1, port chain 1.2, with `speed` in Mbit/s, ids and serial);
 (`usb1`) and the host controller above it (a PCI address such as `0000:00:14.0`). An xHCI controller has two root
 hubs (a USB 2.0 bus for high-speed devices and a USB 3 bus), each with its own bandwidth.
 
-Bandwidth: a UVC camera streams isochronously, and the periodic share of a bus is limited (USB 2.0 high speed: 80 %
-of each microframe, so ~384 of 480 Mbit/s; USB 3: 90 % of the payload rate). The plan sums every bus's streams
-(width x height x fps x bytes per pixel: YUYV 2, GREY 1, MJPEG estimated at MJPEG_BYTES_PER_PIXEL) and refuses a bus
-over its limit, naming the controller and its cameras. The MJPEG figure is an estimate of what is sent; a camera may
-reserve more than it sends (its alternate setting's packet size), which then shows up as ENOSPC from VIDIOC_STREAMON
-("No space left on device"): `translate_stream_error` turns that into the same bandwidth error, never a disk-full one.
+Bandwidth: a UVC camera streams isochronously and reserves, at STREAMON, the alternate setting uvcvideo picks for
+its mode (the smallest whose endpoint covers the camera's dwMaxPayloadTransferSize). `usb_plan` reads each camera's
+sysfs `descriptors`, takes that alternate setting (rig.drivers.usb_descriptors.reservation) and sums the reservations
+per bandwidth domain: an xHCI root port (6000 B per microframe, USB 2.0 5.6.4), an EHCI bus (100 us per microframe by
+Linux's HS_USECS_ISO) or a hub's transaction translator for full-speed cameras; it says what to re-cable. A camera
+whose descriptors sysfs lacks falls back to the old estimate per bus (width x height x fps x bytes per pixel, MJPEG at
+MJPEG_BYTES_PER_PIXEL), which is far too optimistic for MJPEG. A reservation that still does not fit shows up as
+ENOSPC from VIDIOC_STREAMON ("No space left on device"): `translate_stream_error` turns that into the same bandwidth
+error, never a disk-full one.
 """
 
 from __future__ import annotations

@@ -1,18 +1,17 @@
 """The guided calibration capture (hardware; the sim with --guided): the operator holds the board in front of the
 cameras, a frameset is taken on each of their commands (or every few seconds), the board is detected in every
 camera, the framesets that show it are kept, and each camera's coverage is shown until every camera meets the
-coverage targets or the operator finishes. Frames are taken by the capture `Runner`'s acquisition (the same
-triggering and retries as every capture).
+coverage targets or the operator finishes. It is an OperatorPlan run by the capture `Runner`, so the triggering,
+retries, storage, abort and ground truth are every capture's.
 """
 
 from __future__ import annotations
 
-import contextlib
 import math
 import queue
 import sys
 import threading
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -21,10 +20,11 @@ import numpy as np
 
 from calibrate.coverage import Coverage, CoverageTargets
 from calibrate.detect import BoardDetection, detect_board
-from capture.runner import Runner
+from capture.plans import Acquire, Kept, OperatorPlan
+from capture.runner import CaptureEvent, Runner
 from capture.store import CaptureStore
 from rig.boards import BoardSpec
-from rig.errors import CameraErrors, CaptureAborted, DeviceTimeout, RigError
+from rig.errors import CaptureAborted
 from rig.protocols import RigDevices
 from rig.types import Frame
 
@@ -64,7 +64,8 @@ def guided_capture(
     commands: Iterable[str] | None = None,
     operator: Callable[[RigDevices, int], None] | None = None,
 ) -> dict[str, Any]:
-    """Run the guided capture into `store` (a calibration capture) and return its JSON summary.
+    """Run the guided capture into `store` (a calibration capture) through the capture Runner, as an OperatorPlan,
+    and return its JSON summary.
 
     commands: the operator's lines (default stdin): Enter takes a frameset, q finishes (the capture is then complete,
     with the targets not met named in its manifest); Ctrl-C, the end of the input or an error leave it incomplete.
@@ -75,24 +76,12 @@ def guided_capture(
     sizes = {v: (int(s.get("width", 640)), int(s.get("height", 480))) for v, s in camera_settings.items()}
     focal = {v: size[0] / 2 / math.tan(math.radians(settings.fov_deg) / 2) for v, size in sizes.items()}
     coverage = Coverage(list(camera_settings), sizes, spec.chessboard_corners(), focal, settings.targets)
-    info = {**info, "camera_settings": camera_settings, "board": spec.to_json()}
-    writer = store.begin(None, "calibration", devices.backend, info)
-    runner = Runner(devices, store, retries=1)
     holder = devices.extras.get("board")
-    board_settings: list[dict[str, float]] = []
-    staged: list[Any] = []
-    ended = "operator"
+    state: dict[str, Any] = {"ended": "operator", "done": False}
     inbox = _command_inbox(commands)
-    display.message(
-        f"guided calibration capture into {writer.directory}: hold the {spec.squares_x}x{spec.squares_y} board in "
-        "front of the cameras; "
-        + (f"a frameset every {settings.interval_s:g} s" if settings.interval_s else "Enter takes a frameset")
-        + ", q then Enter finishes, Ctrl-C abandons"
-    )
-    try:
-        for camera in cameras.values():
-            camera.stage()
-            staged.append(camera)
+
+    def framesets() -> Iterator[Acquire]:
+        """One Acquire per operator command, until q, the targets, or the most framesets a capture takes."""
         attempt = 0
         while coverage.framesets < settings.max_framesets:
             command = _next_command(inbox, settings.interval_s)
@@ -103,70 +92,59 @@ def guided_capture(
             if operator is not None:
                 operator(devices, attempt)
             attempt += 1
-            try:
-                acquired, _ = runner.acquire_frameset(coverage.framesets)
-            except (CameraErrors, DeviceTimeout) as exc:
-                display.message(f"[red]frameset not taken: {exc}[/red]")
-                continue
-            frames = {str(view): frame for view, frame in acquired.items()}
-            index = coverage.framesets
-            seen = coverage.add_frameset(detect_frames(frames, spec))
-            if not seen:
-                display.message("no camera saw the board: frameset not kept")
-                continue
-            for frame in frames.values():
-                writer.add_frame(index, None, frame)
-            stamps = [f.timestamp_ns for f in frames.values()]
-            writer.set_frameset_info(index, None, spread_ns=int(max(stamps) - min(stamps)), board_views=len(seen))
-            if holder is not None:
-                board_settings.append({"board": float(holder.locate())})
-            writer.manifest["guided"] = coverage.to_json()
-            writer.write_manifest()
-            display.coverage(coverage, index, len(seen))
+            yield Acquire(coverage.framesets)
             if coverage.complete:
-                ended = "targets met"
+                state["ended"] = "targets met"
                 break
         else:
-            ended = f"{settings.max_framesets} framesets (the most a guided capture takes)"
+            state["ended"] = f"{settings.max_framesets} framesets (the most a guided capture takes)"
         if coverage.framesets == 0:
             raise CaptureAborted("no frameset showed the board")
-        if devices.ground_truth is not None:
-            from capture.ground_truth import write_ground_truth
+        state["done"] = True
 
-            write_ground_truth(writer, devices.ground_truth, [None] * coverage.framesets, board_settings or None)
-        writer.manifest["plan"]["framesets"] = coverage.framesets
-        writer.manifest["guided"] = {**coverage.to_json(), "ended": ended}
-        manifest = writer.finish()
-    except KeyboardInterrupt:
-        writer.fail("aborted", "interrupted (Ctrl-C)")
-        raise CaptureAborted(
-            f"capture interrupted; the partial capture is kept at {writer.directory} (complete: false)"
-        ) from None
-    except CaptureAborted as exc:
-        writer.fail("aborted", str(exc))
-        raise CaptureAborted(f"{exc}; the partial capture is kept at {writer.directory} (complete: false)") from None
-    except BaseException as exc:
-        writer.fail("failed", f"{type(exc).__name__}: {exc}")
-        if isinstance(exc, RigError):
-            exc.capture_dir = writer.directory  # type: ignore[attr-defined]
-        raise
+    def judge(index: int, frames: dict[str, Frame]) -> Kept | None:
+        seen = coverage.add_frameset(detect_frames(frames, spec))
+        if not seen:
+            display.message("no camera saw the board: frameset not kept")
+            return None
+        display.coverage(coverage, index, len(seen))
+        board = {"board": float(holder.locate())} if holder is not None else {}
+        return Kept(info={"board_views": len(seen)}, settings=board)
+
+    def manifest() -> dict[str, Any]:
+        return {"guided": {**coverage.to_json(), **({"ended": state["ended"]} if state["done"] else {})}}
+
+    def on_event(event: CaptureEvent) -> None:
+        if event.kind == "start":
+            display.message(
+                f"guided calibration capture into {event.data.get('capture_dir')}: hold the "
+                f"{spec.squares_x}x{spec.squares_y} board in front of the cameras; "
+                + (f"a frameset every {settings.interval_s:g} s" if settings.interval_s else "Enter takes a frameset")
+                + ", q then Enter finishes, Ctrl-C abandons"
+            )
+        elif event.kind == "skipped" and event.message.startswith("frameset not taken"):
+            display.message(f"[red]{event.message}[/red]")
+
+    plan = OperatorPlan(
+        "calibration", "guided board capture", framesets(), judge, manifest, parameters={"guided": True}
+    )
+    runner = Runner(devices, store, retries=1, on_event=on_event, rig_info=info.get("rig"))
+    try:
+        result = runner.run(plan, None, {**info, "board": spec.to_json()})
     finally:
         display.close()
-        for camera in staged:
-            with contextlib.suppress(Exception):  # releasing must not hide the capture's own error
-                camera.unstage()
     pending = coverage.needs()
     if pending:
         display.message(f"[yellow]finished with {len(pending)} camera(s) short of the targets[/yellow]")
     return {
         "ok": True,
-        "capture_dir": str(writer.directory),
-        "capture_id": manifest["capture_id"],
+        "capture_dir": str(result.capture_dir),
+        "capture_id": result.capture_id,
         "framesets": coverage.framesets,
-        "complete": manifest["complete"],
-        "kind": manifest["kind"],
+        "complete": result.manifest["complete"],
+        "kind": result.manifest["kind"],
         "guided": True,
-        "ended": ended,
+        "ended": state["ended"],
         "targets_met": coverage.complete,
         "cameras_short": dict(pending.items()),
     }

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
 from rig import values
 from rig.errors import ConfigError
+from rig.types import Frame
 
 
 @dataclass(frozen=True)
@@ -85,6 +87,60 @@ class CapturePlan:
             "angles_deg": self.angles(),
             **self.parameters,
         }
+
+
+@dataclass(frozen=True)
+class Kept:
+    """An operator plan's verdict on a frameset it keeps: `info` goes into the frameset's manifest entry, `settings`
+    (device name -> value at the acquisition, e.g. where the board was) into its ground truth."""
+
+    info: dict[str, Any] = field(default_factory=dict)
+    settings: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(eq=False)
+class OperatorPlan:
+    """A plan whose framesets are called for while it runs (an operator at the rig, the guided calibration capture).
+
+    `source` yields the steps (Acquire(index) with the index the next kept frameset gets) until the operator is done;
+    it may raise CaptureAborted (the operator's input ended, nothing was kept). Before anything is stored, each
+    frameset's frames (by view name) go to `judge(index, frames)`: a Kept keeps it, None drops it. A frameset that a
+    camera fails to deliver is reported (a "skipped" event) and dropped, not fatal. `manifest()` returns what the plan
+    adds to the capture's manifest; it is merged in after every kept frameset and at the end."""
+
+    kind: str
+    description: str
+    source: Iterable[Step]
+    judge: Callable[[int, dict[str, Frame]], Kept | None]
+    manifest: Callable[[], dict[str, Any]] = dict
+    parameters: dict[str, Any] = field(default_factory=dict)
+    kept: list[Kept] = field(default_factory=list)  # filled by the runner, in frameset order
+
+    @property
+    def steps(self) -> Iterator[Step]:
+        return iter(self.source)
+
+    @property
+    def frameset_count(self) -> int:
+        """The framesets kept so far."""
+        return len(self.kept)
+
+    @property
+    def needs_turntable(self) -> bool:
+        return False
+
+    @property
+    def devices(self) -> set[str]:
+        return set()  # the operator moves what is moved; no Set steps
+
+    def angles(self) -> list[float | None]:
+        return [None] * len(self.kept)
+
+    def settings(self) -> list[dict[str, float]]:
+        return [dict(kept.settings) for kept in self.kept]
+
+    def to_json(self) -> dict[str, Any]:
+        return {"kind": self.kind, "description": self.description, "framesets": len(self.kept), **self.parameters}
 
 
 def light_field_plan(turntable_deg: float | None = None) -> CapturePlan:

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from capture.ground_truth import write_ground_truth
-from capture.plans import Acquire, CapturePlan, Move, Set
+from capture.plans import Acquire, CapturePlan, Move, OperatorPlan, Set
 from capture.store import CaptureStore, CaptureWriter
 from rig.errors import (
     CameraDisconnected,
@@ -38,7 +38,8 @@ _POLL_S = 0.05
 
 @dataclass(frozen=True)
 class CaptureEvent:
-    """A progress event. kind: start, move, frameset, frame, retry, paused, resumed, done, failed, aborted."""
+    """A progress event. kind: start, move, frameset, frame, retry, skipped (an operator plan's frameset not kept),
+    paused, resumed, done, failed, aborted."""
 
     kind: str
     capture_id: str
@@ -127,7 +128,9 @@ class Runner:
         progress.emit("resumed", "capture resumed")
 
     # --- the run ----------------------------------------------------------------------------------------------------
-    def run(self, plan: CapturePlan, subject: int | None, info: dict[str, Any] | None = None) -> CaptureResult:
+    def run(
+        self, plan: CapturePlan | OperatorPlan, subject: int | None, info: dict[str, Any] | None = None
+    ) -> CaptureResult:
         """Execute `plan` for `subject` (None = a calibration capture) and return the stored capture.
 
         Raises CaptureAborted (Ctrl-C or abort()), CameraErrors (cameras that kept failing, all named), or another
@@ -167,6 +170,8 @@ class Runner:
             self._check_abort()
             if self.devices.ground_truth is not None:
                 write_ground_truth(writer, self.devices.ground_truth, plan.angles(), plan.settings())
+            if isinstance(plan, OperatorPlan):  # its length and its own fields are known only now
+                writer.update_manifest(plan={**writer.manifest["plan"], **plan.to_json()}, **plan.manifest())
             missing = writer.missing_frames(plan.frameset_count, [str(v) for v in views])
             if missing:  # never mark a capture complete that lacks a frame, whatever the path that got here
                 raise StorageError(f"{len(missing)} frame(s) were not stored ({', '.join(missing[:5])}, ...)")
@@ -201,7 +206,9 @@ class Runner:
             writer.directory, manifest["capture_id"], subject, plan.frameset_count, total, elapsed, manifest
         )
 
-    def _execute(self, plan: CapturePlan, writer: CaptureWriter, pool: ThreadPoolExecutor, progress: _Progress) -> None:
+    def _execute(
+        self, plan: CapturePlan | OperatorPlan, writer: CaptureWriter, pool: ThreadPoolExecutor, progress: _Progress
+    ) -> None:
         pending: list[Future] = []
         angle: float | None = None
         self._confirmed_deg = None
@@ -218,7 +225,7 @@ class Runner:
                     self.devices.extras[step.device].set(step.value), timeout, f"{step.device} to {step.value:g}"
                 )
             elif isinstance(step, Acquire):
-                pending += self._acquire(step.index, angle, writer, pool, progress)
+                pending += self._acquire(step.index, angle, writer, pool, progress, plan)
                 _raise_first_error(pending)
         for future in pending:
             self._wait_future(future)
@@ -308,16 +315,39 @@ class Runner:
         return frames, attempts
 
     def _acquire(
-        self, index: int, angle: float | None, writer: CaptureWriter, pool: ThreadPoolExecutor, progress: _Progress
+        self,
+        index: int,
+        angle: float | None,
+        writer: CaptureWriter,
+        pool: ThreadPoolExecutor,
+        progress: _Progress,
+        plan: CapturePlan | OperatorPlan,
     ) -> list[Future]:
         """Trigger all cameras, retry the ones that fail, queue every frame for writing; CameraErrors if some never
-        deliver."""
+        deliver. An operator plan judges the frames before any is stored, and a frameset it drops (or that a camera
+        fails) is skipped."""
         futures: list[Future] = []
 
         def store(frame: Frame) -> None:
             futures.append(pool.submit(self._store_frame, writer, index, angle, frame, progress))
 
-        frames, attempts = self.acquire_frameset(index, progress.emit, store)
+        kept_info: dict[str, Any] = {}
+        if not isinstance(plan, OperatorPlan):
+            frames, attempts = self.acquire_frameset(index, progress.emit, store)
+        else:
+            try:
+                frames, attempts = self.acquire_frameset(index, progress.emit)
+            except (CameraErrors, DeviceTimeout) as exc:
+                progress.emit("skipped", f"frameset not taken: {exc}", index=index)
+                return []
+            verdict = plan.judge(index, {str(view): frame for view, frame in frames.items()})
+            if verdict is None:
+                progress.emit("skipped", f"frameset {index} not kept", index=index)
+                return []
+            plan.kept.append(verdict)
+            kept_info = dict(verdict.info)
+            for frame in frames.values():
+                store(frame)
         stamps = [f.timestamp_ns for f in frames.values()]
         kinds = sorted({str(f.metadata["sync"]) for f in frames.values() if "sync" in f.metadata})
         extra = {"drops": sum(int(f.metadata.get("drops", 0)) for f in frames.values())} if kinds else {}
@@ -330,7 +360,10 @@ class Runner:
             retries=sum(attempts.values()),
             sync=", ".join(kinds) if kinds else self.rig_info.get("sync", "software trigger"),
             **extra,
+            **kept_info,
         )
+        if isinstance(plan, OperatorPlan):
+            writer.update_manifest(**plan.manifest())
         progress.emit("frameset", f"frameset {index} exposed", index=index, turntable_deg=angle)
         return futures
 

@@ -390,6 +390,11 @@ class CaptureWriter:
             self._append_journal({"frameset": index, "turntable_deg": turntable_deg, "info": info})
         self._record_if_whole(index)
 
+    def update_manifest(self, **fields: Any) -> None:
+        """Set top-level manifest fields (an operator plan's coverage, ...); the next manifest write has them."""
+        with self._lock:
+            self.manifest.update(fields)
+
     # --- recording each whole frameset ------------------------------------------------------------------------------
     def _append_journal(self, record: dict[str, Any]) -> None:
         """One line of journal.jsonl (under self._lock). Best effort: the manifest is the record, the journal only
@@ -557,38 +562,99 @@ def _fsync_directory(directory: Path) -> None:
 
 
 def read_manifest(capture_dir: str | Path) -> dict[str, Any]:
-    """Load a capture's manifest.json; StorageError naming the file when it is missing or unreadable."""
+    """Load a capture's manifest.json; StorageError naming the file when it is missing, unreadable or not shaped like
+    a manifest (a JSON object whose `framesets`, when present, is a list of objects, each with a `views` object of
+    objects)."""
     path = Path(capture_dir) / "manifest.json"
     try:
-        return json.loads(path.read_bytes())
+        manifest = json.loads(path.read_bytes())
     except FileNotFoundError:
         raise StorageError(f"{path} does not exist: {Path(capture_dir)} is not a capture directory") from None
     except (OSError, ValueError) as exc:  # ValueError: not JSON, or not UTF-8
         raise StorageError(f"cannot read {path}: {exc}") from None
+    problem = _manifest_shape_problem(manifest)
+    if problem is not None:
+        raise StorageError(
+            f"{path} is not a capture manifest: {problem}; rebuild it from the files with rig captures recover "
+            f"{Path(capture_dir)}"
+        )
+    return manifest
+
+
+def _manifest_shape_problem(manifest: Any) -> str | None:
+    """What keeps `manifest` (parsed JSON) from being read as a manifest, or None."""
+    if not isinstance(manifest, dict):
+        return f"it holds a JSON {_json_kind(manifest)}, not an object"
+    framesets = manifest.get("framesets", [])
+    if not isinstance(framesets, list):
+        return f"'framesets' is a JSON {_json_kind(framesets)}, not a list"
+    for number, frameset in enumerate(framesets):
+        if not isinstance(frameset, dict):
+            return f"framesets[{number}] is a JSON {_json_kind(frameset)}, not an object"
+        views = frameset.get("views", {})
+        if not isinstance(views, dict):
+            return f"framesets[{number}].views is a JSON {_json_kind(views)}, not an object"
+        for view, entry in views.items():
+            if not isinstance(entry, dict):
+                return f"framesets[{number}].views.{view} is a JSON {_json_kind(entry)}, not an object"
+    for key in ("ground_truth", "plan", "camera_settings"):
+        if manifest.get(key) is not None and not isinstance(manifest[key], dict):
+            return f"'{key}' is a JSON {_json_kind(manifest[key])}, not an object"
+    return None
+
+
+def _json_kind(value: Any) -> str:
+    names = {dict: "object", list: "array", str: "string", bool: "boolean", int: "number", float: "number"}
+    return "null" if value is None else names.get(type(value), type(value).__name__)
 
 
 def verify_capture(capture_dir: str | Path) -> list[str]:
-    """Problems found re-hashing every file the manifest lists (empty list = intact)."""
+    """Problems found re-hashing every file the manifest lists (empty list = intact): files missing, changed or
+    outside the capture, entries without a path or a sha256, framesets missing a camera or missing from the plan.
+    StorageError (read_manifest) when the manifest itself cannot be read."""
     directory = Path(capture_dir)
     manifest = read_manifest(directory)
-    expected: dict[str, str] = dict(manifest.get("ground_truth", {}).get("files", {}))
-    for frameset in manifest.get("framesets", []):
-        for entry in frameset.get("views", {}).values():
-            expected[entry["path"]] = entry["sha256"]
+    problems: list[str] = []
+    expected: dict[str, str] = {}
+
+    def expect(entry: Any, where: str) -> None:
+        if not isinstance(entry, dict):
+            problems.append(f"{where}: not an object in the manifest")
+            return
+        relative, digest = entry.get("path"), entry.get("sha256")
+        if not isinstance(relative, str) or not relative:
+            problems.append(f"{where}: no path in the manifest")
+        elif not isinstance(digest, str) or not re.fullmatch(r"[0-9a-f]{64}", digest):
+            problems.append(f"{where} ({relative}): no sha256 in the manifest, cannot be verified")
+        else:
+            expected[relative] = digest
+
+    truth_files = (manifest.get("ground_truth") or {}).get("files") or {}
+    if not isinstance(truth_files, dict):
+        problems.append("ground_truth.files: not an object in the manifest")
+        truth_files = {}
+    for relative, digest in truth_files.items():
+        expect({"path": relative, "sha256": digest}, f"ground_truth {relative}")
+    framesets = manifest.get("framesets", [])
+    for number, frameset in enumerate(framesets):
+        for view, entry in frameset.get("views", {}).items():
+            expect(entry, f"frameset {frameset.get('index', number)} {view}")
             if "depth" in entry:
-                expected[entry["depth"]["path"]] = entry["depth"]["sha256"]
-    problems = []
+                expect(entry["depth"], f"frameset {frameset.get('index', number)} {view} depth")
     planned = (manifest.get("plan") or {}).get("framesets")
-    if planned is not None and len(manifest.get("framesets", [])) != planned:
-        problems.append(f"manifest: {len(manifest.get('framesets', []))} framesets, the plan had {planned}")
+    if isinstance(planned, int) and not isinstance(planned, bool) and len(framesets) != planned:
+        problems.append(f"manifest: {len(framesets)} framesets, the plan had {planned}")
     cameras = set(manifest.get("camera_settings") or {})
-    for frameset in manifest.get("framesets", []):
+    for number, frameset in enumerate(framesets):
         absent = sorted(cameras - set(frameset.get("views", {})))
         if absent:
-            problems.append(f"frameset {frameset.get('index')}: no frame from {', '.join(absent)}")
+            problems.append(f"frameset {frameset.get('index', number)}: no frame from {', '.join(absent)}")
+    inside = directory.resolve()
     for relative, digest in sorted(expected.items()):
         path = directory / relative
-        if not path.is_file():
+        if not path.resolve().is_relative_to(inside):
+            problems.append(f"{relative}: outside the capture directory (not read)")
+        elif not path.is_file():
             problems.append(f"{relative}: missing")
         elif sha256_hex(path.read_bytes()) != digest:
             problems.append(f"{relative}: sha256 mismatch")

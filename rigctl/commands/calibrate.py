@@ -183,7 +183,6 @@ def run_guided_calibration_capture(
     rig_info = config.rig_info()
     info: dict[str, Any] = {
         "rig": {key: rig_info[key] for key in ("name", "rows", "cols", "config")},
-        "plan": {"kind": "calibration", "description": "guided board capture", "guided": True},
         "sync": rig_info["sync"],
     }
     try:

@@ -125,3 +125,14 @@ def test_plans_are_immutable_data() -> None:
     with pytest.raises(AttributeError):
         Move(1.0).turntable_deg = 2.0  # type: ignore[misc]
     assert Move(10.0) == Move(10.0) and Acquire(1) != Acquire(2)
+
+
+def test_operator_plan_counts_only_what_it_kept() -> None:
+    from capture.plans import Acquire, Kept, OperatorPlan
+
+    plan = OperatorPlan("calibration", "guided", iter([Acquire(0), Acquire(0)]), lambda i, f: None, parameters={"g": 1})
+    assert list(plan.steps) == [Acquire(0), Acquire(0)]
+    assert plan.frameset_count == 0 and not plan.needs_turntable and plan.devices == set()
+    plan.kept.append(Kept({"board_views": 3}, {"board": 0.5}))
+    assert plan.frameset_count == 1 and plan.angles() == [None] and plan.settings() == [{"board": 0.5}]
+    assert plan.to_json() == {"kind": "calibration", "description": "guided", "framesets": 1, "g": 1}

@@ -195,3 +195,35 @@ def test_a_new_turntable_move_replaces_the_one_in_progress(config) -> None:
 
         time.sleep(0.1)  # the replaced move's thread must not move the table any more
         assert table.locate() == pytest.approx(20)
+
+
+def test_an_operator_plan_keeps_only_the_framesets_its_judge_keeps(config, data_root) -> None:
+    """The guided capture's path through the runner: steps from a source, frames judged before any is stored, a
+    dropped frameset leaves nothing on disk, the plan's own manifest fields and settings are recorded."""
+    from capture.plans import Acquire, Kept, OperatorPlan
+
+    seen: list[int] = []
+
+    def source():
+        for _ in range(3):
+            yield Acquire(len(plan.kept))
+
+    def judge(index: int, frames: dict) -> Kept | None:
+        seen.append(index)
+        if len(seen) == 2:  # the second attempt is dropped
+            return None
+        return Kept({"note": len(seen)}, {"board": float(len(seen))})
+
+    plan = OperatorPlan("calibration", "judged", source(), judge, lambda: {"judged": len(plan.kept)}, {"x": 1})
+    result, events, store = run(config, data_root, plan, scene="sphere")
+    store.close()
+    manifest = read_manifest(result.capture_dir)
+    assert seen == [0, 1, 1] and result.framesets == 2 and manifest["complete"]
+    assert [f["index"] for f in manifest["framesets"]] == [0, 1]
+    assert [f["note"] for f in manifest["framesets"]] == [1, 3]
+    assert manifest["judged"] == 2 and manifest["plan"]["framesets"] == 2 and manifest["plan"]["x"] == 1
+    assert sorted(p.name for p in (result.capture_dir / "frames").iterdir()) == ["000", "001"]
+    assert [e.kind for e in events].count("skipped") == 1
+    scene = json.loads((result.capture_dir / "ground_truth" / "scene.json").read_text())
+    assert [f["settings"]["board"] for f in scene["framesets"].values()] == [1.0, 3.0]
+    assert verify_capture(result.capture_dir) == []

@@ -55,24 +55,39 @@ def morph_paths(
 
     calibration, proxy, scale = opening.calibration, opening.proxy, opening.scale
 
+    report = progress or _silent
     _check_proxy(proxy)
     if correspondences != "auto" and not Path(correspondences).is_file():
         raise ConfigError(
             f"--correspondences {correspondences!r}: no such file; give a correspondence file (docs/morph.md) or auto"
         )
-    if scale <= 0 or scale > 1:
+    if not (0 < scale <= 1):  # NaN fails too
         raise ConfigError(f"--scale {scale}: give a factor in (0, 1] (the views are resampled by it)")
     settings.alphas()  # checks --stages before any work
     _check_new_output(out, "morph")
+    for path, role in ((source, "source"), (target, "target")):
+        if not path.is_dir():
+            raise StorageError(f"{role} {path}: no such directory; give a capture, a lumigraph or a COLMAP model")
+    # the file is parsed before the lumigraphs load (minutes for big sweeps); its points are checked against the
+    # proxies once they are there
+    spec: str | Any = correspondences
+    if correspondences != "auto":
+        from pipeline.morph_spec import load_spec
+
+        spec = load_spec(correspondences)
     started = time.perf_counter()
-    lumigraphs = [open_lumigraph(p, calibration=calibration, proxy=proxy, scale=scale) for p in (source, target)]
+    lumigraphs = []
+    for done, path in enumerate((source, target)):
+        report("loading the lumigraphs", done, 2)
+        lumigraphs.append(open_lumigraph(path, calibration=calibration, proxy=proxy, scale=scale))
+    report("loading the lumigraphs", 2, 2)
     load_s = time.perf_counter() - started
     document = run_morph(
         *lumigraphs,
-        correspondences,
+        spec,
         out,
         settings,
-        progress or _silent,
+        report,
         inputs={"source": str(source), "target": str(target), "proxy": proxy, "scale": scale, "load_s": load_s},
     )
     return {
@@ -87,28 +102,67 @@ def morph_paths(
     }
 
 
-def build_lumigraph(capture_dir: Path, out: Path, calibration: Path | None, proxy: str, scale: float) -> dict[str, Any]:
+def build_lumigraph(
+    capture_dir: Path,
+    out: Path,
+    calibration: Path | None,
+    proxy: str,
+    scale: float,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> dict[str, Any]:
+    """The lumigraph of the capture in `capture_dir` (pipeline.lumigraph_build.from_capture) saved into the new
+    directory `out`; `progress(phase, done, total)` hears each step. Returns the JSON summary."""
     from pipeline.lumigraph import save
     from pipeline.lumigraph_build import from_capture
 
+    report = progress or _silent
     _check_proxy(proxy)
+    if not (0 < scale <= 1):
+        raise ConfigError(f"--scale {scale}: give a factor in (0, 1] (the views are resampled by it)")
     _check_new_output(out, "lumigraph")
     started = time.perf_counter()
+    report("building the lumigraph", 0, 1)
     lumigraph = from_capture(capture_dir, calibration=calibration, proxy=proxy, scale=scale)
+    report("building the lumigraph", 1, 1)
+    report("saving", 0, 1)
     save(lumigraph, out)
+    report("saving", 1, 1)
     return _summary(lumigraph, out, started)
 
 
-def import_lumigraph(directory: Path, out: Path, images: str, scale: float) -> dict[str, Any]:
-    from pipeline.lumigraph import import_colmap, render_depth, resize, save
+def import_lumigraph(
+    directory: Path,
+    out: Path,
+    images: str,
+    scale: float,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> dict[str, Any]:
+    """The COLMAP text model in `directory` (photos under `images`) imported as a lumigraph into the new directory
+    `out`, resampled by `scale`, with depth rendered from its proxy; `progress(phase, done, total)` hears each view
+    of the depth rendering (the slow part). Returns the JSON summary."""
+    from pipeline.lumigraph import import_colmap, resize, save
 
+    report = progress or _silent
+    if not (0 < scale <= 1):
+        raise ConfigError(f"--scale {scale}: give a factor in (0, 1] (the views are resampled by it)")
     _check_new_output(out, "lumigraph")
     started = time.perf_counter()
+    report("reading the COLMAP model", 0, 1)
     lumigraph = import_colmap(directory, images)
     if scale != 1.0:
         lumigraph = resize(lumigraph, scale)
-    lumigraph = render_depth(lumigraph)
+    report("reading the COLMAP model", 1, 1)
+    # pipeline.lumigraph.render_depth, one view at a time so each can be reported
+    caster = lumigraph.caster
+    depths = []
+    for done, camera in enumerate(lumigraph.cameras):
+        report("rendering depth from the proxy", done, len(lumigraph))
+        depths.append(caster.render(camera, camera.T_cam_rig).depth)
+    report("rendering depth from the proxy", len(lumigraph), len(lumigraph))
+    lumigraph = lumigraph.with_depths(depths)
+    report("saving", 0, 1)
     save(lumigraph, out)
+    report("saving", 1, 1)
     return _summary(lumigraph, out, started)
 
 

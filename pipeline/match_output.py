@@ -17,7 +17,7 @@ from pipeline.lightfield import read_image
 from pipeline.match import DEFAULT_SOLVER, DEFAULT_SYNTHESIS, match_image
 from pipeline.model import LightFieldModel
 from pipeline.render import TextureAt, texture_from_views
-from rig.errors import ConfigError, StorageError
+from rig.errors import ConfigError, ModelError, StorageError
 
 
 @dataclass(frozen=True)
@@ -44,10 +44,13 @@ def write_match(
     StorageError when `out` exists and is not empty or an input cannot be read; ConfigError when the mask's size is
     not the image's; ModelError from the matcher (pipeline.match)."""
     settings = settings or MatchSettings()
+    if out.exists() and not out.is_dir():
+        raise StorageError(f"--out {out} exists and is not a directory; give a new or empty directory for the match")
     if out.exists() and any(out.iterdir()):
         raise StorageError(f"--out {out} exists and is not empty; matches are never overwritten")
     model = LightFieldModel(model_dir)
     image = read_image(image_path)
+    _check_resolution(image, model, image_path)
     mask = None
     if mask_path is not None:
         mask = read_image(mask_path)[..., 0] > 127
@@ -67,6 +70,22 @@ def write_match(
         out.rmdir()
     partial.rename(out)
     return {"ok": True, "out": str(out), **{k: document[k] for k in ("pose", "low_confidence", "reasons", "timings_s")}}
+
+
+MIN_INPUT_SCALE = 0.25  # the input may be upsampled at most 4x to the model's views
+
+
+def _check_resolution(image: np.ndarray, model: LightFieldModel, image_path: Path) -> None:
+    """ModelError when `image` ((H, W, 3)) is too small to be matched: the matcher resizes it to the model's views,
+    and upsampled more than 1 / MIN_INPUT_SCALE times it holds no detail for the pose search, the flow to the model
+    or the texture (a 1x1 image would be "matched" to whatever the average looks like)."""
+    width, height = model.size
+    need = (max(1, round(width * MIN_INPUT_SCALE)), max(1, round(height * MIN_INPUT_SCALE)))
+    if image.shape[1] < need[0] or image.shape[0] < need[1]:
+        raise ModelError(
+            f"{image_path} is {image.shape[1]}x{image.shape[0]} px, too small to match to the model's "
+            f"{width}x{height} views; give an image of at least {need[0]}x{need[1]} px (ideally the model's size)"
+        )
 
 
 def read_match(model: LightFieldModel, match_dir: Path) -> tuple[list[float], list[float], TextureAt | None]:

@@ -79,10 +79,14 @@ def open_lumigraph(
     return lumigraph if lumigraph.depths is not None else lumigraph_io.render_depth(lumigraph)
 
 
-def morph_spec(source: Lumigraph, target: Lumigraph, correspondences: str | Path, settings: MorphSettings) -> Any:
-    """The MorphSpec: `auto` proposes pairs from image features; a path is loaded and checked against both proxies."""
-    from pipeline.morph_spec import check_spec, load_spec
+def morph_spec(source: Lumigraph, target: Lumigraph, correspondences: Any, settings: MorphSettings) -> Any:
+    """The MorphSpec: `auto` proposes pairs from image features; a path is loaded, and a MorphSpec already loaded
+    (`pipeline.morph_spec.load_spec`) taken as it is; either is checked against both proxies."""
+    from pipeline.morph_spec import MorphSpec, check_spec, load_spec
 
+    if isinstance(correspondences, MorphSpec):
+        check_spec(correspondences, source.proxy, target.proxy)
+        return correspondences
     if str(correspondences) == "auto":
         from pipeline.correspondence_auto import auto_correspondences
 
@@ -175,14 +179,15 @@ def _reconstruct_stage_task(task: _StageTask) -> dict[str, Any]:
 def run_morph(
     source: Lumigraph,
     target: Lumigraph,
-    correspondences: str | Path,
+    correspondences: Any,
     out: str | Path,
     settings: MorphSettings = MorphSettings(),
     progress: Progress | None = None,
     inputs: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Morph `source` into `target` in `settings.stages` stages under `out` (DESIGN.md's layout); returns morph.json's
-    content. `out` must not already hold a morph (StorageError); a failed run leaves no morph.json."""
+    content. `correspondences`: "auto", a correspondence file, or a MorphSpec loaded from one. `out` must not already
+    hold a morph (StorageError); a failed run leaves no morph.json."""
     out = Path(out)
     if (out / "morph.json").exists():
         raise StorageError(f"{out} already holds a morph (morph.json); choose another --out or remove it")
@@ -194,13 +199,17 @@ def run_morph(
     from pipeline.align import align
 
     tick = time.perf_counter()
+    report("aligning", 0, 1)
     source, target = align(source, target)
+    report("aligning", 1, 1)
     timings["align_s"] = time.perf_counter() - tick
     if source.depths is None or target.depths is None:
         raise ConfigError("both lumigraphs need depth images after alignment (render them from the proxies)")
 
     tick = time.perf_counter()
+    report("correspondences", 0, 1)
     spec = morph_spec(source, target, correspondences, settings)
+    report("correspondences", 1, 1)
     timings["correspondences_s"] = time.perf_counter() - tick
     if len(spec.source_points) < 3:
         raise ConfigError(f"the morph needs at least 3 correspondence pairs, got {len(spec.source_points)}")
@@ -229,6 +238,7 @@ def run_morph(
     ]
     tick = time.perf_counter()
     views: list[dict[str, Any]] = [{} for _ in tasks]
+    report("2d-morph", 0, len(tasks))
     for done, (index, result) in enumerate(
         run_tasks(_morph_view_task, tasks, settings.scheduler, settings.workers), start=1
     ):
@@ -245,6 +255,7 @@ def run_morph(
     ]
     tick = time.perf_counter()
     stages: list[dict[str, Any]] = [{} for _ in stage_tasks]
+    report("reconstruct", 0, len(stage_tasks))
     for done, (index, result) in enumerate(
         run_tasks(_reconstruct_stage_task, stage_tasks, settings.scheduler, settings.workers), start=1
     ):
@@ -262,7 +273,7 @@ def run_morph(
         "stages": stages,
         "alphas": alphas,
         "correspondences": {
-            "source": "auto" if str(correspondences) == "auto" else str(correspondences),
+            "source": "auto" if str(correspondences) == "auto" else _spec_source(correspondences),
             "pairs": len(spec.source_points),
             "kinds": sorted(set(spec.kinds)),
         },
@@ -282,6 +293,13 @@ def run_morph(
     temporary.write_text(json.dumps(document, indent=1))
     temporary.replace(out / "morph.json")
     return document
+
+
+def _spec_source(correspondences: Any) -> str:
+    """Where a correspondence file came from, for morph.json: its path."""
+    from pipeline.morph_spec import MorphSpec
+
+    return correspondences.where if isinstance(correspondences, MorphSpec) else str(correspondences)
 
 
 def stage_directories(morph_dir: str | Path) -> list[Path]:

@@ -30,10 +30,30 @@ def default_workers() -> int:
 def _single_threaded() -> None:
     """Worker initialiser: one OpenCV and BLAS thread per worker process (the processes are the parallelism)."""
     import cv2
+
+    _quiet_on_interrupt()
     from threadpoolctl import threadpool_limits
 
     cv2.setNumThreads(1)
     threadpool_limits(1)
+
+
+def _quiet_on_interrupt() -> None:
+    """In a local worker: Ctrl-C (SIGINT, sent to the whole process group) is the parent's to handle, so the worker
+    ignores it (no KeyboardInterrupt stack dump from every worker); SIGTERM, which the parent sends when it stops
+    the pool, ends the worker at once (the default action: no Python traceback)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+def _in_worker(function: Callable[[Any], T], task: Any) -> T:
+    """function(task) in a local worker. The signals are set again here, after the task was unpickled: importing
+    its modules may have installed handlers of their own (pycolmap installs glog's, which dumps a C stack trace on
+    SIGTERM)."""
+    _quiet_on_interrupt()
+    return function(task)
 
 
 def _call(function: Callable[[Any], T], task: Any) -> T:
@@ -64,20 +84,33 @@ def run_tasks(
     # forkserver: a worker forked from a process that already runs OpenCV / BLAS threads can deadlock on a lock one
     # of those threads held (seen with fork in the benchmark); the fork server is a clean single-threaded process
     context = multiprocessing.get_context("forkserver")
-    with ProcessPoolExecutor(
-        max_workers=min(count, len(tasks)), initializer=_single_threaded, mp_context=context
-    ) as pool:
-        pending = {pool.submit(function, task): index for index, task in enumerate(tasks)}
-        try:
-            while pending:
-                done, _ = wait(pending, return_when=FIRST_COMPLETED)
-                for future in done:
-                    index = pending.pop(future)
-                    yield index, future.result()
-        except BaseException:
-            for future in pending:
-                future.cancel()
-            raise
+    pool = ProcessPoolExecutor(max_workers=min(count, len(tasks)), initializer=_single_threaded, mp_context=context)
+    try:
+        pending = {pool.submit(_in_worker, function, task): index for index, task in enumerate(tasks)}
+        while pending:
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for future in done:
+                index = pending.pop(future)
+                yield index, future.result()
+    except BaseException:
+        # Ctrl-C, SIGTERM (rigctl turns it into KeyboardInterrupt), a failed task or a consumer that stops early:
+        # nothing more is wanted, so the running tasks are not waited for
+        _stop_pool(pool)
+        raise
+    pool.shutdown(wait=True)
+
+
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Cancel what has not started, end the worker processes (SIGTERM) and wait for them, so no worker outlives the
+    call and every queue and semaphore of the pool is released."""
+    processes = list((getattr(pool, "_processes", None) or {}).values())  # no public way before Python 3.14
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        if process.is_alive():
+            process.terminate()
+    for process in processes:
+        process.join(timeout=10)
+    pool.shutdown(wait=True)
 
 
 def _run_dask(function: Callable[[Any], T], tasks: Sequence[Any], scheduler: str) -> Iterator[tuple[int, T]]:

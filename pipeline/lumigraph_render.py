@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -16,7 +17,7 @@ from capture.store import encode_png
 from pipeline.evaluate import region_psnr
 from pipeline.lumigraph import load
 from pipeline.morph import stage_directories
-from pipeline.morph_video import camera_path, morph_frames, morph_video, orbit_keys
+from pipeline.morph_video import camera_path, morph_frames, orbit_keys
 from pipeline.ulr import blend_equal, render
 from pipeline.video import write_video
 from rig.errors import ConfigError, StorageError
@@ -37,26 +38,46 @@ class LumigraphRenderSettings:
     fps: int = 24
 
 
-def render_lumigraph(directory: Path, out: Path, settings: LumigraphRenderSettings | None = None) -> dict[str, Any]:
+def render_lumigraph(
+    directory: Path,
+    out: Path,
+    settings: LumigraphRenderSettings | None = None,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> dict[str, Any]:
     """Render the lumigraph (or morph directory, always a video) in `directory` to `out`: a PNG and `<out>.mask.png`
     from one camera, or a video (.mp4, or a folder of numbered PNGs). Returns the JSON summary: ok, out, view,
     covered (the share of pixels rendered), and with hold_out held_out_psnr_db and equal_blend_psnr_db (the
     equal-weights baseline over the same pixels); for a video `pipeline.video.write_video`'s summary; elapsed_s.
     ConfigError for a camera asked of a morph, both view and camera_file, a bad camera JSON or an unknown view;
-    StorageError for a missing camera file or an output that cannot be written."""
+    StorageError for a missing camera file or an output that cannot be written. `progress(phase, done, total)`
+    hears every frame of a video."""
     settings = settings or LumigraphRenderSettings()
     view, camera_file, k = settings.view, settings.camera_file, settings.k
+    report = progress or (lambda phase, done, total: None)
+    if k < 1:
+        raise ConfigError(f"--k {k}: blend at least 1 camera per pixel")
+    if not directory.is_dir():
+        raise StorageError(f"{directory}: no such directory; give a lumigraph or a morph directory")
     started = time.perf_counter()
     if (directory / "morph.json").is_file():
         if view or camera_file:
             raise ConfigError(f"{directory} is a morph: it renders as a video (--out FILE.mp4), not from one camera")
-        info = morph_video(stage_directories(directory), out, settings.frames, settings.fps, k)
+        stage_dirs = stage_directories(directory)
+        if len(stage_dirs) < 2:
+            raise ConfigError(f"a morph video needs at least 2 stages, got {len(stage_dirs)}")
+        # pipeline.morph_video.morph_video, with every frame reported
+        first = load(stage_dirs[0])
+        keys = [first.cameras[i] for i in orbit_keys(first.cameras, first.proxy.vertices.mean(axis=0))]
+        path = camera_path(keys, settings.frames)
+        frames = morph_frames(lambda kk: first if kk == 0 else load(stage_dirs[kk]), len(stage_dirs), path, k)
+        info = write_video(_reported(frames, len(path), report), out, settings.fps)
         return {"ok": True, **info, "elapsed_s": time.perf_counter() - started}
     lumigraph = load(directory)
     if view is None and camera_file is None:
         keys = [lumigraph.cameras[i] for i in orbit_keys(lumigraph.cameras, lumigraph.proxy.vertices.mean(axis=0))]
-        frames = morph_frames(lambda _: lumigraph, 1, camera_path(keys, settings.frames), k)
-        info = write_video(frames, out, settings.fps)
+        path = camera_path(keys, settings.frames)
+        frames = morph_frames(lambda _: lumigraph, 1, path, k)
+        info = write_video(_reported(frames, len(path), report), out, settings.fps)
         return {"ok": True, **info, "elapsed_s": time.perf_counter() - started}
     if view is not None and camera_file is not None:
         raise ConfigError("give --view or --camera, not both")
@@ -80,7 +101,9 @@ def render_lumigraph(directory: Path, out: Path, settings: LumigraphRenderSettin
             sources = lumigraph.subset([n for n in lumigraph.names if n != view])
         else:
             sources = lumigraph
+    report("rendering", 0, 1)
     image, mask = render(sources, camera, k=k)
+    report("rendering", 1, 1)
     image = np.where(mask[..., None], image, 0).astype(np.uint8)
     out.parent.mkdir(parents=True, exist_ok=True)
     try:
@@ -96,3 +119,13 @@ def render_lumigraph(directory: Path, out: Path, settings: LumigraphRenderSettin
         result["equal_blend_psnr_db"] = region_psnr(baseline, truth, both)
     result["elapsed_s"] = time.perf_counter() - started
     return result
+
+
+def _reported(
+    frames: Iterable[np.ndarray], total: int, report: Callable[[str, int, int], None]
+) -> Iterator[np.ndarray]:
+    """`frames` passed through, reporting ("rendering frames", done, total) as each is rendered."""
+    report("rendering frames", 0, total)
+    for done, frame in enumerate(frames, start=1):
+        yield frame
+        report("rendering frames", done, total)

@@ -139,21 +139,31 @@ class GuidedConsole:
         self.view.close()
 
 
-def phase_progress(quiet: bool = False) -> Any:
-    """A progress callback (phase, done, total) that keeps one line per phase up to date on stderr."""
+def phase_progress(quiet: bool = False, stream: Any = None) -> Any:
+    """A progress callback (phase, done, total) for long work, on stderr (also with --json: stdout keeps the one
+    JSON line). On a terminal one line per phase is redrawn in place (at most every 0.5 s); otherwise (a log, a pipe)
+    each phase prints whole lines: when it starts, at most every 5 s, and when it ends. `quiet`: print nothing."""
     import time
 
-    last = {"phase": None, "shown": 0.0}
+    last: dict[str, Any] = {"phase": None, "shown": 0.0, "open": False}
 
     def report(phase: str, done: int, total: int) -> None:
         if quiet:
             return
+        out = stream or sys.stderr
+        interactive = out.isatty()
         now = time.monotonic()
         final = done >= total
-        if phase == last["phase"] and not final and now - last["shown"] < 0.5:
+        changed = phase != last["phase"]
+        if not changed and not final and now - last["shown"] < (0.5 if interactive else 5.0):
             return
+        if interactive:
+            if changed and last["open"]:
+                print(file=out)
+            print(f"\r{phase}: {done}/{total}", end="\n" if final else "", file=out, flush=True)
+            last["open"] = not final
+        else:
+            print(f"{phase}: {done}/{total}", file=out, flush=True)
         last.update(phase=phase, shown=now)
-        end = "\n" if final else ""
-        print(f"\r{phase}: {done}/{total}", end=end, file=sys.stderr, flush=True)
 
     return report

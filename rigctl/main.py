@@ -5,7 +5,11 @@ Heavy modules load inside the commands, so `rig --help` stays fast. See `rigctl.
 
 from __future__ import annotations
 
+import importlib.abc
+import signal
 import sys
+import threading
+from typing import Any
 
 import typer
 
@@ -24,10 +28,49 @@ for module in (capture, probe, captures, calibrate, export, model, render, morph
     module.register(app)
 
 
+def _terminate(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt("SIGTERM")
+
+
+class _KeepSignalHandlers(importlib.abc.MetaPathFinder):
+    """pycolmap, when imported, installs glog's failure handler for SIGTERM (a C stack dump, then death) over ours;
+    once such a module has loaded, the handlers Python has on record are installed again (main thread only)."""
+
+    OVERRIDERS = frozenset({"pycolmap"})
+
+    def find_spec(self, name: str, path: Any = None, target: Any = None) -> Any:
+        if name not in self.OVERRIDERS:
+            return None
+        for finder in sys.meta_path:
+            if finder is self or not hasattr(finder, "find_spec"):
+                continue
+            spec = finder.find_spec(name, path, target)
+            if spec is not None and spec.loader is not None and hasattr(spec.loader, "exec_module"):
+                spec.loader.exec_module = _rearmed(spec.loader.exec_module)
+                return spec
+        return None
+
+
+def _rearmed(load: Any) -> Any:
+    """`load` (a loader's exec_module), then Python's SIGTERM handler installed again."""
+
+    def exec_module(module: Any) -> None:
+        try:
+            load(module)
+        finally:
+            if threading.current_thread() is threading.main_thread():
+                signal.signal(signal.SIGTERM, signal.getsignal(signal.SIGTERM))
+
+    return exec_module
+
+
 def main() -> None:
-    """Console-script entry point."""
+    """Console-script entry point. SIGTERM stops a command as Ctrl-C does: workers are stopped, what was written is
+    kept or cleaned up as for an interrupt, one line says so, and the exit status is 130 for both."""
+    signal.signal(signal.SIGTERM, _terminate)
+    sys.meta_path.insert(0, _KeepSignalHandlers())
     try:
         app()
-    except KeyboardInterrupt:
-        typer.echo("error: interrupted", err=True)
+    except KeyboardInterrupt as exc:
+        typer.echo(f"error: interrupted ({exc.args[0]})" if exc.args else "error: interrupted", err=True)
         sys.exit(130)

@@ -58,8 +58,8 @@ def run(as_json: bool, body: Callable[[], None]) -> None:
         body()
     except CaptureAborted as exc:
         fail(as_json, exc, 130)
-    except KeyboardInterrupt:
-        fail(as_json, CaptureAborted("interrupted"), 130)
+    except KeyboardInterrupt as exc:  # Ctrl-C; SIGTERM too (rigctl.main turns it into one, with the signal's name)
+        fail(as_json, CaptureAborted(f"interrupted ({exc.args[0]})" if exc.args else "interrupted"), 130)
     except RigError as exc:
         fail(as_json, exc, 1)
 
@@ -82,3 +82,17 @@ def parse_subject(text: str | None) -> int | None:
     from rig.values import check_subject
 
     return None if text is None else check_subject(text)
+
+
+MAX_VIDEO_FRAMES = 100_000  # over an hour at 24 fps
+MAX_FPS = 1000
+
+
+def check_video(frames: int, fps: float) -> None:
+    """ConfigError unless 1 <= frames <= MAX_VIDEO_FRAMES and 0 < fps <= MAX_FPS (checked before any frame)."""
+    from rig.errors import ConfigError
+
+    if not 1 <= frames <= MAX_VIDEO_FRAMES:
+        raise ConfigError(f"--frames {frames}: a video has 1..{MAX_VIDEO_FRAMES} frames")
+    if not 1 <= fps <= MAX_FPS:
+        raise ConfigError(f"--fps {fps}: frames per second are 1..{MAX_FPS}")

@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from rigctl.options import JsonOption, SchedulerOption, WorkersOption, emit, run
+from rigctl.options import JsonOption, SchedulerOption, WorkersOption, check_video, emit, run
 
 
 def morph(
@@ -52,7 +52,7 @@ def morph(
             stages=stages, poisson_depth=poisson_depth, max_pairs=max_pairs, scheduler=scheduler, workers=workers
         )
         opening = LumigraphSource(calibration, proxy, scale)
-        result = morph_paths(source, target, correspondences, out, settings, opening, phase_progress(as_json))
+        result = morph_paths(source, target, correspondences, out, settings, opening, phase_progress())
         emit(result, as_json, f"morph: {out} ({result['stages']} stages, {result['views']} views)")
 
     run(as_json, body)
@@ -81,8 +81,9 @@ def lumigraph_build(
 
     def body() -> None:
         from pipeline.lumigraph_jobs import build_lumigraph
+        from rigctl.display import phase_progress
 
-        result = build_lumigraph(capture_dir, out, calibration, proxy, scale)
+        result = build_lumigraph(capture_dir, out, calibration, proxy, scale, phase_progress())
         emit(result, as_json, f"lumigraph: {out} ({result['views']} views)")
 
     run(as_json, body)
@@ -93,15 +94,16 @@ def lumigraph_import(
     directory: Annotated[Path, typer.Argument(help="A COLMAP text model: cameras.txt, images.txt, images/, proxy.")],
     out: Annotated[Path, typer.Option("--out", help="Lumigraph directory (new).")],
     images: Annotated[str, typer.Option("--images", help="The photos' folder inside the model.")] = "images",
-    scale: Annotated[float, typer.Option("--scale", help="Resample every view by this factor.")] = 1.0,
+    scale: Annotated[float, typer.Option("--scale", help="Resample every view by this factor (0, 1].")] = 1.0,
     as_json: JsonOption = False,
 ) -> None:
     """Import a COLMAP text model with its photos and proxy mesh; depth is rendered from the proxy."""
 
     def body() -> None:
         from pipeline.lumigraph_jobs import import_lumigraph
+        from rigctl.display import phase_progress
 
-        result = import_lumigraph(directory, out, images, scale)
+        result = import_lumigraph(directory, out, images, scale, phase_progress())
         emit(result, as_json, f"lumigraph: {out} ({result['views']} views)")
 
     run(as_json, body)
@@ -131,9 +133,11 @@ def lumigraph_render(
 
     def body() -> None:
         from pipeline.lumigraph_render import LumigraphRenderSettings, render_lumigraph
+        from rigctl.display import phase_progress
 
+        check_video(frames, fps)
         settings = LumigraphRenderSettings(view, camera, hold_out, k, frames, fps)
-        result = render_lumigraph(directory, out, settings)
+        result = render_lumigraph(directory, out, settings, phase_progress())
         emit(result, as_json, f"rendered {out}")
 
     run(as_json, body)

@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from rigctl.options import JsonOption, emit, run
+from rigctl.options import JsonOption, check_video, emit, run
 
 app = typer.Typer(
     help="Render a model's light field from a virtual camera anywhere inside the grid, or a traversal video.",
@@ -65,6 +65,7 @@ def render_traversal_command(
         from pipeline.render_output import TraversalSettings, parse_camera_path, write_traversal
         from rig.values import parse_subjects
 
+        check_video(frames, fps)
         chosen = tuple(parse_subjects(subjects)) if subjects else ()
         camera_path = parse_camera_path(path) if path else None
         result = write_traversal(model, out, TraversalSettings(chosen, frames, fps, camera_path))

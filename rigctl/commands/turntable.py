@@ -172,5 +172,70 @@ def stop(
     run(as_json, body)
 
 
+@app.command("setup")
+def setup(
+    steps_per_degree: Annotated[
+        float | None,
+        typer.Option(
+            "--steps-per-degree",
+            help="Motor steps x microsteps x gear ratio / 360, when you know it (checked against $100..$103).",
+            show_default=False,
+            metavar="N",
+        ),
+    ] = None,
+    apply: Annotated[bool, typer.Option("--apply", help="Write the fixes to the board (EEPROM), then check again.")] = (
+        False
+    ),
+    rig_file: RigOption = None,
+    port: PortOption = None,
+    as_json: JsonOption = False,
+) -> None:
+    """Check a GRBL board's $ settings for a rotary table (homing, limits, units, steps per degree) and show the
+    $N=value lines that fix them; --apply writes them. See docs/drivers-turntable.md."""
+
+    def work(table: Any, section: Any) -> dict[str, Any]:
+        if not hasattr(table, "check_setup"):
+            from rig.errors import ConfigError
+
+            raise ConfigError("rig turntable setup checks a GRBL controller; the sim's table has no settings")
+        check = table.check_setup(steps_per_degree)
+        applied: list[str] = []
+        if apply and check.fixes:
+            applied = list(check.fixes)
+            table.write_settings(applied)
+            check = table.check_setup(steps_per_degree)
+        problems = [
+            {"number": p.number, "current": p.current, "wanted": p.wanted, "reason": p.reason} for p in check.problems
+        ]
+        return {
+            "ok": check.ok,  # the command's verdict: the board suits a rotary table (exit 1 otherwise)
+            "command": "setup",
+            "axis": check.axis,
+            "setup_ok": check.ok,
+            "problems": problems,
+            "fixes": check.fixes,
+            "applied": applied,
+            "_lines": [str(p) for p in check.problems],
+        }
+
+    def body() -> None:
+        result = _with_turntable(rig_file, port, work)
+        lines = result.pop("_lines")
+        if result["setup_ok"]:
+            text = f"GRBL on {result['port']}: the settings suit a rotary table on axis {result['axis']}"
+        else:
+            fix = "rig turntable setup --apply" if result["fixes"] else "set them by hand"
+            text = "\n".join(
+                [f"GRBL on {result['port']}: {len(lines)} setting(s) to change for axis {result['axis']}:"]
+                + [f"  {line}" for line in lines]
+                + [f"fix: {fix}"]
+            )
+        emit(result, as_json, text)
+        if not result["setup_ok"]:
+            raise typer.Exit(1)
+
+    run(as_json, body)
+
+
 def register(root: typer.Typer) -> None:
     root.add_typer(app, name="turntable")

@@ -120,6 +120,7 @@ class GrblEmulator(EmulatedDevice):
         self.speed, self.steps_per_unit = speed, steps
         self.home_s, self.hold_s, self.boot_s = home_s, hold_s, boot_s
         self.pulloff = pulloff
+        self._stored: dict[int, str] = {}  # other $N=value settings written by the host
         self.reset_on_open, self.homing_enabled, self.mute = reset_on_open, homing, mute
         self.baudrate = baudrate
         self.alarm_at = alarm_at
@@ -496,7 +497,41 @@ class GrblEmulator(EmulatedDevice):
         if line == "$":
             self._send("[HLP:$$ $# $G $I $N $x=val $Nx=line $J=line $SLP $C $X $H ~ ! ? ctrl-x]")
             return self._reply("ok", reply)
+        if "=" in line and line[1:].split("=", 1)[0].isdigit():
+            return self._store_setting(line, reply)
         return self._reply("error:3", reply)
+
+    def _store_setting(self, line: str, reply: _Reply) -> None:
+        """`$N=value` as GRBL 1.1h's settings_store_global_setting takes it (kept for this emulator's life, its
+        EEPROM): error:8 unless Idle or Alarm, error:2 for a bad number, error:4 for a negative one, error:3 for a
+        setting GRBL does not have."""
+        if self.state not in ("Idle", "Alarm"):
+            return self._reply("error:8", reply)
+        number_text, value_text = line[1:].split("=", 1)
+        number = int(number_text)
+        try:
+            value = float(value_text)
+        except ValueError:
+            return self._reply("error:2", reply)
+        if value < 0:
+            return self._reply("error:4", reply)
+        per_axis = {100 + i for i in range(len(self.axes))} | {110 + i for i in range(len(self.axes))}
+        per_axis |= {120 + i for i in range(len(self.axes))} | {130 + i for i in range(len(self.axes))}
+        if number not in {*range(0, 7), *range(10, 14), *range(20, 28), *range(30, 33)} | per_axis:
+            return self._reply("error:3", reply)
+        if number == 22:
+            self.homing_enabled = bool(int(value))
+        elif number == 27:
+            self.pulloff = value
+        elif number == 100 + self.axis:
+            self.steps_per_unit = value
+        elif number == 110 + self.axis:
+            self.speed = value / 60.0
+        else:
+            self._stored[number] = (
+                f"{value:.3f}" if number >= 100 or number in (11, 12, 24, 25, 26, 27) else f"{value:g}"
+            )
+        return self._reply("ok", reply)
 
     def _settings(self) -> list[tuple[int, str]]:
         rate = f"{self.speed * 60:.3f}"
@@ -504,7 +539,8 @@ class GrblEmulator(EmulatedDevice):
         rows += [(23, "0"), (27, f"{self.pulloff:.3f}")]
         for index in range(len(self.axes)):
             rows += [(100 + index, f"{self.steps_per_unit:.3f}"), (110 + index, rate), (130 + index, "360.000")]
-        return rows
+        stored = dict(rows) | self._stored
+        return sorted(stored.items())
 
     def _gcode(self, line: str, reply: _Reply, now: float) -> None:
         if self.state == "Alarm":

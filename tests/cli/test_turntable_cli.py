@@ -3,6 +3,7 @@ the simulated table of the built-in rig, a rig.toml naming a port, and ports tha
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -12,7 +13,7 @@ import pytest
 from rig.config import TurntableSection
 from rig.errors import ConfigError
 from rigctl.backends import open_turntable
-from tests.rig_command import last_json
+from tests.rig_command import last_json, run_rig
 
 
 def turntable(*args: str, cwd: Path) -> subprocess.CompletedProcess:
@@ -101,3 +102,15 @@ def test_open_turntable_for_the_backends() -> None:
         assert table.set(33.0).wait(5) == pytest.approx(33.0, abs=0.02)
     finally:
         table.close()
+
+
+def test_setup_finds_what_a_rotary_table_needs_and_applies_the_fix(tmp_path: Path) -> None:
+    port = "grbl-emu://?homing=0&axes=XYZ&axis=X"
+    found = run_rig("turntable", "setup", "--port", port, "--json", cwd=tmp_path, check=False)
+    result = last_json(found)
+    assert found.returncode == 1 and result["ok"] is False and result["axis"] == "X"
+    assert [p["number"] for p in result["problems"]] == [22] and result["fixes"] == ["$22=1"]
+    assert "homing must be enabled" in found.stdout or "homing must be enabled" in json.dumps(result)
+    # the emulator keeps no EEPROM across opens, so --apply is checked within one run: fixed, then checked again
+    applied = last_json(run_rig("turntable", "setup", "--port", port, "--apply", "--json", cwd=tmp_path))
+    assert applied["ok"] is True and applied["applied"] == ["$22=1"] and applied["problems"] == []

@@ -19,12 +19,12 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
+from pipeline.warp import sample_points
 from rig.errors import ConfigError
 from rig.geometry.camera import CameraModel
 from rig.geometry.mesh import TriangleMesh
 
 _COARSE_RESOLUTION = 32  # voxels along the longest side of the first, whole-box carving
-_REMAP_COLUMNS = 1024  # cv2.remap maps stay below 32767 per side: N samples laid out as (N / 1024, 1024)
 
 
 def visual_hull(
@@ -125,7 +125,7 @@ def _signed_distance(points: np.ndarray, views: list[tuple[CameraModel, np.ndarr
         clipped = np.stack([np.clip(pixels[:, 0], 0, width), np.clip(pixels[:, 1], 0, height)], axis=1)
         clipped[~front] = 0
         outside_px = np.linalg.norm(np.nan_to_num(pixels - clipped), axis=1)
-        value = _sample(signed_px, clipped) - outside_px
+        value = sample_points(signed_px, clipped) - outside_px
         metres = np.where(front, value * (np.abs(z) / camera.K[0, 0]), -np.inf).astype(np.float32)
         distance[active] = np.minimum(distance[active], metres)
         active = active[distance[active] > -prune]
@@ -180,24 +180,6 @@ def _signed_distance_px(mask: np.ndarray) -> np.ndarray:
     inside = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     outside = cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     return np.where(mask, inside - 0.5, 0.5 - outside).astype(np.float32)
-
-
-def _sample(image: np.ndarray, pixels: np.ndarray) -> np.ndarray:
-    """(N,) bilinear samples of a float32 image at (N, 2) pixel positions."""
-    n = len(pixels)
-    if n == 0:
-        return np.zeros(0, np.float32)
-    rows = -(-n // _REMAP_COLUMNS)
-    grid = np.zeros((rows * _REMAP_COLUMNS, 2), np.float32)
-    grid[:n] = pixels
-    sampled = cv2.remap(
-        image,
-        grid[:, 0].reshape(rows, _REMAP_COLUMNS),
-        grid[:, 1].reshape(rows, _REMAP_COLUMNS),
-        cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_REPLICATE,
-    )
-    return sampled.reshape(-1)[:n]
 
 
 def _project(camera: CameraModel, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

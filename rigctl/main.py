@@ -13,7 +13,7 @@ from typing import Any
 
 import typer
 
-from rigctl.commands import calibrate, capture, captures, daemon, export, model, morph, probe, render, turntable
+from rigctl.commands import calibrate, capture, captures, daemon, doctor, export, model, morph, probe, render, turntable
 
 app = typer.Typer(
     name="rig",
@@ -24,7 +24,7 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-for module in (capture, probe, captures, calibrate, export, model, render, morph, daemon, turntable):
+for module in (capture, probe, captures, calibrate, export, model, render, morph, daemon, turntable, doctor):
     module.register(app)
 
 

@@ -3,11 +3,23 @@ loads and its USB plan fits."""
 
 from __future__ import annotations
 
+import tomllib
+from fnmatch import fnmatch
 from pathlib import Path
 
-from rig.config import load_config
-from rig.drivers.doctor import check_groups, check_udev_rules, check_usb_bandwidth
-from rig.drivers.usb import Stream, usb_location
+from rig.config import RigConfig, TurntableSection, load_config
+from rig.drivers.doctor import (
+    RULES_NAME,
+    check_camera_identities,
+    check_groups,
+    check_trigger,
+    check_turntable,
+    check_udev_rules,
+    check_usb_bandwidth,
+    check_usb_topology,
+    packaged_rules,
+)
+from rig.drivers.usb import Stream, usb_location, video_nodes
 from rig.drivers.usb_descriptors import read_hex_dump
 from sim.usb_sysfs import FakeCamera, build_tree
 
@@ -56,3 +68,59 @@ def test_groups_and_udev_rules_are_checked_with_their_fix(tmp_path: Path) -> Non
     (tmp_path / "70-rig.rules").write_text('SUBSYSTEM=="video4linux", GROUP="video"\n')
     partial = check_udev_rules([tmp_path])
     assert not partial.ok and '"03e7"' in partial.found
+
+
+def test_the_packaged_udev_rules_are_the_deploy_copy_and_ship_in_the_wheel() -> None:
+    assert packaged_rules() == (ROOT / "deploy" / "udev" / "70-rig.rules").read_bytes()
+    package_data = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
+    assert any(fnmatch(f"data/{RULES_NAME}", pattern) for pattern in package_data["rig.drivers"])
+
+
+def test_groups_added_after_login_and_root_are_told_apart() -> None:
+    stale = check_groups(["video", "dialout"], "ana", active=["users", "video"])
+    assert not stale.ok and "dialout" in stale.found and "log out and in again" in stale.fix
+    assert check_groups(["video", "dialout"], "ana", active=["video", "dialout"]).ok
+    root = check_groups([], "root", root=True)
+    assert root.ok and "uid 0" in root.found
+    assert check_groups([], "root").to_json() == {
+        "name": "groups",
+        "ok": False,
+        "detail": "root is not in video, dialout",
+        "fix": "sudo usermod -aG video,dialout root, then log out and in again",
+    }
+
+
+def test_an_identity_by_video_number_is_refused_with_its_by_path_link(tmp_path: Path) -> None:
+    sys_root, dev_root = build_tree(tmp_path, [FakeCamera(0, chain="3"), FakeCamera(2, chain="4")])
+    config = RigConfig().with_updates(
+        rig={"backend": "v4l2", "rows": 1, "cols": 2},
+        cameras={"views": {"r0c0": {"device": str(dev_root / "video2")}, "r0c1": {"device": str(dev_root / "v4l"
+                 / "by-path" / "pci-0000:00:14.0-usb-0:3:1.0-video-index0")}}},
+    )  # fmt: skip
+    nodes = video_nodes(sys_root, dev_root)
+    check, identities = check_camera_identities(config, nodes, dev_root)
+    assert not check.ok and len(identities) == 2 and f"r0c0 is named {dev_root / 'video2'}" in check.found
+    link = dev_root / "v4l" / "by-path" / "pci-0000:00:14.0-usb-0:4:1.0-video-index0"
+    assert check.fix == f'name cameras by their port: cameras.views.r0c0.device = "{link}"'
+    topology = check_usb_topology(identities, nodes)
+    assert topology.ok and topology.found.startswith("2 camera(s) on 2 root port(s) of 1 host controller(s)")
+    assert "no descriptors in sysfs for r0c0, r0c1" in topology.found
+
+
+def test_turntable_and_trigger_checks_on_the_emulators() -> None:
+    from rig.drivers.trigger import TriggerBoard
+    from rig.drivers.turntable import GrblTurntable
+    from sim.emulators import register
+
+    register()
+    open_turntable = GrblTurntable.from_section
+    assert check_trigger(None, TriggerBoard).found == "not configured (the cameras are grouped in software)"
+    ping = check_trigger("trigger-emu://", TriggerBoard)
+    assert ping.ok and ping.found.startswith("LFTRIG 1.0 on trigger-emu://: idle, 30 Hz")
+    good = check_turntable(TurntableSection(port="grbl-emu://"), open_turntable)
+    assert good.ok and good.found == "Grbl 1.1h on grbl-emu://, axis A: the $ settings suit a rotary table"
+    off = check_turntable(TurntableSection(enabled=False), open_turntable)
+    assert off.ok and off.found == "not configured ([turntable] enabled = false)"
+    assert check_turntable(TurntableSection(), open_turntable, backend="sim").found.startswith("the sim's table")
+    unknown = check_turntable(TurntableSection(port="grbl-emu://"), open_turntable, steps_per_degree=10.0)
+    assert not unknown.ok and "$103=53.333 -> $103=10.000" in unknown.found and "$103=10.000" in unknown.fix

@@ -156,6 +156,109 @@ class BackendRig:
         return OpenedRig(devices, info)
 
 
+def processors(config: RigConfig, scheduler: str | None = None, workers: int | None = None) -> dict[str, Any]:
+    """The daemon's processing jobs by kind, each `fn(task, progress, cancelled) -> dict` (capture.daemon.worker's
+    Processor) calling the library functions the CLI calls: `rig calibrate solve`, `rig model build`, `rig match`,
+    `rig morph` (and `rig lumigraph render` for its video), `rig lumigraph build`. `scheduler` (a dask address) or
+    `workers` (local processes) run the per-view work of the model build and the morph. The libraries are imported
+    when a job runs (the daemon starts without OpenCV's pipeline, SciPy or pycolmap loaded)."""
+    del config  # the processing reads the captures' own manifests and calibrations, not the rig config
+
+    def solve(task: Any, progress: Any, cancelled: Any) -> dict[str, Any]:
+        from calibrate.workflow import CalibrationInputs, solve_calibration, write_calibration
+        from capture.store import CaptureStore
+
+        inputs = CalibrationInputs(tuple(task.inputs["captures"]))
+        inputs.check()
+        document, result = solve_calibration(inputs, task.request.distortion, progress)
+        calibration_id = document["calibration_id"]
+        directory = task.data_root / "calibrations" / calibration_id
+        progress("writing the report", 0, 1)
+        report = write_calibration(document, result, directory)
+        progress("writing the report", 1, 1)
+        store = CaptureStore(task.data_root)
+        try:
+            store.catalog.record_calibration(
+                calibration_id, str(directory), document["created"], result.rms_px, {"cameras": len(result.cameras)}
+            )
+        finally:
+            store.close()
+        return {
+            "ok": True,
+            "calibration_dir": str(directory),
+            "calibration_id": calibration_id,
+            "rms_px": round(result.rms_px, 4),
+            "cameras": len(result.cameras),
+            "observations": result.observations.count,
+            "outliers": int((~result.inlier).sum()),
+            "warnings": document["warnings"],
+            "report": Path(report).name,
+            **({"vs_ground_truth": document["vs_ground_truth"]} if document.get("vs_ground_truth") else {}),
+        }
+
+    def model(task: Any, progress: Any, cancelled: Any) -> dict[str, Any]:
+        from capture.store import CaptureStore
+        from pipeline.model import BuildSettings
+        from pipeline.model_store import StoreBuild, build_model_from_store, parse_size
+        from rig.values import parse_subjects
+
+        request = task.request
+        settings = BuildSettings(
+            size=parse_size(request.size), method=request.flow, mask_source=request.masks, pca_variance=request.pca
+        )
+        build = StoreBuild(tuple(parse_subjects(request.subjects)), settings, None, None, None, workers, scheduler)
+        store = CaptureStore(task.data_root)
+        try:
+            return build_model_from_store(store, build, progress)
+        finally:
+            store.close()
+
+    def match(task: Any, progress: Any, cancelled: Any) -> dict[str, Any]:
+        from pipeline.match_output import MatchSettings, write_match
+
+        request = task.request
+        progress("matching", 0, 1)
+        result = write_match(
+            task.inputs["image"],
+            task.inputs["model"],
+            task.out,
+            None,
+            MatchSettings(request.view, request.solver, request.synthesis),
+        )
+        progress("matching", 1, 1)
+        return result
+
+    def morph(task: Any, progress: Any, cancelled: Any) -> dict[str, Any]:
+        from pipeline.lumigraph_jobs import LumigraphSource, morph_paths
+        from pipeline.lumigraph_render import LumigraphRenderSettings, render_lumigraph
+        from pipeline.morph import MorphSettings
+
+        request = task.request
+        settings = MorphSettings(
+            stages=request.stages,
+            poisson_depth=request.poisson_depth,
+            max_pairs=request.max_pairs,
+            scheduler=scheduler,
+            workers=workers,
+        )
+        opening = LumigraphSource(None, request.proxy, request.scale)
+        source, target = task.inputs["source"], task.inputs["target"]
+        result = morph_paths(source, target, "auto", task.out, settings, opening, progress)
+        if request.video and not cancelled():
+            video_settings = LumigraphRenderSettings(frames=request.frames, fps=request.fps)
+            video = render_lumigraph(task.out, task.out / "morph.mp4", video_settings, progress)
+            result["video"] = {**video, "path": "morph.mp4"}
+        return result
+
+    def lumigraph(task: Any, progress: Any, cancelled: Any) -> dict[str, Any]:
+        from pipeline.lumigraph_jobs import build_lumigraph
+
+        request = task.request
+        return build_lumigraph(task.inputs["capture"], task.out, None, request.proxy, request.scale, progress)
+
+    return {"solve": solve, "model": model, "match": match, "morph": morph, "lumigraph": lumigraph}
+
+
 def open_table(config: RigConfig, section: TurntableSection) -> tuple[Any, Any]:
     """(turntable, close) for `rig turntable`: the sim's table for `sim://` (on an empty sim rig), else the GRBL
     controller on `section.port`."""

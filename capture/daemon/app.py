@@ -8,19 +8,25 @@ path or job). Every request must name the daemon by its address in its `Host` he
 localhost name on loopback, the machine's host name, or an allowed name): anything else gets 421, which stops DNS
 rebinding (a page of attacker.example resolved to 127.0.0.1). Request bodies are validated (unknown keys, kinds,
 strict types: no true for 1, no NaN; the CLI's ranges from rig.values) and refused with a 4xx that says what was
-wrong; bodies over 16 KiB get 413, chunked ones included. Path parameters are checked against fixed patterns
-(a capture id, a view name, a frameset number) and the file they name is resolved inside its capture directory, so
-no request reaches the filesystem unchecked. The schema is at /openapi.json. Endpoints return their JSON directly
-(JSONResponse): the answers are plain dicts already, and skipping FastAPI's response validation and encoder keeps
-the status endpoint cheap under many clients.
+wrong; bodies over 16 KiB get 413, chunked ones included (a photo for a match job, POST /api/uploads, may be
+8 MiB, sent as base64 in JSON: that route alone has the larger limit). Path parameters are checked against fixed
+patterns (a capture id, a view name, a frameset number, a result's id and file) and the file they name is resolved
+inside its capture or result directory, so no request reaches the filesystem unchecked. The schema is at
+/openapi.json. Endpoints return their JSON directly (JSONResponse): the answers are plain dicts already, and skipping
+FastAPI's response validation and encoder keeps the status endpoint cheap under many clients.
 
 No `from __future__ import annotations` here: FastAPI reads the annotations of the nested endpoint functions, which
 name local objects (the bearer scheme).
 """
 
+import base64
+import binascii
+import contextlib
+import hashlib
 import hmac
 import ipaddress
 import math
+import re
 import secrets
 import socket
 from collections.abc import Iterable
@@ -33,17 +39,42 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, Response, StreamingResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel, ConfigDict, Field
 
 import rig
 from capture.daemon.jobs import STATES
 from capture.daemon.lock import token_proof
 from capture.daemon.specs import MAX_SUBJECT, JobRequest
-from capture.daemon.worker import Daemon
-from capture.store import read_manifest
+from capture.daemon.worker import RESULT_AREAS, UPLOADS, Daemon
+from capture.store import read_manifest, verify_capture
 from rig.errors import JobConflict, JobNotFound, RigError, StorageError
 
 STATIC = Path(__file__).resolve().parent / "static"
 MAX_BODY_BYTES = 16 * 1024
+# A photo for a match job: POST /api/uploads, JSON with the image in base64 (4/3 of its size); only that route
+MAX_UPLOAD_BYTES = 8 * 1024 * 1024  # the image file
+MAX_UPLOAD_BODY_BYTES = MAX_UPLOAD_BYTES * 4 // 3 + 4096  # its base64 and the JSON around it
+MAX_UPLOAD_PIXELS = 40_000_000
+UPLOAD_PATH = "/api/uploads"
+RESULT_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,79}$"
+RESULT_FILE_PATTERN = r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,79}(/[A-Za-z0-9_][A-Za-z0-9_.-]{0,79}){0,3}$"
+RESULT_MEDIA = {
+    ".png": "image/png",
+    ".jpg": "image/jpeg",
+    ".json": "application/json",
+    ".html": "text/html; charset=utf-8",
+    ".mp4": "video/mp4",
+    ".ply": "application/octet-stream",
+    ".txt": "text/plain; charset=utf-8",
+}
+RESULT_DOCUMENTS = {  # the JSON document that says what a result is
+    "calibrations": "calibration.json",
+    "models": "model.json",
+    "matches": "match.json",
+    "morphs": "morph.json",
+    "lumigraphs": "cameras.json",
+}
+MAX_LISTED_FILES = 5000
 MAX_ID = 2**62  # SQLite integers are 64-bit: larger ids are refused by validation, not by an overflow
 CAPTURE_ID_PATTERN = r"^\d{8}T\d{6}-[0-9a-f]{6}$"
 VIEW_PATTERN = r"^r\d{1,2}c\d{1,2}$"
@@ -140,25 +171,28 @@ async def _send_json(send: Any, status: int, content: dict[str, Any]) -> None:
 
 
 class BodyLimit:
-    """Pure ASGI middleware: 413 for a request body over `limit` bytes, by Content-Length or (a chunked body) while
-    reading it. The body is read in full here, before the application sees it, so the refusal is never turned into
-    another error by the application's own body parsing."""
+    """Pure ASGI middleware: 413 for a request body over `limit` bytes (over `limits[path]` for the routes given
+    one: the photo upload), by Content-Length or (a chunked body) while reading it. The body is read in full here,
+    before the application sees it, so the refusal is never turned into another error by the application's own
+    body parsing."""
 
-    def __init__(self, app: Any, limit: int = MAX_BODY_BYTES):
+    def __init__(self, app: Any, limit: int = MAX_BODY_BYTES, limits: dict[str, int] | None = None):
         self.app = app
         self.limit = limit
+        self.limits = dict(limits or {})
 
     async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
+        limit = self.limits.get(scope.get("path", ""), self.limit)
         for name, value in scope.get("headers", []):
             if name == b"content-length":
                 try:
-                    too_big = int(value) > self.limit
+                    too_big = int(value) > limit
                 except ValueError:
                     too_big = False
                 if too_big:
-                    return await self._refuse(send)
+                    return await self._refuse(send, limit, scope)
         chunks: list[bytes] = []
         received = 0
         while True:
@@ -167,8 +201,8 @@ class BodyLimit:
                 return
             chunk = message.get("body", b"")
             received += len(chunk)
-            if received > self.limit:
-                return await self._refuse(send)
+            if received > limit:
+                return await self._refuse(send, limit, scope)
             chunks.append(chunk)
             if not message.get("more_body", False):
                 break
@@ -183,8 +217,14 @@ class BodyLimit:
 
         await self.app(scope, buffered, send)
 
-    async def _refuse(self, send: Any) -> None:
-        await _send_json(send, 413, {"error": f"request body over {self.limit} bytes"})
+    async def _refuse(self, send: Any, limit: int, scope: dict) -> None:
+        message = f"request body over {limit} bytes"
+        if scope.get("path") == UPLOAD_PATH:
+            message = (
+                f"the upload is over {limit} bytes: a photo is at most {MAX_UPLOAD_BYTES // (1024 * 1024)} MiB "
+                "(sent as base64 in JSON); scale it down or send it as JPEG (the model's views are far smaller)"
+            )
+        await _send_json(send, 413, {"error": message})
 
 
 def _describe_error(error: dict[str, Any]) -> str:
@@ -208,7 +248,7 @@ def create_app(daemon: Daemon, token: str, allowed_hosts: Iterable[str] = ()) ->
         docs_url=None,  # the Swagger UI pulls its scripts from a CDN; a lab machine may be offline
         redoc_url=None,
     )
-    app.add_middleware(BodyLimit)
+    app.add_middleware(BodyLimit, limits={UPLOAD_PATH: MAX_UPLOAD_BODY_BYTES})
     app.add_middleware(HostCheck, names=[socket.gethostname(), *allowed_hosts])  # added last: runs first
     bearer = HTTPBearer(auto_error=False, description="The token in <data>/daemon/token.")
 
@@ -304,7 +344,7 @@ def create_app(daemon: Daemon, token: str, allowed_hosts: Iterable[str] = ()) ->
         return JSONResponse(daemon.clear_estop())
 
     # --- jobs -------------------------------------------------------------------------------------------------------
-    @app.post("/api/jobs", status_code=202, dependencies=[Authorized], summary="Queue a capture job")
+    @app.post("/api/jobs", status_code=202, dependencies=[Authorized], summary="Queue a capture or processing job")
     def submit(request: JobRequest) -> JSONResponse:
         event_id = daemon.hub.last_id
         job = daemon.submit(request)
@@ -401,7 +441,149 @@ def create_app(daemon: Daemon, token: str, allowed_hosts: Iterable[str] = ()) ->
                 return FileResponse(path, media_type=media)
         raise HTTPException(404, f"capture {capture_id} has no frame {index:03d}/{view}")
 
+    @app.get(
+        "/api/captures/{capture_id}/verify",
+        responses={404: {"description": "no such capture"}},
+        dependencies=[Authorized],
+        summary="Re-hash every file the capture's manifest lists: the problems found (none: intact)",
+    )
+    def verify(capture_id: Annotated[str, PathParam(pattern=CAPTURE_ID_PATTERN)]) -> JSONResponse:
+        directory = capture_dir(capture_id)
+        try:
+            problems = verify_capture(directory)
+        except RigError as exc:
+            raise HTTPException(404, str(exc)) from None
+        return JSONResponse({"capture_id": capture_id, "intact": not problems, "problems": problems[:500]})
+
+    # --- photos for match jobs ----------------------------------------------------------------------------------------
+    @app.post(
+        UPLOAD_PATH,
+        status_code=201,
+        dependencies=[Authorized],
+        responses={413: {"description": "over the upload limit"}, 422: {"description": "not a PNG or JPEG image"}},
+        summary="Upload a photo (PNG or JPEG, base64 in JSON) for a match job; its upload id names it there",
+    )
+    def upload(body: UploadRequest) -> JSONResponse:
+        return JSONResponse(store_upload(daemon.store.root, body.image_base64), 201)
+
+    # --- results of processing jobs -----------------------------------------------------------------------------------
+    Area = Annotated[str, PathParam(pattern="^(" + "|".join(RESULT_AREAS) + ")$", description="What kind of result.")]
+    ResultId = Annotated[str, PathParam(pattern=RESULT_ID_PATTERN, description="The result's id (its folder).")]
+
+    def result_dir(area: str, result_id: str) -> Path:
+        base = (daemon.store.root / area).resolve()
+        directory = (base / result_id).resolve()
+        if not directory.is_relative_to(base) or not directory.is_dir() or result_id.endswith(".partial"):
+            raise HTTPException(404, f"no {area[:-1]} {result_id!r} in the data root (GET /api/results/{area})")
+        return directory
+
+    @app.get("/api/results/{area}", dependencies=[Authorized], summary="Results of one kind, newest first")
+    def results(area: Area, limit: Annotated[int, Query(ge=1, le=500)] = 50) -> JSONResponse:
+        base = daemon.store.root / area
+        found = []
+        if base.is_dir():
+            for entry in base.iterdir():
+                if entry.is_dir() and not entry.name.startswith(".") and not entry.name.endswith(".partial"):
+                    found.append((entry.stat().st_mtime, entry))
+        found.sort(key=lambda item: (-item[0], item[1].name))
+        return JSONResponse({"area": area, "results": [_result_entry(area, p) for _, p in found[:limit]]})
+
+    @app.get(
+        "/api/results/{area}/{result_id}",
+        dependencies=[Authorized],
+        responses={404: {"description": "no such result"}},
+        summary="One result: its document (calibration.json, model.json, match.json, morph.json, cameras.json) and "
+        "its files",
+    )
+    def result(area: Area, result_id: ResultId) -> JSONResponse:
+        directory = result_dir(area, result_id)
+        files = []
+        for path in sorted(directory.rglob("*")):
+            relative = path.relative_to(directory).as_posix()
+            if path.is_file() and path.suffix in RESULT_MEDIA and re.fullmatch(RESULT_FILE_PATTERN, relative):
+                files.append(relative)
+                if len(files) >= MAX_LISTED_FILES:
+                    break
+        return JSONResponse({**_result_entry(area, directory), "files": files})
+
+    @app.get(
+        "/api/results/{area}/{result_id}/files/{name:path}",
+        dependencies=[Authorized],
+        responses={200: {"content": {m: {} for m in set(RESULT_MEDIA.values())}}, 404: {}},
+        summary="One file of a result (report.html, a figure, a view, the video)",
+    )
+    def result_file(area: Area, result_id: ResultId, name: str) -> FileResponse:
+        if not re.fullmatch(RESULT_FILE_PATTERN, name) or Path(name).suffix not in RESULT_MEDIA:
+            raise HTTPException(404, f"{name!r} is not a file a result serves ({', '.join(RESULT_MEDIA)})")
+        directory = result_dir(area, result_id)
+        path = (directory / name).resolve()
+        if not path.is_relative_to(directory) or not path.is_file():
+            raise HTTPException(404, f"{area}/{result_id} has no file {name}")
+        headers = {"X-Content-Type-Options": "nosniff", "Cache-Control": "private, max-age=60"}
+        if path.suffix == ".html":
+            headers["Content-Security-Policy"] = "default-src 'none'; img-src 'self' data:; style-src 'unsafe-inline'"
+        return FileResponse(path, media_type=RESULT_MEDIA[path.suffix], headers=headers)
+
     return app
+
+
+class UploadRequest(BaseModel):
+    """A photo for a match job: the PNG or JPEG file's bytes in base64 (standard alphabet, padded)."""
+
+    model_config = ConfigDict(extra="forbid")
+    image_base64: str = Field(strict=True, min_length=8, max_length=MAX_UPLOAD_BODY_BYTES)
+
+
+def store_upload(data_root: Path, encoded: str) -> dict[str, Any]:
+    """Decode, check and keep an uploaded photo as <data>/daemon/uploads/<upload id>.png|.jpg (the id: the first
+    16 hex digits of its sha256, so the same photo is kept once). 422 for what is not a PNG or JPEG image."""
+    import cv2
+    import numpy as np
+
+    from rig.atomic import write_atomic
+
+    try:
+        data = base64.b64decode(encoded, validate=True)
+    except (binascii.Error, ValueError):
+        raise HTTPException(422, "image_base64: not base64 (standard alphabet, padded)") from None
+    if len(data) > MAX_UPLOAD_BYTES:
+        raise HTTPException(413, f"image_base64: the photo is {len(data)} bytes, over {MAX_UPLOAD_BYTES}")
+    if data.startswith(b"\x89PNG\r\n\x1a\n"):
+        suffix = ".png"
+    elif data.startswith(b"\xff\xd8\xff"):
+        suffix = ".jpg"
+    else:
+        raise HTTPException(422, "image_base64: not a PNG or JPEG file (send the photo's file as it is)")
+    header = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_REDUCED_COLOR_8)
+    if header is None:
+        raise HTTPException(422, f"image_base64: a damaged {suffix[1:].upper()} file (it does not decode)")
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if image is None or image.shape[0] * image.shape[1] > MAX_UPLOAD_PIXELS:
+        raise HTTPException(422, f"image_base64: the photo does not decode within {MAX_UPLOAD_PIXELS} pixels")
+    digest = hashlib.sha256(data).hexdigest()
+    upload_id = digest[:16]
+    path = data_root / "daemon" / UPLOADS / f"{upload_id}{suffix}"
+    if not path.is_file():
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
+            write_atomic(path, data, mode=0o600)
+        except OSError as exc:
+            raise HTTPException(507, f"cannot keep the upload in {path.parent}: {exc.strerror or exc}") from None
+    height, width = image.shape[:2]
+    return {"upload_id": upload_id, "sha256": digest, "bytes": len(data), "size": [width, height], "format": suffix[1:]}
+
+
+def _result_entry(area: str, directory: Path) -> dict[str, Any]:
+    """{area, id, created, document}: the result's JSON document as written (None while it has none: unfinished)."""
+    import json
+
+    document: Any = None
+    with contextlib.suppress(OSError, ValueError):  # unfinished: no document yet
+        document = json.loads((directory / RESULT_DOCUMENTS[area]).read_text())
+    if area == "lumigraphs" and isinstance(document, dict):
+        document = {"views": document.get("views"), "depth_scale_m": document.get("depth_scale_m")}
+    created = document.get("created") if isinstance(document, dict) else None
+    return {"area": area, "id": directory.name, "created": created, "document": document}
 
 
 def public_status(status: dict[str, Any]) -> dict[str, Any]:

@@ -104,6 +104,8 @@ class EventHub:
             if not closed:
                 self._subscribers.add(subscriber)
             start = self._next_id - 1 if last_id is None else last_id
+            if start > self._next_id - 1:  # an id of a previous daemon (a page open across a restart): all is new
+                start = 0
         try:
             yield b"retry: 1000\n\n"
             sent = start

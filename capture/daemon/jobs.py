@@ -1,6 +1,7 @@
 """The daemon's job queue, persisted in the catalog's `jobs` table (`<data>/catalog.sqlite`, WAL mode).
 
-A job is one request (capture, sweep, calibration, background) and its life:
+A job is one request (capture, sweep, calibration, background; or processing: solve, model, match, morph,
+lumigraph) and its life:
 
     queued -> running -> succeeded | failed | cancelled | interrupted
     queued -> cancelled
@@ -24,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from capture.catalog import Catalog, capture_row
+from capture.daemon.specs import PROCESSING_KINDS
 from capture.store import LocalSink, now_iso, read_manifest
 from rig.errors import JobNotFound, StorageError
 
@@ -164,9 +166,27 @@ class JobQueue:
             rows = self._db.execute("SELECT state, COUNT(*) AS n FROM jobs GROUP BY state").fetchall()
         return {state: 0 for state in STATES} | {row["state"]: row["n"] for row in rows}
 
-    def next_queued(self) -> Job | None:
+    def next_queued(self, kinds: tuple[str, ...] | None = None) -> Job | None:
+        """The oldest queued job (of one of `kinds`, when given)."""
+        query, parameters = "SELECT * FROM jobs WHERE state = 'queued'", []
+        if kinds is not None:
+            query += f" AND kind IN ({', '.join('?' * len(kinds))})"
+            parameters = list(kinds)
         with self._lock:
-            row = self._db.execute("SELECT * FROM jobs WHERE state = 'queued' ORDER BY id LIMIT 1").fetchone()
+            row = self._db.execute(query + " ORDER BY id LIMIT 1", parameters).fetchone()
+        return None if row is None else _job(row)
+
+    def next_ready(self, kinds: tuple[str, ...], after: tuple[str, ...]) -> Job | None:
+        """The oldest queued job of `kinds` that no queued or running job of `after` precedes (a processing job
+        waits for the captures queued before it, whose files it may need; captures queued after it do not wait)."""
+        kind_marks, after_marks = ", ".join("?" * len(kinds)), ", ".join("?" * len(after))
+        query = (
+            f"SELECT * FROM jobs AS j WHERE j.state = 'queued' AND j.kind IN ({kind_marks}) AND NOT EXISTS "
+            f"(SELECT 1 FROM jobs AS c WHERE c.id < j.id AND c.state IN ('queued', 'running') "
+            f"AND c.kind IN ({after_marks})) ORDER BY j.id LIMIT 1"
+        )
+        with self._lock:
+            row = self._db.execute(query, [*kinds, *after]).fetchone()
         return None if row is None else _job(row)
 
     # --- writing ----------------------------------------------------------------------------------------------------
@@ -241,6 +261,11 @@ class JobQueue:
                 "the daemon stopped (killed or crashed) while this job ran; the partial capture is kept and marked "
                 "incomplete. Submit the job again to capture it."
             )
+            if job.kind in PROCESSING_KINDS:
+                message = (
+                    "the daemon stopped (killed or crashed) while this job ran; its output is incomplete (never "
+                    "recorded in the catalog). Submit the job again to run it."
+                )
             if job.capture_dir:
                 message = message.replace("the partial capture", f"the partial capture {job.capture_dir}")
                 _mark_interrupted(Path(job.capture_dir), data_root, self.catalog, message)

@@ -6,11 +6,20 @@ the filesystem.
     {"kind": "sweep", "subject": 12, "start_deg": 0, "stop_deg": 360, "step_deg": 10}
     {"kind": "calibration", "poses": 40, "sweep": {"start_deg": -45, "stop_deg": 60, "step_deg": 15}}
     {"kind": "background"}                                                the empty rig (background plates)
+
+Processing jobs (run by the processors the composition root injects; they name inputs by id, never by path):
+
+    {"kind": "solve", "captures": ["20240101T120000-abcdef"]}             rig calibrate solve
+    {"kind": "model", "subjects": "1-3", "size": "64x48", "masks": "truth"}   rig model build
+    {"kind": "match", "model": "m20240101-120000-s1-3", "upload": "0123456789abcdef"}   rig match (POST /api/uploads)
+    {"kind": "morph", "source": "<capture id>", "target": "<capture id>", "stages": 5}   rig morph, and its video
+    {"kind": "lumigraph", "capture": "<capture id>"}                      rig lumigraph build
 """
 
 from __future__ import annotations
 
 import math
+import re
 from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, TypeAdapter, field_validator, model_validator
@@ -154,16 +163,127 @@ class BackgroundRequest(_Request):
     seed: Seed = None
 
 
+# --- processing jobs: results are named by ids from fixed patterns, resolved by the daemon inside the data root ----
+CAPTURE_ID_PATTERN = r"^\d{8}T\d{6}-[0-9a-f]{6}$"
+MODEL_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,79}$"
+UPLOAD_ID_PATTERN = r"^[0-9a-f]{16}$"
+VIEW_NAME_PATTERN = r"^r\d{1,2}c\d{1,2}$"
+FLOWS = ("dis", "deepflow", "lk", "farneback")  # pipeline.flow.FLOW_METHODS (checked again there)
+SOLVERS = ("linear", "pca", "lm")  # pipeline.match.SOLVERS
+SYNTHESES = ("input", "model")  # pipeline.match.SYNTHESES
+PROXIES = ("auto", "ground-truth", "hull")  # pipeline.lumigraph_jobs.PROXIES without files and COLMAP runs
+MAX_WORKING_SIDE = 4096  # px, as `rig model build --size`
+CaptureId = Annotated[str, Field(strict=True, pattern=CAPTURE_ID_PATTERN, description="A capture id.")]
+
+
+def _size(text: str) -> str:
+    match = re.fullmatch(r"(\d{1,5})x(\d{1,5})", text)
+    if match is None:
+        raise ValueError(f"size {text!r}: expected WIDTHxHEIGHT such as 320x240")
+    width, height = int(match[1]), int(match[2])
+    if min(width, height) < 16 or max(width, height) > MAX_WORKING_SIDE:
+        raise ValueError(f"size {text!r}: each side is 16..{MAX_WORKING_SIDE} px (the model is kept in memory)")
+    return f"{width}x{height}"
+
+
+def _subjects(text: str) -> str:
+    values.parse_subjects(text, "subjects")  # ConfigError (a ValueError): the CLI's message
+    return text
+
+
+def _distortion(count: int) -> int:
+    if count not in (5, 8, 12):
+        raise ValueError(f"distortion {count}: 5, 8 or 12 coefficients (OpenCV's models)")
+    return count
+
+
+Fraction = Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0.0, le=1.0)]
+
+
+class SolveRequest(_Request):
+    """Solve a calibration from calibration captures (`rig calibrate solve CAPTURE_DIR...`)."""
+
+    kind: Literal["solve"]
+    captures: list[CaptureId] = Field(min_length=1, max_length=64, description="Calibration capture ids.")
+    distortion: Annotated[int, Field(strict=True), AfterValidator(_distortion)] = Field(
+        5, description="Distortion coefficients: 5, 8 or 12."
+    )
+
+
+class ModelRequest(_Request):
+    """Build a light field morphable model from subjects' newest light fields (`rig model build`)."""
+
+    kind: Literal["model"]
+    subjects: Annotated[str, Field(strict=True, max_length=200), AfterValidator(_subjects)] = Field(
+        description="Subjects, e.g. 1-50 or 1,3,7-9."
+    )
+    size: Annotated[str, Field(strict=True, max_length=16), AfterValidator(_size)] = "320x240"
+    flow: Literal[FLOWS] = "dis"
+    masks: Literal["segment", "truth"] = "segment"
+    pca: Fraction = 0.98
+
+
+class MatchRequest(_Request):
+    """Match an uploaded photo (POST /api/uploads) to a model and infer every view (`rig match`)."""
+
+    kind: Literal["match"]
+    model: str = Field(strict=True, pattern=MODEL_ID_PATTERN, description="A model id (GET /api/models).")
+    upload: str = Field(strict=True, pattern=UPLOAD_ID_PATTERN, description="The photo's upload id.")
+    view: str = Field("auto", strict=True, pattern=r"^(auto|r\d{1,2}c\d{1,2})$", description="The photo's view.")
+    solver: Literal[SOLVERS] = "lm"
+    synthesis: Literal[SYNTHESES] = "input"
+
+
+class MorphRequest(_Request):
+    """Morph one turntable capture into another (`rig morph ... --correspondences auto`), and its video."""
+
+    kind: Literal["morph"]
+    source: CaptureId
+    target: CaptureId
+    stages: int = Field(5, strict=True, ge=2, le=60)
+    proxy: Literal[PROXIES] = "auto"
+    scale: Fraction = 1.0
+    poisson_depth: int = Field(8, strict=True, ge=4, le=12)
+    max_pairs: int = Field(400, strict=True, ge=3, le=5000)
+    video: bool = Field(True, strict=True, description="Also render the morph video (morph.mp4).")
+    frames: int = Field(48, strict=True, ge=2, le=1200)
+    fps: int = Field(24, strict=True, ge=1, le=120)
+
+
+class LumigraphRequest(_Request):
+    """A lumigraph from a turntable capture (`rig lumigraph build`)."""
+
+    kind: Literal["lumigraph"]
+    capture: CaptureId
+    proxy: Literal[PROXIES] = "auto"
+    scale: Fraction = 1.0
+
+
 JobRequest = Annotated[
-    CaptureRequest | SweepRequest | CalibrationRequest | BackgroundRequest, Field(discriminator="kind")
+    CaptureRequest
+    | SweepRequest
+    | CalibrationRequest
+    | BackgroundRequest
+    | SolveRequest
+    | ModelRequest
+    | MatchRequest
+    | MorphRequest
+    | LumigraphRequest,
+    Field(discriminator="kind"),
 ]
-KINDS = ("capture", "sweep", "calibration", "background")
+CAPTURE_KINDS = ("capture", "sweep", "calibration", "background")  # need the rig (and its lock)
+PROCESSING_KINDS = ("solve", "model", "match", "morph", "lumigraph")  # need only the data root
+KINDS = CAPTURE_KINDS + PROCESSING_KINDS
 _ADAPTER: TypeAdapter[Any] = TypeAdapter(JobRequest)
 
 
-def parse_request(payload: dict[str, Any]) -> CaptureRequest | SweepRequest | CalibrationRequest | BackgroundRequest:
+def parse_request(payload: dict[str, Any]) -> Any:
     """A stored payload back into its request (ValidationError if it no longer validates)."""
     return _ADAPTER.validate_python(payload)
+
+
+def is_processing(kind: str) -> bool:
+    return kind in PROCESSING_KINDS
 
 
 def _count(sweep: Sweep) -> int:
@@ -198,4 +318,14 @@ def describe(request: Any) -> str:
         return f"sweep {request.start_deg:g}:{request.stop_deg:g}:{request.step_deg:g} of subject {request.subject}"
     if isinstance(request, CalibrationRequest):
         return f"calibration capture, {request.poses} board poses" + (" and a table sweep" if request.sweep else "")
+    if isinstance(request, SolveRequest):
+        return f"calibration solve of {len(request.captures)} capture(s)"
+    if isinstance(request, ModelRequest):
+        return f"model build of subjects {request.subjects} at {request.size}"
+    if isinstance(request, MatchRequest):
+        return f"match of upload {request.upload} to model {request.model}"
+    if isinstance(request, MorphRequest):
+        return f"morph {request.source} -> {request.target}, {request.stages} stages"
+    if isinstance(request, LumigraphRequest):
+        return f"lumigraph of capture {request.capture}"
     return "background plates of the empty rig"

@@ -8,8 +8,10 @@ reading anything back from disk.
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -46,7 +48,9 @@ class ThumbnailSheet:
     def __init__(self, on_update: Callable[[Thumbnail], None] | None = None):
         self._lock = threading.Lock()
         self._thumbnails: dict[str, Thumbnail] = {}
-        self._version = 0
+        # Versions go on from the clock, so a page open across a daemon restart never takes the new thumbnails for
+        # older ones than those it shows (it keeps the highest version it drew).
+        self._version = time.time_ns() // 1_000_000
         self.on_update = on_update
 
     def offer(self, index: int, frame: Frame) -> None:
@@ -56,10 +60,22 @@ class ThumbnailSheet:
             image = cv2.imdecode(np.frombuffer(frame.encoded, np.uint8), cv2.IMREAD_REDUCED_COLOR_4)
         if image is None:
             return
+        self._keep(str(frame.camera), index, image, replace=True)
+
+    def offer_file(self, view: str, index: int, path: Path) -> None:
+        """The thumbnail of a stored frame file (PNG or JPEG), kept only where `view` has none yet (a frame of the
+        running capture is newer than any file read at start)."""
+        image = cv2.imread(str(path), cv2.IMREAD_REDUCED_COLOR_2 if path.suffix == ".jpg" else cv2.IMREAD_COLOR)
+        if image is not None:
+            self._keep(view, index, image, replace=False)
+
+    def _keep(self, view: str, index: int, image: np.ndarray, replace: bool) -> None:
         jpeg, size = make_thumbnail(image)
         with self._lock:
+            if not replace and view in self._thumbnails:
+                return
             self._version += 1
-            thumbnail = Thumbnail(str(frame.camera), self._version, int(index), jpeg, size)
+            thumbnail = Thumbnail(view, self._version, int(index), jpeg, size)
             self._thumbnails[thumbnail.view] = thumbnail
         if self.on_update is not None:
             self.on_update(thumbnail)

@@ -11,6 +11,15 @@ and the pause are kept in `<data>/daemon/state.json`, so a restarted daemon stay
 E-stop: the turntable's `stop(emergency=True)` (an immediate soft reset on the GRBL controller), then the running
 capture is aborted (the runner stops waiting at once and unstages every camera); the job ends `cancelled`, its capture
 kept and marked incomplete; no job starts until `clear_estop()`.
+
+Processing jobs (calibration solve, model build, match, morph, lumigraph build) run on a thread of their own with the
+functions the composition root injects (`processors`, by job kind), so they never hold up a capture and never touch
+the rig or its lock. A processing job starts once every capture job queued before it has ended (it may need their
+files); captures queued after it run beside it. Each processor is called as `fn(task, progress, cancelled)`:
+`task` a `ProcessingTask` (the request, its inputs resolved inside the data root, the output directory),
+`progress(phase, done, total)` to report (it raises CaptureAborted once the job is cancelled or the daemon stops, so
+a library that reports progress is stopped at its next report), `cancelled()` to poll; it returns the JSON result.
+Pause and e-stop hold the start of processing jobs as of captures; a running processing job is not paused.
 """
 
 from __future__ import annotations
@@ -28,11 +37,22 @@ import rig
 from capture.daemon.events import EventHub
 from capture.daemon.jobs import Job, JobQueue
 from capture.daemon.lock import RigLock, daemon_dir, write_json_atomic
-from capture.daemon.specs import describe, parse_request, plan_for, subject_of
+from capture.daemon.specs import (
+    CAPTURE_KINDS,
+    PROCESSING_KINDS,
+    LumigraphRequest,
+    MatchRequest,
+    MorphRequest,
+    SolveRequest,
+    describe,
+    parse_request,
+    plan_for,
+    subject_of,
+)
 from capture.daemon.thumbnails import Thumbnail, ThumbnailSheet
 from capture.runner import CaptureEvent, Runner
-from capture.store import CaptureStore, now_iso, recover_capture
-from rig.errors import CaptureAborted, JobConflict, RigError
+from capture.store import CaptureStore, now_iso, read_manifest, recover_capture
+from rig.errors import CaptureAborted, JobConflict, RigError, StorageError
 from rig.protocols import RigDevices
 
 log = logging.getLogger(__name__)
@@ -54,6 +74,32 @@ class RigProvider(Protocol):
     def open(self, request: Any) -> OpenedRig:
         """The devices for one job request (a capture.daemon.specs request); RigError when they cannot be opened."""
         ...
+
+
+RESULT_AREAS = ("calibrations", "models", "matches", "morphs", "lumigraphs")  # folders of the data root
+UPLOADS = "uploads"  # <data>/daemon/uploads/<upload id>.png|.jpg: photos sent for match jobs
+
+
+@dataclass(frozen=True)
+class ProcessingTask:
+    """One processing job as its processor gets it: the validated `request` (capture.daemon.specs), its `inputs`
+    resolved by the daemon inside the data root (captures: list of capture directories; model, image, source,
+    target, capture: one path each) and `out`, the new output directory (None: the library's default under the data
+    root, e.g. DATA/models/<model-id>)."""
+
+    job_id: int
+    request: Any
+    data_root: Path
+    inputs: dict[str, Any]
+    out: Path | None
+
+    @property
+    def kind(self) -> str:
+        return self.request.kind
+
+
+Progress = Callable[[str, int, int], None]
+Processor = Callable[[ProcessingTask, Progress, Callable[[], bool]], dict[str, Any]]
 
 
 @dataclass
@@ -78,9 +124,14 @@ class Daemon:
         hub: EventHub | None = None,
         progress_interval_s: float = 0.5,
         on_frame: Callable[[int, Any], None] | None = None,
+        processors: dict[str, Processor] | None = None,
     ):
         self.store = store
         self.provider = provider
+        self.processors = dict(processors or {})
+        unknown = set(self.processors) - set(PROCESSING_KINDS)
+        if unknown:
+            raise ValueError(f"no processing job kinds {sorted(unknown)} (known: {', '.join(PROCESSING_KINDS)})")
         self.hub = hub or EventHub()
         self.thumbnails = ThumbnailSheet(self._thumbnail_changed)
         self.progress_interval_s = progress_interval_s
@@ -93,9 +144,11 @@ class Daemon:
         self._state = threading.Condition(threading.Lock())
         self._paused = False
         self._estop: dict[str, Any] | None = None
-        self._running: _Running | None = None
+        self._running: _Running | None = None  # the capture job
+        self._processing: _Running | None = None  # the processing job
         self._stopping = False
         self._thread: threading.Thread | None = None
+        self._processing_thread: threading.Thread | None = None
         self.recovered: list[Job] = []
 
     # --- life -------------------------------------------------------------------------------------------------------
@@ -115,6 +168,34 @@ class Daemon:
             self._recover_capture(job)
         self._thread = threading.Thread(target=self._work, name="daemon-worker", daemon=True)
         self._thread.start()
+        self._processing_thread = threading.Thread(target=self._process_work, name="daemon-processing", daemon=True)
+        self._processing_thread.start()
+        threading.Thread(target=self._show_latest_capture, name="daemon-thumbnails", daemon=True).start()
+
+    def _show_latest_capture(self) -> None:
+        """Fill the contact sheet from the newest capture on disk (its last whole frameset), so the sheet is not empty
+        after a restart; frames a job stores meanwhile win (offer_file keeps a newer thumbnail)."""
+        try:
+            rows = self.store.catalog.captures(limit=1)
+            if not rows:
+                return
+            directory = self.store.find(rows[0]["capture_id"])
+            framesets = [f for f in read_manifest(directory).get("framesets") or [] if isinstance(f, dict)]
+            for frameset in reversed(framesets):
+                views = frameset.get("views") or {}
+                if isinstance(views, dict) and views:
+                    break
+            else:
+                return
+            index = int(frameset.get("index", 0))
+            for view, entry in sorted(views.items()):
+                relative = entry.get("path") if isinstance(entry, dict) else None
+                if isinstance(relative, str):
+                    path = (directory / relative).resolve()
+                    if path.is_relative_to(directory.resolve()):
+                        self.thumbnails.offer_file(view, index, path)
+        except (RigError, OSError, ValueError, TypeError) as exc:
+            log.warning("the contact sheet could not show the latest capture: %s", exc)
 
     def _recover_capture(self, job: Job) -> None:
         """Re-index an interrupted job's capture from what is on disk (capture.store.recover_capture): the manifest
@@ -153,8 +234,9 @@ class Daemon:
         with self._state:
             self._stopping = True
             running = self._running
-            if running is not None and running.end_state is None:
-                running.end_state, running.end_reason = "interrupted", reason
+            for active in (running, self._processing):  # a processing job stops at its next progress report
+                if active is not None and active.end_state is None:
+                    active.end_state, active.end_reason = "interrupted", reason
             self._state.notify_all()
         if running is not None and running.runner is not None:
             running.runner.abort(reason)
@@ -162,14 +244,16 @@ class Daemon:
         threading.Thread(target=self._close_streams, name="daemon-close-streams", daemon=True).start()
 
     def _close_streams(self) -> None:
-        if self._thread is not None and self._thread is not threading.current_thread():
-            self._thread.join(20.0)
+        for thread in (self._thread, self._processing_thread):
+            if thread is not None and thread is not threading.current_thread():
+                thread.join(20.0)
         self.hub.close()
 
     def stop(self, timeout_s: float = 30.0) -> None:
         self.shutdown()
-        if self._thread is not None:
-            self._thread.join(timeout_s)
+        for thread in (self._thread, self._processing_thread):
+            if thread is not None:
+                thread.join(timeout_s)
         self.hub.close()
         if self.queue is not None:
             self.queue.close()
@@ -178,6 +262,12 @@ class Daemon:
 
     # --- requests ---------------------------------------------------------------------------------------------------
     def submit(self, request: Any) -> Job:
+        if request.kind in PROCESSING_KINDS and request.kind not in self.processors:
+            offered = ", ".join(sorted(self.processors)) or "none"
+            raise JobConflict(
+                f"this daemon runs no {request.kind!r} jobs (processing jobs it runs: {offered}); `rig daemon` wires "
+                "them all, an embedded daemon only those it was given"
+            )
         job = self._queue.submit(request.kind, request.model_dump(mode="json"))
         self.hub.publish("job", {"job_id": job.id, "job": job.to_json()})
         with self._state:
@@ -186,16 +276,24 @@ class Daemon:
 
     def job(self, job_id: int) -> Job:
         job = self._queue.get(job_id)
-        with self._state:
-            running = self._running
-        if running is not None and running.job.id == job.id and job.state == "running":
+        running = self._active(job_id)
+        if running is not None and job.state == "running":
             job.progress = dict(running.job.progress)
         return job
 
+    def _active(self, job_id: int) -> _Running | None:
+        """The running capture or processing job with this id, if it runs."""
+        with self._state:
+            for running in (self._running, self._processing):
+                if running is not None and running.job.id == job_id:
+                    return running
+        return None
+
     def cancel(self, job_id: int) -> Job:
         """Cancel a queued job, or abort the running one; JobConflict for a job that already ended."""
+        active = self._active(job_id)
         with self._state:
-            running = self._running if self._running is not None and self._running.job.id == job_id else None
+            running = active
             if running is not None and running.end_state is None:
                 running.end_state = "cancelled"
                 running.end_reason = f"cancelled by the operator (POST /api/jobs/{job_id}/cancel)"
@@ -274,14 +372,14 @@ class Daemon:
 
     def status(self) -> dict[str, Any]:
         with self._state:
-            running = self._running
+            running, processing = self._running, self._processing
             paused, estop = self._paused, self._estop
         if estop is not None:
             state = "estop"
         elif paused:
             state = "paused"
         else:
-            state = "busy" if running is not None else "idle"
+            state = "busy" if running is not None or processing is not None else "idle"
         rig_info = dict(self.provider.rig_info)
         if running is not None and running.devices is not None and running.devices.turntable is not None:
             try:
@@ -291,6 +389,8 @@ class Daemon:
         return {
             "state": state,
             "job": running.job.to_json() if running is not None else None,
+            "processing": processing.job.to_json() if processing is not None else None,
+            "processors": sorted(self.processors),
             "rig": rig_info,
             "paused": paused,
             "estop": estop,
@@ -318,7 +418,7 @@ class Daemon:
                     self._state.wait(1.0)
                 if self._stopping:
                     return
-            job = self._queue.next_queued()
+            job = self._queue.next_queued(CAPTURE_KINDS)
             if job is None:
                 with self._state:
                     if not self._stopping:
@@ -398,6 +498,121 @@ class Daemon:
             ended = self._queue.get(job.id)
             self.hub.publish("job", {"job_id": ended.id, "job": ended.to_json()})
 
+    # --- the processing worker --------------------------------------------------------------------------------------
+    def _process_work(self) -> None:
+        while True:
+            with self._state:
+                while not self._stopping and (self._paused or self._estop is not None):
+                    self._state.wait(1.0)
+                if self._stopping:
+                    return
+            job = self._queue.next_ready(PROCESSING_KINDS, CAPTURE_KINDS)
+            if job is None:
+                with self._state:
+                    if not self._stopping:
+                        self._state.wait(0.5)
+                continue
+            with self._state:
+                if self._stopping or self._paused or self._estop is not None:
+                    continue
+                claimed = self._queue.claim(job.id)
+                if claimed is None:
+                    continue  # cancelled meanwhile
+                running = self._processing = _Running(claimed)
+            try:
+                self._process(running)
+            except Exception:  # never let one job end the worker
+                log.exception("job %d: unexpected error in the processing worker", claimed.id)
+            finally:
+                with self._state:
+                    self._processing = None
+                    self._state.notify_all()
+                self._status_changed()
+
+    def _process(self, running: _Running) -> None:
+        job = running.job
+        self.hub.publish("job", {"job_id": job.id, "job": job.to_json()})
+        self._status_changed()
+
+        def progress(phase: str, done: int, total: int) -> None:
+            if running.end_state is not None:  # cancelled, or the daemon stops: end the library's work here
+                raise CaptureAborted(running.end_reason or "stopped")
+            self._on_progress(running, str(phase), int(done), int(total))
+
+        def cancelled() -> bool:
+            return running.end_state is not None
+
+        try:
+            request = parse_request(job.request)
+            processor = self.processors.get(request.kind)
+            if processor is None:
+                raise JobConflict(f"this daemon runs no {request.kind!r} jobs (it was started without that processor)")
+            log.info("job %d: %s", job.id, describe(request))
+            task = self._task(job.id, request)
+            result = dict(processor(task, progress, cancelled))
+            if cancelled():
+                raise CaptureAborted(running.end_reason or "stopped")
+            result["browse"] = _browse(task, result)
+            job.progress = {**job.progress, "fraction": 1.0, "message": "done"}
+            self._queue.finish(job.id, "succeeded", result=result, progress=job.progress)
+        except CaptureAborted as exc:
+            state, reason = running.end_state or "cancelled", running.end_reason
+            message = str(exc) if reason and reason in str(exc) else f"{reason or 'aborted'}: {exc}"
+            self._queue.finish(job.id, state, message, "Cancelled", progress=job.progress)
+        except RigError as exc:
+            self._queue.finish(job.id, "failed", str(exc), type(exc).__name__, progress=job.progress)
+        except Exception as exc:  # a bug or an unexpected library error: the job fails, the daemon stays up
+            log.exception("job %d failed unexpectedly", job.id)
+            self._queue.finish(
+                job.id, "failed", f"internal error: {type(exc).__name__}: {exc}", "InternalError", progress=job.progress
+            )
+        finally:
+            ended = self._queue.get(job.id)
+            self.hub.publish("job", {"job_id": ended.id, "job": ended.to_json()})
+
+    def _task(self, job_id: int, request: Any) -> ProcessingTask:
+        """The request's inputs found inside the data root (StorageError naming what is missing) and its output."""
+        root = self.store.root
+        inputs: dict[str, Any] = {}
+        out: Path | None = None
+        name = f"job-{job_id:06d}"
+        if isinstance(request, SolveRequest):
+            inputs["captures"] = [self.store.find(capture_id) for capture_id in request.captures]
+        elif isinstance(request, MatchRequest):
+            model = root / "models" / request.model
+            if not (model / "model.json").is_file():
+                raise StorageError(
+                    f"no model {request.model!r} in {root / 'models'}: build one first (GET /api/results/models)"
+                )
+            inputs["model"] = model
+            inputs["image"] = find_upload(root, request.upload)
+            out = root / "matches" / name
+        elif isinstance(request, MorphRequest):
+            inputs["source"], inputs["target"] = self.store.find(request.source), self.store.find(request.target)
+            out = root / "morphs" / name
+        elif isinstance(request, LumigraphRequest):
+            inputs["capture"] = self.store.find(request.capture)
+            out = root / "lumigraphs" / name
+        return ProcessingTask(job_id, request, root, inputs, out)
+
+    def _on_progress(self, running: _Running, phase: str, done: int, total: int) -> None:
+        job = running.job
+        fraction = min(max(done / total, 0.0), 1.0) if total > 0 else 0.0
+        progress = {
+            "phase": phase,
+            "done": done,
+            "total": total,
+            "fraction": round(fraction, 4),
+            "event": "progress",
+            "message": f"{phase} ({done}/{total})" if total > 0 else phase,
+        }
+        job.progress = progress
+        now = time.monotonic()
+        if done >= total or now - running.last_saved >= self.progress_interval_s:
+            self._queue.update(job.id, progress=progress)
+            running.last_saved = now
+        self.hub.publish("progress", {"job_id": job.id, "capture_id": None, **progress})
+
     def _on_event(self, running: _Running, event: CaptureEvent) -> None:
         job = running.job
         total = max(event.frames_total, 1)
@@ -433,7 +648,7 @@ class Daemon:
     def _wait_for_end(self, job_id: int, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
         with self._state:
-            while self._running is not None and self._running.job.id == job_id:
+            while any(r is not None and r.job.id == job_id for r in (self._running, self._processing)):
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return False
@@ -457,3 +672,23 @@ def _read_state(path: Path) -> dict[str, Any]:
     except (OSError, ValueError):
         return {}
     return value if isinstance(value, dict) else {}
+
+
+def find_upload(data_root: Path, upload_id: str) -> Path:
+    """The uploaded photo `upload_id` (POST /api/uploads), or StorageError saying to upload it."""
+    for suffix in (".png", ".jpg"):
+        path = data_root / "daemon" / UPLOADS / f"{upload_id}{suffix}"
+        if path.is_file():
+            return path
+    raise StorageError(f"no uploaded photo {upload_id!r} in this daemon: upload it first (POST /api/uploads)")
+
+
+def _browse(task: ProcessingTask, result: dict[str, Any]) -> dict[str, str] | None:
+    """Where the page finds a job's output: {area, id} under GET /api/results/{area}/{id}."""
+    if task.kind == "solve" and "calibration_id" in result:
+        return {"area": "calibrations", "id": str(Path(result.get("calibration_dir", result["calibration_id"])).name)}
+    if task.kind == "model" and "model_dir" in result:
+        return {"area": "models", "id": Path(result["model_dir"]).name}
+    if task.out is not None:
+        return {"area": task.out.parent.name, "id": task.out.name}
+    return None

@@ -1,6 +1,6 @@
 """`rig daemon`: the lab capture daemon's assembly (the backend by name, the store, the API app, the server).
 
-    rig daemon [--host 127.0.0.1] [--port 8470] [--data DIR] [--rig FILE]
+    rig daemon [--host 127.0.0.1] [--port 8470] [--data DIR] [--rig FILE] [--workers N] [--scheduler URL]
 
 Takes the rig lock (<data>/daemon/rig.lock) before it binds the port, so a second daemon (or an in-process capture)
 on the same data root is refused with a clear error. The bearer token is created at the first start in
@@ -15,7 +15,7 @@ from typing import Annotated
 
 import typer
 
-from rigctl.options import DataOption, RigOption, run
+from rigctl.options import DataOption, RigOption, SchedulerOption, WorkersOption, run
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8470
@@ -30,17 +30,28 @@ def daemon(
     ),
     data: DataOption = None,
     rig_file: RigOption = None,
+    workers: WorkersOption = None,
+    scheduler: SchedulerOption = None,
 ) -> None:
-    """The lab capture daemon: owns the rig, runs queued jobs one at a time, serves the HTTP API and the status page
-    at http://HOST:PORT/ (see docs/daemon.md). The token is created in DATA/daemon/token at the first start."""
+    """The lab capture daemon: owns the rig, runs queued captures one at a time and processing jobs (calibration
+    solve, model build, match, morph, lumigraph build) beside them, serves the HTTP API and the status page at
+    http://HOST:PORT/ (see docs/daemon.md). The token is created in DATA/daemon/token at the first start.
+    --workers / --scheduler: where the per-view work of model builds and morphs runs."""
 
     def body() -> None:
-        raise typer.Exit(run_daemon(host, port, data, rig_file))
+        raise typer.Exit(run_daemon(host, port, data, rig_file, workers, scheduler))
 
     run(False, body)
 
 
-def run_daemon(host: str, port: int, data: Path | None, rig_file: Path | None) -> int:
+def run_daemon(
+    host: str,
+    port: int,
+    data: Path | None,
+    rig_file: Path | None,
+    workers: int | None = None,
+    scheduler: str | None = None,
+) -> int:
     """Serve until SIGTERM / Ctrl-C; returns the exit code."""
     import logging
     import signal
@@ -53,7 +64,7 @@ def run_daemon(host: str, port: int, data: Path | None, rig_file: Path | None) -
     from capture.daemon.server import GracefulServer, bind_listener, ignore_signal, url_host
     from capture.daemon.worker import Daemon
     from rig.config import default_data_root, resolve_config
-    from rigctl.backends import BackendRig, open_store
+    from rigctl.backends import BackendRig, open_store, processors
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     logging.getLogger("capture.runner").setLevel(logging.WARNING)  # one line per frame is for the event stream
@@ -62,7 +73,7 @@ def run_daemon(host: str, port: int, data: Path | None, rig_file: Path | None) -
     sys.setswitchinterval(0.001)
     config = resolve_config(rig_file)
     store = open_store(config, data or default_data_root())
-    daemon = Daemon(store, BackendRig(config))
+    daemon = Daemon(store, BackendRig(config), processors=processors(config, scheduler, workers))
     try:
         daemon.start()  # the rig lock first: RigBusy when another daemon or capture drives this rig
     except BaseException:

@@ -10,6 +10,15 @@ turns by +turntable_deg about its z axis (counter-clockwise seen from above): T_
 Pixels: ours put pixel centres at integer coordinates (OpenCV); COLMAP and nerfstudio put them at +0.5 (COLMAP's
 default principal point is width/2; nerfstudio casts the ray of pixel (i, j) through (i + 0.5, j + 0.5)), so both
 exports write cx + 0.5, cy + 0.5 and the same focal lengths and distortion.
+
+nerfstudio's world is +Z up (docs.nerf.studio, "Data conventions": "Our world space is oriented such that the up
+vector is +Z"). A sweep's table frame is already z up (z = the calibrated table axis). Any other capture (a light
+field, whose framesets carry no table angle) is exported in a rig-fixed z-up frame: with a turntable calibration the
+table frame at 0 deg (`table_at_0`: z = the calibrated axis), else `rig_z_up` (x = rig x, y = rig z towards the
+subject, z = -rig y, the array's up as mounted). `orientation_override: "none"` asks nerfstudio to keep that frame.
+Image, mask and depth files get one flat name per frameset and view (`images/f000_r0c0.png`): nerfstudio's
+downscale folders (`images_2/`, `masks_2/`, `depths_2/`) key on the base name, so frames/000/r0c0.png and
+frames/001/r0c0.png would collide there.
 """
 
 from __future__ import annotations
@@ -20,19 +29,25 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import pycolmap
 
 from capture.store import read_manifest
 from rig.errors import ConfigError, ExportError
-from rig.geometry.calibration import calibration_for_capture, validate_calibration, world_poses
+from rig.geometry.calibration import calibration_for_capture, table_frame_at_zero, validate_calibration, world_poses
 from rig.geometry.camera import CameraModel
 from rig.geometry.transforms import Transform
+from rig.image_files import read_image
 from rig.types import CameraId
 
 PIXEL_CENTRE_SHIFT_PX = 0.5  # COLMAP / nerfstudio image coordinates = ours + 0.5
 # OpenGL camera axes (x right, y up, z back) expressed in OpenCV camera axes (x right, y down, z forward).
 _OPENCV_FROM_OPENGL = np.diag([1.0, -1.0, -1.0, 1.0])
+# rig_z_up axes in rig coordinates (columns): x = rig x, y = rig z (towards the subject), z = -rig y (rig y is down)
+_R_RIG_RIG_Z_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+NERFSTUDIO_DEPTH_UNIT_M = 1e-3  # nerfstudio's default depth_unit_scale_factor: uint16 depth PNGs in millimetres
+UNDISTORT_NEW_CAMERA = ("keep", "alpha0")
 
 
 # --- capture contents -----------------------------------------------------------------------------------------------
@@ -67,23 +82,66 @@ def _capture_views(manifest: Mapping[str, Any], calibration: Mapping[str, Any]) 
     return views
 
 
-def _copy_frames(capture_dir: Path, manifest: Mapping[str, Any], images_dir: Path) -> dict[tuple[int, str], str]:
-    """Copy every frame into `images_dir`; returns (frameset position, view) -> name relative to `images_dir`
-    (the path under the capture's frames/, e.g. "000/r0c0.png")."""
+def _frame_source(capture_dir: Path, entry: Mapping[str, Any]) -> Path:
+    """The frame file of a manifest view entry; ExportError when it is missing or outside the capture."""
+    root = capture_dir.resolve()
+    source = (capture_dir / entry["path"]).resolve()
+    if root not in source.parents or not source.is_file():
+        raise ExportError(f"frame {entry['path']} of {capture_dir} is missing or outside the capture")
+    return source
+
+
+def flat_name(frameset: Mapping[str, Any], position: int, view: str, suffix: str) -> str:
+    """One file name per frameset and view, unique by base name: "f000_r0c0.png" (frameset index, 3 digits)."""
+    return f"f{int(frameset.get('index', position)):03d}_{view}{suffix}"
+
+
+def _copy_frames(
+    capture_dir: Path,
+    manifest: Mapping[str, Any],
+    images_dir: Path,
+    flat: bool = False,
+    undistort: Mapping[str, tuple[np.ndarray, np.ndarray]] | None = None,
+) -> dict[tuple[int, str], str]:
+    """Copy every frame into `images_dir`; returns (frameset position, view) -> name relative to `images_dir`: the
+    path under the capture's frames/ ("000/r0c0.png"), or with `flat` the `flat_name` ("f000_r0c0.png"). With
+    `undistort` (view -> cv2 remap maps x, y) each frame is remapped instead (PNG lossless, JPEG at quality 95)."""
     root = capture_dir.resolve()
     names: dict[tuple[int, str], str] = {}
     for position, frameset in enumerate(manifest["framesets"]):
         for view, entry in frameset["views"].items():
-            source = (capture_dir / entry["path"]).resolve()
-            if root not in source.parents or not source.is_file():
-                raise ExportError(f"frame {entry['path']} of {capture_dir} is missing or outside the capture")
+            source = _frame_source(capture_dir, entry)
             relative = source.relative_to(root)
-            name = relative.relative_to("frames").as_posix() if relative.parts[0] == "frames" else relative.as_posix()
+            if flat:
+                name = flat_name(frameset, position, view, source.suffix)
+            elif relative.parts[0] == "frames":
+                name = relative.relative_to("frames").as_posix()
+            else:
+                name = relative.as_posix()
             target = images_dir / name
             target.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(source, target)
+            if undistort is None:
+                shutil.copyfile(source, target)
+            else:
+                _write_undistorted(source, target, *undistort[view])
             names[(position, view)] = name
     return names
+
+
+def _write_undistorted(source: Path, target: Path, map_x: np.ndarray, map_y: np.ndarray) -> None:
+    """Remap one frame (any depth and channel count, as stored) through undistortion maps and write it."""
+    image = read_image(source, cv2.IMREAD_UNCHANGED, where="undistorted COLMAP export")
+    if image.shape[:2] != map_x.shape:
+        raise ExportError(
+            f"frame {source} is {image.shape[1]}x{image.shape[0]} pixels but its calibration is for "
+            f"{map_x.shape[1]}x{map_x.shape[0]}; use the calibration of this rig setting"
+        )
+    remapped = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    parameters = [cv2.IMWRITE_JPEG_QUALITY, 95] if target.suffix.lower() in (".jpg", ".jpeg") else []
+    ok, encoded = cv2.imencode(target.suffix, remapped, parameters)
+    if not ok:
+        raise ExportError(f"cannot encode the undistorted frame {target.name} as {target.suffix}")
+    target.write_bytes(encoded.tobytes())
 
 
 def _prepare_out_dir(out_dir: Path) -> None:
@@ -120,22 +178,55 @@ def colmap_camera(camera: CameraModel, camera_id: int, view: str) -> pycolmap.Ca
     )
 
 
+def pinhole_camera(K: np.ndarray, image_size: tuple[int, int], camera_id: int) -> pycolmap.Camera:
+    """A pycolmap PINHOLE camera (fx fy cx cy) for an undistorted image with intrinsics K (ours, (3, 3))."""
+    params = [K[0, 0], K[1, 1], K[0, 2] + PIXEL_CENTRE_SHIFT_PX, K[1, 2] + PIXEL_CENTRE_SHIFT_PX]
+    width, height = image_size
+    return pycolmap.Camera(
+        camera_id=camera_id, model="PINHOLE", width=width, height=height, params=[float(p) for p in params]
+    )
+
+
+def undistortion(camera: CameraModel, view: str, new_camera: str = "keep") -> tuple[np.ndarray, tuple]:
+    """The pinhole K (3, 3) an undistorted image of `camera` gets, and the cv2.remap maps (x, y), each (H, W)
+    float32, that make it: `new_camera` "keep" keeps K (focal length and principal point; where the distorted image
+    does not reach, the undistorted one is black), "alpha0" takes cv2.getOptimalNewCameraMatrix with alpha 0 (every
+    pixel valid: the focal length grows as the image is cropped to what the lens saw)."""
+    if new_camera not in UNDISTORT_NEW_CAMERA:
+        raise ConfigError(f"unknown new camera {new_camera!r} for undistortion; choose one of {UNDISTORT_NEW_CAMERA}")
+    if abs(camera.K[0, 1]) > 1e-12:
+        raise ExportError(f"{view}: K has a skew term, which COLMAP's PINHOLE model cannot represent")
+    if new_camera == "keep":
+        K = camera.K.copy()
+    else:
+        K, _ = cv2.getOptimalNewCameraMatrix(camera.K, camera.dist, camera.image_size, 0.0, camera.image_size)
+    maps = cv2.initUndistortRectifyMap(camera.K, camera.dist, None, K, camera.image_size, cv2.CV_32FC1)
+    return K, maps
+
+
 def _rigid3d(transform: Transform) -> pycolmap.Rigid3d:
     return pycolmap.Rigid3d(pycolmap.Rotation3d(transform.R), transform.t)
 
 
 def build_colmap_reconstruction(
-    manifest: Mapping[str, Any], calibration: Mapping[str, Any], names: Mapping[tuple[int, str], str]
+    manifest: Mapping[str, Any],
+    calibration: Mapping[str, Any],
+    names: Mapping[tuple[int, str], str],
+    undistorted_K: Mapping[str, np.ndarray] | None = None,
 ) -> tuple[pycolmap.Reconstruction, str]:
     """The capture as a pycolmap reconstruction: one camera per view, the array as one rig (reference sensor = the
-    first view), one frame per frameset (rig_from_world = T_ref_world), one image per frame file. Returns it and
-    the world frame's name."""
+    first view), one frame per frameset (rig_from_world = T_ref_world), one image per frame file. With
+    `undistorted_K` (view -> (3, 3) K of its undistorted images) the cameras are PINHOLE with those intrinsics.
+    Returns it and the world frame's name."""
     views = _capture_views(manifest, calibration)
     models = {view: CameraModel.from_json(calibration["cameras"][view]) for view in views}
     camera_ids = {view: index + 1 for index, view in enumerate(views)}
     reconstruction = pycolmap.Reconstruction()
     for view in views:
-        reconstruction.add_camera(colmap_camera(models[view], camera_ids[view], view))
+        if undistorted_K is not None:
+            reconstruction.add_camera(pinhole_camera(undistorted_K[view], models[view].image_size, camera_ids[view]))
+        else:
+            reconstruction.add_camera(colmap_camera(models[view], camera_ids[view], view))
     reference = views[0]
     T_rig_ref = models[reference].T_cam_rig.inverse()
     rig = pycolmap.Rig(rig_id=1)
@@ -165,19 +256,35 @@ def build_colmap_reconstruction(
 
 
 def export_colmap(
-    capture_dir: str | Path, out_dir: str | Path, calibration: Mapping[str, Any], allow_incomplete: bool = False
+    capture_dir: str | Path,
+    out_dir: str | Path,
+    calibration: Mapping[str, Any],
+    allow_incomplete: bool = False,
+    undistort: bool = False,
+    new_camera: str = "keep",
 ) -> dict[str, Any]:
     """Write a COLMAP text model (cameras, images, rigs, frames, empty points3D .txt) to `out_dir` and the frames to
     `out_dir/images/` (COLMAP's image path). Poses are world-to-camera in the world frame of `world_poses`.
-    Returns a summary: out_dir, images_dir, world, cameras, images, frames, camera_models."""
+    With `undistort` the images are remapped to PINHOLE cameras (what nerfstudio's COLMAP reader and most NeRF /
+    splatting tools need) whose K `new_camera` chooses (see `undistortion`); otherwise the frames are copied and
+    the cameras keep their distortion (OPENCV or FULL_OPENCV).
+    Returns a summary: out_dir, images_dir, world, cameras, images, frames, camera_models, undistorted[, new_camera]."""
     capture_dir, out_dir = Path(capture_dir), Path(out_dir)
     validate_calibration(calibration)
     manifest = _complete_manifest(capture_dir, allow_incomplete)
-    _capture_views(manifest, calibration)
+    views = _capture_views(manifest, calibration)
     world_poses(manifest, calibration)  # refuse before copying anything
+    maps: dict[str, tuple] | None = None
+    undistorted_K: dict[str, np.ndarray] | None = None
+    if undistort:
+        undistorted_K, maps = {}, {}
+        for view in views:
+            undistorted_K[view], maps[view] = undistortion(
+                CameraModel.from_json(calibration["cameras"][view]), view, new_camera
+            )
     _prepare_out_dir(out_dir)
-    names = _copy_frames(capture_dir, manifest, out_dir / "images")
-    reconstruction, world = build_colmap_reconstruction(manifest, calibration, names)
+    names = _copy_frames(capture_dir, manifest, out_dir / "images", undistort=maps)
+    reconstruction, world = build_colmap_reconstruction(manifest, calibration, names, undistorted_K)
     reconstruction.write_text(str(out_dir))
     return {
         "format": "colmap-text",
@@ -188,6 +295,8 @@ def export_colmap(
         "images": reconstruction.num_images(),
         "frames": reconstruction.num_frames(),
         "camera_models": sorted({camera.model.name for camera in reconstruction.cameras.values()}),
+        "undistorted": bool(undistort),
+        **({"new_camera": new_camera} if undistort else {}),
     }
 
 
@@ -222,32 +331,156 @@ def opengl_camera_to_world(T_cam_world: Transform) -> np.ndarray:
     return T_cam_world.inverse().as_matrix() @ _OPENCV_FROM_OPENGL
 
 
+def nerfstudio_world_poses(
+    manifest: Mapping[str, Any], calibration: Mapping[str, Any], z_up: bool = True
+) -> tuple[str, list[Transform]]:
+    """The nerfstudio export's world frame and, per frameset, T_rig_world: `world_poses`, except that with `z_up`
+    a capture in the rig frame is given a z-up rig-fixed frame ("table_at_0" or "rig_z_up", see the module doc)."""
+    world, poses = world_poses(manifest, calibration)
+    if world != "rig" or not z_up:
+        return world, poses
+    turntable = calibration.get("turntable")
+    if turntable is not None:
+        return "table_at_0", [table_frame_at_zero(turntable) for _ in poses]
+    return "rig_z_up", [Transform(_R_RIG_RIG_Z_UP, np.zeros(3)) for _ in poses]
+
+
+def _ground_truth_file(capture_dir: Path, kind: str, frame_source: Path) -> Path | None:
+    """ground_truth/<kind>/<kkk>/<view>.png beside a frame frames/<kkk>/<view>.<ext> (sim captures), if present."""
+    path = capture_dir / "ground_truth" / kind / frame_source.parent.name / f"{frame_source.stem}.png"
+    return path if path.is_file() else None
+
+
+def _frame_extras(capture_dir: Path, manifest: Mapping[str, Any]) -> dict[tuple[int, str], dict[str, Path]]:
+    """Per (frameset position, view) the mask and depth files the capture has: `mask` from ground_truth/masks,
+    `depth` from the view's own depth image (a depth camera) or else ground_truth/depth."""
+    extras: dict[tuple[int, str], dict[str, Path]] = {}
+    for position, frameset in enumerate(manifest["framesets"]):
+        for view, entry in frameset["views"].items():
+            source = _frame_source(capture_dir, entry)
+            found: dict[str, Path] = {}
+            mask = _ground_truth_file(capture_dir, "masks", source)
+            if mask is not None:
+                found["mask"] = mask
+            own_depth = entry.get("depth", {}).get("path") if isinstance(entry.get("depth"), Mapping) else None
+            depth = capture_dir / own_depth if own_depth else _ground_truth_file(capture_dir, "depth", source)
+            if depth is not None and depth.is_file():
+                found["depth"] = depth
+            extras[(position, view)] = found
+    return extras
+
+
+def _write_depth_mm(source: Path, target: Path, depth_scale_m: float) -> None:
+    """Re-encode a uint16 depth PNG (units of `depth_scale_m`) as uint16 millimetres (nerfstudio's default unit);
+    0 stays "no depth", depths beyond 65.535 m become 0."""
+    raw = read_image(source, cv2.IMREAD_UNCHANGED, where="nerfstudio export depth")
+    if raw.ndim != 2:
+        raise ExportError(f"depth image {source} has {raw.shape[2]} channels; expected one (uint16 depth)")
+    millimetres = np.rint(raw.astype(np.float64) * (depth_scale_m / NERFSTUDIO_DEPTH_UNIT_M))
+    millimetres[millimetres > np.iinfo(np.uint16).max] = 0
+    if not cv2.imwrite(str(target), millimetres.astype(np.uint16)):
+        raise ExportError(f"cannot write the depth image {target}")
+
+
+def scene_points_world(capture_dir: Path, manifest: Mapping[str, Any], T_rig_world: Transform) -> tuple:
+    """The sim's ground-truth mesh vertices in the export's world frame: points (N, 3) float64 metres and colours
+    (N, 3) uint8 RGB, or None when the capture has no ground_truth/scene.ply (hardware) or it is empty. The mesh is
+    placed by the truth of the first frameset (scene.json: T_rig_table @ T_table_scene)."""
+    import trimesh
+
+    mesh_path, scene_path = capture_dir / "ground_truth/scene.ply", capture_dir / "ground_truth/scene.json"
+    if not mesh_path.is_file() or not scene_path.is_file():
+        return None
+    scene = json.loads(scene_path.read_text())
+    first = manifest["framesets"][0]
+    key = f"{int(first.get('index', 0)):03d}"
+    truth = scene.get("framesets", {}).get(key)
+    if truth is None:
+        return None
+    mesh = trimesh.load(mesh_path, process=False, force="mesh")
+    vertices = np.asarray(getattr(mesh, "vertices", np.zeros((0, 3))), dtype=np.float64)
+    if len(vertices) == 0:
+        return None
+    T_rig_scene = Transform.from_matrix(np.array(truth["T_rig_table"])) @ Transform.from_matrix(
+        np.array(truth.get("T_table_scene", np.eye(4)))
+    )
+    colours = np.asarray(mesh.visual.vertex_colors, dtype=np.uint8)[:, :3]
+    return (T_rig_world.inverse() @ T_rig_scene).apply(vertices), colours
+
+
+def write_point_cloud_ply(path: Path, points: np.ndarray, colours: np.ndarray) -> None:
+    """A binary little-endian PLY point cloud: x, y, z float32 and red, green, blue uchar per vertex.
+    points: (N, 3) float64 metres; colours: (N, 3) uint8 RGB."""
+    header = (
+        "ply\nformat binary_little_endian 1.0\n"
+        f"element vertex {len(points)}\n"
+        "property float x\nproperty float y\nproperty float z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    )
+    record = np.dtype([("xyz", "<f4", 3), ("rgb", "u1", 3)])
+    table = np.empty(len(points), dtype=record)
+    table["xyz"], table["rgb"] = points, colours
+    path.write_bytes(header.encode("ascii") + table.tobytes())
+
+
 def export_nerfstudio(
-    capture_dir: str | Path, out_dir: str | Path, calibration: Mapping[str, Any], allow_incomplete: bool = False
+    capture_dir: str | Path,
+    out_dir: str | Path,
+    calibration: Mapping[str, Any],
+    allow_incomplete: bool = False,
+    z_up: bool = True,
 ) -> dict[str, Any]:
     """Write `out_dir/transforms.json` (nerfstudio's format, camera_model OPENCV, per-frame intrinsics and
-    transform_matrix) and the frames to `out_dir/images/`. Returns a summary: out_dir, transforms, world, frames."""
+    transform_matrix, `orientation_override: "none"`), the frames to `out_dir/images/f<kkk>_<view>.<ext>` and what
+    the capture has besides: `masks/` (`mask_path`, white = keep; sim ground truth), `depths/` (`depth_file_path`,
+    uint16 millimetres: nerfstudio's default `depth_unit_scale_factor` 1e-3, also written at the top level; z-depth,
+    nerfstudio's default `is_euclidean_depth: false`) and `points3D.ply` (`ply_file_path`: the sim's ground-truth
+    mesh vertices with colours, for splatfacto's initialisation). Masks and depth are written for every frame or
+    for none (nerfstudio requires that). `z_up` False keeps the rig frame of `world_poses` for a light field.
+    Returns a summary: out_dir, transforms, world, frames, masks, depths, points."""
     capture_dir, out_dir = Path(capture_dir), Path(out_dir)
     validate_calibration(calibration)
     manifest = _complete_manifest(capture_dir, allow_incomplete)
     views = _capture_views(manifest, calibration)
     models = {view: CameraModel.from_json(calibration["cameras"][view]) for view in views}
     intrinsics = {view: nerfstudio_intrinsics(models[view], view) for view in views}
-    world, poses = world_poses(manifest, calibration)
+    world, poses = nerfstudio_world_poses(manifest, calibration, z_up)
+    extras = _frame_extras(capture_dir, manifest)
+    with_masks = bool(extras) and all("mask" in found for found in extras.values())
+    with_depth = bool(extras) and all("depth" in found for found in extras.values())
+    depth_scale_m = float(manifest.get("depth_scale_m") or 0.0)
+    if with_depth and depth_scale_m <= 0:
+        raise ExportError(f"capture {capture_dir} has depth images but its manifest has no depth_scale_m")
     _prepare_out_dir(out_dir)
-    names = _copy_frames(capture_dir, manifest, out_dir / "images")
+    names = _copy_frames(capture_dir, manifest, out_dir / "images", flat=True)
     frames = []
     for position, (frameset, T_rig_world) in enumerate(zip(manifest["framesets"], poses, strict=True)):
         for view in sorted(frameset["views"], key=CameraId.parse):
             T_cam_world = models[view].T_cam_rig @ T_rig_world
-            frames.append(
-                {
-                    "file_path": f"images/{names[(position, view)]}",
-                    "transform_matrix": opengl_camera_to_world(T_cam_world).tolist(),
-                    **intrinsics[view],
-                }
-            )
-    transforms = {"camera_model": "OPENCV", "world": world, "frames": frames}
+            name = names[(position, view)]
+            frame: dict[str, Any] = {
+                "file_path": f"images/{name}",
+                "transform_matrix": opengl_camera_to_world(T_cam_world).tolist(),
+                **intrinsics[view],
+            }
+            stem = Path(name).stem
+            if with_masks:
+                (out_dir / "masks").mkdir(exist_ok=True)
+                shutil.copyfile(extras[(position, view)]["mask"], out_dir / "masks" / f"{stem}.png")
+                frame["mask_path"] = f"masks/{stem}.png"
+            if with_depth:
+                (out_dir / "depths").mkdir(exist_ok=True)
+                _write_depth_mm(extras[(position, view)]["depth"], out_dir / "depths" / f"{stem}.png", depth_scale_m)
+                frame["depth_file_path"] = f"depths/{stem}.png"
+            frames.append(frame)
+    transforms: dict[str, Any] = {"camera_model": "OPENCV", "orientation_override": "none", "world": world}
+    if with_depth:
+        transforms["depth_unit_scale_factor"] = NERFSTUDIO_DEPTH_UNIT_M
+    cloud = scene_points_world(capture_dir, manifest, poses[0])
+    if cloud is not None:
+        write_point_cloud_ply(out_dir / "points3D.ply", *cloud)
+        transforms["ply_file_path"] = "points3D.ply"
+    transforms["frames"] = frames
     (out_dir / "transforms.json").write_text(json.dumps(transforms, indent=1) + "\n")
     return {
         "format": "nerfstudio",
@@ -255,6 +488,9 @@ def export_nerfstudio(
         "transforms": str(out_dir / "transforms.json"),
         "world": world,
         "frames": len(frames),
+        "masks": len(frames) if with_masks else 0,
+        "depths": len(frames) if with_depth else 0,
+        "points": 0 if cloud is None else len(cloud[0]),
     }
 
 
@@ -267,9 +503,21 @@ def export_capture(
     out_dir: str | Path,
     calibration_path: str | Path | None = None,
     allow_incomplete: bool = False,
+    undistort: bool = False,
+    new_camera: str = "keep",
 ) -> dict[str, Any]:
-    """`rig export {colmap,nerfstudio} CAPTURE_DIR [--calibration FILE] --out DIR` as one call."""
+    """`rig export {colmap,nerfstudio} CAPTURE_DIR [--calibration FILE] --out DIR [--undistort [--new-camera
+    keep|alpha0]]` as one call (undistortion is COLMAP's: nerfstudio's OPENCV model carries the distortion)."""
     if kind not in EXPORTERS:
         raise ConfigError(f"unknown export format {kind!r}; choose one of {', '.join(EXPORTERS)}")
+    if undistort and kind != "colmap":
+        raise ConfigError(
+            f"--undistort applies to the colmap export only; the {kind} export keeps the distortion in its camera "
+            "model (drop --undistort, or export colmap)"
+        )
     calibration = calibration_for_capture(capture_dir, calibration_path)
+    if kind == "colmap":
+        return export_colmap(
+            capture_dir, out_dir, calibration, allow_incomplete, undistort=undistort, new_camera=new_camera
+        )
     return EXPORTERS[kind](capture_dir, out_dir, calibration, allow_incomplete=allow_incomplete)

@@ -94,6 +94,7 @@ class Runner:
         self.writer_threads = writer_threads
         self.rig_info = rig_info or {}
         self._confirmed_deg: float | None = None  # the table's confirmed angle for the framesets being taken
+        self._settled: dict[str, Any] | None = None  # the settle after the last move, for the next frameset's entry
         self._abort = threading.Event()
         self._abort_reason = ""
         self.on_frame = on_frame  # called with (frameset index, Frame) once a frame is stored; must not raise
@@ -212,12 +213,14 @@ class Runner:
         pending: list[Future] = []
         angle: float | None = None
         self._confirmed_deg = None
+        self._settled = None
         for step in plan.steps:
             self._check_abort()
             self._wait_while_paused(progress)
             if isinstance(step, Move):
                 self._confirmed_deg = self._move(step.turntable_deg, progress)
                 angle = step.turntable_deg
+                self._settled = self._settle(progress)
             elif isinstance(step, Set):
                 progress.emit("move", f"{step.device} to {step.value:g}", device=step.device, value=step.value)
                 timeout = float(self.rig_info.get("move_timeout_s", 60.0))
@@ -275,6 +278,42 @@ class Runner:
         confirmed = self._wait(turntable.set(degrees), timeout, f"turntable move to {degrees:g} deg")
         return float(confirmed) if isinstance(confirmed, int | float) else None
 
+    def _settle(self, progress: _Progress) -> dict[str, Any] | None:
+        """After a table move: wait `settle_s` (rig_info; the table and the subject stop swinging), then trigger
+        every camera `discard_frames` times and drop what it delivers (a free-running camera's queued frames, and
+        the first ones after it, may have been exposed while the table still moved). Returns what was done for the
+        next frameset's manifest entry (`settled_s` measured, `discarded` frames per view); None when neither is
+        configured."""
+        settle_s = float(self.rig_info.get("settle_s") or 0.0)
+        discard = int(self.rig_info.get("discard_frames") or 0)
+        if settle_s <= 0 and discard <= 0:
+            return None
+        progress.emit("move", f"settling {settle_s:g} s, then discarding {discard} frame(s) per camera",
+                      settle_s=settle_s, discard_frames=discard)  # fmt: skip
+        started = time.monotonic()
+        while (left := started + settle_s - time.monotonic()) > 0:
+            self._abort.wait(min(left, _POLL_S))
+            self._check_abort()
+        settled_s = time.monotonic() - started
+        return {"settled_s": round(settled_s, 3), "discarded": self._discard(discard)}
+
+    def _discard(self, count: int) -> dict[str, int]:
+        """Trigger every camera at once `count` times and drop the frames; the frames each view dropped. A camera
+        that delivers none is left to the frameset's own retries (and its aggregated error)."""
+        cameras = self.devices.cameras
+        dropped = {str(view): 0 for view in cameras}
+        for _ in range(count):
+            statuses = {view: camera.trigger() for view, camera in cameras.items()}
+            for view, status in statuses.items():
+                timeout = float(cameras[view].read_configuration().get("read_timeout_s", 5.0))
+                try:
+                    self._wait(status, timeout, f"camera {view} frame to discard")
+                except (DeviceError, DeviceTimeout) as exc:
+                    log.warning("camera %s: no frame to discard after the move: %s", view, exc)
+                    continue
+                dropped[str(view)] += 1
+        return dropped
+
     def acquire_frameset(
         self,
         index: int,
@@ -327,6 +366,7 @@ class Runner:
         deliver. An operator plan judges the frames before any is stored, and a frameset it drops (or that a camera
         fails) is skipped."""
         futures: list[Future] = []
+        settled, self._settled = self._settled, None  # only the first frameset after a move follows its settle
 
         def store(frame: Frame) -> None:
             futures.append(pool.submit(self._store_frame, writer, index, angle, frame, progress))
@@ -353,6 +393,8 @@ class Runner:
         extra = {"drops": sum(int(f.metadata.get("drops", 0)) for f in frames.values())} if kinds else {}
         if angle is not None and self._confirmed_deg is not None:
             extra["turntable_confirmed_deg"] = self._confirmed_deg  # where the table said it arrived
+        if settled is not None:
+            extra.update(settled)
         writer.set_frameset_info(
             index,
             angle,

@@ -177,7 +177,8 @@ class RigConfig(_Strict):
 
     def rig_info(self) -> dict[str, Any]:
         """The rig as a capture's manifest records it (`rig`): name, grid, config file, views, image size, turntable,
-        and how the cameras are synchronized."""
+        the settle after each table move (`settle_s`, and `discard_frames` per camera; the runner applies them), and
+        how the cameras are synchronized."""
         return {
             "name": self.rig.name,
             "backend": self.rig.backend,
@@ -188,6 +189,8 @@ class RigConfig(_Strict):
             "image_size": [self.cameras.width, self.cameras.height],
             "turntable_enabled": self.turntable.enabled,
             "move_timeout_s": self.turntable.move_timeout_s,
+            "settle_s": self.turntable.settle_s,
+            "discard_frames": self.cameras.discard_frames,
             "sync": "simulated synchronous trigger" if self.rig.backend == "sim" else "software trigger",
         }
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 
 import cv2
 import numpy as np
@@ -227,3 +228,51 @@ def test_an_operator_plan_keeps_only_the_framesets_its_judge_keeps(config, data_
     scene = json.loads((result.capture_dir / "ground_truth" / "scene.json").read_text())
     assert [f["settings"]["board"] for f in scene["framesets"].values()] == [1.0, 3.0]
     assert verify_capture(result.capture_dir) == []
+
+
+def test_a_sweep_settles_after_each_move_and_stores_the_frames_after_the_discarded_ones(data_root) -> None:
+    """turntable.settle_s and cameras.discard_frames: after every move the runner waits, triggers each camera twice
+    and drops those frames; the manifest records both, and the stored frames are the third exposure after each move
+    (sim sequence numbers 2, 5, 8), exposed after the settle (sim timestamps: the trigger time, no jitter)."""
+    config = small_config(rows=1, cols=2, sim={"timing": {"jitter_us": 0.0}})
+    config = config.with_updates(turntable={"settle_s": 0.2}, cameras={"discard_frames": 2})
+    settling: list[int] = []
+    store = CaptureStore(data_root)
+
+    def on_event(event) -> None:
+        if "settle_s" in event.data:
+            settling.append(time.monotonic_ns())
+
+    with build_sim_rig(config, "sphere") as devices:
+        runner = Runner(devices, store, on_event=on_event, rig_info=config.rig_info())
+        result = runner.run(sweep_plan(0, 90, 30), 12)
+    manifest = read_manifest(result.capture_dir)
+    assert manifest["complete"] and verify_capture(result.capture_dir) == []
+    assert manifest["rig"]["settle_s"] == 0.2 and manifest["rig"]["discard_frames"] == 2
+    assert len(settling) == 3
+    for k, frameset in enumerate(manifest["framesets"]):
+        assert 0.2 <= frameset["settled_s"] < 0.2 + 0.5  # measured; 0.5 s leaves room for a loaded machine
+        assert frameset["discarded"] == {"r0c0": 2, "r0c1": 2}
+        for entry in frameset["views"].values():
+            assert entry["sequence"] == 3 * k + 2
+            assert entry["timestamp_ns"] >= settling[k] + 200_000_000
+    store.close()
+    # without a settle configured the manifest has none, and each move's first exposure is stored
+    unsettled = small_config(rows=1, cols=2)
+    plain, _, _ = run(unsettled, data_root, sweep_plan(0, 60, 30), rig_info=unsettled.rig_info())
+    framesets = read_manifest(plain.capture_dir)["framesets"]
+    assert all("settled_s" not in f and "discarded" not in f for f in framesets)
+    assert [sorted({v["sequence"] for v in f["views"].values()}) for f in framesets] == [[0], [1]]
+
+
+def test_abort_during_the_settle_ends_the_capture_at_once(data_root) -> None:
+    config = small_config(rows=1, cols=2).with_updates(turntable={"settle_s": 30.0})
+    store = CaptureStore(data_root)
+    with build_sim_rig(config, "sphere") as devices:
+        runner = Runner(devices, store, rig_info=config.rig_info())
+        threading.Timer(0.3, runner.abort, args=("operator pressed stop",)).start()
+        started = time.monotonic()
+        with pytest.raises(CaptureAborted, match="operator pressed stop"):
+            runner.run(sweep_plan(0, 90, 30), 12)
+    assert time.monotonic() - started < 5.0  # not the 30 s settle
+    store.close()

@@ -132,13 +132,14 @@ def render_depth(lumigraph: Lumigraph) -> Lumigraph:
 # --- COLMAP import --------------------------------------------------------------------------------------------------
 def import_colmap(directory: str | Path, images_dir: str = "images") -> Lumigraph:
     """A lumigraph from a COLMAP text model: `cameras.txt`, `images.txt` (world-to-camera poses), the photos under
-    `images_dir`, and the proxy mesh `proxy.obj` (or `proxy.ply`) in the model's frame. Views are named by the image
-    file name without its extension ('/' in sub-folders becomes '_') and ordered by that name; no depth (see
-    `render_depth`).
+    `images_dir`, and the proxy mesh `proxy.obj` (or `proxy.ply`) in the model's frame; without one, a proxy is
+    built from `points3D.txt` or, when that has no points, by triangulating images.txt's observations
+    (`pipeline.point_proxy`, as for a lumigraph from photos). Views are named by the image file name without its
+    extension ('/' in sub-folders becomes '_') and ordered by that name; no depth (see `render_depth`).
 
     Camera models SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV and FULL_OPENCV convert exactly to
     OpenCV's (SIMPLE_RADIAL's k is k1). ConfigError naming the file and line for a malformed or unsupported line;
-    StorageError for a missing model file, photo or proxy.
+    StorageError for a missing model file or photo, or a model with no proxy and no points to build one from.
     """
     directory = Path(directory)
     cameras_txt, images_txt = directory / "cameras.txt", directory / "images.txt"
@@ -148,11 +149,13 @@ def import_colmap(directory: str | Path, images_dir: str = "images") -> Lumigrap
     camera_lines = _check_cameras_txt(cameras_txt)
     image_lines = _check_images_txt(images_txt, camera_lines)
     proxy_path = next((directory / n for n in _PROXY_NAMES if (directory / n).is_file()), None)
-    if proxy_path is None:
-        raise StorageError(
-            f"{directory} has no proxy mesh ({' or '.join(_PROXY_NAMES)}); add the proxy geometry in the model's frame"
-        )
     reconstruction = _read_reconstruction(directory)
+    if proxy_path is None and not len(reconstruction.points3D) and not _observes_points(reconstruction):
+        raise StorageError(
+            f"{directory} has no proxy mesh ({' or '.join(_PROXY_NAMES)}), no points in points3D.txt and no "
+            "observations of 3D points in images.txt (POINTS2D with a POINT3D_ID) to build one from; add the proxy "
+            "geometry in the model's frame, or export the model with its points3D.txt"
+        )
 
     entries = []
     for image in reconstruction.images.values():
@@ -172,7 +175,66 @@ def import_colmap(directory: str | Path, images_dir: str = "images") -> Lumigrap
         _fit_to_photo(camera, image, f"{photo} ({where})")
         for (_, camera, photo, where), image in zip(entries, images, strict=True)
     ]
-    return Lumigraph(_read_mesh(proxy_path), names, cameras, images)
+    if proxy_path is not None:
+        return Lumigraph(_read_mesh(proxy_path), names, cameras, images)
+    by_image = {_view_name(image.name): image for image in reconstruction.images.values()}
+    model_cameras = [entry[1] for entry in entries]
+    proxy = _proxy_from_model(directory, reconstruction, [by_image[name] for name in names], model_cameras, images)
+    return Lumigraph(proxy, names, cameras, images)
+
+
+def _proxy_from_model(
+    directory: Path,
+    reconstruction: pycolmap.Reconstruction,
+    colmap_images: Sequence[pycolmap.Image],
+    cameras: Sequence[CameraModel],
+    photos: Sequence[np.ndarray],
+) -> TriangleMesh:
+    """The proxy of a model that has none, built as a lumigraph from photos builds it (`pipeline.point_proxy`): from
+    points3D.txt's points when there are any, else from images.txt's observations (POINTS2D with a POINT3D_ID)
+    triangulated with the model's cameras (at the model's image size); `import_colmap` refused a model with neither.
+    ConfigError when too few points are left for a mesh."""
+    from pipeline.point_proxy import proxy_from_points, triangulate_tracks
+
+    where = f"{directory} (no {' or '.join(_PROXY_NAMES)}: building one from the model's points)"
+    index_of = {image.image_id: index for index, image in enumerate(colmap_images)}
+    if len(reconstruction.points3D):
+        points, colours, viewpoints = [], [], []
+        for point in reconstruction.points3D.values():
+            observers = [
+                cameras[index_of[e.image_id]].center_rig for e in point.track.elements if e.image_id in index_of
+            ]
+            if observers:
+                points.append(np.asarray(point.xyz, np.float64))
+                colours.append(np.asarray(point.color, np.uint8)[::-1])  # RGB -> BGR
+                viewpoints.append(np.mean(observers, axis=0))
+        mesh, _ = proxy_from_points(np.array(points), np.array(colours), np.array(viewpoints), where=where)
+        return mesh
+    track_ids, views, pixels = [], [], []
+    for index, image in enumerate(colmap_images):
+        for point in image.points2D:
+            if point.has_point3D():
+                track_ids.append(point.point3D_id)
+                views.append(index)
+                pixels.append(np.asarray(point.xy, np.float64) - PIXEL_CENTRE_SHIFT_PX)
+    ids, points, viewpoints, _ = triangulate_tracks(cameras, np.array(track_ids), np.array(views), np.array(pixels))
+    first = {}
+    for track_id, view, pixel in zip(track_ids, views, pixels, strict=True):
+        first.setdefault(track_id, (view, pixel))
+    colours = np.zeros((len(ids), 3), np.uint8)
+    for row, track_id in enumerate(ids):
+        view, pixel = first[int(track_id)]
+        photo, camera = photos[view], cameras[view]
+        x, y = (pixel + PIXEL_CENTRE_SHIFT_PX) * (photo.shape[1] / camera.width) - PIXEL_CENTRE_SHIFT_PX
+        colours[row] = photo[
+            int(np.clip(round(y), 0, photo.shape[0] - 1)), int(np.clip(round(x), 0, photo.shape[1] - 1))
+        ]
+    mesh, _ = proxy_from_points(points, colours, viewpoints, where=where)
+    return mesh
+
+
+def _observes_points(reconstruction: pycolmap.Reconstruction) -> bool:
+    return any(point.has_point3D() for image in reconstruction.images.values() for point in image.points2D)
 
 
 def _data_lines(path: Path) -> list[tuple[int, str]]:

@@ -15,7 +15,7 @@ from __future__ import annotations
 import logging
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 
 from pipeline.lumigraph import _camera_from_colmap
-from pipeline.reconstruct import reconstruct
+from pipeline.point_proxy import POINT_PROXY_SETTINGS, proxy_from_points
 from pipeline.reconstruct_settings import ReconstructSettings
 from rig.errors import ConfigError
 from rig.geometry.camera import CameraModel
@@ -38,27 +38,15 @@ class SfMSettings:
     """peak_threshold: SIFT's contrast threshold (COLMAP's default 0.0067; lower finds more features on weak
     texture). max_image_size: images are downscaled to this longest side for features. min_registered: fewest
     registered views accepted. threads: CPU threads (1 on this shared 2-core VM: see ReconstructSettings). seed: the
-    mapper's random seed. proxy: the reconstruction settings for the sparse points' proxy: no merging (the points
-    are sparse), depth 7, and low-density faces trimmed, since an SfM scene is open (a table top around the
-    object) and Poisson would otherwise close it into a blob; on the real cube this took the Chamfer distance to the
-    shipped proxy from 7.6 % to 2.8 % of its diagonal."""
+    mapper's random seed. proxy: the reconstruction settings for the sparse points' proxy
+    (`pipeline.point_proxy.POINT_PROXY_SETTINGS`: no merging, depth 7, low-density faces trimmed)."""
 
     peak_threshold: float = 0.0067
     max_image_size: int = 1600
     min_registered: int = 3
     threads: int = 1
     seed: int = 0
-    proxy: ReconstructSettings = field(
-        default_factory=lambda: ReconstructSettings(
-            poisson_depth=7,
-            voxel_size=0.0,
-            outlier_neighbours=8,
-            smooth_iterations=0,
-            normal_neighbours=10,
-            trim="faces",
-            trim_density_drop=1.0,
-        )
-    )
+    proxy: ReconstructSettings = field(default_factory=lambda: POINT_PROXY_SETTINGS)
 
 
 @dataclass(eq=False)
@@ -82,14 +70,16 @@ def structure_from_motion(
     masks: Sequence[np.ndarray | None] | None = None,
     groups: Sequence[str] | None = None,
     settings: SfMSettings | None = None,
+    progress: Callable[[str, int, int], None] | None = None,
 ) -> SfMResult:
     """Cameras and sparse points from photos alone.
 
     images: (H, W, 3) uint8 BGR per view; names: unique view names; masks: optional (H, W) bool per view (features
     only where True: keep them on the turning object, off the still backdrop); groups: optional per view the physical
     camera it was taken with (views of one group share intrinsics, e.g. the camera id of a turntable sweep; None: one
-    camera per view). ConfigError when fewer than `settings.min_registered` views register (the message says how
-    many did and what to try).
+    camera per view). progress(phase, done, total) hears "features" (0 and 1 of 1), "matching" (same) and
+    "mapping" (each registered view of `len(images)`). ConfigError when fewer than `settings.min_registered` views
+    register (the message names the views that did not and says what to try).
     """
     import pycolmap
 
@@ -99,7 +89,7 @@ def structure_from_motion(
         raise ConfigError(f"structure from motion: {len(images)} images need as many unique names, got {names}")
     level, pycolmap.logging.minloglevel = pycolmap.logging.minloglevel, max(pycolmap.logging.minloglevel, 1)
     try:
-        run, relative = _run_colmap(images, names, masks, groups, settings)
+        run, relative = _run_colmap(images, names, masks, groups, settings, progress or _silent)
     finally:
         pycolmap.logging.minloglevel = level  # COLMAP logs every image and pair at INFO: warnings and errors only
     timings = {key: round(value, 3) for key, value in run["timings"].items()}
@@ -114,10 +104,12 @@ def structure_from_motion(
     result = _convert(model, by_file)
     result.info.update(views=len(names), registered=len(result.names), models=len(models), **timings)
     if len(result.names) < settings.min_registered:
+        missing = [name for name in names if name not in set(result.names)]
         raise ConfigError(
             f"structure from motion registered only {len(result.names)} of {len(names)} views "
-            f"({', '.join(result.names) or 'none'}); at least {settings.min_registered} are needed: lower "
-            "SfMSettings.peak_threshold, give masks of the object, or calibrate the rig instead"
+            f"({', '.join(result.names) or 'none'}); not registered: {', '.join(missing)}; at least "
+            f"{settings.min_registered} are needed: lower SfMSettings.peak_threshold, give masks of the object, or "
+            "calibrate the rig instead"
         )
     log.info("SfM registered %d of %d views, %d points", len(result.names), len(names), len(result.points))
     return result
@@ -127,7 +119,7 @@ def sparse_proxy(result: SfMResult, settings: SfMSettings | None = None) -> tupl
     """A proxy mesh through the sparse points (screened Poisson with normals oriented towards the observing
     cameras), in the model's frame."""
     settings = settings or SfMSettings()
-    return reconstruct(result.points, result.colours, settings.proxy, viewpoints=result.viewpoints)
+    return proxy_from_points(result.points, result.colours, result.viewpoints, settings.proxy, "structure from motion")
 
 
 def register(source_centres: np.ndarray, target_centres: np.ndarray) -> tuple[float, Transform, float]:
@@ -156,6 +148,7 @@ def _run_colmap(
     masks: Sequence[np.ndarray | None] | None,
     groups: Sequence[str] | None,
     settings: SfMSettings,
+    progress: Callable[[str, int, int], None],
 ) -> tuple[dict, dict[str, str]]:
     """Features, exhaustive matching and incremental mapping in a scratch folder: ({"models": {id: Reconstruction},
     "timings": {...}}, view name -> image path relative to the image folder)."""
@@ -174,6 +167,7 @@ def _run_colmap(
         extraction.max_image_size = settings.max_image_size
         extraction.sift.peak_threshold = settings.peak_threshold
         database = root / "database.db"
+        progress("features", 0, 1)
         mode = pycolmap.CameraMode.PER_FOLDER if groups is not None else pycolmap.CameraMode.PER_IMAGE
         pycolmap.extract_features(
             database,
@@ -185,14 +179,34 @@ def _run_colmap(
             device=pycolmap.Device.cpu,
         )
         features_s = time.perf_counter() - started
+        progress("features", 1, 1)
+        progress("matching", 0, 1)
         matching = pycolmap.FeatureMatchingOptions()
         matching.num_threads = settings.threads
         pycolmap.match_exhaustive(database, matching_options=matching, device=pycolmap.Device.cpu)
         matching_s = time.perf_counter() - started - features_s
+        progress("matching", 1, 1)
         mapping = pycolmap.IncrementalPipelineOptions()
         mapping.num_threads = settings.threads
         mapping.random_seed = settings.seed
-        models = pycolmap.incremental_mapping(database, root / "images", root / "sparse", mapping)
+        registered = [0]
+
+        def count(views: int) -> Callable[[], None]:
+            def registered_views() -> None:
+                registered[0] += views
+                progress("mapping", min(registered[0], len(names)), len(names))
+
+            return registered_views
+
+        progress("mapping", 0, len(names))
+        models = pycolmap.incremental_mapping(
+            database,
+            root / "images",
+            root / "sparse",
+            mapping,
+            initial_image_pair_callback=count(2),  # the initial pair registers two views
+            next_image_callback=count(1),
+        )
         mapping_s = time.perf_counter() - started - features_s - matching_s
     timings = {"features_s": features_s, "matching_s": matching_s, "mapping_s": mapping_s}
     return {"models": models, "timings": timings}, relative
@@ -249,3 +263,7 @@ def _convert(model: object, by_file: dict[str, str]) -> SfMResult:
         np.asarray(viewpoints, np.float64).reshape(-1, 3),
         {"points": len(points), "mean_reprojection_error_px": float(model.compute_mean_reprojection_error())},  # type: ignore[attr-defined]
     )
+
+
+def _silent(phase: str, done: int, total: int) -> None:
+    pass

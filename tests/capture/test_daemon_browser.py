@@ -81,3 +81,87 @@ def test_contact_sheet_fills_and_updates_during_a_capture_and_the_estop_button_w
         assert "E-STOP" in page.inner_text("#message")
         page.click("#estop-clear")
         page.wait_for_selector("#state[data-state='idle']", timeout=5_000)
+
+
+def _queue_capture(page, kind: str, subject: int | None = None) -> None:
+    page.select_option("#kind", kind)
+    if subject is not None:
+        page.fill("#subject", str(subject))
+    page.click("#submit")
+    page.wait_for_selector("#message:has-text('queued job')", timeout=5_000)
+    page.evaluate("document.getElementById('message').textContent = ''")
+
+
+def _wait_result(page, area: str, timeout_ms: int) -> str:
+    """The id of the newest result of `area` linked from the recent jobs (a failed job fails the test at once)."""
+    page.wait_for_function(
+        f"document.querySelector(\"#recent a[data-result^='{area}/']\") || document.querySelector('#recent td.error')",
+        timeout=timeout_ms,
+    )
+    errors = page.locator("#recent td.error").all_inner_texts()
+    assert not errors, errors
+    return page.get_attribute(f"#recent a[data-result^='{area}/']", "data-result").split("/", 1)[1]
+
+
+def test_the_whole_workflow_through_the_page(page, tmp_path: Path) -> None:
+    """Capture subjects, build a model, match a photo and view the result (48 views on the full rig; 6 here) with
+    the page alone; the capture page shows every view and the verification; after a restart the contact sheet
+    shows the newest capture."""
+    (tmp_path / "rig.toml").write_text(rig_toml(rows=2, cols=3, width=64, height=48))
+    data = tmp_path / "data"
+    with DaemonProcess(data, tmp_path / "rig.toml") as daemon:
+        page.goto(f"{daemon.url}/#token={daemon.token}")
+        page.wait_for_selector("#state[data-state='idle']")
+        _queue_capture(page, "background")
+        for subject in (1, 2, 3, 4):
+            _queue_capture(page, "capture", subject)
+        page.select_option("#proc-kind", "model")
+        page.fill("#model-subjects", "1-3")
+        page.select_option("#model-size", "64x48")
+        page.select_option("#model-masks", "segment")
+        page.click("#proc-submit")  # queued behind the captures: it starts once they have ended
+        model_id = _wait_result(page, "models", 240_000)
+        # the photo to match: subject 4 (not in the model) as camera r0c1 saw it, a file on the operator's machine
+        client = daemon.client()
+        fourth = client.request("GET", "/api/captures?subject=4")["captures"][0]
+        photo = tmp_path / "photo.png"
+        photo.write_bytes((data / fourth["path"] / "frames" / "000" / "r0c1.png").read_bytes())
+        page.select_option("#proc-kind", "match")
+        page.wait_for_selector(f"#match-model option[value='{model_id}']", state="attached", timeout=10_000)
+        page.select_option("#match-model", model_id)
+        page.set_input_files("#match-photo", str(photo))
+        page.click("#proc-submit")
+        match_id = _wait_result(page, "matches", 120_000)
+        page.click(f"#recent a[data-result='matches/{match_id}']")
+        page.wait_for_function(
+            "document.querySelectorAll('#match-views img').length === 6 && "
+            "[...document.querySelectorAll('#match-views img')].every(i => i.complete && i.naturalWidth === 64)",
+            timeout=15_000,
+        )
+        pose = page.inner_text("#match-pose")
+        match = client.request("GET", f"/api/results/matches/{match_id}")["document"]
+        assert match["pose"]["view"] in pose and "pose view" in pose
+        page.screenshot(path=str(tmp_path / "match.png"), full_page=True)
+        # the capture page: every view, the manifest summary, verified
+        page.click(f"#captures a[data-capture='{fourth['capture_id']}']")
+        page.wait_for_selector("#capture-verify[data-state='intact']", timeout=15_000)
+        page.wait_for_function(
+            "[...document.querySelectorAll('#capture-views img')].filter(i => i.complete && i.naturalWidth).length"
+            " === 6",
+            timeout=15_000,
+        )
+        assert "subject" in page.inner_text("#capture-summary") and "4" in page.inner_text("#capture-summary")
+        page.screenshot(path=str(tmp_path / "capture.png"), full_page=True)
+        # the model's page: its subjects and convergence log
+        page.click("#browse button[data-area='models']")
+        page.click(f"#browse-list a[data-result='models/{model_id}']")
+        page.wait_for_selector("#model-convergence")
+        assert "1, 2, 3" in page.inner_text("#viewer-body")
+    with DaemonProcess(data, tmp_path / "rig.toml") as restarted:  # the sheet shows the newest capture again
+        page.goto(f"{restarted.url}/#token={restarted.token}")
+        page.wait_for_selector("#state[data-state='idle']")
+        page.wait_for_function(
+            "[...document.querySelectorAll('#sheet img')].filter(i => i.complete && i.naturalWidth > 0).length === 6",
+            timeout=15_000,
+        )
+        page.screenshot(path=str(tmp_path / "restarted.png"), full_page=True)

@@ -9,6 +9,7 @@ const TOKEN_KEY = "rig-daemon-token";
 const $ = (id) => document.getElementById(id);
 let token = localStorage.getItem(TOKEN_KEY) || "";
 let gridKey = "";
+let daemonStarted = null; // a restarted daemon (another start time) gets its contact sheet fetched again
 let refreshTimer = null;
 const pendingThumbs = new Map(); // view -> version, drawn on the next animation frame
 let thumbFrame = null;
@@ -85,12 +86,18 @@ function describe(job) {
   if (job.kind === "capture") return `light field, subject ${r.subject}`;
   if (job.kind === "sweep") return `sweep ${r.start_deg}:${r.stop_deg}:${r.step_deg}, subject ${r.subject}`;
   if (job.kind === "calibration") return `calibration, ${r.poses} poses`;
+  if (job.kind === "solve") return `calibration solve, ${(r.captures || []).length} capture(s)`;
+  if (job.kind === "model") return `model build, subjects ${r.subjects} at ${r.size}`;
+  if (job.kind === "match") return `match to ${r.model}`;
+  if (job.kind === "morph") return `morph, ${r.stages} stages`;
+  if (job.kind === "lumigraph") return `lumigraph of ${r.capture}`;
   return "background plates";
 }
 
 function percent(job) {
   const p = job.progress || {};
-  return p.frames_total ? `${p.frames_done}/${p.frames_total}` : "";
+  if (p.frames_total) return `${p.frames_done}/${p.frames_total}`;
+  return p.total ? `${p.phase} ${p.done}/${p.total}` : "";
 }
 
 // --- the contact sheet -------------------------------------------------------------------------------------------
@@ -145,6 +152,11 @@ function drawThumbs() {
 
 // --- state, queue, captures --------------------------------------------------------------------------------------
 function showStatus(status) {
+  const started = status.daemon && status.daemon.started;
+  if (started && started !== daemonStarted) {
+    daemonStarted = started;
+    gridKey = ""; // a new daemon: its thumbnails (the newest capture on disk) are fetched again
+  }
   const badge = $("state");
   badge.textContent = status.state;
   badge.dataset.state = status.state;
@@ -164,6 +176,7 @@ function showStatus(status) {
   }));
   buildSheet(rig);
   showRunning(status.job);
+  showProcessing(status.processing);
   $("estop-clear").disabled = !status.estop;
   $("resume").disabled = !status.paused || !!status.estop;
   $("pause").disabled = status.paused;
@@ -177,6 +190,22 @@ function showRunning(job) {
   }
   $("running").textContent = `job ${job.id}: ${describe(job)}`;
   showProgress(job.progress || {});
+}
+
+function showProcessing(job) {
+  if (!job) {
+    $("processing").textContent = "none";
+    $("processing-progress").value = 0;
+    $("processing-text").textContent = "";
+    return;
+  }
+  $("processing").textContent = `job ${job.id}: ${describe(job)}`;
+  showProcessingProgress(job.progress || {});
+}
+
+function showProcessingProgress(p) {
+  $("processing-progress").value = p.fraction || 0;
+  $("processing-text").textContent = text(p.message);
 }
 
 function showProgress(p) {
@@ -211,15 +240,13 @@ function showRecent(jobs) {
   const body = $("recent").querySelector("tbody");
   body.replaceChildren(...jobs.map((job) => {
     const row = document.createElement("tr");
+    row.dataset.job = job.id;
     cell(row, job.id); cell(row, describe(job)); cell(row, job.state);
+    const browse = job.result && job.result.browse;
     if (job.error) cell(row, job.error, "error");
-    else if (job.capture_id) {
-      const link = document.createElement("a");
-      link.href = `/api/captures/${job.capture_id}`;
-      link.dataset.view = "json";
-      link.textContent = job.capture_id;
-      cell(row, link);
-    } else cell(row, "");
+    else if (browse) cell(row, resultLink(browse.area, browse.id, browse.id));
+    else if (job.capture_id) cell(row, captureLink(job.capture_id));
+    else cell(row, "");
     return row;
   }));
 }
@@ -248,23 +275,18 @@ function viewer(event) {
 }
 
 function showCaptures(captures) {
+  latestCaptures = captures;
   $("captures").replaceChildren(...captures.map((c) => {
     const item = document.createElement("li");
-    const link = document.createElement("a");
-    link.href = `/api/captures/${c.capture_id}`;
-    link.dataset.view = "json";
-    link.textContent = c.capture_id;
     const who = c.subject !== null ? `subject ${c.subject}` : c.kind;
-    item.append(link, ` ${who}, ${c.kind}, ${c.status}, ${c.framesets} frameset(s) `);
-    if (c.views > 0) {
-      const first = document.createElement("a");
-      first.href = `/api/captures/${c.capture_id}/frames/0/r0c0`;
-      first.dataset.view = "image";
-      first.textContent = "r0c0";
-      item.append(first);
-    }
+    const json = document.createElement("a");
+    json.href = `/api/captures/${c.capture_id}`;
+    json.dataset.view = "json";
+    json.textContent = "manifest";
+    item.append(captureLink(c.capture_id), ` ${who}, ${c.kind}, ${c.status}, ${c.framesets} frameset(s) `, json);
     return item;
   }));
+  fillCaptureChoices(captures);
 }
 
 async function refresh() {
@@ -273,12 +295,14 @@ async function refresh() {
     const status = await getJSON("/api/status");
     showStatus(status);
     if (!token) return;
-    const [queued, recent, captures] = await Promise.all([
+    const [queued, recent, captures, models] = await Promise.all([
       getJSON("/api/jobs?state=queued&limit=100"),
       getJSON("/api/jobs?newest_first=true&limit=15"),
-      getJSON("/api/captures?limit=10"),
+      getJSON("/api/captures?limit=100"),
+      getJSON("/api/results/models?limit=50"),
     ]);
-    showQueue([...(status.job ? [status.job] : []), ...queued.jobs]);
+    fillModelChoices(models.results);
+    showQueue([...(status.job ? [status.job] : []), ...(status.processing ? [status.processing] : []), ...queued.jobs]);
     showRecent(recent.jobs.filter((j) => j.state !== "queued" && j.state !== "running"));
     showCaptures(captures.captures);
   } catch (error) {
@@ -295,7 +319,7 @@ function scheduleRefresh() {
 // format: "field: value" lines, an empty line ends an event); it reconnects after a second with ?since= the last id.
 const handlers = {
   thumbnail: (data) => queueThumb(data.view, data.version),
-  progress: (data) => showProgress(data),
+  progress: (data) => (data.phase !== undefined ? showProcessingProgress(data) : showProgress(data)),
   job: () => scheduleRefresh(),
   status: () => scheduleRefresh(),
 };
@@ -350,6 +374,310 @@ async function listen() {
   }
 }
 
+// --- processing jobs -----------------------------------------------------------------------------------------------
+let latestCaptures = [];
+
+function option(value, label) {
+  const item = document.createElement("option");
+  item.value = value;
+  item.textContent = label;
+  return item;
+}
+
+function keepChoices(select, options) {
+  const chosen = [...select.selectedOptions].map((o) => o.value);
+  select.replaceChildren(...options);
+  for (const item of select.options) item.selected = chosen.includes(item.value);
+  if (!select.multiple && !chosen.some((v) => [...select.options].some((o) => o.value === v)) && select.options.length) {
+    select.options[0].selected = true;
+  }
+}
+
+function captureLabel(c) {
+  return `${c.capture_id} (${c.subject !== null ? `subject ${c.subject}` : c.kind}, ${c.framesets} frameset(s))`;
+}
+
+function fillCaptureChoices(captures) {
+  const complete = captures.filter((c) => c.complete);
+  const sweeps = complete.filter((c) => c.kind !== "calibration" && c.kind !== "background");
+  keepChoices($("solve-captures"), complete.filter((c) => c.kind === "calibration").map((c) => option(c.capture_id, captureLabel(c))));
+  for (const id of ["morph-source", "morph-target", "lumigraph-capture"]) {
+    keepChoices($(id), sweeps.map((c) => option(c.capture_id, captureLabel(c))));
+  }
+}
+
+function fillModelChoices(models) {
+  keepChoices($("match-model"), models.map((m) => {
+    const info = m.document || {};
+    const subjects = (info.subjects || []).map((s) => (typeof s === "object" ? s.subject : s)).join(",");
+    return option(m.id, `${m.id}${subjects ? ` (subjects ${subjects})` : ""}`);
+  }));
+}
+
+function processingKindChanged() {
+  const kind = $("proc-kind").value;
+  for (const fields of document.querySelectorAll("#proc-form [data-for]")) fields.hidden = fields.dataset.for !== kind;
+}
+
+function readAsBase64(file) {
+  return new Promise((resolve, reject) => {
+    const reader = new FileReader();
+    reader.onload = () => resolve(String(reader.result).replace(/^data:[^,]*,/, ""));
+    reader.onerror = () => reject(new Error(`cannot read ${file.name}`));
+    reader.readAsDataURL(file);
+  });
+}
+
+async function submitProcessing() {
+  const kind = $("proc-kind").value;
+  const request = { kind };
+  if (kind === "model") {
+    Object.assign(request, { subjects: $("model-subjects").value.trim(), size: $("model-size").value, masks: $("model-masks").value });
+  } else if (kind === "match") {
+    const file = $("match-photo").files[0];
+    if (!file) throw new Error("choose a photo to match first");
+    if (!$("match-model").value) throw new Error("no model to match to: build one first");
+    const upload = await post("/api/uploads", { image_base64: await readAsBase64(file) });
+    Object.assign(request, { model: $("match-model").value, upload: upload.upload_id, view: $("match-view").value.trim() || "auto" });
+  } else if (kind === "solve") {
+    request.captures = [...$("solve-captures").selectedOptions].map((o) => o.value);
+    if (!request.captures.length) throw new Error("choose the calibration capture(s) to solve");
+  } else if (kind === "morph") {
+    Object.assign(request, { source: $("morph-source").value, target: $("morph-target").value, stages: Number($("morph-stages").value), video: $("morph-video").checked });
+  } else if (kind === "lumigraph") {
+    request.capture = $("lumigraph-capture").value;
+  }
+  return post("/api/jobs", request);
+}
+
+// --- browsing: captures and results ------------------------------------------------------------------------------
+function captureLink(captureId) {
+  const link = document.createElement("a");
+  link.href = "#";
+  link.dataset.capture = captureId;
+  link.textContent = captureId;
+  return link;
+}
+
+function resultLink(area, id, label) {
+  const link = document.createElement("a");
+  link.href = "#";
+  link.dataset.result = `${area}/${id}`;
+  link.textContent = label;
+  return link;
+}
+
+function element(tag, content, className) {
+  const node = document.createElement(tag);
+  if (content instanceof Node) node.append(content); else if (content !== undefined) node.textContent = text(content);
+  if (className) node.className = className;
+  return node;
+}
+
+function facts(entries) {
+  const list = document.createElement("dl");
+  for (const [key, value] of entries) {
+    if (value === undefined) continue;
+    list.append(element("dt", key), element("dd", typeof value === "object" && value !== null ? JSON.stringify(value) : value));
+  }
+  return list;
+}
+
+function openViewer(title, ...children) {
+  $("viewer-title").textContent = title;
+  $("viewer-body").replaceChildren(...children);
+  $("viewer").hidden = false;
+  $("viewer").scrollIntoView({ block: "start" });
+}
+
+const viewOrder = (a, b) => {
+  const [, ra, ca] = a.match(/^r(\d+)c(\d+)/).map(Number);
+  const [, rb, cb] = b.match(/^r(\d+)c(\d+)/).map(Number);
+  return ra - rb || ca - cb;
+};
+
+// A grid of images at the cameras' places (views r<row>c<col>), each fetched with the token as a blob.
+function viewGrid(id, views, urlOf) {
+  const sorted = [...views].filter((v) => /^r\d+c\d+$/.test(v)).sort(viewOrder);
+  const cols = 1 + Math.max(0, ...sorted.map((v) => Number(v.match(/c(\d+)$/)[1])));
+  const grid = element("div", undefined, "views");
+  grid.id = id;
+  grid.style.gridTemplateColumns = `repeat(${cols}, 1fr)`;
+  for (const view of sorted) {
+    const figure = document.createElement("figure");
+    const img = document.createElement("img");
+    img.alt = view;
+    img.dataset.view = view;
+    figure.append(img, element("figcaption", view));
+    grid.append(figure);
+    authFetch(urlOf(view)).then((r) => r.blob()).then((blob) => { img.src = URL.createObjectURL(blob); }).catch(() => {});
+  }
+  return grid;
+}
+
+async function showCapture(captureId) {
+  const answer = await getJSON(`/api/captures/${captureId}`);
+  const m = answer.manifest;
+  const framesets = (m.framesets || []).filter((f) => f && typeof f === "object");
+  const summary = facts([
+    ["capture", m.capture_id], ["subject", m.subject], ["kind", m.kind], ["status", m.status],
+    ["complete", m.complete ? "yes" : "no"], ["created", m.created], ["backend", m.backend],
+    ["calibration", m.calibration_id || "none"], ["framesets", framesets.length],
+    ["scene", m.sim ? m.sim.scene : undefined],
+  ]);
+  summary.id = "capture-summary";
+  const verify = element("div", "verifying…", "verify");
+  verify.id = "capture-verify";
+  getJSON(`/api/captures/${captureId}/verify`).then((v) => {
+    verify.textContent = v.intact ? "verified: every file matches its sha256" : `NOT intact: ${v.problems.length} problem(s)`;
+    verify.dataset.state = v.intact ? "intact" : "damaged";
+    if (!v.intact) verify.append(element("pre", v.problems.join("\n")));
+  }).catch((e) => { verify.textContent = `cannot verify: ${e.message}`; verify.dataset.state = "error"; });
+  const select = document.createElement("select");
+  select.id = "frameset-select";
+  framesets.forEach((f, i) => select.append(option(String(i), `frameset ${f.index}` + (f.turntable_deg !== null && f.turntable_deg !== undefined ? ` at ${Number(f.turntable_deg).toFixed(1)}°` : ""))));
+  const holder = element("div");
+  const draw = () => {
+    const f = framesets[Number(select.value)];
+    if (!f) { holder.replaceChildren(element("p", "no frameset stored")); return; }
+    holder.replaceChildren(viewGrid("capture-views", Object.keys(f.views || {}), (v) => `/api/captures/${captureId}/frames/${f.index}/${v}`));
+  };
+  select.addEventListener("change", draw);
+  draw();
+  const label = element("label", "Frameset ");
+  label.append(select);
+  openViewer(`capture ${captureId}`, summary, verify, label, holder);
+}
+
+async function browse(area) {
+  const list = $("browse-list");
+  if (area === "captures") {
+    const answer = await getJSON("/api/captures?limit=100");
+    list.replaceChildren(...answer.captures.map((c) => element("li", captureLink(c.capture_id))));
+    list.querySelectorAll("li").forEach((li, i) => li.append(` ${captureLabel(answer.captures[i]).replace(/^\S+ /, "")}`));
+    return;
+  }
+  const answer = await getJSON(`/api/results/${area}?limit=100`);
+  list.replaceChildren(...answer.results.map((r) => element("li", resultLink(area, r.id, `${singular(area)} ${r.id}`))));
+  if (!answer.results.length) list.replaceChildren(element("li", `no ${area} yet`));
+}
+
+function singular(area) {
+  return area === "matches" ? "match" : area.slice(0, -1);
+}
+
+function fileUrl(area, id, name) {
+  return `/api/results/${area}/${id}/files/${name}`;
+}
+
+async function dataUrl(path) {
+  const blob = await (await authFetch(path)).blob();
+  return new Promise((resolve) => { const r = new FileReader(); r.onload = () => resolve(r.result); r.readAsDataURL(blob); });
+}
+
+async function showResult(area, id) {
+  const answer = await getJSON(`/api/results/${area}/${id}`);
+  const doc = answer.document || {};
+  const files = answer.files;
+  const parts = [];
+  if (area === "calibrations") {
+    parts.push(facts([["calibration", id], ["RMS", doc.rms_px !== undefined ? `${Number(doc.rms_px).toFixed(3)} px` : undefined],
+      ["cameras", Object.keys(doc.cameras || {}).length], ["created", doc.created], ["warnings", (doc.warnings || []).join("; ") || "none"]]));
+    const figures = element("div", undefined, "figures");
+    for (const name of files.filter((f) => f.endsWith(".png"))) {
+      const img = document.createElement("img");
+      img.alt = name;
+      dataUrl(fileUrl(area, id, name)).then((u) => { img.src = u; }).catch(() => {});
+      figures.append(element("figure", img), element("figcaption", name));
+    }
+    if (files.includes("report.html")) {
+      const frame = document.createElement("iframe");
+      frame.id = "calibration-report";
+      frame.title = "calibration report";
+      frame.setAttribute("sandbox", "");
+      (async () => {
+        const html = await (await authFetch(fileUrl(area, id, "report.html"))).text();
+        const page = new DOMParser().parseFromString(html, "text/html");
+        for (const img of page.querySelectorAll("img[src]")) {
+          const src = img.getAttribute("src");
+          if (files.includes(src)) img.setAttribute("src", await dataUrl(fileUrl(area, id, src)));
+        }
+        frame.srcdoc = "<!doctype html>" + page.documentElement.outerHTML;
+      })().catch(() => {});
+      parts.push(element("h3", "Report"), frame);
+    }
+    parts.push(element("h3", "Per-camera figures"), figures);
+  } else if (area === "models") {
+    const boot = doc.bootstrap || {};
+    parts.push(facts([["model", id], ["subjects", (doc.subjects || []).map((s) => (typeof s === "object" ? s.subject : s)).join(", ")],
+      ["views", (doc.views || []).length], ["size", (doc.size || []).join("×")], ["flow", doc.flow || doc.method],
+      ["created", doc.created], ["all converged", boot.all_converged], ["iterations (max)", boot.max_iterations_used]]));
+    const log = element("pre", JSON.stringify(boot, null, 1));
+    log.id = "model-convergence";
+    parts.push(element("h3", "Bootstrap convergence"), log);
+  } else if (area === "matches") {
+    const pose = doc.pose || {};
+    const summary = facts([["match", id], ["pose view", pose.view], ["row, col", pose.row !== undefined ? `${pose.row}, ${pose.col}` : undefined],
+      ["pose method", pose.method], ["confidence", doc.low_confidence ? `LOW: ${(doc.reasons || []).join("; ")}` : "ok"],
+      ["solver", doc.solver], ["model", doc.model]]);
+    summary.id = "match-pose";
+    const views = files.filter((f) => /^views\/r\d+c\d+\.png$/.test(f)).map((f) => f.slice(6, -4));
+    parts.push(summary, element("h3", `${views.length} inferred views`), viewGrid("match-views", views, (v) => fileUrl(area, id, `views/${v}.png`)));
+  } else if (area === "morphs") {
+    const stages = [...new Set(files.map((f) => f.match(/^stages\/(\d+)\//)).filter(Boolean).map((m) => m[1]))].sort();
+    parts.push(facts([["morph", id], ["stages", stages.length], ["views", (doc.views || []).length],
+      ["pairs", doc.correspondences ? doc.correspondences.pairs : undefined]]));
+    if (files.includes("morph.mp4")) {
+      const video = document.createElement("video");
+      video.id = "morph-video-player";
+      video.controls = true;
+      video.loop = true;
+      const download = element("a", "download morph.mp4");
+      download.id = "morph-video-link";
+      authFetch(fileUrl(area, id, "morph.mp4")).then((r) => r.blob()).then((blob) => {
+        video.src = URL.createObjectURL(blob);
+        download.href = video.src;
+        download.download = `${id}.mp4`;
+      }).catch(() => {});
+      parts.push(element("h3", "Video"), video, element("p", download));
+    }
+    const select = document.createElement("select");
+    select.id = "stage-select";
+    stages.forEach((k) => select.append(option(k, `stage ${k}`)));
+    const holder = element("div");
+    const draw = () => {
+      const k = select.value;
+      const views = files.filter((f) => f.startsWith(`stages/${k}/views/`) && f.endsWith(".png")).map((f) => f.split("/").pop().slice(0, -4));
+      holder.replaceChildren(viewGrid("stage-views", views.filter((v) => /^r\d+c\d+/.test(v)).slice(0, 96), (v) => fileUrl(area, id, `stages/${k}/views/${v}.png`)));
+    };
+    select.addEventListener("change", draw);
+    if (stages.length) draw();
+    parts.push(element("h3", "Stages"), select, holder);
+  } else {
+    const views = files.filter((f) => /^views\/[^/]+\.png$/.test(f)).map((f) => f.slice(6, -4));
+    parts.push(facts([["lumigraph", id], ["views", views.length]]));
+    const strip = element("div", undefined, "strip");
+    for (const view of views.slice(0, 96)) {
+      const img = document.createElement("img");
+      img.alt = view;
+      img.title = view;
+      authFetch(fileUrl(area, id, `views/${view}.png`)).then((r) => r.blob()).then((b) => { img.src = URL.createObjectURL(b); }).catch(() => {});
+      strip.append(img);
+    }
+    parts.push(strip);
+  }
+  openViewer(`${singular(area)} ${id}`, ...parts);
+}
+
+document.addEventListener("click", (event) => {
+  const capture = event.target.closest("a[data-capture]");
+  const result = event.target.closest("a[data-result]");
+  if (!capture && !result) return;
+  event.preventDefault();
+  const shown = capture ? showCapture(capture.dataset.capture) : showResult(...result.dataset.result.split("/"));
+  shown.catch((error) => showMessage(error.message, true));
+});
+
 // --- controls ----------------------------------------------------------------------------------------------------
 function control(id, path) {
   $(id).addEventListener("click", () => post(path).then((status) => { showMessage(""); showStatus(status); scheduleRefresh(); }).catch(() => {}));
@@ -372,6 +700,15 @@ $("submit-form").addEventListener("submit", (event) => {
   post("/api/jobs", request).then((answer) => { showMessage(`queued job ${answer.id}`); scheduleRefresh(); }).catch(() => {});
 });
 $("kind").addEventListener("change", kindChanged);
+$("proc-kind").addEventListener("change", processingKindChanged);
+$("proc-form").addEventListener("submit", (event) => {
+  event.preventDefault();
+  submitProcessing().then((answer) => { showMessage(`queued job ${answer.id}`); scheduleRefresh(); })
+    .catch((error) => { if (error.message !== "unauthorized") showMessage(error.message, true); });
+});
+for (const button of document.querySelectorAll("#browse button[data-area]")) {
+  button.addEventListener("click", () => browse(button.dataset.area).catch((e) => showMessage(e.message, true)));
+}
 $("token-save").addEventListener("click", () => {
   token = $("token").value.trim();
   localStorage.setItem(TOKEN_KEY, token);
@@ -389,5 +726,6 @@ control("pause", "/api/pause");
 control("resume", "/api/resume");
 $("token-box").hidden = !!token;
 kindChanged();
+processingKindChanged();
 refresh();
 listen();

@@ -245,6 +245,17 @@ class Catalog:
                 (calib_id, path, created, rms_px, json.dumps(info, default=str)),
             )
 
+    def calibrations(self, limit: int | None = None) -> list[dict[str, Any]]:
+        """Calibrations, newest first (calib_id, path, created, rms_px and `info` decoded): `rig calibrate list`."""
+        query, parameters = "SELECT * FROM calibrations ORDER BY created DESC, calib_id DESC", []
+        if limit is not None:
+            query += " LIMIT ?"
+            parameters.append(int(limit))
+        rows = self._query(query, parameters)
+        for row in rows:
+            row["info"] = json.loads(row["info"]) if row["info"] else {}
+        return rows
+
     def record_model(self, model_id: str, path: str, created: str, info: dict[str, Any]) -> None:
         """Insert or update one model (its model.json summary as `info`)."""
         with self.transaction() as db:

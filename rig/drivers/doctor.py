@@ -90,7 +90,7 @@ def check_groups(
 
 def account_groups(user: str | None = None) -> tuple[str, list[str], list[str] | None, bool]:
     """(user, its groups from the group database, the running session's groups or None, is root) for `user`, by
-    default the one running this (under sudo: the one who ran sudo). An unknown user has no groups."""
+    default the one running this (under sudo: the one who ran sudo). ConfigError for an account that does not exist."""
     import grp
     import pwd
 
@@ -101,7 +101,9 @@ def account_groups(user: str | None = None) -> tuple[str, list[str], list[str] |
     try:
         entry = pwd.getpwnam(user)
     except KeyError:
-        return user, [], None, False
+        from rig.errors import ConfigError
+
+        raise ConfigError(f"--user {user}: no such account on this machine (getent passwd lists them)") from None
     names = {g.gr_name for g in grp.getgrall() if user in g.gr_mem}
     with contextlib.suppress(KeyError):  # a primary group missing from the database
         names.add(grp.getgrgid(entry.pw_gid).gr_name)

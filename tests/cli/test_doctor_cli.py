@@ -159,3 +159,9 @@ def test_install_udev_without_udevadm_notes_it_and_a_failing_udevadm_fails(tmp_p
                       check=False)  # fmt: skip
     assert refused.returncode == 1 and "Traceback" not in refused.stderr
     assert last_json(refused)["error"].startswith(f"cannot write {blocked / '70-rig.rules'}")
+
+
+def test_doctor_refuses_an_account_that_does_not_exist(tmp_path: Path, clean_env: dict) -> None:
+    process = run_rig("doctor", "--user", "no-such-operator-x", "--json", cwd=tmp_path, env=clean_env, check=False)
+    assert process.returncode == 1 and "Traceback" not in process.stderr
+    assert last_json(process)["error"].startswith("--user no-such-operator-x: no such account on this machine")

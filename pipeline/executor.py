@@ -122,6 +122,10 @@ def _run_dask(function: Callable[[Any], T], tasks: Sequence[Any], scheduler: str
         client = Client(scheduler, timeout="10s")
     except OSError as error:
         raise ConfigError(f"cannot reach the dask scheduler at {scheduler}: {error}") from None
+    except (ValueError, TypeError) as error:  # dask's address parser: no port, an unknown scheme, ...
+        raise ConfigError(
+            f"--scheduler {scheduler!r} is not a dask scheduler address ({error}); give tcp://host:port"
+        ) from None
     try:
         futures = client.map(_call, [function] * len(tasks), tasks, pure=False)
         index_of = {future.key: index for index, future in enumerate(futures)}

@@ -26,6 +26,8 @@ def _check_proxy(proxy: str) -> None:
 
 
 def _check_new_output(out: Path, what: str) -> None:
+    if out.exists() and not out.is_dir():
+        raise StorageError(f"--out {out} exists and is not a directory; choose a new directory for the {what}")
     if out.exists() and any(out.iterdir()):
         raise StorageError(f"--out {out} already exists and is not empty; choose a new directory for the {what}")
 
@@ -63,7 +65,7 @@ def morph_paths(
         )
     if not (0 < scale <= 1):  # NaN fails too
         raise ConfigError(f"--scale {scale}: give a factor in (0, 1] (the views are resampled by it)")
-    settings.alphas()  # checks --stages before any work
+    settings.check()  # --stages, --poisson-depth, --max-pairs before any work
     _check_new_output(out, "morph")
     for path, role in ((source, "source"), (target, "target")):
         if not path.is_dir():

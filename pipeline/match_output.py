@@ -44,6 +44,7 @@ def write_match(
     StorageError when `out` exists and is not empty or an input cannot be read; ConfigError when the mask's size is
     not the image's; ModelError from the matcher (pipeline.match)."""
     settings = settings or MatchSettings()
+    model_dir, out = (Path(p).resolve() if not Path(p).name else Path(p) for p in (model_dir, out))  # "" or "."
     if out.exists() and not out.is_dir():
         raise StorageError(f"--out {out} exists and is not a directory; give a new or empty directory for the match")
     if out.exists() and any(out.iterdir()):

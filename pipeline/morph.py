@@ -34,6 +34,9 @@ from rig.errors import ConfigError, StorageError
 from rig.geometry.camera import CameraModel
 
 Progress = Callable[[str, int, int], None]  # (phase, done, total)
+MAX_STAGES = 1000
+MAX_POISSON_DEPTH = 14
+MAX_PAIRS = 100_000
 
 
 @dataclass(frozen=True)
@@ -49,9 +52,24 @@ class MorphSettings:
     seed: int = 0
     extra: dict[str, Any] = field(default_factory=dict)
 
+    def check(self) -> None:
+        """ConfigError unless 2 <= stages <= MAX_STAGES, 1 <= poisson_depth <= MAX_POISSON_DEPTH and
+        3 <= max_pairs <= MAX_PAIRS (what a user can give, checked before any work)."""
+        self.alphas()
+        if not 1 <= self.poisson_depth <= MAX_POISSON_DEPTH:
+            raise ConfigError(
+                f"--poisson-depth {self.poisson_depth}: the octree depth is 1..{MAX_POISSON_DEPTH} (each level "
+                "multiplies the memory by up to 8)"
+            )
+        if not 3 <= self.max_pairs <= MAX_PAIRS:
+            raise ConfigError(f"--max-pairs {self.max_pairs}: a morph uses 3..{MAX_PAIRS} automatic pairs")
+
     def alphas(self) -> list[float]:
-        if self.stages < 2:
-            raise ConfigError(f"--stages {self.stages}: a morph needs at least 2 stages (α = 0 and α = 1)")
+        if not 2 <= self.stages <= MAX_STAGES:
+            raise ConfigError(
+                f"--stages {self.stages}: a morph has 2..{MAX_STAGES} stages (α = 0 and α = 1 at least; each stage "
+                "is a whole lumigraph on disk)"
+            )
         return [k / (self.stages - 1) for k in range(self.stages)]
 
 

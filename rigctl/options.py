@@ -62,6 +62,11 @@ def run(as_json: bool, body: Callable[[], None]) -> None:
         fail(as_json, CaptureAborted(f"interrupted ({exc.args[0]})" if exc.args else "interrupted"), 130)
     except RigError as exc:
         fail(as_json, exc, 1)
+    except OSError as exc:  # a path the user gave that the system refuses (too long, not a directory, ...)
+        from rig.errors import StorageError
+
+        where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
+        fail(as_json, StorageError(f"{exc.strerror or exc}{where}"), 1)
 
 
 def fail(as_json: bool, exc: BaseException, code: int) -> None:
@@ -96,3 +101,9 @@ def check_video(frames: int, fps: float) -> None:
         raise ConfigError(f"--frames {frames}: a video has 1..{MAX_VIDEO_FRAMES} frames")
     if not 1 <= fps <= MAX_FPS:
         raise ConfigError(f"--fps {fps}: frames per second are 1..{MAX_FPS}")
+
+
+def named(path: Path) -> Path:
+    """`path`, made absolute when it has no name of its own ("" and "." are the working directory), so that messages
+    and sibling paths (<name>.partial) have one."""
+    return path.resolve() if not path.name else path

@@ -10,6 +10,8 @@ import typer
 
 from rigctl.options import DataOption, JsonOption, SchedulerOption, WorkersOption, emit, run
 
+MAX_WORKING_SIDE = 4096  # px: the model's working resolution, never above the cameras'
+
 app = typer.Typer(help="Light field morphable models built from captured subjects.", no_args_is_help=True)
 
 
@@ -52,10 +54,14 @@ def model_build(
         from pipeline.model import BuildSettings
         from pipeline.model_store import StoreBuild, build_model_from_store, parse_size
         from rig.config import default_data_root
+        from rig.errors import ConfigError
         from rig.values import parse_subjects
         from rigctl.display import phase_progress
 
-        settings = BuildSettings(size=parse_size(size), method=flow, mask_source=masks, pca_variance=pca)
+        working = parse_size(size)
+        if max(working) > MAX_WORKING_SIDE:
+            raise ConfigError(f"--size {size}: at most {MAX_WORKING_SIDE} px a side (the model is kept in memory)")
+        settings = BuildSettings(size=working, method=flow, mask_source=masks, pca_variance=pca)
         build = StoreBuild(tuple(parse_subjects(subjects)), settings, out, calibration, background, workers, scheduler)
         store = CaptureStore(data or default_data_root())
         try:

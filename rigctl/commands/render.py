@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from rigctl.options import JsonOption, check_video, emit, run
+from rigctl.options import JsonOption, check_video, emit, named, run
 
 app = typer.Typer(
     help="Render a model's light field from a virtual camera anywhere inside the grid, or a traversal video.",
@@ -35,7 +35,7 @@ def render_view_command(
     def body() -> None:
         from pipeline.render_output import write_rendered_view
 
-        result = write_rendered_view(model, out, row, col, subject=subject, match_dir=match_dir)
+        result = write_rendered_view(named(model), out, row, col, subject=subject, match_dir=match_dir)
         emit(result, as_json, f"rendered {out}")
 
     run(as_json, body)
@@ -68,7 +68,7 @@ def render_traversal_command(
         check_video(frames, fps)
         chosen = tuple(parse_subjects(subjects)) if subjects else ()
         camera_path = parse_camera_path(path) if path else None
-        result = write_traversal(model, out, TraversalSettings(chosen, frames, fps, camera_path))
+        result = write_traversal(named(model), out, TraversalSettings(chosen, frames, fps, camera_path))
         emit(result, as_json, f"traversal: {out}")
 
     run(as_json, body)

@@ -97,8 +97,8 @@ def undistort(xd: np.ndarray, yd: np.ndarray, dist: np.ndarray, iterations: int 
 
 
 def sample_rays(K: np.ndarray, dist: np.ndarray, image_size: tuple[int, int], supersample: int) -> np.ndarray:
-    """(3, s*s*H*W) float64: the camera-frame rays (x/z, y/z, 1) of every sub-pixel sample, sample-major (sample k of
-    pixel (y, x) at column (k * H + y) * W + x)."""
+    """(s*s, H, W, 2) float32: the normalised undistorted coordinates (x/z, y/z) of the camera-frame ray of every
+    sub-pixel sample (sample k = j * s + i of pixel (y, x) at [k, y, x])."""
     dist = np.asarray(dist, dtype=np.float64).ravel()
     if dist.size > 5 and np.any(dist[5:]):
         raise ValueError("the independent renderer handles OpenCV's 5-coefficient model only")
@@ -106,48 +106,47 @@ def sample_rays(K: np.ndarray, dist: np.ndarray, image_size: tuple[int, int], su
     w, h = image_size
     offsets = (np.arange(supersample) + 0.5) / supersample - 0.5
     fx, fy, cx, cy, skew = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
-    rays = np.empty((3, supersample * supersample, h, w))
-    k = 0
+    rays = np.empty((supersample * supersample, h, w, 2), np.float32)
     columns, rows = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    for dy in offsets:
-        for dx in offsets:
+    for j, dy in enumerate(offsets):
+        for i, dx in enumerate(offsets):
             yd = (rows + dy - cy) / fy
             xd = (columns + dx - cx - skew * yd) / fx
-            rays[0, k], rays[1, k] = undistort(xd, yd, dist)
-            k += 1
-    rays[2] = 1.0
-    return rays.reshape(3, -1)
+            x, y = undistort(xd, yd, dist)
+            rays[j * supersample + i, ..., 0], rays[j * supersample + i, ..., 1] = x, y
+    return rays
 
 
 def render(
     rays: np.ndarray,
-    image_size: tuple[int, int],
     T_cam_board: tuple[np.ndarray, np.ndarray],
     texture: BoardTexture,
     settings: RenderSettings,
     rng: np.random.Generator,
+    window: tuple[int, int, int, int] | None = None,
 ) -> np.ndarray:
-    """(H, W) uint8: the board at T_cam_board = (R (3, 3), t (3,) metres) seen through the rays of `sample_rays`."""
-    w, h = image_size
-    s2 = settings.supersample**2
+    """(H, W) uint8: the board at T_cam_board = (R (3, 3), t (3,) metres) seen through the rays of `sample_rays`.
+    `window` (x0, y0, x1, y1), when given, is where the paper can be (the caller's bound): only those pixels are
+    sampled, the others are the background (a saving, not an approximation, when the bound holds)."""
+    s2, h, w, _ = rays.shape
+    x0, y0, x1, y1 = window if window is not None else (0, 0, w, h)
+    if x1 <= x0 or y1 <= y0:
+        x0, y0, x1, y1 = 0, 0, 1, 1
+    sub = np.ascontiguousarray(rays[:, y0:y1, x0:x1]).reshape(-1, 1, 2)
     R, t = T_cam_board
-    M = np.column_stack([R[:, 0], R[:, 1], t])  # board (X, Y, 1) -> ray (x, y, 1) up to scale
-    plane = np.linalg.inv(M) @ rays  # (X, Y, 1) / depth along the ray
-    valid = plane[2] > 1e-9  # the plane is met in front of the camera
-    inverse_depth = np.where(valid, plane[2], 1.0)
-    u = plane[0] / inverse_depth * texture.px_per_m + texture.origin_px
-    v = plane[1] / inverse_depth * texture.px_per_m + texture.origin_px
-    u[~valid] = -10.0
-    v[~valid] = -10.0
-    samples = cv2.remap(
-        texture.image,
-        u.astype(np.float32).reshape(s2 * h, w),
-        v.astype(np.float32).reshape(s2 * h, w),
-        cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_CONSTANT,
-        borderValue=settings.background,
+    M = np.column_stack([R[:, 0], R[:, 1], t])  # board (X, Y, 1) -> ray (x, y, 1), up to scale
+    to_picture = np.array(
+        [[texture.px_per_m, 0, texture.origin_px], [0, texture.px_per_m, texture.origin_px], [0, 0, 1]]
     )
-    image = samples.reshape(s2, h, w).mean(axis=0)
+    G = to_picture @ np.linalg.inv(M)  # ray (x, y, 1) -> picture (u, v, 1), up to a scale of 1 / depth
+    picture = cv2.perspectiveTransform(sub, G).reshape(s2 * (y1 - y0), x1 - x0, 2)
+    inverse_depth = (sub.reshape(-1, 2) @ G[2, :2].astype(np.float32) + np.float32(G[2, 2])).reshape(picture.shape[:2])
+    picture[inverse_depth <= 1e-9] = -10.0  # the plane is met behind the camera: background
+    samples = cv2.remap(
+        texture.image, picture, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=settings.background
+    )
+    image = np.full((h, w), settings.background, np.float32)
+    image[y0:y1, x0:x1] = samples.reshape(s2, y1 - y0, x1 - x0).mean(axis=0)
     if settings.blur_sigma_px > 0:
         image = cv2.GaussianBlur(image, (0, 0), settings.blur_sigma_px, borderType=cv2.BORDER_REPLICATE)
     image = image + rng.normal(0.0, settings.read_noise_grey, image.shape)
@@ -178,7 +177,7 @@ def _self_check() -> dict:
     for tilt in (0.0, 20.0, 40.0):
         R = rotation_about_axis(np.array([1.0, 0.3, 0.0]) / np.hypot(1, 0.3), np.radians(tilt))
         t = np.array([0.0, 0.0, 0.75]) - R @ board.mean(axis=0)
-        image = render(rays, size, (R, t), texture, settings, rng)
+        image = render(rays, (R, t), texture, settings, rng)
         detection = detect_board(image, spec)
         truth = cv2.projectPoints(board[detection.ids], cv2.Rodrigues(R)[0], t, K, dist)[0].reshape(-1, 2)
         errors.append(detection.corners - truth)

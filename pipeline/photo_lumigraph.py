@@ -74,11 +74,15 @@ class PhotoLumigraphSettings:
 class PhotoLumigraph:
     """lumigraph: the registered views with depth; info: photos, registered, left_out, image_sizes, sfm (counts and
     timings), proxy (reconstruction stats), frame (up, up_from, origin, scale, T_out_colmap), timings;
-    directory: where it was written (None when not saved)."""
+    directory: where it was written (None when not saved); points (P, 3) float64, colours (P, 3) uint8 BGR and
+    viewpoints (P, 3): the sparse points the proxy was built from, in the output frame."""
 
     lumigraph: Lumigraph
     info: dict
     directory: Path | None
+    points: np.ndarray
+    colours: np.ndarray
+    viewpoints: np.ndarray
 
 
 def list_photos(photos_dir: str | Path) -> list[Path]:
@@ -187,7 +191,9 @@ def build_lumigraph_from_photos(
         _write(lumigraph, info, target)
         report("writing", 1, 1)
     info["timings"]["total_s"] = round(time.perf_counter() - started, 3)
-    return PhotoLumigraph(lumigraph, info, target)
+    points = scale * T_out_colmap.apply(result.points)
+    viewpoints = scale * T_out_colmap.apply(result.viewpoints)
+    return PhotoLumigraph(lumigraph, info, target, points, result.colours, viewpoints)
 
 
 def upright_frame(

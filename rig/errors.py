@@ -113,3 +113,7 @@ class ColorCalibrationError(ConfigError):
 
 class ModelError(RigError, ValueError):
     """A model cannot be built or used as asked."""
+
+
+class JobCancelled(CaptureAborted):
+    """A daemon job was cancelled (or the daemon stopped) while it ran; what it had written is kept, marked so."""

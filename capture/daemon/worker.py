@@ -1,7 +1,7 @@
 """The daemon core: owns the rig (the exclusive rig lock), runs one job at a time from the queue, and carries out
 pause, resume, cancel and the e-stop.
 
-Devices come from a `RigProvider` the composition root passes in (rig/cli/daemon_cmd.py), so this module never
+Devices come from a `RigProvider` the composition root passes in (rigctl/backends.py), so this module never
 imports `sim`. The devices of a job are opened when it starts and closed when it ends (the sim builds its scene per
 subject; a hardware provider may keep its ports open between jobs).
 
@@ -52,7 +52,7 @@ from capture.daemon.specs import (
 from capture.daemon.thumbnails import Thumbnail, ThumbnailSheet
 from capture.runner import CaptureEvent, Runner
 from capture.store import CaptureStore, now_iso, read_manifest, recover_capture
-from rig.errors import CaptureAborted, JobConflict, RigError, StorageError
+from rig.errors import CaptureAborted, JobCancelled, JobConflict, RigError, StorageError
 from rig.protocols import RigDevices
 
 log = logging.getLogger(__name__)
@@ -536,7 +536,7 @@ class Daemon:
 
         def progress(phase: str, done: int, total: int) -> None:
             if running.end_state is not None:  # cancelled, or the daemon stops: end the library's work here
-                raise CaptureAborted(running.end_reason or "stopped")
+                raise JobCancelled(running.end_reason or "stopped")
             self._on_progress(running, str(phase), int(done), int(total))
 
         def cancelled() -> bool:
@@ -551,14 +551,14 @@ class Daemon:
             task = self._task(job.id, request)
             result = dict(processor(task, progress, cancelled))
             if cancelled():
-                raise CaptureAborted(running.end_reason or "stopped")
+                raise JobCancelled(running.end_reason or "stopped")
             result["browse"] = _browse(task, result)
             job.progress = {**job.progress, "fraction": 1.0, "message": "done"}
             self._queue.finish(job.id, "succeeded", result=result, progress=job.progress)
         except CaptureAborted as exc:
             state, reason = running.end_state or "cancelled", running.end_reason
             message = str(exc) if reason and reason in str(exc) else f"{reason or 'aborted'}: {exc}"
-            self._queue.finish(job.id, state, message, "Cancelled", progress=job.progress)
+            self._queue.finish(job.id, state, message, type(exc).__name__, progress=job.progress)
         except RigError as exc:
             self._queue.finish(job.id, "failed", str(exc), type(exc).__name__, progress=job.progress)
         except Exception as exc:  # a bug or an unexpected library error: the job fails, the daemon stays up

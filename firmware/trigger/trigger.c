@@ -10,10 +10,13 @@
  * BATCH_MAX pulses and is sent as soon as the serial line is idle, so at low rates every pulse has its own line and at
  * high rates the reports batch themselves to fit the link.
  *
- * Timing: Timer1 runs free at F_CPU / 8 = 2 MHz (0.5 us ticks) and its overflows extend it to a 48-bit clock: the
- * board time (ticks / 2 = microseconds since reset). Each edge of a pulse is made by the timer's output-compare
- * hardware on OC1A (PB1, Arduino D9) and OC1B (PB2, D10) at the exact tick; the ISR only schedules the next edge. A
- * train's k-th pulse rises at t_arm + floor(k * 2e9 / rate_mHz) ticks (an exact rate, no accumulated rounding).
+ * Timing: Timer1 runs free at F_CPU / 8 = 2 MHz (0.5 us ticks), extended to a 48-bit clock in software: the board
+ * time (ticks / 2 = microseconds since reset). Compare B (no pin) interrupts every quarter of the 16-bit count, so the
+ * count is sampled often enough that every wrap is seen (no overflow interrupt is relied on: simavr 1.6 was seen to
+ * lose one), and every edge is handed to the compare unit while it is less than a count's span ahead. Each edge of a
+ * pulse is made by the output-compare hardware on OC1A (PB1, Arduino D9) at the exact tick; the ISR only schedules
+ * the next edge. A train's k-th pulse rises at t_arm + floor(k * 2e9 / rate_mHz) ticks (an exact rate, no
+ * accumulated rounding).
  */
 #include <avr/interrupt.h>
 #include <avr/io.h>
@@ -31,29 +34,29 @@
 #define RX_RING 128           /* a power of two */
 #define REPORT_WHEN_TX_BELOW 4 /* bytes still queued: report pulses only when the line is (nearly) idle */
 #define TICKS_PER_US 2
-#define ARM_WINDOW 60000u     /* ticks: an edge is handed to the compare unit once it is this close */
-#define EDGE_MARGIN 24        /* ticks: an edge closer than this to now is moved to now + this (12 us) */
+#define ARM_WINDOW 49000u     /* ticks: an edge is handed to the compare unit once it is this close (< 65536 - 0x4000) */
+#define EDGE_MARGIN 48        /* ticks: an edge closer than this to now is moved to now + this (24 us) */
 #define PULSE_DELAY 100       /* ticks from a PULSE command to its rising edge (50 us) */
 #define RATE_MIN_MHZ 100UL    /* 0.1 Hz */
 #define RATE_MAX_MHZ 1000000UL /* 1000 Hz */
-#define WIDTH_MIN_US 10UL
+#define WIDTH_MIN_US 100UL    /* shorter widths cannot be kept exactly: other interrupts can hold up the fall's ISR */
 #define WIDTH_MAX_US 100000UL
-#define GAP_MIN_US 20UL       /* the low time a pulse train keeps between pulses (width <= period - this) */
-#define TRIGGER_PINS (_BV(PB1) | _BV(PB2))
-#define COM_SET (_BV(COM1A1) | _BV(COM1A0) | _BV(COM1B1) | _BV(COM1B0))
-#define COM_CLEAR (_BV(COM1A1) | _BV(COM1B1))
+#define GAP_MIN_US 50UL       /* the low time a pulse train keeps between pulses (width <= period - this) */
+#define TRIGGER_PINS _BV(PB1)
+#define COM_TOGGLE _BV(COM1A0)
 
 typedef uint64_t ticks_t;
 enum { EDGE_NONE, EDGE_WAIT, EDGE_RISE, EDGE_FALL };
 
 /* --- shared with the interrupts ------------------------------------------------------------------------------ */
-static volatile uint32_t overflows;     /* bits 16..47 of the tick clock */
+static volatile uint32_t clock_high;    /* bits 16..47 of the tick clock */
+static volatile uint16_t clock_last;    /* the count when the clock was last read (a smaller one: it wrapped) */
 static volatile uint8_t edge;           /* what the compare unit (or the overflow ISR) waits for */
 static volatile ticks_t edge_at;        /* the tick of that edge */
 static volatile uint8_t train;          /* 1 while ARMed */
 static volatile uint32_t next_id;       /* the id the next pulse gets */
 static volatile ticks_t ring_ticks[PULSE_RING];
-static volatile uint32_t ring_first_id; /* id of the oldest pulse in the ring */
+static volatile uint32_t ring_ids[PULSE_RING];
 static volatile uint8_t ring_head, ring_count;
 static uint32_t width_ticks;
 static ticks_t train_at;                /* the nominal tick of the train's latest rise */
@@ -65,11 +68,11 @@ static volatile uint8_t rx_buf[RX_RING];
 static volatile uint8_t rx_head, rx_tail;
 
 /* --- the clock ----------------------------------------------------------------------------------------------- */
-static ticks_t now_locked(void) {  /* interrupts off */
+static ticks_t now_locked(void) {  /* interrupts off; called at least every quarter count (compare B) */
     uint16_t low = TCNT1;
-    uint32_t high = overflows;
-    if ((TIFR1 & _BV(TOV1)) && low < 0x8000) high++;  /* wrapped, its interrupt not yet served */
-    return ((ticks_t)high << 16) | low;
+    if (low < clock_last) clock_high++;
+    clock_last = low;
+    return ((ticks_t)clock_high << 16) | low;
 }
 
 static ticks_t now_ticks(void) {
@@ -83,20 +86,25 @@ static ticks_t now_ticks(void) {
 /* --- edges (interrupts off) ---------------------------------------------------------------------------------- */
 static void record_pulse(ticks_t at) {
     if (ring_count < PULSE_RING) {
-        if (ring_count == 0) ring_first_id = next_id;
-        ring_ticks[(ring_head + ring_count) & (PULSE_RING - 1)] = at;
+        uint8_t slot = (ring_head + ring_count) & (PULSE_RING - 1);
+        ring_ticks[slot] = at;
+        ring_ids[slot] = next_id;
         ring_count++;
     }  /* else: the report is lost (the id gap tells the host), the pulse was not */
     next_id++;
 }
 
-/* Hand the edge at `edge_at` to the compare unit: the output pins change at that tick without the CPU. */
-static void arm_compare(uint8_t com) {
+/* Hand the edge at `edge_at` to the compare unit: the output pins toggle at that tick without the CPU.
+ *
+ * Toggle mode, and PORTB1 kept equal to the pin's level: on the chip, PORTB does not drive a pin whose compare
+ * output is enabled, and a disconnected pin (TCCR1A = 0, between pulses) follows PORTB = low. simavr 1.6 needs both:
+ * it "toggles" to the complement of the PORTB bit, and in set/clear modes it also changes the pin at every timer
+ * overflow (a fast-PWM rule it applies in normal mode too), which toggle mode does not do. */
+static void arm_compare(void) {
     ticks_t now = now_locked();
     if ((int64_t)(edge_at - now) < EDGE_MARGIN) edge_at = now + EDGE_MARGIN;  /* late (ISR latency): a bit later */
-    TCCR1A = com;  /* the mode first: simavr applies the mode in force when OCR is written */
+    TCCR1A = COM_TOGGLE;
     OCR1A = (uint16_t)(edge_at - 1);  /* the output changes on the tick after the match */
-    OCR1B = (uint16_t)(edge_at - 1);
     TIFR1 = _BV(OCF1A);
 }
 
@@ -104,7 +112,7 @@ static void schedule_rise(void) {
     ticks_t now = now_locked();
     if ((int64_t)(edge_at - now) < (int64_t)ARM_WINDOW) {
         edge = EDGE_RISE;
-        arm_compare(COM_SET);
+        arm_compare();
     } else {
         edge = EDGE_WAIT;  /* too far for the 16-bit compare: the overflow ISR arms it when it comes near */
     }
@@ -123,10 +131,12 @@ static void next_train_rise(void) {
 static void on_edge(void) {
     if (edge == EDGE_RISE) {
         record_pulse(edge_at);  /* the tick the pins rose at */
+        PORTB |= TRIGGER_PINS;
         edge_at += width_ticks;
         edge = EDGE_FALL;
-        arm_compare(COM_CLEAR);
+        arm_compare();
     } else if (edge == EDGE_FALL) {
+        PORTB &= ~TRIGGER_PINS;  /* before the pins are disconnected from the compare unit: no glitch */
         TCCR1A = 0;
         edge = EDGE_NONE;
         if (train) {
@@ -140,8 +150,8 @@ ISR(TIMER1_COMPA_vect) {
     if (edge == EDGE_RISE || edge == EDGE_FALL) on_edge();
 }
 
-ISR(TIMER1_OVF_vect) {
-    overflows++;
+ISR(TIMER1_COMPB_vect) {  /* every quarter count: the clock sees every wrap; a waiting edge is armed in time */
+    OCR1B = (uint16_t)(now_locked() + 0x4000);
     if (edge == EDGE_WAIT) schedule_rise();
 }
 
@@ -201,19 +211,21 @@ static void put_u64(uint64_t value) {
 
 static void put_line_end(void) { put_text("\r\n"); }
 
-/* One report line of up to BATCH_MAX pulses from the ring (`force`: even while the line is busy). */
+/* One report line of up to BATCH_MAX pulses of consecutive ids from the ring (`force`: even while the line is busy). */
 static uint8_t report_pulses(uint8_t force) {
-    ticks_t times[BATCH_MAX];
+    ticks_t times[BATCH_MAX] = {0};
     uint32_t first;
     uint8_t count;
     if (!force && tx_queued() >= REPORT_WHEN_TX_BELOW) return 0;
     cli();
-    count = ring_count < BATCH_MAX ? ring_count : BATCH_MAX;
-    first = ring_first_id;
-    for (uint8_t i = 0; i < count; i++) times[i] = ring_ticks[(ring_head + i) & (PULSE_RING - 1)];
+    first = ring_ids[ring_head];
+    for (count = 0; count < ring_count && count < BATCH_MAX; count++) {
+        uint8_t slot = (ring_head + count) & (PULSE_RING - 1);
+        if (ring_ids[slot] != first + count) break;  /* after a lost report: the next line starts there */
+        times[count] = ring_ticks[slot];
+    }
     ring_head = (ring_head + count) & (PULSE_RING - 1);
     ring_count -= count;
-    ring_first_id += count;
     sei();
     if (!count) return 0;
     put_text("P ");
@@ -318,9 +330,11 @@ static void clock_start(void) {
     TCCR1B = 0;
     TCCR1A = 0;
     TCNT1 = 0;
-    overflows = 0;
+    clock_high = 0;
+    clock_last = 0;
+    OCR1B = 0x4000;
     TIFR1 = _BV(TOV1) | _BV(OCF1A) | _BV(OCF1B);
-    TIMSK1 = _BV(TOIE1) | _BV(OCIE1A);
+    TIMSK1 = _BV(OCIE1A) | _BV(OCIE1B);
     TCCR1B = _BV(CS11);  /* normal mode, clk / 8 */
     sei();
 }
@@ -402,7 +416,7 @@ static void command(char *line) {
         cli();
         edge_at = now_locked() + PULSE_DELAY;
         edge = EDGE_RISE;
-        arm_compare(COM_SET);
+        arm_compare();
         sei();
         return answer_ok();
     }

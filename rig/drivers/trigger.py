@@ -1,20 +1,25 @@
-"""The camera trigger board: its serial protocol (LFTRIG/1, defined here; docs/drivers-turntable.md) and a driver.
+"""The camera trigger board: its serial protocol (LFTRIG/1, defined here; docs/drivers-trigger.md) and a driver.
 
-Byte level: 115200 8N1, ASCII lines. The host ends lines with LF (CR LF accepted), the board with CR LF. After a reset
-(power-up, DTR when the port opens, or `RESET`) the board sends the banner `LFTRIG 1.0`. Every command is answered,
-in order, by zero or more data lines and then exactly one `OK` or `ERR <code> <text>`:
+The board is an ATmega328p running firmware/trigger/trigger.c (an Arduino Uno or Nano). Byte level: 115200 8N1,
+ASCII lines. The host ends lines with LF (CR LF accepted), the board with CR LF. After a reset (power-up, DTR when
+the port opens, or `RESET`) the board sends the banner `LFTRIG 1.0`. Every command is answered, in order, by zero or
+more data lines and then exactly one `OK` or `ERR <code> <text>`:
 
     ?            -> S <state> <rate_hz> <width_us> <next_id> <board_time_us>, OK   (state: idle | armed)
-    RATE <hz>    -> OK          pulse-train rate, 0.1 .. 1000 Hz (default 30)
-    WIDTH <us>   -> OK          pulse width, 1 .. 100000 us and shorter than the period (default 100)
-    ARM          -> OK          start the train: pulses at t_arm + k / rate, k = 1, 2, ...
-    PULSE        -> OK          one pulse now (ERR 3 while armed)
-    STOP         -> OK          end the train; no pulse fires after the OK
+    RATE <hz>    -> OK          pulse-train rate, 0.1 .. 1000 Hz, at most 3 decimals (default 30); ERR 3 while armed
+    WIDTH <us>   -> OK          pulse width, 100 .. 100000 us, at least 50 us shorter than the period (default 100);
+                                ERR 3 while armed
+    ARM          -> OK          start the train: pulses at t_arm + k / rate, k = 1, 2, ... (OK when already armed)
+    PULSE        -> OK          one pulse 50 us after the command (ERR 3 while armed)
+    STOP         -> OK          end the train; every pulse that fired is reported before the OK, none fires after it
     RESET        -> (banner)    restart: ids from 1, clock from 0, defaults restored
 
-Each pulse on the trigger output is reported, asynchronously between lines, as `P <id> <board_time_us>`: id counts
-every pulse since reset from 1 (a gap means reports were lost, not pulses), board_time_us is the board's microsecond
-clock at the rising edge. Error codes: 1 unknown command, 2 bad value, 3 busy (armed), 4 line too long (> 64).
+Pulses are reported, asynchronously between lines, as `P <id> <board_time_us>[ <dt_us> ...]`: the first pulse's id
+and the board's microsecond clock at its rising edge, then for each next pulse (ids id+1, id+2, ...) the time since
+the previous one. A line carries up to 8 pulses; the board sends one as soon as the serial line is idle, so at low
+rates each pulse has its own line and at high rates reports batch themselves (at 1000 Hz, one or two pulses a line:
+`P 9 2614990 1000`). id counts every pulse since reset from 1 (a gap means reports were lost, not pulses). Error
+codes: 1 unknown command, 2 bad value, 3 busy (armed), 4 line too long (> 64).
 """
 
 from __future__ import annotations
@@ -36,7 +41,8 @@ log = logging.getLogger(__name__)
 BANNER_PREFIX = "LFTRIG "
 LINE_MAX = 64
 RATE_RANGE_HZ = (0.1, 1000.0)
-WIDTH_RANGE_US = (1, 100_000)
+WIDTH_RANGE_US = (100, 100_000)
+BATCH_MAX = 8  # pulses per report line
 BOARD_ERRORS = {1: "unknown command", 2: "bad value", 3: "busy (armed)", 4: "line too long"}
 
 
@@ -82,9 +88,16 @@ class BoardUnparsed:
     raw: str
 
 
-BoardReply = Pulse | BoardStatus | BoardOk | BoardError | BoardBanner | BoardUnparsed
+@dataclass(frozen=True)
+class PulseBatch:
+    """One report line of several pulses (consecutive ids), in order."""
 
-_PULSE = re.compile(r"^P (\d+) (\d+)$")
+    pulses: tuple[Pulse, ...]
+
+
+BoardReply = Pulse | PulseBatch | BoardStatus | BoardOk | BoardError | BoardBanner | BoardUnparsed
+
+_PULSE = re.compile(rf"^P (\d+) (\d+)((?: \d+){{0,{BATCH_MAX - 1}}})$")
 _STATUS = re.compile(r"^S (idle|armed) (\d+(?:\.\d+)?) (\d+) (\d+) (\d+)$")
 _ERROR = re.compile(r"^ERR (\d+)(?: (.*))?$")
 _BANNER = re.compile(r"^LFTRIG (\d+\.\d+)$")
@@ -101,7 +114,12 @@ def parse_board_line(line: str | bytes, host_time_ns: int = 0) -> BoardReply:
     if text == "OK":
         return BoardOk()
     if match := _PULSE.match(text):
-        return Pulse(int(match.group(1)), int(match.group(2)), host_time_ns)
+        first, board_time = int(match.group(1)), int(match.group(2))
+        pulses = [Pulse(first, board_time, host_time_ns)]
+        for step in match.group(3).split():
+            board_time += int(step)
+            pulses.append(Pulse(first + len(pulses), board_time, host_time_ns))
+        return pulses[0] if len(pulses) == 1 else PulseBatch(tuple(pulses))
     if match := _STATUS.match(text):
         state, rate, width, next_id, clock = match.groups()
         return BoardStatus(state, float(rate), int(width), int(next_id), int(clock))
@@ -125,7 +143,9 @@ def encode_command(command: str, value: float | None = None) -> bytes:
         return f"RATE {value:.3f}\n".encode("ascii")
     if command == "WIDTH":
         if value is None or value != int(value) or not WIDTH_RANGE_US[0] <= value <= WIDTH_RANGE_US[1]:
-            raise ValueError(f"trigger pulse width {value!r} us must be an integer in 1..100000")
+            raise ValueError(
+                f"trigger pulse width {value!r} us must be an integer in {WIDTH_RANGE_US[0]}..{WIDTH_RANGE_US[1]}"
+            )
         return f"WIDTH {int(value)}\n".encode("ascii")
     raise ValueError(f"unknown trigger board command {command!r}")
 
@@ -297,15 +317,9 @@ class TriggerBoard:
     def _on_line(self, raw: bytes, stamp_ns: int) -> None:
         reply = parse_board_line(raw, stamp_ns)
         with self._cond:
-            if isinstance(reply, Pulse):
-                if reply.id <= self._last_id:  # the board was reset: ids start again
-                    self._last_id = 0
-                gap = missing_ids(self._last_id, reply.id)
-                if gap:
-                    self.missing += gap
-                    log.warning("trigger board on %s: reports of pulse(s) %s were lost", self.port, gap)
-                self._last_id = reply.id
-                self._pulses.put(reply)
+            if isinstance(reply, Pulse | PulseBatch):
+                for pulse in reply.pulses if isinstance(reply, PulseBatch) else (reply,):
+                    self._take_pulse(pulse)
             elif isinstance(reply, BoardBanner):
                 self.version = reply.version
                 self._banners += 1
@@ -316,6 +330,16 @@ class TriggerBoard:
             elif self._waiting:
                 self._replies.append(reply)
             self._cond.notify_all()
+
+    def _take_pulse(self, pulse: Pulse) -> None:
+        if pulse.id <= self._last_id:  # the board was reset: ids start again
+            self._last_id = 0
+        gap = missing_ids(self._last_id, pulse.id)
+        if gap:
+            self.missing += gap
+            log.warning("trigger board on %s: reports of pulse(s) %s were lost", self.port, gap)
+        self._last_id = pulse.id
+        self._pulses.put(pulse)
 
     def _on_lost(self, error: Exception) -> None:
         with self._cond:

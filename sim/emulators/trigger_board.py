@@ -1,8 +1,10 @@
 """A byte-level LFTRIG/1 trigger board behind a pyserial URL: `trigger-emu://[NAME][?option=value&...]`.
 
-The protocol is defined in rig/drivers/trigger.py (and docs/drivers-turntable.md); this emulator writes the same
-bytes independently. Pulses of an armed train fire at t_arm + k / rate on the board's clock (microseconds since
-reset, running `drift_ppm` fast against the host's monotonic clock); each is reported as `P <id> <board_time_us>`.
+The protocol is defined in rig/drivers/trigger.py (and docs/drivers-trigger.md) and implemented by the firmware in
+firmware/trigger/; this emulator writes the same bytes independently and answers as the firmware does (checked by
+tests/firmware/test_trigger_firmware.py). Pulses of an armed train fire at t_arm + k / rate on the board's clock
+(microseconds since reset, running `drift_ppm` fast against the host's monotonic clock); the pulses due at one moment
+are reported together, as the firmware batches them: `P <id> <board_time_us>[ <dt_us> ...]` (up to 8 a line).
 
 URL options: baud=115200, boot_s=0 (delay before the banner), drift_ppm=0, mute=1 (never answers), seed=0, and the
 faults (each fires once; LINE is a 1-based line count or a prefix such as ARM): drop=N (the report of pulse N is
@@ -11,6 +13,7 @@ lost; the pulse itself fired), lose_ok=LINE, garble=LINE, vanish=LINE, vanish_af
 
 from __future__ import annotations
 
+import itertools
 import random
 import threading
 import time
@@ -26,6 +29,10 @@ from sim.emulators.port import (
 )
 
 OPTIONS = "baud, boot_s, drift_ppm, mute, seed, drop, lose_ok, garble, vanish, vanish_after_s"
+BATCH_MAX = 8  # pulses per report line, as the firmware
+WIDTH_RANGE_US = (100, 100_000)
+GAP_MIN_US = 50  # the low time a train keeps between pulses: width <= period - this
+PULSE_DELAY_US = 50  # from a PULSE command to its rising edge
 
 
 class TriggerBoardEmulator(EmulatedDevice):
@@ -142,16 +149,33 @@ class TriggerBoardEmulator(EmulatedDevice):
         return self._armed_at_us + (self._train_k + 1) * 1e6 / self.rate_hz
 
     def _fire_due(self, now: float) -> None:
+        due = []
         while self.armed and self._host_time(self._next_train_us()) <= now:
             self._train_k += 1
-            self._fire(round(self._next_train_us() - 1e6 / self.rate_hz))
+            due.append(int(self._next_train_us() - 1e6 / self.rate_hz))  # the firmware's floor of its ticks
+        self._fire(due)
 
-    def _fire(self, board_time_us: int) -> None:
-        pulse_id = self.next_id
-        self.next_id += 1
-        self.fired.append((pulse_id, board_time_us))
-        if pulse_id not in self.drop:
-            self._send(f"P {pulse_id} {board_time_us}")
+    def _fire(self, board_times_us: list[int]) -> None:
+        """Pulses at these board times: recorded, and reported in batches (a dropped report ends a batch)."""
+        batch: list[tuple[int, int]] = []
+        for board_time_us in board_times_us:
+            pulse_id = self.next_id
+            self.next_id += 1
+            self.fired.append((pulse_id, board_time_us))
+            if pulse_id in self.drop:
+                self._report(batch)
+                batch = []
+                continue
+            batch.append((pulse_id, board_time_us))
+            if len(batch) == BATCH_MAX:
+                self._report(batch)
+                batch = []
+        self._report(batch)
+
+    def _report(self, batch: list[tuple[int, int]]) -> None:
+        if batch:
+            steps = [f" {b - a}" for (_, a), (_, b) in itertools.pairwise(batch)]
+            self._send(f"P {batch[0][0]} {batch[0][1]}{''.join(steps)}")
 
     # --- lines ---------------------------------------------------------------------------------------------------
     def _handle(self, raw: str, now: float) -> None:
@@ -170,31 +194,31 @@ class TriggerBoardEmulator(EmulatedDevice):
         command, args = (words[0], words[1:]) if words else ("", [])
         if len(raw) > 64:
             return answer("ERR 4 line too long")
-        if command == "?" and not args:
-            state = "armed" if self.armed else "idle"
-            self._send(f"S {state} {self.rate_hz:.3f} {self.width_us} {self.next_id} {self.board_us(now)}")
-            return answer("OK")
+        if command not in ("?", "RATE", "WIDTH", "ARM", "STOP", "PULSE", "RESET"):
+            return answer("ERR 1 unknown command")
         if command in ("RATE", "WIDTH"):
-            if len(args) != 1:
-                return answer("ERR 2 bad value")
-            try:
-                value = float(args[0])
-            except ValueError:
+            value = _thousandths(args[0]) if len(args) == 1 else None
+            if self.armed:
+                return answer("ERR 3 busy (armed)")
+            if value is None:
                 return answer("ERR 2 bad value")
             if command == "RATE":
-                if not 0.1 <= value <= 1000.0 or self.width_us >= 1e6 / value:
+                if not 100 <= value <= 1_000_000 or self.width_us + GAP_MIN_US > 1e9 // value:
                     return answer("ERR 2 bad value")
-                if self.armed:  # a new rate takes effect from the last pulse
-                    self._armed_at_us = self._next_train_us() - 1e6 / self.rate_hz
-                    self._train_k = 0
-                self.rate_hz = value
+                self.rate_hz = value / 1000
             else:
-                if value != int(value) or not 1 <= value <= 100_000 or value >= 1e6 / self.rate_hz:
+                width, fraction = divmod(value, 1000)
+                low, high = WIDTH_RANGE_US
+                if fraction or not low <= width <= high or width + GAP_MIN_US > 1e9 // round(self.rate_hz * 1000):
                     return answer("ERR 2 bad value")
-                self.width_us = int(value)
+                self.width_us = width
             return answer("OK")
         if args:
             return answer("ERR 2 bad value")
+        if command == "?":
+            state = "armed" if self.armed else "idle"
+            self._send(f"S {state} {self.rate_hz:.3f} {self.width_us} {self.next_id} {self.board_us(now)}")
+            return answer("OK")
         if command == "ARM":
             if not self.armed:
                 self.armed, self._armed_at_us, self._train_k = True, self.board_us(now), 0
@@ -206,12 +230,18 @@ class TriggerBoardEmulator(EmulatedDevice):
             if self.armed:
                 return answer("ERR 3 busy (armed)")
             answer("OK")
-            self._fire(self.board_us(now))
+            self._fire([self.board_us(now) + PULSE_DELAY_US])
             return None
-        if command == "RESET":
-            self._boot(now)
-            return None
-        return answer("ERR 1 unknown command")
+        self._boot(now)  # RESET
+        return None
+
+
+def _thousandths(text: str) -> int | None:
+    """ "30", "0.5", "30.000" -> the value in thousandths, as the firmware parses it (at most 3 decimals); else None."""
+    whole, _, decimals = text.partition(".")
+    if not (whole + decimals).isdigit() or not whole + decimals or len(decimals) > 3:
+        return None
+    return int(whole or "0") * 1000 + int((decimals + "000")[:3])
 
 
 class TriggerBoardSerial(EmulatedSerial):

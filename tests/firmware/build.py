@@ -110,6 +110,57 @@ def build_board() -> Path:
     return out
 
 
+# --- the trigger board (firmware/trigger/, ours) -------------------------------------------------------------------
+TRIGGER = ROOT / "firmware" / "trigger"
+TRIGGER_HARNESS = Path(__file__).resolve().parent / "trigger_board_harness.c"
+# Build options of the trigger firmware by name: "batched" as a lab flashes it; "unbatched" reports every pulse on its
+# own line (BATCH_MAX=1), what the link carried before batching, to measure what it loses at high rates.
+TRIGGER_VARIANTS: dict[str, str] = {"batched": "", "unbatched": "-DBATCH_MAX=1"}
+
+
+def missing_trigger_tools() -> str | None:
+    """As missing_tools(), and make (the trigger firmware is built by its own Makefile)."""
+    problem = missing_tools()
+    if problem is None and shutil.which("make") is None:
+        return "make is not installed: apt-get install -y make"
+    return problem
+
+
+def build_trigger_firmware(variant: str = "batched") -> Path:
+    """The trigger firmware's ELF, built by its own Makefile (firmware/trigger/Makefile) into the build cache."""
+    extra = TRIGGER_VARIANTS[variant]
+    makefile = TRIGGER / "Makefile"
+    key = _digest((TRIGGER / "trigger.c").read_bytes(), makefile.read_bytes(), extra.encode())
+    out = BUILD_ROOT / f"trigger-{variant}-{key}"
+    elf = out / "trigger.elf"
+    if elf.is_file():
+        return elf
+    staging = BUILD_ROOT / f"trigger-{variant}-{key}.tmp"
+    if staging.exists():
+        shutil.rmtree(staging)
+    staging.mkdir(parents=True)
+    _run(["make", "--no-print-directory", f"BUILD={staging}", f"EXTRA={extra}", f"{staging}/trigger.elf"], TRIGGER)
+    if out.exists():
+        shutil.rmtree(out)
+    staging.rename(out)
+    return elf
+
+
+def build_trigger_harness() -> Path:
+    """The simavr harness of the trigger board (tests/firmware/trigger_board_harness.c)."""
+    flags = ["-O2", "-Wall", "-Wno-unused-parameter", "-I/usr/include/simavr"]
+    libs = ["-lsimavrparts", "-lsimavr", "-lelf", "-lpthread", "-lutil"]
+    key = _digest(TRIGGER_HARNESS.read_bytes(), " ".join(flags + libs).encode())
+    out = BUILD_ROOT / f"trigger_board_harness-{key}"
+    if out.is_file():
+        return out
+    BUILD_ROOT.mkdir(parents=True, exist_ok=True)
+    temporary = out.with_suffix(".tmp")
+    _run(["cc", *flags, "-o", str(temporary), str(TRIGGER_HARNESS), *libs], BUILD_ROOT)
+    temporary.rename(out)
+    return out
+
+
 if __name__ == "__main__":
     problem = missing_tools()
     if problem:
@@ -117,3 +168,6 @@ if __name__ == "__main__":
     print(build_board())
     for name in VARIANTS:
         print(build_firmware(name))
+    print(build_trigger_harness())
+    for name in TRIGGER_VARIANTS:
+        print(build_trigger_firmware(name))

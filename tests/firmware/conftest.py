@@ -3,7 +3,9 @@
 `firmware` builds the firmware variants and the board harness once per session (cached under build/firmware/);
 `board_factory` starts boards (one simavr process and one pty per board, stopped after the test); `turntable_board`
 is a running turntable build configured as a rotary table (TABLE_SETTINGS), its port as an Uno's /dev/ttyUSB0 would
-be. Everything skips, naming the Debian packages, where the toolchain is missing.
+be. `trigger_firmware`, `trigger_board_factory` and `trigger_harness` do the same for the trigger board (our
+firmware/trigger/ in trigger_board_harness.c). Everything skips, naming the Debian packages, where the toolchain is
+missing.
 """
 
 from __future__ import annotations
@@ -209,3 +211,112 @@ def board_factory(firmware: dict[str, Path], factory_eeprom: Path, tmp_path: Pat
 def turntable_board(board_factory: Callable[..., Board]) -> Board:
     """The turntable build configured as a rotary table on X."""
     return board_factory()
+
+
+# --- the trigger board: firmware/trigger/ in simavr (trigger_board_harness.c) ---------------------------------------
+CYCLES_PER_US = 16  # the 328p at 16 MHz: the harness stamps pin edges with simavr's cycle counter
+
+
+@pytest.fixture(scope="session")
+def trigger_firmware() -> dict[str, Path]:
+    """{"board": the trigger harness, "batched": the firmware as flashed, "unbatched": one report line per pulse}."""
+    problem = build.missing_trigger_tools()
+    if problem:
+        pytest.skip(f"trigger firmware tests need avr-gcc and simavr: {problem}")
+    paths = {"board": build.build_trigger_harness()}
+    for variant in build.TRIGGER_VARIANTS:
+        paths[variant] = build.build_trigger_firmware(variant)
+    return paths
+
+
+class TriggerHarness:
+    """One simulated Uno running the trigger firmware; `port` is its pty. `edges()` are the trigger pins' level
+    changes since the last call: (pin 0 = D9 / 1 = D10, level, simulated cycle)."""
+
+    def __init__(self, executable: Path, elf: Path, *args: str):
+        self.process = subprocess.Popen(
+            [str(executable), str(elf), *args],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            bufsize=1,
+        )
+        self._lines: queue.Queue[str] = queue.Queue()
+        self.port = ""
+        deadline = time.monotonic() + 10
+        while not self.port:
+            line = self.process.stdout.readline()  # type: ignore[union-attr]
+            if not line:
+                raise RuntimeError(f"trigger_board_harness exited: {self.process.stderr.read()}")  # type: ignore[union-attr]
+            if line.startswith("pty "):
+                self.port = line.split()[1]
+            if time.monotonic() > deadline:
+                raise RuntimeError("trigger_board_harness printed no pty within 10 s")
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        for line in self.process.stdout:  # type: ignore[union-attr]
+            self._lines.put(line.strip())
+
+    def _ask(self, command: str, answer: str, collect: str | None = None) -> tuple[list[str], list[str]]:
+        """Send a command; returns (the answer line's words, the `collect`-prefixed lines before it)."""
+        self.process.stdin.write(command + "\n")  # type: ignore[union-attr]
+        self.process.stdin.flush()  # type: ignore[union-attr]
+        collected: list[str] = []
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            try:
+                line = self._lines.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            if collect and line.startswith(collect):
+                collected.append(line)
+            elif line.startswith(answer):
+                return line.split(), collected
+        raise RuntimeError(f"trigger_board_harness did not answer {command!r}")
+
+    def edges(self) -> list[tuple[int, int, int]]:
+        words, lines = self._ask("edges", "edges ", collect="edge ")
+        edges = [tuple(int(v) for v in line.split()[1:]) for line in lines]
+        assert len(edges) == int(words[1]), "the harness's edge list was cut short"
+        return edges  # type: ignore[return-value]
+
+    def cycle(self) -> tuple[int, int, int]:
+        """(the simulated cycle now, the cycle of the last reset, resets so far)."""
+        words, _ = self._ask("cycle", "cycle ")
+        return int(words[1]), int(words[2]), int(words[3])
+
+    def reset(self) -> None:
+        self._ask("reset", "reset ")
+
+    def close(self) -> None:
+        if self.process.poll() is None:
+            try:
+                self.process.stdin.write("quit\n")  # type: ignore[union-attr]
+                self.process.stdin.flush()  # type: ignore[union-attr]
+                self.process.wait(timeout=3)
+            except (OSError, subprocess.TimeoutExpired):
+                self.process.kill()
+                self.process.wait(timeout=3)
+
+
+@pytest.fixture
+def trigger_board_factory(trigger_firmware: dict[str, Path]) -> Iterator[Callable[..., TriggerHarness]]:
+    """`make(variant="batched", boot_ms=300)` -> a running trigger board on its own pty."""
+    boards: list[TriggerHarness] = []
+
+    def make(variant: str = "batched", boot_ms: int = 300) -> TriggerHarness:
+        board = TriggerHarness(trigger_firmware["board"], trigger_firmware[variant], "--boot-ms", str(boot_ms))
+        boards.append(board)
+        return board
+
+    yield make
+    for board in boards:
+        board.close()
+
+
+@pytest.fixture
+def trigger_harness(trigger_board_factory: Callable[..., TriggerHarness]) -> TriggerHarness:
+    """The trigger firmware as a lab flashes it, on a simulated Uno."""
+    return trigger_board_factory()

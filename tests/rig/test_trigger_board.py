@@ -14,6 +14,7 @@ from rig.drivers.trigger import (
     BoardStatus,
     BoardUnparsed,
     Pulse,
+    PulseBatch,
     TriggerBoard,
     encode_command,
     missing_ids,
@@ -44,6 +45,23 @@ register()
 )
 def test_board_lines_parse(line: bytes, expected: object) -> None:
     assert parse_board_line(line, host_time_ns=7) == expected
+
+
+def test_batched_pulse_reports_parse_to_consecutive_ids_and_times() -> None:
+    batch = parse_board_line(b"P 9 2614990 1000 999\r\n", host_time_ns=5)
+    assert batch == PulseBatch((Pulse(9, 2614990, 5), Pulse(10, 2615990, 5), Pulse(11, 2616989, 5)))
+    assert parse_board_line(b"P 1 2 " + b"1 " * 7 + b"1") == BoardUnparsed("P 1 2 " + "1 " * 7 + "1")  # > 8 pulses
+    assert isinstance(parse_board_line(b"P 1 2 " + b"1 " * 6 + b"1"), PulseBatch)  # 8 pulses: the most a line has
+    assert parse_board_line(b"P 9 100 -5") == BoardUnparsed("P 9 100 -5")
+
+
+def test_a_train_at_1000_hz_is_reported_in_batches_without_gaps() -> None:
+    with TriggerBoard("trigger-emu://", timeout_s=0.5) as board:
+        board.arm(rate_hz=1000.0)
+        train = board.pulses(300)
+        board.stop()
+        assert [p.id for p in train] == list(range(1, 301)) and board.missing == []
+        assert all(abs(b.board_time_us - a.board_time_us - 1000) <= 1 for a, b in itertools.pairwise(train))
 
 
 def test_commands_encode_and_bad_values_are_refused() -> None:

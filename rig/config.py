@@ -96,6 +96,38 @@ class TurntableSection(_Strict):
         return text.upper()
 
 
+class TriggerSection(_Strict):
+    """The hardware trigger board (LFTRIG/1, firmware/trigger/; docs/drivers-trigger.md) and which cameras take it."""
+
+    enabled: bool = False
+    port: str = ""  # a serial device (/dev/serial/by-id/usb-...), or a pyserial URL (trigger-emu:// for the emulator)
+    baudrate: int = Field(115200, gt=0)
+    rate_hz: float | None = Field(None, ge=0.1, le=1000)  # the pulse train's rate; None: cameras.fps
+    width_us: int = Field(100, ge=100, le=100_000)  # pulse width (the board keeps 50 us low between pulses)
+    # Views whose cameras take the pulse on a trigger input; the others free-run (most UVC webcams cannot be
+    # triggered) and keep the software sync.
+    views: list[str] = Field(default_factory=list)
+    delay_us: float | None = Field(None, ge=0, le=1_000_000)  # pulse to frame timestamp; None: measured per capture
+    tolerance_us: float | None = Field(None, gt=0)  # largest frame-to-pulse error matched; None: a quarter period
+
+    @field_validator("views")
+    @classmethod
+    def _view_names(cls, value: list[str]) -> list[str]:
+        for name in value:
+            CameraId.parse(name)
+        return value
+
+    @model_validator(mode="after")
+    def _usable(self) -> TriggerSection:
+        if self.enabled and not self.port:
+            raise ValueError("port: an enabled trigger board needs its serial port (e.g. /dev/serial/by-id/usb-...)")
+        if self.rate_hz is not None and self.width_us + 50 > 1e6 / self.rate_hz:
+            raise ValueError(
+                f"width_us: {self.width_us} us leaves less than 50 us between pulses at {self.rate_hz:g} Hz"
+            )
+        return self
+
+
 class SimTiming(_Strict):
     jitter_us: float = Field(200.0, ge=0)  # per-camera trigger-to-exposure jitter (1 sigma)
     drop_rate: float = Field(0.0, ge=0, le=0.5)  # probability that one trigger delivers no frame
@@ -148,6 +180,7 @@ class RigConfig(_Strict):
     rig: RigSection = Field(default_factory=RigSection)
     cameras: CameraSection = Field(default_factory=CameraSection)
     turntable: TurntableSection = Field(default_factory=TurntableSection)
+    trigger: TriggerSection = Field(default_factory=TriggerSection)
     sim: SimSection = Field(default_factory=SimSection)
     source: str = BUILTIN
 
@@ -156,6 +189,7 @@ class RigConfig(_Strict):
         keys = [(f"cameras.views.{n}", n) for n in self.cameras.views]
         keys += [("sim.faults.disconnect", n) for n in self.sim.faults.disconnect]
         keys += [("sim.faults.loose", n) for n in self.sim.faults.loose]
+        keys += [("trigger.views", n) for n in self.trigger.views]
         for key, name in keys:
             view = CameraId.parse(name)
             if view.row >= self.rig.rows or view.col >= self.rig.cols:
@@ -191,8 +225,15 @@ class RigConfig(_Strict):
             "move_timeout_s": self.turntable.move_timeout_s,
             "settle_s": self.turntable.settle_s,
             "discard_frames": self.cameras.discard_frames,
-            "sync": "simulated synchronous trigger" if self.rig.backend == "sim" else "software trigger",
+            "sync": self._sync_kind(),
         }
+
+    def _sync_kind(self) -> str:
+        if self.rig.backend == "sim":
+            return "simulated synchronous trigger"
+        if self.trigger.enabled and self.trigger.views:
+            return f"hardware trigger ({len(self.trigger.views)} views; the others software)"
+        return "software trigger"
 
     def with_updates(self, **sections: dict[str, Any]) -> RigConfig:
         """A copy with some keys of some sections replaced, validated again (e.g. with_updates(sim={"seed": 3}))."""
@@ -231,6 +272,8 @@ def load_config(path: str | os.PathLike[str]) -> RigConfig:
         raise ConfigError(f"rig config {path} does not exist") from None
     except OSError as exc:
         raise ConfigError(f"cannot read rig config {path}: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"rig config {path} is not a text file (a rig.toml is UTF-8 TOML)") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -159,3 +159,27 @@ def test_no_pulse_in_time_and_a_port_that_is_not_a_trigger_board() -> None:
     for url in ("grbl-emu://", "trigger-emu://?mute=1", "trigger-emu://?baud=9600"):
         with pytest.raises(DeviceError, match=rf"'{url.replace('?', '.')}': no LFTRIG trigger board there"):
             TriggerBoard(url, timeout_s=0.2, banner_timeout_s=0.2)
+
+
+def test_the_rig_config_trigger_section(tmp_path) -> None:
+    from rig.config import RigConfig, load_config
+
+    assert RigConfig().trigger.enabled is False and RigConfig().rig_info()["sync"] == "simulated synchronous trigger"
+    path = tmp_path / "rig.toml"
+    path.write_text(
+        '[rig]\nbackend = "v4l2"\nrows = 2\ncols = 2\n'
+        '[trigger]\nenabled = true\nport = "trigger-emu://"\nrate_hz = 30\nviews = ["r0c0", "r1c1"]\n'
+    )
+    config = load_config(path)
+    assert config.trigger.views == ["r0c0", "r1c1"] and config.trigger.width_us == 100
+    assert config.rig_info()["sync"] == "hardware trigger (2 views; the others software)"
+    for body, message in [
+        ("enabled = true", r"trigger: port: an enabled trigger board needs its serial port"),
+        ('views = ["r2c0"]', r"trigger.views: view r2c0 is outside the 2x2 grid"),
+        ("rate_hz = 1000\nwidth_us = 960", r"width_us: 960 us leaves less than 50 us between pulses at 1000 Hz"),
+        ("width_us = 50", r"trigger.width_us: Input should be greater than or equal to 100"),
+        ("rate = 30", r"trigger.rate: unknown key"),
+    ]:
+        path.write_text(f"[rig]\nrows = 2\ncols = 2\n[trigger]\n{body}\n")
+        with pytest.raises(ConfigError, match=message):
+            load_config(path)

@@ -212,6 +212,7 @@ def build_model(
     color = ((calibration or {}).get("color") or {}).get("cameras", {})
     tasks = [ViewTask(v, tuple(captures), settings, color.get(v), background) for v in views]
     n, (w, h), V = len(captures), settings.size, len(views)
+    out = Path(out).absolute()  # "." has no name to make the .partial sibling from
     partial = out.with_name(out.name + ".partial")
     if partial.exists():
         shutil.rmtree(partial)
@@ -346,7 +347,7 @@ class LightFieldModel:
     info: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        self.directory = Path(self.directory)
+        self.directory = Path(self.directory).absolute()  # "" or "." name the working directory, which has a name
         path = self.directory / "model.json"
         if not path.exists():
             partial = self.directory.with_name(self.directory.name + ".partial")

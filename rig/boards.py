@@ -85,9 +85,11 @@ class BoardSpec:
         """Read a board spec file (JSON, or TOML with the same keys)."""
         path = Path(path)
         try:
-            text = path.read_text()
+            text = path.read_text(encoding="utf-8")
         except OSError as exc:
             raise ConfigError(f"cannot read board spec {path}: {exc.strerror}") from None
+        except UnicodeDecodeError:
+            raise ConfigError(f"board spec {path} is not a text file (JSON or TOML)") from None
         try:
             if path.suffix == ".toml":
                 import tomllib

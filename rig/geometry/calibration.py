@@ -167,8 +167,8 @@ def find_calibration(data_root: Path, given: str | None) -> tuple[dict | None, s
             path = data_root / "calibrations" / given / "calibration.json"
         if not path.is_file():
             raise ConfigError(f"--calibration {given!r}: no calibration.json there or in {data_root / 'calibrations'}")
-        return json.loads(path.read_text()), path.parent.name
+        return load_calibration(path), path.parent.name
     candidates = sorted((data_root / "calibrations").glob("*/calibration.json"), key=lambda p: p.stat().st_mtime)
     if not candidates:
         return None, None
-    return json.loads(candidates[-1].read_text()), candidates[-1].parent.name
+    return load_calibration(candidates[-1]), candidates[-1].parent.name

@@ -240,5 +240,131 @@ def run_calibration_solve(
     }
 
 
+CalibrationArgument = Annotated[
+    str, typer.Argument(help="A calibration: its calibration.json, its directory or its id.", metavar="CALIB")
+]
+
+
+def _calibration_path(given: str, data: Path | None) -> Path:
+    """A calibration.json path from a file, a directory or an id under DATA/calibrations."""
+    from rig.config import default_data_root
+    from rig.errors import ConfigError
+
+    path = Path(given)
+    if path.is_dir():
+        path = path / "calibration.json"
+    elif not path.exists():
+        path = Path(data or default_data_root()) / "calibrations" / given / "calibration.json"
+    if not path.is_file():
+        raise ConfigError(f"{given!r}: no calibration.json there, nor a calibration of that id in the data root")
+    return path
+
+
+@app.command("export")
+def calibrate_export(
+    calibration: CalibrationArgument,
+    format_name: Annotated[
+        str, typer.Option("--format", help="mrcal (.cameramodel), opencv (YAML) or caliscope (camera_array.toml).")
+    ],
+    out: Annotated[Path, typer.Option("--out", help="Output directory (files are never overwritten).", metavar="DIR")],
+    data: DataOption = None,
+    as_json: JsonOption = False,
+) -> None:
+    """Write a calibration in another tool's format: one mrcal .cameramodel or OpenCV YAML file per camera, or
+    caliscope's camera_array.toml."""
+
+    def body() -> None:
+        from calibrate.exports import export_calibration
+
+        result = export_calibration(_calibration_path(calibration, data), format_name, out)
+        emit({"ok": True, **result}, as_json, f"{format_name}: {len(result['files'])} file(s) in {out}")
+
+    run(as_json, body)
+
+
+@app.command("diff")
+def calibrate_diff(
+    a: CalibrationArgument,
+    b: CalibrationArgument,
+    out: Annotated[
+        Path | None, typer.Option("--out", help="A heatmap PNG of the difference per camera.", metavar="PNG")
+    ] = None,
+    mode: Annotated[
+        str,
+        typer.Option(
+            "--mode",
+            help="rotation: the lenses only, after the best rotation between the cameras (as mrcal); rig: through "
+            "both poses in the shared rig frame.",
+            metavar="rotation|rig",
+        ),
+    ] = "rotation",
+    distance: Annotated[
+        float | None,
+        typer.Option("--distance", help="rig mode: range of the compared points, metres.", metavar="M"),
+    ] = None,
+    grid: Annotated[str, typer.Option("--grid", help="Pixels compared per image, NXxNY.", metavar="NXxNY")] = "60x40",
+    data: DataOption = None,
+    as_json: JsonOption = False,
+) -> None:
+    """How far two calibrations' projections differ over each camera's image (pixels), as mrcal-show-projection-diff
+    does."""
+
+    def body() -> None:
+        from calibrate.diff import diff_calibrations
+        from rig.errors import ConfigError
+
+        try:
+            nx, ny = (int(v) for v in grid.lower().split("x"))
+        except ValueError:
+            raise ConfigError(f"--grid {grid!r}: expected NXxNY, e.g. 60x40") from None
+        result = diff_calibrations(
+            _calibration_path(a, data), _calibration_path(b, data), out, mode, (nx, ny), distance
+        )
+        worst = result.get("worst") or {}
+        text = (
+            f"median {result['median_px']:.3f} px over {len(result['cameras'])} camera(s); worst "
+            f"{worst.get('view')} {worst.get('max_px', float('nan')):.3f} px"
+            + (f"; heatmap {result['heatmap']}" if result.get("heatmap") else "")
+        )
+        emit({"ok": True, **result}, as_json, text)
+
+    run(as_json, body)
+
+
+@app.command("list")
+def calibrate_list(
+    data: DataOption = None,
+    limit: Annotated[
+        int, typer.Option("--limit", help="At most this many, newest first (1..100000).", min=1, max=100_000)
+    ] = 50,
+    as_json: JsonOption = False,
+) -> None:
+    """The calibrations in the data root, newest first."""
+
+    def body() -> None:
+        from capture.store import CaptureStore
+        from rig.config import default_data_root
+
+        store = CaptureStore(data or default_data_root())
+        try:
+            rows = store.catalog.calibrations(limit)
+        finally:
+            store.close()
+        if as_json:
+            emit({"ok": True, "calibrations": rows}, True)
+            return
+        if not rows:
+            typer.echo(f"no calibrations in {store.root}")
+        for row in rows:
+            rms = row.get("rms_px")
+            typer.echo(
+                f"{row['calib_id']}  {row['created']}  RMS {rms:.3f} px  {row['path']}"
+                if rms is not None
+                else f"{row['calib_id']}  {row['created']}  {row['path']}"
+            )
+
+    run(as_json, body)
+
+
 def register(root: typer.Typer) -> None:
     root.add_typer(app, name="calibrate")

@@ -18,7 +18,10 @@ def captures_list(
     subject: Annotated[
         str | None, typer.Option("--subject", "-s", help="Only this subject.", show_default=False, metavar="N")
     ] = None,
-    limit: Annotated[int, typer.Option("--limit", help="At most this many, newest first.", metavar="N")] = 50,
+    limit: Annotated[
+        int,
+        typer.Option("--limit", help="At most this many, newest first (1..100000).", metavar="N", min=1, max=100_000),
+    ] = 50,
     as_json: JsonOption = False,
 ) -> None:
     """List captures in the data root, newest first."""
@@ -30,7 +33,7 @@ def captures_list(
         store = CaptureStore(data or default_data_root())
         rows = store.catalog.captures(parse_subject(subject), limit)
         if as_json:
-            emit({"data_root": str(store.root), "captures": rows}, True)
+            emit({"ok": True, "data_root": str(store.root), "captures": rows}, True)
             return
         if not rows:
             typer.echo(f"no captures in {store.root}")
@@ -67,7 +70,7 @@ def captures_show(
             directory = CaptureStore(data or default_data_root()).find(capture)
         summary = describe_capture(directory, verify)
         if as_json:
-            emit(summary, True)
+            emit({"ok": not (verify and summary["problems"]), **summary}, True)
         else:
             for key, value in summary.items():
                 if key == "views":

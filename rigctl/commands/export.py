@@ -25,15 +25,30 @@ def export(
     allow_incomplete: Annotated[
         bool, typer.Option("--allow-incomplete", help="Export a capture whose manifest says complete: false.")
     ] = False,
+    undistort: Annotated[
+        bool,
+        typer.Option(
+            "--undistort", help="COLMAP: write undistorted images and PINHOLE cameras (for nerfstudio's COLMAP reader)."
+        ),
+    ] = False,
+    new_camera: Annotated[
+        str,
+        typer.Option(
+            "--new-camera",
+            help="With --undistort: keep (the same K; black where the lens saw nothing) or alpha0 (every pixel valid).",
+            metavar="keep|alpha0",
+        ),
+    ] = "keep",
     as_json: JsonOption = False,
 ) -> None:
-    """Export a calibrated capture as a COLMAP text model (cameras, images, rigs, frames) or a nerfstudio
-    transforms.json, with the images copied beside it."""
+    """Export a calibrated capture as a COLMAP text model (cameras, images, rigs, frames; --undistort for PINHOLE)
+    or a nerfstudio transforms.json (masks, depth and a point cloud where the capture has them; +Z up), with the
+    images copied beside it."""
 
     def body() -> None:
         from capture.export import export_capture
 
-        summary = export_capture(format_name, capture, out, calibration, allow_incomplete)
+        summary = export_capture(format_name, capture, out, calibration, allow_incomplete, undistort, new_camera)
         emit({"ok": True, **summary}, as_json, f"exported {format_name} to {out}")
 
     run(as_json, body)

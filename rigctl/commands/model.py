@@ -106,6 +106,35 @@ def match(
     run(as_json, body)
 
 
+@app.command("list")
+def model_list(data: DataOption = None, as_json: JsonOption = False) -> None:
+    """The models in the data root's catalog, newest first."""
+
+    def body() -> None:
+        from capture.store import CaptureStore
+        from rig.config import default_data_root
+
+        store = CaptureStore(data or default_data_root())
+        try:
+            rows = store.catalog.models()
+        finally:
+            store.close()
+        if as_json:
+            emit({"ok": True, "models": rows}, True)
+            return
+        if not rows:
+            typer.echo(f"no models in {store.root}")
+        for row in rows:
+            info = row.get("info") or {}
+            subjects = info.get("subjects") or []
+            typer.echo(f"{row['model_id']}  {row['created']}  {len(subjects)} subjects  {row['path']}")
+
+    run(as_json, body)
+
+
 def register(root: typer.Typer) -> None:
     root.add_typer(app, name="model")
+    models = typer.Typer(help="The models in the data root.", no_args_is_help=True)
+    models.command("list")(model_list)
+    root.add_typer(models, name="models")
     root.command("match")(match)

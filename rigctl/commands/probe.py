@@ -40,7 +40,7 @@ def probe(rig_file: RigOption = None, bandwidth: BandwidthOption = False, as_jso
             return
         with open_devices(config) as devices:
             description = devices.describe()
-        payload = {"config": config.source, "rig": config.rig.model_dump(), **description}
+        payload = {"ok": True, "config": config.source, "rig": config.rig.model_dump(), **description}
         if as_json:
             emit(payload, True)
             return

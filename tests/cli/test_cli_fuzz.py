@@ -116,17 +116,10 @@ BASELINES: dict[str, tuple[list[str], list[str]]] = {
     "turntable setup": ([], ["--port", "grbl-emu://"]),
     "doctor": ([], ["--udev-dir", "{empty_dir}"]),
 }
-#: Known failures in modules other engineers own at the time of writing (issue 15; reported to the lead): remove an
-#: entry once its module is fixed. Commands whose --json result lacks "ok" ...
-KNOWN_NO_OK = {"probe", "captures list", "captures show"}  # rigctl/commands/probe.py, rigctl/commands/captures.py
-#: ... and (command, parameter) pairs whose bad values still raise
+#: Known failures still open (none: each one the fuzz found is fixed): commands whose --json result lacks "ok" ...
+KNOWN_NO_OK: set[str] = set()
 #: ... and (command, parameter) pairs ("*": any command) whose bad values still raise: the exception the run shows
-KNOWN_RAISES = {
-    ("captures list", "limit"): "OverflowError",  # too large for SQLite INTEGER (capture/catalog.py)
-    ("model build", "calibration"): "JSONDecodeError",  # a file that is not JSON (rig.geometry.calibration)
-    ("*", "rig_file"): "UnicodeDecodeError",  # a binary file as rig.toml (rig/config.py)
-    ("*", "board"): "UnicodeDecodeError",  # a binary file as a board spec (rig/boards.py BoardSpec.load)
-}
+KNOWN_RAISES: dict[tuple[str, str], str] = {}
 
 
 def known(command: str, parameter: str | None, problem: str) -> bool:

@@ -33,8 +33,6 @@ Fault injection (each fires once; LINE is a 1-based line count or a prefix such 
 
 from __future__ import annotations
 
-import random
-import threading
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -42,11 +40,11 @@ from typing import Any
 
 from sim.emulators.gcode import clean_line, parse_block
 from sim.emulators.port import (
-    EmulatedDevice,
     EmulatedSerial,
-    line_trigger,
+    LoopDevice,
     option_bool,
     option_float,
+    pop_fault_options,
     reject_unknown,
 )
 
@@ -83,9 +81,11 @@ class _Reply:
     garble: bool = False
 
 
-class GrblEmulator(EmulatedDevice):
+class GrblEmulator(LoopDevice):
     """The emulated controller. All state is guarded by one condition; a loop thread runs lines and timed events,
     realtime bytes act at once in `receive()` (as GRBL picks them out of the serial interrupt)."""
+
+    thread_name = "grbl-emulator"
 
     def __init__(
         self,
@@ -110,7 +110,7 @@ class GrblEmulator(EmulatedDevice):
         vanish: str | None = None,
         vanish_after_s: float | None = None,
     ):
-        super().__init__()
+        super().__init__(seed=seed, lose_ok=lose_ok, garble=garble, vanish=vanish, vanish_after_s=vanish_after_s)
         if axis not in axes or not axes.isalpha() or len(set(axes)) != len(axes):
             raise ValueError(f"axis {axis!r} must be one of the axes {axes!r} (distinct letters)")
         if speed <= 0 or steps <= 0:
@@ -124,13 +124,7 @@ class GrblEmulator(EmulatedDevice):
         self.reset_on_open, self.homing_enabled, self.mute = reset_on_open, homing, mute
         self.baudrate = baudrate
         self.alarm_at = alarm_at
-        self._lose_ok, self._garble, self._vanish = line_trigger(lose_ok), line_trigger(garble), line_trigger(vanish)
         self._garble_status = garble_status
-        self._vanish_after_s = vanish_after_s
-        self._rng = random.Random(seed)
-        self._cond = threading.Condition()
-        self._running = False
-        self._thread: threading.Thread | None = None
         # controller state
         self.state = "Alarm" if homing else "Idle"
         self.hold_sub = 0
@@ -153,7 +147,6 @@ class GrblEmulator(EmulatedDevice):
         self._rx = bytearray()
         self._lines: deque[str] = deque()
         self._booted_at = 0.0
-        self._opened_at = 0.0
         self.lines_received = 0
         self.reports_sent = 0
         self.log: list[str] = []  # every line received, for tests
@@ -161,21 +154,11 @@ class GrblEmulator(EmulatedDevice):
     # --- host side ----------------------------------------------------------------------------------------------
     def on_open(self) -> None:
         now = time.monotonic()
-        self._opened_at = now
         self._booted_at = now + (self.boot_s if self.reset_on_open else 0.0)
-        self._running = True
-        self._thread = threading.Thread(target=self._loop, name="grbl-emulator", daemon=True)
-        self._thread.start()
+        self.start_loop(now)
         if self.reset_on_open and not self.mute and self.boot_s <= 0:
             with self._cond:
                 self._boot()
-
-    def close(self) -> None:
-        with self._cond:
-            self._running = False
-            self._cond.notify_all()
-        if self._thread is not None and self._thread is not threading.current_thread():
-            self._thread.join(timeout=2.0)
 
     def receive(self, data: bytes) -> None:
         with self._cond:
@@ -204,14 +187,6 @@ class GrblEmulator(EmulatedDevice):
             self._cond.notify_all()
 
     # --- output -------------------------------------------------------------------------------------------------
-    def _send(self, text: str | bytes, garble: bool = False) -> None:
-        data = text.encode("ascii") if isinstance(text, str) else text
-        if not data.endswith(b"\n"):
-            data += b"\r\n"
-        if garble:
-            data = bytes(self._rng.randrange(0x80, 0x100) if b not in b"\r\n" else b for b in data)
-        self.emit(data)
-
     def _reply(self, text: str, reply: _Reply) -> None:
         if not reply.lose:
             self._send(text, reply.garble)
@@ -227,8 +202,7 @@ class GrblEmulator(EmulatedDevice):
             booted = self.boot_s <= 0 or not self.reset_on_open or self.mute
             while self._running:
                 now = time.monotonic()
-                if self._vanish_after_s is not None and now - self._opened_at >= self._vanish_after_s:
-                    self.vanish()
+                self._vanish_if_due(now)
                 if not booted and now >= self._booted_at:
                     booted = True
                     self._boot()
@@ -239,8 +213,9 @@ class GrblEmulator(EmulatedDevice):
                 waits = [t - now for t in self._event_times(now)]
                 if not booted:
                     waits.append(self._booted_at - now)
-                if self._vanish_after_s is not None and not self.vanished:
-                    waits.append(self._opened_at + self._vanish_after_s - now)
+                vanish_wait = self._vanish_wait(now)
+                if vanish_wait is not None:
+                    waits.append(vanish_wait)
                 self._cond.wait(max(min(waits), 0.0005) if waits else None)
 
     def _can_take_line(self) -> bool:
@@ -636,11 +611,11 @@ class GrblEmulatorSerial(EmulatedSerial):
     scheme = "grbl-emu"
 
     def make_device(self, name: str, options: dict[str, str]) -> GrblEmulator:
-        kwargs: dict[str, Any] = {}
-        for key in ("axes", "axis", "lose_ok", "garble", "vanish"):
+        kwargs: dict[str, Any] = pop_fault_options(options)
+        for key in ("axes", "axis"):
             if key in options:
-                kwargs[key] = options.pop(key).upper() if key in ("axes", "axis") else options.pop(key)
-        for key in ("speed", "steps", "home_s", "hold_s", "pulloff", "boot_s", "alarm_at", "vanish_after_s"):
+                kwargs[key] = options.pop(key).upper()
+        for key in ("speed", "steps", "home_s", "hold_s", "pulloff", "boot_s", "alarm_at"):
             value = option_float(options, key, None)
             if value is not None:
                 kwargs[key] = value
@@ -649,8 +624,6 @@ class GrblEmulatorSerial(EmulatedSerial):
                 kwargs[key] = option_bool(options, key, True)
         if "baud" in options:
             kwargs["baudrate"] = int(options.pop("baud"))
-        if "seed" in options:
-            kwargs["seed"] = int(options.pop("seed"))
         if "garble_status" in options:
             kwargs["garble_status"] = int(options.pop("garble_status"))
         reject_unknown(options, OPTIONS)

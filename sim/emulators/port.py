@@ -54,6 +54,88 @@ class EmulatedDevice:
         """The host closed the port; stop any threads."""
 
 
+class LoopDevice(EmulatedDevice):
+    """An EmulatedDevice with a loop thread and the line faults every emulator takes.
+
+    One condition (`_cond`) guards the device's state; `start_loop(now)` (from `on_open`) runs the subclass's `_loop()`
+    on a thread until `close()`. The faults, from the URL options (`pop_fault_options`): `lose_ok`, `garble` and
+    `vanish` are line triggers (`line_trigger`) the subclass consults per line; `vanish_after_s` is kept by the loop
+    with `_vanish_if_due(now)` and `_vanish_wait(now)`. `_send()` emits a line, garbled on request."""
+
+    thread_name = "emulator"
+
+    def __init__(
+        self,
+        *,
+        seed: int = 0,
+        lose_ok: str | None = None,
+        garble: str | None = None,
+        vanish: str | None = None,
+        vanish_after_s: float | None = None,
+    ) -> None:
+        super().__init__()
+        self._lose_ok, self._garble, self._vanish = line_trigger(lose_ok), line_trigger(garble), line_trigger(vanish)
+        self._vanish_after_s = vanish_after_s
+        self._rng = random.Random(seed)
+        self._cond = threading.Condition()
+        self._running = False
+        self._thread: threading.Thread | None = None
+        self._opened_at = 0.0
+
+    def start_loop(self, now: float) -> None:
+        """The port was opened at `now` (monotonic seconds): start the loop thread."""
+        self._opened_at = now
+        self._running = True
+        self._thread = threading.Thread(target=self._loop, name=self.thread_name, daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        with self._cond:
+            self._running = False
+            self._cond.notify_all()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=2.0)
+
+    def _loop(self) -> None:
+        raise NotImplementedError
+
+    def _send(self, text: str | bytes, garble: bool = False) -> None:
+        """One line to the host (CR LF added unless it already ends with LF); `garble`: as noise (CR/LF kept)."""
+        data = text.encode("ascii") if isinstance(text, str) else text
+        if not data.endswith(b"\n"):
+            data += b"\r\n"
+        if garble:
+            data = bytes(self._rng.randrange(0x80, 0x100) if b not in b"\r\n" else b for b in data)
+        self.emit(data)
+
+    def _vanish_if_due(self, now: float) -> None:
+        if self._vanish_after_s is not None and now - self._opened_at >= self._vanish_after_s:
+            self.vanish()
+
+    def _vanish_wait(self, now: float) -> float | None:
+        """Seconds until the `vanish_after_s` fault, None when there is none (or it has happened)."""
+        if self._vanish_after_s is None or self.vanished:
+            return None
+        return self._opened_at + self._vanish_after_s - now
+
+
+FAULT_OPTIONS = "lose_ok, garble, vanish, vanish_after_s, seed"
+
+
+def pop_fault_options(options: dict[str, str]) -> dict[str, Any]:
+    """The LoopDevice keyword arguments among a URL's options (removed from `options`)."""
+    kwargs: dict[str, Any] = {}
+    for key in ("lose_ok", "garble", "vanish"):
+        if key in options:
+            kwargs[key] = options.pop(key)
+    value = option_float(options, "vanish_after_s", None)
+    if value is not None:
+        kwargs["vanish_after_s"] = value
+    if "seed" in options:
+        kwargs["seed"] = int(options.pop("seed"))
+    return kwargs
+
+
 def parse_options(url: str, scheme: str) -> tuple[str, dict[str, str]]:
     """`scheme://NAME?key=value&...` -> (NAME, {key: value}). SerialException for another scheme."""
     parts = urlsplit(url)

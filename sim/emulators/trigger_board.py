@@ -14,17 +14,15 @@ lost; the pulse itself fired), lose_ok=LINE, garble=LINE, vanish=LINE, vanish_af
 from __future__ import annotations
 
 import itertools
-import random
-import threading
 import time
 from typing import Any
 
 from sim.emulators.port import (
-    EmulatedDevice,
     EmulatedSerial,
-    line_trigger,
+    LoopDevice,
     option_bool,
     option_float,
+    pop_fault_options,
     reject_unknown,
 )
 
@@ -35,8 +33,10 @@ GAP_MIN_US = 50  # the low time a train keeps between pulses: width <= period - 
 PULSE_DELAY_US = 50  # from a PULSE command to its rising edge
 
 
-class TriggerBoardEmulator(EmulatedDevice):
+class TriggerBoardEmulator(LoopDevice):
     """The emulated board: a loop thread fires the train's pulses; lines are answered as they arrive."""
+
+    thread_name = "trigger-emulator"
 
     def __init__(
         self,
@@ -52,16 +52,10 @@ class TriggerBoardEmulator(EmulatedDevice):
         vanish: str | None = None,
         vanish_after_s: float | None = None,
     ):
-        super().__init__()
+        super().__init__(seed=seed, lose_ok=lose_ok, garble=garble, vanish=vanish, vanish_after_s=vanish_after_s)
         self.baudrate = baudrate
         self.boot_s, self.drift_ppm, self.mute = boot_s, drift_ppm, mute
         self.drop = set(drop or ())
-        self._lose_ok, self._garble, self._vanish = line_trigger(lose_ok), line_trigger(garble), line_trigger(vanish)
-        self._vanish_after_s = vanish_after_s
-        self._rng = random.Random(seed)
-        self._cond = threading.Condition()
-        self._running = False
-        self._thread: threading.Thread | None = None
         self._rx = bytearray()
         self.lines_received = 0
         self.fired: list[tuple[int, int]] = []  # (id, board_time_us) of every pulse that fired, for tests
@@ -84,19 +78,10 @@ class TriggerBoardEmulator(EmulatedDevice):
 
     # --- host side ---------------------------------------------------------------------------------------------
     def on_open(self) -> None:
-        self._opened_at = time.monotonic()
-        self._booted_at = self._opened_at + self.boot_s
+        now = time.monotonic()
+        self._booted_at = now + self.boot_s
         self._booted = False
-        self._running = True
-        self._thread = threading.Thread(target=self._loop, name="trigger-emulator", daemon=True)
-        self._thread.start()
-
-    def close(self) -> None:
-        with self._cond:
-            self._running = False
-            self._cond.notify_all()
-        if self._thread is not None and self._thread is not threading.current_thread():
-            self._thread.join(timeout=2.0)
+        self.start_loop(now)
 
     def receive(self, data: bytes) -> None:
         with self._cond:
@@ -115,12 +100,6 @@ class TriggerBoardEmulator(EmulatedDevice):
             self._cond.notify_all()
 
     # --- output ------------------------------------------------------------------------------------------------
-    def _send(self, text: str, garble: bool = False) -> None:
-        data = text.encode("ascii") + b"\r\n"
-        if garble:
-            data = bytes(self._rng.randrange(0x80, 0x100) if b not in b"\r\n" else b for b in data)
-        self.emit(data)
-
     def _boot(self, now: float) -> None:
         self._reset_state(now)
         self._send("LFTRIG 1.0")
@@ -130,8 +109,7 @@ class TriggerBoardEmulator(EmulatedDevice):
         with self._cond:
             while self._running:
                 now = time.monotonic()
-                if self._vanish_after_s is not None and now - self._opened_at >= self._vanish_after_s:
-                    self.vanish()
+                self._vanish_if_due(now)
                 if not self._booted and now >= self._booted_at and not self.mute:
                     self._booted = True
                     self._boot(now)
@@ -141,8 +119,9 @@ class TriggerBoardEmulator(EmulatedDevice):
                     waits.append(self._host_time(self._next_train_us()) - now)
                 if not self._booted and not self.mute:
                     waits.append(self._booted_at - now)
-                if self._vanish_after_s is not None and not self.vanished:
-                    waits.append(self._opened_at + self._vanish_after_s - now)
+                vanish_wait = self._vanish_wait(now)
+                if vanish_wait is not None:
+                    waits.append(vanish_wait)
                 self._cond.wait(max(min(waits), 0.0002) if waits else None)
 
     def _next_train_us(self) -> float:
@@ -250,11 +229,8 @@ class TriggerBoardSerial(EmulatedSerial):
     scheme = "trigger-emu"
 
     def make_device(self, name: str, options: dict[str, str]) -> TriggerBoardEmulator:
-        kwargs: dict[str, Any] = {}
-        for key in ("lose_ok", "garble", "vanish"):
-            if key in options:
-                kwargs[key] = options.pop(key)
-        for key in ("boot_s", "drift_ppm", "vanish_after_s"):
+        kwargs: dict[str, Any] = pop_fault_options(options)
+        for key in ("boot_s", "drift_ppm"):
             value = option_float(options, key, None)
             if value is not None:
                 kwargs[key] = value
@@ -262,8 +238,6 @@ class TriggerBoardSerial(EmulatedSerial):
             kwargs["mute"] = option_bool(options, "mute", True)
         if "baud" in options:
             kwargs["baudrate"] = int(options.pop("baud"))
-        if "seed" in options:
-            kwargs["seed"] = int(options.pop("seed"))
         if "drop" in options:
             kwargs["drop"] = {int(v) for v in options.pop("drop").split(",") if v}
         reject_unknown(options, OPTIONS)

@@ -21,9 +21,35 @@ app = typer.Typer(
     "browse the capture store, probe devices, calibrate, export captures to COLMAP and nerfstudio, build light field "
     "morphable models, match an image to one and render virtual views.",
     no_args_is_help=True,
-    add_completion=False,
+    add_completion=True,  # rig --install-completion / --show-completion (bash, zsh, fish, PowerShell)
+    rich_markup_mode=None,  # plain help: an option shows its value's kind (N, PATH, DIR, ...), a flag none
     pretty_exceptions_enable=False,
 )
+
+
+def _version(value: bool) -> None:
+    if value:
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            number = version("lightfield-rig")
+        except PackageNotFoundError:  # run from a source tree that is not installed
+            number = "unknown (not installed)"
+        typer.echo(f"rig (lightfield-rig) {number}")
+        raise typer.Exit()
+
+
+@app.callback()
+def root(
+    show_version: bool = typer.Option(
+        False, "--version", help="Print the version and exit.", callback=_version, is_eager=True
+    ),
+) -> None:
+    """Light-field capture rig: capture subjects on the 6x8 camera array (or the built-in simulated rig), browse the
+    capture store, probe devices, calibrate, export captures to COLMAP and nerfstudio, build light field morphable
+    models, match an image to one and render virtual views."""
+
+
 for module in (capture, probe, captures, calibrate, export, model, render, morph, daemon, turntable, doctor):
     module.register(app)
 

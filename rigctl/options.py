@@ -12,6 +12,15 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
+from typer.core import TyperArgument
+
+
+def _argument_type_in_help(self: TyperArgument, ctx: object) -> str | None:
+    """An argument with a metavar shows only that (typer 0.29 appends the bare type, `ID|DIR <str>`, even then)."""
+    return None if self.metavar is not None else self.display_type(ctx)
+
+
+TyperArgument.display_type_rich = _argument_type_in_help  # tests/cli/test_help.py checks every command's help
 
 DataOption = Annotated[
     Path | None,
@@ -40,6 +49,12 @@ SchedulerOption = Annotated[
         "--scheduler", help="dask.distributed scheduler address, tcp://host:port.", show_default=False, metavar="URL"
     ),
 ]
+
+
+def command_group(help_text: str) -> typer.Typer:
+    """A group of commands (`rig captures ...`), formatted like the root: plain help, where an option shows its
+    value's kind (N, PATH, DIR, ...) and a flag shows none."""
+    return typer.Typer(help=help_text, no_args_is_help=True, rich_markup_mode=None, pretty_exceptions_enable=False)
 
 
 def emit(payload: dict[str, Any], as_json: bool, text: str | None = None) -> None:

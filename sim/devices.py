@@ -224,7 +224,12 @@ class SimTurntable:
         if self.state in ("alarm", "estop"):
             return _failed(TurntableAlarm(f"turntable is in {self.state} state; home it (rig turntable home) first"))
         if not self.homed:
-            return _failed(TurntableAlarm("turntable is not homed; home it before moving (rig turntable home)"))
+            return _failed(
+                TurntableAlarm(
+                    "turntable is not homed; the simulated table starts unhomed in every command, so home it in the "
+                    "same run: rig turntable move DEG --home (a capture homes it by itself)"
+                )
+            )
         if self._moving is not None and not self._moving.done:
             self._moving.cancel()  # a new set point replaces the move in progress
         start = self.world.table_deg

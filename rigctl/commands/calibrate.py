@@ -8,24 +8,28 @@ from typing import Annotated, Any
 
 import typer
 
-from rigctl.options import DataOption, JsonOption, RigOption, SeedOption, emit, run
+from rigctl.options import DataOption, JsonOption, RigOption, SeedOption, command_group, emit, run
 
-app = typer.Typer(help="Calibrate the camera array from board captures.", no_args_is_help=True)
+app = command_group("Calibrate the camera array from board captures.")
 
 
 @app.command("capture")
 def calibrate_capture(
     data: DataOption = None,
     rig_file: RigOption = None,
-    poses: Annotated[int, typer.Option("--poses", help="Board poses (framesets).")] = 40,
+    poses: Annotated[int, typer.Option("--poses", metavar="N", help="Board poses (framesets).")] = 40,
     board: Annotated[
-        Path | None, typer.Option("--board", help="Board spec file (JSON/TOML); default 9x6 ChArUco, 35 mm squares.")
+        Path | None,
+        typer.Option(
+            "--board", metavar="FILE", help="Board spec file (JSON/TOML); default 9x6 ChArUco, 35 mm squares."
+        ),
     ] = None,
     seed: SeedOption = None,
     sweep: Annotated[
         str | None,
         typer.Option(
             "--sweep",
+            metavar="START:STOP:STEP",
             help="Then turn the table START:STOP:STEP deg with the board on it, for the axis (e.g. -45:60:15).",
         ),
     ] = None,
@@ -37,11 +41,16 @@ def calibrate_capture(
         ),
     ] = False,
     interval: Annotated[
-        float | None, typer.Option("--interval", help="Guided: take a frameset every SECONDS instead of on Enter.")
+        float | None,
+        typer.Option(
+            "--interval", metavar="SECONDS", help="Guided: take a frameset every SECONDS instead of on Enter."
+        ),
     ] = None,
     fov: Annotated[
         float | None,
-        typer.Option("--fov", help="Guided: nominal horizontal field of view (deg) for the live tilt; default 60."),
+        typer.Option(
+            "--fov", metavar="DEG", help="Guided: nominal horizontal field of view (deg) for the live tilt; default 60."
+        ),
     ] = None,
     as_json: JsonOption = False,
 ) -> None:
@@ -57,22 +66,30 @@ def calibrate_capture(
 
 @app.command("solve")
 def calibrate_solve(
-    captures: Annotated[list[Path] | None, typer.Argument(help="Calibration capture directories.")] = None,
+    captures: Annotated[
+        list[Path] | None, typer.Argument(metavar="DIR...", help="Calibration capture directories.")
+    ] = None,
     images: Annotated[
         Path | None,
-        typer.Option("--images", help="Instead of captures: a folder DIR/<camera-name>/<frame>.png|jpg (any rig)."),
+        typer.Option(
+            "--images", metavar="DIR", help="Instead of captures: a folder DIR/<camera-name>/<frame>.png|jpg (any rig)."
+        ),
     ] = None,
     board: Annotated[
-        Path | None, typer.Option("--board", help="Board spec file (default: the one a sim capture records).")
+        Path | None,
+        typer.Option("--board", metavar="FILE", help="Board spec file (default: the one a sim capture records)."),
     ] = None,
-    distortion: Annotated[int, typer.Option("--distortion", help="Distortion coefficients: 5, 8 or 12.")] = 5,
+    distortion: Annotated[
+        int, typer.Option("--distortion", metavar="5|8|12", help="Distortion coefficients: 5, 8 or 12.")
+    ] = 5,
     out: Annotated[
-        Path | None, typer.Option("--out", help="Output directory (default DATA/calibrations/<id>).")
+        Path | None, typer.Option("--out", metavar="DIR", help="Output directory (default DATA/calibrations/<id>).")
     ] = None,
     caliscope: Annotated[
         Path | None,
         typer.Option(
             "--caliscope",
+            metavar="DIR",
             help="Instead of captures: a caliscope project (free-running cameras; solved with the moving-board "
             "model from its frame times).",
             show_default=False,
@@ -264,7 +281,12 @@ def _calibration_path(given: str, data: Path | None) -> Path:
 def calibrate_export(
     calibration: CalibrationArgument,
     format_name: Annotated[
-        str, typer.Option("--format", help="mrcal (.cameramodel), opencv (YAML) or caliscope (camera_array.toml).")
+        str,
+        typer.Option(
+            "--format",
+            metavar="mrcal|opencv|caliscope",
+            help="mrcal (.cameramodel), opencv (YAML) or caliscope (camera_array.toml).",
+        ),
     ],
     out: Annotated[Path, typer.Option("--out", help="Output directory (files are never overwritten).", metavar="DIR")],
     data: DataOption = None,
@@ -335,7 +357,8 @@ def calibrate_diff(
 def calibrate_list(
     data: DataOption = None,
     limit: Annotated[
-        int, typer.Option("--limit", help="At most this many, newest first (1..100000).", min=1, max=100_000)
+        int,
+        typer.Option("--limit", metavar="N", help="At most this many, newest first (1..100000).", min=1, max=100_000),
     ] = 50,
     as_json: JsonOption = False,
 ) -> None:

@@ -41,6 +41,7 @@ def capture(
         bool,
         typer.Option(
             "--background",
+            metavar="DIR",
             help="Capture the empty rig (background plates for segmentation; no --subject) into "
             "DATA/background-captures/. Sim: the empty scene.",
         ),

@@ -7,9 +7,9 @@ from typing import Annotated
 
 import typer
 
-from rigctl.options import DataOption, JsonOption, emit, parse_subject, run
+from rigctl.options import DataOption, JsonOption, command_group, emit, parse_subject, run
 
-app = typer.Typer(help="Browse the captures in the data root.", no_args_is_help=True)
+app = command_group("Browse the captures in the data root.")
 
 
 @app.command("list")
@@ -115,7 +115,7 @@ def captures_recover(
     run(as_json, body)
 
 
-catalog_app = typer.Typer(help="The catalog (catalog.sqlite) of the data root.", no_args_is_help=True)
+catalog_app = command_group("The catalog (catalog.sqlite) of the data root.")
 
 
 @catalog_app.command("rebuild")

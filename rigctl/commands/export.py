@@ -12,12 +12,15 @@ from rigctl.options import JsonOption, emit, run
 
 def export(
     format_name: Annotated[str, typer.Argument(metavar="FORMAT", help="colmap or nerfstudio.")],
-    capture: Annotated[Path, typer.Argument(help="A capture directory.")],
-    out: Annotated[Path, typer.Option("--out", help="Output directory (new or empty).", show_default=False)],
+    capture: Annotated[Path, typer.Argument(metavar="DIR", help="A capture directory.")],
+    out: Annotated[
+        Path, typer.Option("--out", metavar="DIR", help="Output directory (new or empty).", show_default=False)
+    ],
     calibration: Annotated[
         Path | None,
         typer.Option(
             "--calibration",
+            metavar="FILE",
             help="calibration.json (default: the capture's sim ground truth, if it has one).",
             show_default=False,
         ),

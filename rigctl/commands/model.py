@@ -8,23 +8,29 @@ from typing import Annotated
 
 import typer
 
-from rigctl.options import DataOption, JsonOption, SchedulerOption, WorkersOption, emit, run
+from rigctl.options import DataOption, JsonOption, SchedulerOption, WorkersOption, command_group, emit, run
 
 MAX_WORKING_SIDE = 4096  # px: the model's working resolution, never above the cameras'
 
-app = typer.Typer(help="Light field morphable models built from captured subjects.", no_args_is_help=True)
+app = command_group("Light field morphable models built from captured subjects.")
 
 
 @app.command("build")
 def model_build(
-    subjects: Annotated[str, typer.Option("--subjects", help="Subjects, e.g. 1-50 or 1,3,7-9.", show_default=False)],
+    subjects: Annotated[
+        str, typer.Option("--subjects", metavar="SPEC", help="Subjects, e.g. 1-50 or 1,3,7-9.", show_default=False)
+    ],
     out: Annotated[
-        Path | None, typer.Option("--out", help="Model directory (default DATA/models/<model-id>).", show_default=False)
+        Path | None,
+        typer.Option(
+            "--out", metavar="DIR", help="Model directory (default DATA/models/<model-id>).", show_default=False
+        ),
     ] = None,
     calibration: Annotated[
         str | None,
         typer.Option(
             "--calibration",
+            metavar="FILE|DIR|ID",
             help="calibration.json, its directory or its id (default: the newest in DATA/calibrations); its colour "
             "correction is applied.",
             show_default=False,
@@ -32,15 +38,33 @@ def model_build(
     ] = None,
     background: Annotated[
         Path | None,
-        typer.Option("--background", help="Background (empty rig) capture (default: the newest).", show_default=False),
+        typer.Option(
+            "--background",
+            metavar="DIR",
+            help="Background (empty rig) capture (default: the newest).",
+            show_default=False,
+        ),
     ] = None,
-    size: Annotated[str, typer.Option("--size", help="Working resolution WIDTHxHEIGHT.")] = "320x240",
-    flow: Annotated[str, typer.Option("--flow", help="Optical flow: dis, deepflow, lk or farneback.")] = "dis",
+    size: Annotated[
+        str, typer.Option("--size", metavar="WIDTHxHEIGHT", help="Working resolution WIDTHxHEIGHT.")
+    ] = "320x240",
+    flow: Annotated[
+        str,
+        typer.Option(
+            "--flow", metavar="dis|deepflow|lk|farneback", help="Optical flow: dis, deepflow, lk or farneback."
+        ),
+    ] = "dis",
     masks: Annotated[
         str,
-        typer.Option("--masks", help="Subject masks: segment (against the background capture) or truth (sim)."),
+        typer.Option(
+            "--masks",
+            metavar="segment|truth",
+            help="Subject masks: segment (against the background capture) or truth (sim).",
+        ),
     ] = "segment",
-    pca: Annotated[float, typer.Option("--pca", help="Share of variance the principal components keep.")] = 0.98,
+    pca: Annotated[
+        float, typer.Option("--pca", metavar="SHARE", help="Share of variance the principal components keep.")
+    ] = 0.98,
     workers: WorkersOption = None,
     scheduler: SchedulerOption = None,
     data: DataOption = None,
@@ -74,19 +98,30 @@ def model_build(
 
 
 def match(
-    image: Annotated[Path, typer.Argument(help="An image of a person in front of the rig (PNG or JPEG).")],
-    model: Annotated[Path, typer.Option("--model", help="Model directory.", show_default=False)],
-    out: Annotated[Path, typer.Option("--out", help="Output directory (new or empty).", show_default=False)],
-    view: Annotated[str, typer.Option("--view", help="The input's view (r<row>c<col>) or auto.")] = "auto",
+    image: Annotated[
+        Path, typer.Argument(metavar="FILE", help="An image of a person in front of the rig (PNG or JPEG).")
+    ],
+    model: Annotated[Path, typer.Option("--model", metavar="DIR", help="Model directory.", show_default=False)],
+    out: Annotated[
+        Path, typer.Option("--out", metavar="DIR", help="Output directory (new or empty).", show_default=False)
+    ],
+    view: Annotated[
+        str, typer.Option("--view", metavar="ID", help="The input's view (r<row>c<col>) or auto.")
+    ] = "auto",
     mask: Annotated[
         Path | None,
-        typer.Option("--mask", help="The person's mask (white on black); default: segmented.", show_default=False),
+        typer.Option(
+            "--mask", metavar="FILE", help="The person's mask (white on black); default: segmented.", show_default=False
+        ),
     ] = None,
-    solver: Annotated[str, typer.Option("--solver", help="linear, pca or lm (texture refined by LM).")] = "lm",
+    solver: Annotated[
+        str, typer.Option("--solver", metavar="linear|pca|lm", help="linear, pca or lm (texture refined by LM).")
+    ] = "lm",
     synthesis: Annotated[
         str,
         typer.Option(
             "--synthesis",
+            metavar="input|model",
             help="input: every view drawn from the image along the model's correspondences, in the view's colour "
             "response from the matched texture; model: the paper's (sum b_i T_i) o (sum c_i S_i).",
         ),
@@ -134,7 +169,7 @@ def model_list(data: DataOption = None, as_json: JsonOption = False) -> None:
 
 def register(root: typer.Typer) -> None:
     root.add_typer(app, name="model")
-    models = typer.Typer(help="The models in the data root.", no_args_is_help=True)
+    models = command_group("The models in the data root.")
     models.command("list")(model_list)
     root.add_typer(models, name="models")
     root.command("match")(match)

@@ -8,34 +8,53 @@ from typing import Annotated
 
 import typer
 
-from rigctl.options import JsonOption, SchedulerOption, WorkersOption, check_video, emit, run
+from rigctl.options import JsonOption, SchedulerOption, WorkersOption, check_video, command_group, emit, run
 
 
 def morph(
-    source: Annotated[Path, typer.Argument(help="Source: a capture (turntable sweep), a lumigraph or a COLMAP model.")],
-    target: Annotated[Path, typer.Argument(help="Target, the same kinds as the source.")],
+    source: Annotated[
+        Path, typer.Argument(metavar="PATH", help="Source: a capture (turntable sweep), a lumigraph or a COLMAP model.")
+    ],
+    target: Annotated[Path, typer.Argument(metavar="PATH", help="Target, the same kinds as the source.")],
     correspondences: Annotated[
         str,
         typer.Option(
             "--correspondences",
+            metavar="FILE|auto",
             help="A correspondence file (docs/morph.md), or auto: pairs proposed from image features.",
             show_default=False,
         ),
     ],
-    out: Annotated[Path, typer.Option("--out", help="Morph directory (new): stages/<kk>/ and morph.json.")],
-    stages: Annotated[int, typer.Option("--stages", help="Stages M, alpha = k/(M-1).")] = 15,
+    out: Annotated[
+        Path, typer.Option("--out", metavar="DIR", help="Morph directory (new): stages/<kk>/ and morph.json.")
+    ],
+    stages: Annotated[int, typer.Option("--stages", metavar="M", help="Stages M, alpha = k/(M-1).")] = 15,
     calibration: Annotated[
         Path | None,
         typer.Option(
-            "--calibration", help="calibration.json for captures (default: sim ground truth).", show_default=False
+            "--calibration",
+            metavar="FILE",
+            help="calibration.json for captures (default: sim ground truth).",
+            show_default=False,
         ),
     ] = None,
     proxy: Annotated[
-        str, typer.Option("--proxy", help="Proxy of captures: auto, ground-truth, hull, colmap or a mesh file.")
+        str,
+        typer.Option(
+            "--proxy",
+            metavar="auto|ground-truth|hull|colmap|FILE",
+            help="Proxy of captures: auto, ground-truth, hull, colmap or a mesh file.",
+        ),
     ] = "auto",
-    scale: Annotated[float, typer.Option("--scale", help="Resample every view by this factor (0, 1].")] = 1.0,
-    poisson_depth: Annotated[int, typer.Option("--poisson-depth", help="Screened Poisson octree depth.")] = 8,
-    max_pairs: Annotated[int, typer.Option("--max-pairs", help="At most this many automatic pairs.")] = 400,
+    scale: Annotated[
+        float, typer.Option("--scale", metavar="FACTOR", help="Resample every view by this factor (0, 1].")
+    ] = 1.0,
+    poisson_depth: Annotated[
+        int, typer.Option("--poisson-depth", metavar="N", help="Screened Poisson octree depth.")
+    ] = 8,
+    max_pairs: Annotated[
+        int, typer.Option("--max-pairs", metavar="N", help="At most this many automatic pairs.")
+    ] = 400,
     workers: WorkersOption = None,
     scheduler: SchedulerOption = None,
     as_json: JsonOption = False,
@@ -58,23 +77,30 @@ def morph(
     run(as_json, body)
 
 
-lumigraph_app = typer.Typer(
-    help="Lumigraphs (proxy mesh, cameras, colour and depth images): build, import, render.", no_args_is_help=True
-)
+lumigraph_app = command_group("Lumigraphs (proxy mesh, cameras, colour and depth images): build, import, render.")
 
 
 @lumigraph_app.command("build")
 def lumigraph_build(
-    capture_dir: Annotated[Path, typer.Argument(help="A capture directory (a turntable sweep).")],
-    out: Annotated[Path, typer.Option("--out", help="Lumigraph directory (new).")],
+    capture_dir: Annotated[Path, typer.Argument(metavar="DIR", help="A capture directory (a turntable sweep).")],
+    out: Annotated[Path, typer.Option("--out", metavar="DIR", help="Lumigraph directory (new).")],
     calibration: Annotated[
         Path | None,
-        typer.Option("--calibration", help="calibration.json (default: sim ground truth).", show_default=False),
+        typer.Option(
+            "--calibration", metavar="FILE", help="calibration.json (default: sim ground truth).", show_default=False
+        ),
     ] = None,
     proxy: Annotated[
-        str, typer.Option("--proxy", help="auto, ground-truth (sim), hull (visual hull), colmap, or a mesh file.")
+        str,
+        typer.Option(
+            "--proxy",
+            metavar="auto|ground-truth|hull|colmap|FILE",
+            help="auto, ground-truth (sim), hull (visual hull), colmap, or a mesh file.",
+        ),
     ] = "auto",
-    scale: Annotated[float, typer.Option("--scale", help="Resample every view by this factor (0, 1].")] = 1.0,
+    scale: Annotated[
+        float, typer.Option("--scale", metavar="FACTOR", help="Resample every view by this factor (0, 1].")
+    ] = 1.0,
     as_json: JsonOption = False,
 ) -> None:
     """A lumigraph from a capture: one view per camera and table angle, cameras in the table frame."""
@@ -91,10 +117,16 @@ def lumigraph_build(
 
 @lumigraph_app.command("import")
 def lumigraph_import(
-    directory: Annotated[Path, typer.Argument(help="A COLMAP text model: cameras.txt, images.txt, images/, proxy.")],
-    out: Annotated[Path, typer.Option("--out", help="Lumigraph directory (new).")],
-    images: Annotated[str, typer.Option("--images", help="The photos' folder inside the model.")] = "images",
-    scale: Annotated[float, typer.Option("--scale", help="Resample every view by this factor (0, 1].")] = 1.0,
+    directory: Annotated[
+        Path, typer.Argument(metavar="DIR", help="A COLMAP text model: cameras.txt, images.txt, images/, proxy.")
+    ],
+    out: Annotated[Path, typer.Option("--out", metavar="DIR", help="Lumigraph directory (new).")],
+    images: Annotated[
+        str, typer.Option("--images", metavar="NAME", help="The photos' folder inside the model.")
+    ] = "images",
+    scale: Annotated[
+        float, typer.Option("--scale", metavar="FACTOR", help="Resample every view by this factor (0, 1].")
+    ] = 1.0,
     as_json: JsonOption = False,
 ) -> None:
     """Import a COLMAP text model with its photos and proxy mesh; depth is rendered from the proxy."""
@@ -111,21 +143,27 @@ def lumigraph_import(
 
 @lumigraph_app.command("render")
 def lumigraph_render(
-    directory: Annotated[Path, typer.Argument(help="A lumigraph directory, or a morph directory (a video).")],
-    out: Annotated[Path, typer.Option("--out", help="Output .png for one camera; .mp4 or a folder for a video.")],
+    directory: Annotated[
+        Path, typer.Argument(metavar="DIR", help="A lumigraph directory, or a morph directory (a video).")
+    ],
+    out: Annotated[
+        Path, typer.Option("--out", metavar="DIR", help="Output .png for one camera; .mp4 or a folder for a video.")
+    ],
     view: Annotated[
-        str | None, typer.Option("--view", help="Render from this view's camera.", show_default=False)
+        str | None, typer.Option("--view", metavar="NAME", help="Render from this view's camera.", show_default=False)
     ] = None,
     camera: Annotated[
         Path | None,
-        typer.Option("--camera", help="A camera JSON (one calibration.json camera entry).", show_default=False),
+        typer.Option(
+            "--camera", metavar="FILE", help="A camera JSON (one calibration.json camera entry).", show_default=False
+        ),
     ] = None,
     hold_out: Annotated[
         bool, typer.Option("--hold-out", help="With --view: leave that view out and compare against it (PSNR).")
     ] = False,
-    k: Annotated[int, typer.Option("--k", help="Blend the k best cameras per pixel.")] = 4,
-    frames: Annotated[int, typer.Option("--frames", help="Video frames (no --view/--camera).")] = 120,
-    fps: Annotated[int, typer.Option("--fps", help="Video frames per second.")] = 24,
+    k: Annotated[int, typer.Option("--k", metavar="K", help="Blend the k best cameras per pixel.")] = 4,
+    frames: Annotated[int, typer.Option("--frames", metavar="N", help="Video frames (no --view/--camera).")] = 120,
+    fps: Annotated[int, typer.Option("--fps", metavar="N", help="Video frames per second.")] = 24,
     as_json: JsonOption = False,
 ) -> None:
     """Unstructured lumigraph rendering (Buehler et al. 2001) from a camera, or a video from a camera moving

@@ -8,25 +8,32 @@ from typing import Annotated
 
 import typer
 
-from rigctl.options import JsonOption, check_video, emit, named, run
+from rigctl.options import JsonOption, check_video, command_group, emit, named, run
 
-app = typer.Typer(
-    help="Render a model's light field from a virtual camera anywhere inside the grid, or a traversal video.",
-    no_args_is_help=True,
+app = command_group(
+    "Render a model's light field from a virtual camera anywhere inside the grid, or a traversal video."
 )
 
 
 @app.command("view")
 def render_view_command(
-    model: Annotated[Path, typer.Option("--model", help="Model directory.", show_default=False)],
-    out: Annotated[Path, typer.Option("--out", help="Output image (.png); a .mask.png is written beside it.")],
-    row: Annotated[float, typer.Option("--row", help="Virtual camera row, 0..rows-1 (fractions between views).")],
-    col: Annotated[float, typer.Option("--col", help="Virtual camera column, 0..cols-1.")],
+    model: Annotated[Path, typer.Option("--model", metavar="DIR", help="Model directory.", show_default=False)],
+    out: Annotated[
+        Path, typer.Option("--out", metavar="PATH", help="Output image (.png); a .mask.png is written beside it.")
+    ],
+    row: Annotated[
+        float, typer.Option("--row", metavar="ROW", help="Virtual camera row, 0..rows-1 (fractions between views).")
+    ],
+    col: Annotated[float, typer.Option("--col", metavar="COL", help="Virtual camera column, 0..cols-1.")],
     subject: Annotated[
-        int | None, typer.Option("--subject", help="A subject of the model (default: the average).", show_default=False)
+        int | None,
+        typer.Option(
+            "--subject", metavar="N", help="A subject of the model (default: the average).", show_default=False
+        ),
     ] = None,
     match_dir: Annotated[
-        Path | None, typer.Option("--match", help="A `rig match` output directory to render.", show_default=False)
+        Path | None,
+        typer.Option("--match", metavar="DIR", help="A `rig match` output directory to render.", show_default=False),
     ] = None,
     as_json: JsonOption = False,
 ) -> None:
@@ -43,18 +50,26 @@ def render_view_command(
 
 @app.command("traversal")
 def render_traversal_command(
-    model: Annotated[Path, typer.Option("--model", help="Model directory.", show_default=False)],
-    out: Annotated[Path, typer.Option("--out", help="Output .mp4, or a directory for numbered PNGs.")],
+    model: Annotated[Path, typer.Option("--model", metavar="DIR", help="Model directory.", show_default=False)],
+    out: Annotated[Path, typer.Option("--out", metavar="PATH", help="Output .mp4, or a directory for numbered PNGs.")],
     subjects: Annotated[
         str | None,
-        typer.Option("--subjects", help="Subjects to travel through, in order (default: all).", show_default=False),
+        typer.Option(
+            "--subjects",
+            metavar="SPEC",
+            help="Subjects to travel through, in order (default: all).",
+            show_default=False,
+        ),
     ] = None,
-    frames: Annotated[int, typer.Option("--frames", help="Frames in the video.")] = 120,
-    fps: Annotated[int, typer.Option("--fps", help="Frames per second.")] = 24,
+    frames: Annotated[int, typer.Option("--frames", metavar="N", help="Frames in the video.")] = 120,
+    fps: Annotated[int, typer.Option("--fps", metavar="N", help="Frames per second.")] = 24,
     path: Annotated[
         str | None,
         typer.Option(
-            "--path", help="Camera path 'ROW,COL;ROW,COL;...' (default: once around the grid).", show_default=False
+            "--path",
+            metavar="ROW,COL;...",
+            help="Camera path 'ROW,COL;ROW,COL;...' (default: once around the grid).",
+            show_default=False,
         ),
     ] = None,
     as_json: JsonOption = False,

@@ -15,20 +15,20 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from rigctl.options import JsonOption, RigOption, emit, run
+from rigctl.options import JsonOption, RigOption, command_group, emit, run
 
 if TYPE_CHECKING:
     from rig.config import RigConfig, TurntableSection
 
 
-app = typer.Typer(
-    help="Home, move, stop or query the turntable (GRBL 1.1 on a serial port, an emulator URL, or the sim table).",
-    no_args_is_help=True,
+app = command_group(
+    "Home, move, stop or query the turntable (GRBL 1.1 on a serial port, an emulator URL, or the sim table)."
 )
 PortOption = Annotated[
     str | None,
     typer.Option(
         "--port",
+        metavar="URL",
         help="Serial device or pyserial URL of the GRBL controller (/dev/ttyUSB0, grbl-emu://); default: "
         "turntable.port of the rig config (sim:// is the simulated table).",
         show_default=False,
@@ -109,7 +109,9 @@ def home(rig_file: RigOption = None, port: PortOption = None, as_json: JsonOptio
 
 @app.command("move", context_settings={"ignore_unknown_options": True})
 def move(
-    degrees: Annotated[float, typer.Argument(help="Target angle in degrees (absolute; negative values allowed).")],
+    degrees: Annotated[
+        float, typer.Argument(metavar="DEG", help="Target angle in degrees (absolute; negative values allowed).")
+    ],
     home_first: Annotated[bool, typer.Option("--home", help="Home the table first (in this same run).")] = False,
     rig_file: RigOption = None,
     port: PortOption = None,

@@ -14,8 +14,9 @@ proxy.obj are read only as the reference), then:
   at `--scale` (250x187 by default), PSNR (`pipeline.evaluate.region_psnr`) against the photo over one region for all
   variants (the shipped proxy's silhouette in the shipped camera, where every variant's render has colour). Variants:
   `reference` (shipped cameras and proxy), `ours` (our cameras and proxy), `ours_cameras_given_proxy` (our cameras
-  with the shipped proxy moved into our frame: the proxy's share alone), and our cameras with proxies from the same
-  sparse points at other settings (Poisson depth, closed instead of trimmed).
+  with the shipped proxy moved into our frame: the proxy's share alone), `given_cameras_triangulated_proxy` (the
+  shipped cameras with the proxy `import_colmap` builds from images.txt's tracks when proxy.obj is absent), and our
+  cameras with proxies from the same sparse points at other settings (Poisson depth, closed instead of trimmed).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import argparse
 import json
 import os
 import sys
+import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -88,6 +90,11 @@ def main() -> None:
     # the shipped proxy in our frame: x_ours = R^T (x_given - t) / s
     given_in_ours = TriangleMesh((reference.proxy.vertices - T.t) @ T.R / s, reference.proxy.faces)
     variants = {"reference": reference, "ours": ours, "ours_cameras_given_proxy": _with_proxy(ours, given_in_ours)}
+    with tempfile.TemporaryDirectory(prefix="bench-photo-lumigraph-") as scratch:
+        for name in ("cameras.txt", "images.txt", "points3D.txt", "images"):
+            if (args.reference / name).exists():
+                (Path(scratch) / name).symlink_to((args.reference / name).resolve())
+        variants["given_cameras_triangulated_proxy"] = import_colmap(scratch)
     if not args.no_variants:
         for label, proxy_settings in (
             ("ours_depth6", replace(POINT_PROXY_SETTINGS, poisson_depth=6)),

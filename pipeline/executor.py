@@ -1,5 +1,6 @@
 """Per-view work through an executor: local worker processes by default, a `dask.distributed` cluster when a
-scheduler address is given (DESIGN.md: never a hand-made cluster).
+scheduler address is given (DESIGN.md: never a hand-made cluster); and `WorkJournal`, what lets such work resume
+after an interruption (finished units kept, their files checked by sha256).
 
 `run_tasks(function, tasks)` yields (index, result) as tasks finish. `function` must be a module-level function and
 each task picklable. On a dask cluster the workers read the capture files by path, so they must see the same data
@@ -8,13 +9,18 @@ root (a shared filesystem) as the client.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import multiprocessing
 import os
+import shutil
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from pathlib import Path
 from typing import Any, TypeVar
 
-from rig.errors import ConfigError
+from rig.atomic import write_atomic
+from rig.errors import ConfigError, StorageError
 
 T = TypeVar("T")
 
@@ -27,11 +33,13 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def _single_threaded() -> None:
-    """Worker initialiser: one OpenCV and BLAS thread per worker process (the processes are the parallelism)."""
+def _single_threaded(local: bool = True) -> None:
+    """Worker initialiser: one OpenCV and BLAS thread per worker process (the processes are the parallelism). A
+    local worker also leaves Ctrl-C to its parent; a dask task runs in a worker thread, where signals cannot be set."""
     import cv2
 
-    _quiet_on_interrupt()
+    if local:
+        _quiet_on_interrupt()
     from threadpoolctl import threadpool_limits
 
     cv2.setNumThreads(1)
@@ -57,7 +65,7 @@ def _in_worker(function: Callable[[Any], T], task: Any) -> T:
 
 
 def _call(function: Callable[[Any], T], task: Any) -> T:
-    _single_threaded()
+    _single_threaded(local=False)
     return function(task)
 
 
@@ -133,3 +141,112 @@ def _run_dask(function: Callable[[Any], T], tasks: Sequence[Any], scheduler: str
             yield index_of[future.key], future.result()
     finally:
         client.close()
+
+
+# --- resumable work -------------------------------------------------------------------------------------------------
+def file_sha256(path: Path) -> str:
+    """The sha256 (hex) of a file's bytes."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def differences(before: Any, now: Any, where: str = "") -> list[str]:
+    """The paths (`settings.size`, `captures[2].manifest_sha256`) at which two JSON values differ, each with both
+    values: what a refused resume names."""
+    if isinstance(before, dict) and isinstance(now, dict):
+        found = []
+        for key in sorted(set(before) | set(now)):
+            path = f"{where}.{key}" if where else str(key)
+            if key not in before or key not in now:
+                found.append(f"{path}: {before.get(key, '(absent)')!r} then, {now.get(key, '(absent)')!r} now")
+            else:
+                found.extend(differences(before[key], now[key], path))
+        return found
+    if isinstance(before, list) and isinstance(now, list) and len(before) == len(now):
+        return [d for k, (a, b) in enumerate(zip(before, now, strict=True)) for d in differences(a, b, f"{where}[{k}]")]
+    return [] if before == now else [f"{where or 'value'}: {before!r} then, {now!r} now"]
+
+
+class WorkJournal:
+    """The journal of resumable work kept in `directory` (removed once the work is finished): `journal.json`, what
+    the work is made from (settings and inputs, JSON), and one record per finished unit, `<kind>/<name>.json`, with
+    the sha256 of every file the unit wrote (paths relative to `base`). Every file is written atomically, a unit's
+    record after its files, so a unit with a record whose files still hash as recorded is complete."""
+
+    def __init__(self, directory: Path, base: Path) -> None:
+        self.directory = Path(directory)
+        self.base = Path(base)
+
+    @property
+    def path(self) -> Path:
+        return self.directory / "journal.json"
+
+    def exists(self) -> bool:
+        return self.path.is_file()
+
+    def begin(self, identity: dict[str, Any], what: str) -> bool:
+        """Start the journal with `identity` (JSON-able), or, when one is there, check that it was made from the same
+        identity: ConfigError naming every difference (`what` names the interrupted work). True when one was there."""
+        if self.exists():
+            try:
+                before = json.loads(self.path.read_text())
+            except (OSError, ValueError) as error:
+                raise StorageError(
+                    f"{self.path}: the journal of {what} is unreadable ({error}); remove {self.base} to start over"
+                ) from None
+            found = differences(before, json.loads(json.dumps(identity)))
+            if found:
+                raise ConfigError(
+                    f"cannot resume {what}: it was made with other settings or inputs ({'; '.join(found)}); resume "
+                    f"with the same ones, or remove {self.base} to start over"
+                )
+            return True
+        self.write(self.path, identity)
+        return False
+
+    def update(self, identity: dict[str, Any], what: str) -> None:
+        """Add keys to the identity (what is known only after some work, e.g. the correspondences used): checked
+        against the journal where it has them (ConfigError as `begin`), recorded where it does not."""
+        before = json.loads(self.path.read_text())
+        now = json.loads(json.dumps(identity))
+        found = differences({k: before[k] for k in now if k in before}, {k: now[k] for k in now if k in before})
+        if found:
+            raise ConfigError(
+                f"cannot resume {what}: its inputs changed since it was interrupted ({'; '.join(found)}); resume with "
+                f"the same ones, or remove {self.base} to start over"
+            )
+        if any(k not in before for k in now):
+            self.write(self.path, {**before, **now})
+
+    def finished(self, kind: str, name: str) -> dict[str, Any] | None:
+        """The record of unit `kind/name` when it is there and every file it lists still hashes as recorded, else
+        None (the unit is to be done again)."""
+        path = self.directory / kind / f"{name}.json"
+        try:
+            record = json.loads(path.read_text())
+            files = record["files"]
+            for relative, digest in files.items():
+                if file_sha256(self.base / relative) != digest:
+                    return None
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+        return record
+
+    def record(self, kind: str, name: str, data: dict[str, Any], files: Sequence[Path] = ()) -> None:
+        """Unit `kind/name` is finished: `data` (JSON) and the sha256 of `files` (already written) recorded."""
+        hashes = {str(Path(f).relative_to(self.base)): file_sha256(Path(f)) for f in files}
+        self.write(self.directory / kind / f"{name}.json", {**data, "files": hashes})
+
+    def write(self, path: Path, content: dict[str, Any]) -> None:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            write_atomic(path, json.dumps(content, indent=1).encode())
+        except OSError as error:
+            raise StorageError(f"cannot write the journal {path}: {error}") from None
+
+    def remove(self) -> None:
+        """The work is finished: the journal goes."""
+        shutil.rmtree(self.directory, ignore_errors=True)

@@ -2,7 +2,9 @@
 (flows from the average to prototype i) and textures T_i (prototype i warped onto the average), built by bootstrapping
 each view through an executor; the model directory that holds it; synthesis of L = (sum b_i T_i) o (sum c_i S_i).
 
-Model directory (format 1; `model.json` is written last, the directory is built under `<out>.partial` and renamed):
+Model directory (format 1; `model.json` is written last, the directory is built under `<out>.partial` and renamed;
+`<out>.partial/resume/` journals the finished views so an interrupted build continues with `resume=True`, see
+docs/pipeline.md, "Resuming a build"):
 
     model.json            subjects, capture ids, views, grid, working size, flow method, bootstrap log per view,
                           PCA summary, calibration and background ids, software version, timings
@@ -23,12 +25,15 @@ Arrays load memory-mapped (`LightFieldModel(directory)`), so a model is cheap to
 
 from __future__ import annotations
 
+import hashlib
+import io
 import json
 import logging
 import shutil
 import time
+import zipfile
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -37,7 +42,7 @@ import cv2
 import numpy as np
 
 from pipeline.bootstrap import DEFAULT_LIMIT, DEFAULT_MAX_ITERATIONS, bootstrap_view, masked
-from pipeline.executor import run_tasks
+from pipeline.executor import WorkJournal, differences, run_tasks
 from pipeline.lightfield import (
     DEFAULT_SIZE,
     CaptureViews,
@@ -48,6 +53,7 @@ from pipeline.lightfield import (
     view_position,
 )
 from pipeline.warp import forward_warp
+from rig.atomic import write_atomic
 from rig.errors import ConfigError, ModelError, StorageError
 
 log = logging.getLogger(__name__)
@@ -69,7 +75,8 @@ def software_version() -> str:
 @dataclass(frozen=True)
 class BuildSettings:
     """How to build: working size (w, h), flow method, bootstrap limit and iterations, mask source, PCA share of
-    explained variance to keep (0 = no PCA)."""
+    explained variance to keep (0 = no PCA). resume: continue an interrupted build of the same inputs and settings
+    (not a setting of the model: never recorded nor compared)."""
 
     size: tuple[int, int] = DEFAULT_SIZE
     method: str = "dis"
@@ -77,6 +84,7 @@ class BuildSettings:
     max_iterations: int = DEFAULT_MAX_ITERATIONS
     mask_source: str = "segment"
     pca_variance: float = 0.98
+    resume: bool = field(default=False, compare=False)
 
 
 @dataclass(frozen=True)
@@ -193,11 +201,19 @@ def build_model(
     scheduler: str | None = None,
     workers: int | None = None,
     progress: Callable[[str, int, int], None] | None = None,
+    resume: bool | None = None,
 ) -> Path:
     """Build the model of `captures` (one per subject) into `out_dir` (must not exist). Streams: each worker loads
     one view of every subject. calibration: calibration.json (its colour correction is applied); background: the
-    empty-rig capture (needed when settings.mask_source is "segment"). progress(stage, done, total)."""
+    empty-rig capture (needed when settings.mask_source is "segment"). progress(stage, done, total).
+
+    resume (default settings.resume): continue the interrupted build in `<out_dir>.partial` (or, when there is none,
+    the newest unfinished build of the same inputs and settings beside it, whose name the returned path has): its
+    finished views are kept, the rest done; the result is byte for byte the uninterrupted build's (model.json's
+    `created` and `timings_s` aside). ConfigError naming the differences when the unfinished build was made from
+    other inputs or settings; without resume, StorageError when an unfinished build is there."""
     started = time.perf_counter()
+    resume = settings.resume if resume is None else resume
     out = Path(out_dir)
     if out.exists():
         raise StorageError(f"{out} already exists; models are never overwritten")
@@ -213,22 +229,42 @@ def build_model(
     tasks = [ViewTask(v, tuple(captures), settings, color.get(v), background) for v in views]
     n, (w, h), V = len(captures), settings.size, len(views)
     out = Path(out).absolute()  # "." has no name to make the .partial sibling from
+    identity = _build_identity(captures, views, settings, calibration_id, color, background)
+    if resume and not out.with_name(out.name + ".partial").exists():
+        out = _unfinished_build(out, identity) or out
     partial = out.with_name(out.name + ".partial")
-    if partial.exists():
+    journal = WorkJournal(partial / RESUME_DIR, partial)
+    if partial.exists() and not resume:
+        raise StorageError(
+            f"{partial} holds an unfinished build of this model (interrupted); run the same build again with --resume "
+            f"to continue it, or remove {partial} to start over"
+        )
+    if partial.exists() and not journal.exists():
+        log.warning("%s has no resume journal (left by an older build); starting over", partial)
         shutil.rmtree(partial)
-    partial.mkdir(parents=True)
-    fmt = np.lib.format
-    average = fmt.open_memmap(partial / "average.npy", "w+", np.float32, (V, h, w, 3))
-    average_mask = fmt.open_memmap(partial / "average_mask.npy", "w+", np.bool_, (V, h, w))
-    shapes = fmt.open_memmap(partial / "shapes.npy", "w+", np.float32, (V, n, h, w, 2))
-    textures = fmt.open_memmap(partial / "textures.npy", "w+", np.float16, (V, n, h, w, 3))
-    coverage = fmt.open_memmap(partial / "coverage.npy", "w+", np.float16, (V, n, h, w))
-    plates = np.zeros((V, h, w, 3), np.uint8) if background is not None else None
-    gram_shape = np.zeros((n, n))
-    gram_texture = np.zeros((n, n))
-    bootstrap_log: dict[str, dict[str, Any]] = {}
-    load_s = bootstrap_s = 0.0
-    for done, (index, result) in enumerate(run_tasks(build_view, tasks, scheduler, workers), start=1):
+    partial.mkdir(parents=True, exist_ok=True)
+    resumed = journal.begin(identity, f"the model build in {partial}")
+    average = _model_array(partial / "average.npy", np.float32, (V, h, w, 3), resumed)
+    average_mask = _model_array(partial / "average_mask.npy", np.bool_, (V, h, w), resumed)
+    shapes = _model_array(partial / "shapes.npy", np.float32, (V, n, h, w, 2), resumed)
+    textures = _model_array(partial / "textures.npy", np.float16, (V, n, h, w, 3), resumed)
+    coverage = _model_array(partial / "coverage.npy", np.float16, (V, n, h, w), resumed)
+    plates = _model_array(partial / "plates.npy", np.uint8, (V, h, w, 3), resumed) if background is not None else None
+    per_view = {"average": average, "average_mask": average_mask, "shapes": shapes, "textures": textures}
+    per_view.update(coverage=coverage, **({"plates": plates} if plates is not None else {}))
+    records: dict[int, dict[str, Any]] = {}
+    for index, view in enumerate(views):
+        record = journal.finished("views", view) if resumed else None
+        if record is not None and _slots_match(per_view, index, record["slots"]):
+            records[index] = record
+    if records:
+        log.info("resuming %s: %d of %d views already bootstrapped", partial, len(records), V)
+    todo = [i for i in range(V) if i not in records]
+    if progress:
+        progress("bootstrap", len(records), V)
+    results = run_tasks(build_view, [tasks[i] for i in todo], scheduler, workers)
+    for done, (k, result) in enumerate(results, start=len(records) + 1):
+        index = todo[k]
         average[index] = result["reference"]
         average_mask[index] = result["reference_mask"]
         shapes[index] = result["shapes"]
@@ -240,24 +276,46 @@ def build_model(
         t = result["textures"].reshape(n, -1).astype(np.float64)
         s -= s.mean(axis=0)
         t -= t.mean(axis=0)
-        gram_shape += s @ s.T
-        gram_texture += t @ t.T
-        bootstrap_log[result["view"]] = {
-            "iterations": len(result["changes"]),
-            "changes": [round(c, 6) for c in result["changes"]],
-            "converged": result["converged"],
-            "start_subject": captures[result["start_subject_index"]].subject,
+        records[index] = {
+            "log": {
+                "iterations": len(result["changes"]),
+                "changes": [round(c, 6) for c in result["changes"]],
+                "converged": result["converged"],
+                "start_subject": captures[result["start_subject_index"]].subject,
+            },
+            "gram_shape": (s @ s.T).tolist(),
+            "gram_texture": (t @ t.T).tolist(),
+            "load_s": result["load_s"],
+            "bootstrap_s": result["bootstrap_s"],
         }
-        load_s += result["load_s"]
-        bootstrap_s += result["bootstrap_s"]
+        for array in per_view.values():
+            array.flush()
+        records[index]["slots"] = _slot_hashes(per_view, index)
+        journal.record("views", result["view"], records[index])
         log.info("view %s: %d iterations, changes %s", result["view"], len(result["changes"]), result["changes"])
         if progress:
             progress("bootstrap", done, V)
     built = time.perf_counter()
-    interview = fmt.open_memmap(partial / "interview.npy", "w+", np.float32, (V, len(NEIGHBOURS), h, w, 2))
+    # summed in view order, not completion order: the same bytes however the work was split or resumed
+    gram_shape = np.zeros((n, n))
+    gram_texture = np.zeros((n, n))
+    for index in range(V):
+        gram_shape += np.array(records[index]["gram_shape"])
+        gram_texture += np.array(records[index]["gram_texture"])
+    bootstrap_log = {views[i]: records[i]["log"] for i in range(V)}
+    interview = _model_array(partial / "interview.npy", np.float32, (V, len(NEIGHBOURS), h, w, 2), resumed)
     index_of = {v: i for i, v in enumerate(views)}
+    interviewed = {
+        i
+        for i, v in enumerate(views)
+        if resumed
+        and (record := journal.finished("interview", v)) is not None
+        and _slots_match({"interview": interview}, i, record["slots"])
+    }
     inter_tasks = []
     for v in views:
+        if index_of[v] in interviewed:
+            continue
         r, c = view_position(v)
         neighbours = []
         for dr, dc in NEIGHBOURS:
@@ -272,16 +330,17 @@ def build_model(
                 settings.method,
             )
         )
-    for done, (_, (view, flows)) in enumerate(run_tasks(interview_flows, inter_tasks, scheduler, workers), start=1):
+    results = run_tasks(interview_flows, inter_tasks, scheduler, workers)
+    for done, (_, (view, flows)) in enumerate(results, start=len(interviewed) + 1):
         interview[index_of[view]] = flows
+        interview.flush()
+        journal.record("interview", view, {"slots": _slot_hashes({"interview": interview}, index_of[view])})
         if progress:
             progress("interview flows", done, V)
-    for array in (average, average_mask, shapes, textures, coverage, interview):
+    for array in (*per_view.values(), interview):
         array.flush()
-    if plates is not None:
-        np.save(partial / "plates.npy", plates)
     pca = _pca(gram_shape, gram_texture, settings.pca_variance)
-    np.savez(partial / "pca.npz", **{k: v for k, v in pca.items() if isinstance(v, np.ndarray)})
+    _save_npz(partial / "pca.npz", {k: v for k, v in pca.items() if isinstance(v, np.ndarray)})
     document = {
         "format": "lightfield-morphable-model",
         "format_version": FORMAT_VERSION,
@@ -310,14 +369,104 @@ def build_model(
             "total": round(time.perf_counter() - started, 2),
             "bootstrap_wall": round(built - started, 2),
             "interview_wall": round(time.perf_counter() - built, 2),
-            "load_cpu": round(load_s, 2),
-            "bootstrap_cpu": round(bootstrap_s, 2),
+            "load_cpu": round(sum(records[i]["load_s"] for i in range(V)), 2),
+            "bootstrap_cpu": round(sum(records[i]["bootstrap_s"] for i in range(V)), 2),
+            # not a time: how many views an interrupted build had finished (0 for a build that ran through)
+            "resumed_views": V - len(todo),
         },
         "scheduler": scheduler,
     }
+    journal.remove()
     (partial / "model.json").write_text(json.dumps(document, indent=2))
     partial.rename(out)
     return out
+
+
+RESUME_DIR = "resume"
+
+
+def _build_identity(
+    captures: Sequence[CaptureViews],
+    views: Sequence[str],
+    settings: BuildSettings,
+    calibration_id: str | None,
+    color: Mapping[str, Any],
+    background: CaptureViews | None,
+) -> dict[str, Any]:
+    """What a build is made from, for its resume journal: the settings, every capture (id, directory and its
+    manifest's sha256), the views, the calibration and its colour correction, the background capture."""
+
+    def capture(views_of: CaptureViews) -> dict[str, Any]:
+        manifest = Path(views_of.capture_dir) / "manifest.json"
+        digest = hashlib.sha256(manifest.read_bytes()).hexdigest() if manifest.is_file() else None
+        return {"capture_id": views_of.capture_id, "dir": str(views_of.capture_dir), "manifest_sha256": digest}
+
+    return {
+        "format_version": FORMAT_VERSION,
+        "software": software_version(),
+        "settings": {k: v for k, v in asdict(settings).items() if k != "resume"},
+        "captures": [capture(c) for c in captures],
+        "views": list(views),
+        "calibration_id": calibration_id,
+        "color": {view: color[view] for view in views if view in color},
+        "background": None if background is None else capture(background),
+    }
+
+
+def _unfinished_build(out: Path, identity: dict[str, Any]) -> Path | None:
+    """The model directory of the newest unfinished build beside `out` (`<name>.partial` with a resume journal)
+    made from `identity`, or None: what `resume` continues when `out` has no unfinished build of its own (a build
+    into the data root's models/ whose name was its start time)."""
+    found = []
+    for candidate in out.parent.glob("*.partial"):
+        path = candidate / RESUME_DIR / "journal.json"
+        try:
+            same = not differences(json.loads(path.read_text()), json.loads(json.dumps(identity)))
+        except (OSError, ValueError):
+            continue
+        target = candidate.with_name(candidate.name.removesuffix(".partial"))
+        if same and not target.exists():
+            found.append((path.stat().st_mtime, target))
+    if not found:
+        return None
+    target = max(found)[1]
+    log.info("resuming the unfinished build %s.partial", target)
+    return target
+
+
+def _model_array(path: Path, dtype: Any, shape: tuple[int, ...], reuse: bool) -> np.memmap:
+    """A model array file memory-mapped for writing: the one already there when `reuse` and it has this dtype and
+    shape (an unfinished build's), else a new one of zeros."""
+    fmt = np.lib.format
+    if reuse and path.is_file():
+        try:
+            array = fmt.open_memmap(path, "r+")
+            if array.dtype == np.dtype(dtype) and array.shape == shape:
+                return array
+        except (OSError, ValueError):
+            pass
+    return fmt.open_memmap(path, "w+", dtype, shape)
+
+
+def _slot_hashes(arrays: Mapping[str, np.ndarray], index: int) -> dict[str, str]:
+    """sha256 of view `index`'s part of every array."""
+    return {name: hashlib.sha256(np.ascontiguousarray(a[index]).data).hexdigest() for name, a in arrays.items()}
+
+
+def _slots_match(arrays: Mapping[str, np.ndarray], index: int, recorded: Mapping[str, str]) -> bool:
+    return set(recorded) == set(arrays) and _slot_hashes(arrays, index) == dict(recorded)
+
+
+def _save_npz(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
+    """np.savez's layout (one .npy member per array, stored), with a fixed member date so the file's bytes depend
+    on the arrays only; written atomically."""
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w", zipfile.ZIP_STORED) as archive:
+        for name, array in arrays.items():
+            member = io.BytesIO()
+            np.lib.format.write_array(member, np.asanyarray(array), allow_pickle=False)
+            archive.writestr(zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0)), member.getvalue())
+    write_atomic(path, buffer.getvalue())
 
 
 def _pca(gram_shape: np.ndarray, gram_texture: np.ndarray, keep: float) -> dict[str, Any]:

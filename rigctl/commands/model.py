@@ -67,6 +67,14 @@ def model_build(
     ] = 0.98,
     workers: WorkersOption = None,
     scheduler: SchedulerOption = None,
+    resume: Annotated[
+        bool,
+        typer.Option(
+            "--resume",
+            help="Continue an interrupted build of the same subjects and settings (DIR.partial, or the newest one in "
+            "DATA/models without --out): finished views are kept.",
+        ),
+    ] = False,
     data: DataOption = None,
     as_json: JsonOption = False,
 ) -> None:
@@ -85,7 +93,7 @@ def model_build(
         working = parse_size(size)
         if max(working) > MAX_WORKING_SIDE:
             raise ConfigError(f"--size {size}: at most {MAX_WORKING_SIDE} px a side (the model is kept in memory)")
-        settings = BuildSettings(size=working, method=flow, mask_source=masks, pca_variance=pca)
+        settings = BuildSettings(size=working, method=flow, mask_source=masks, pca_variance=pca, resume=resume)
         build = StoreBuild(tuple(parse_subjects(subjects)), settings, out, calibration, background, workers, scheduler)
         store = CaptureStore(data or default_data_root())
         try:

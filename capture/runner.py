@@ -395,6 +395,9 @@ class Runner:
             extra["turntable_confirmed_deg"] = self._confirmed_deg  # where the table said it arrived
         if settled is not None:
             extra.update(settled)
+        tagged = [f for f in frames.values() if "trigger_pulse_id" in f.metadata or "trigger_unmatched" in f.metadata]
+        if tagged:  # the views on the trigger board (rig.drivers.triggered) whose frame matched no pulse
+            extra["trigger_unmatched"] = sorted(str(f.camera) for f in tagged if f.metadata.get("trigger_unmatched"))
         writer.set_frameset_info(
             index,
             angle,

@@ -41,15 +41,37 @@ def open_devices(config: RigConfig, scene: Any = None, subject: int | None = Non
 
 
 def _hardware_rig(config: RigConfig, cameras: dict) -> RigDevices:
-    """Free-running cameras plus the turntable of [turntable] (None when disabled); closing unstages the cameras
-    and closes the table's port."""
+    """Free-running cameras plus the turntable of [turntable] (None when disabled); with [trigger] enabled, the
+    cameras of trigger.views wrapped on the trigger board (rig.drivers.triggered: armed while they are staged, each
+    frame tagged with its pulse). Closing unstages the cameras and closes the board's and the table's ports."""
     turntable = None
-    if config.turntable.enabled:
-        turntable = open_turntable(config.turntable)
+    session = None
+    try:
+        if config.trigger.enabled:
+            from rig.drivers.trigger import TriggerBoard
+            from rig.drivers.triggered import wrap_triggered_cameras
+
+            register_emulators_if_needed(config.trigger.port)
+            board = TriggerBoard(config.trigger.port, baudrate=config.trigger.baudrate)
+            try:
+                cameras, session = wrap_triggered_cameras(cameras, board, config.trigger, config.cameras.fps)
+            except BaseException:
+                board.close()
+                raise
+        if config.turntable.enabled:
+            turntable = open_turntable(config.turntable)
+    except BaseException:
+        for camera in cameras.values():
+            camera.unstage()
+        if session is not None:
+            session.close()
+        raise
 
     def close() -> None:
         for camera in cameras.values():
             camera.unstage()
+        if session is not None:
+            session.close()
         if turntable is not None and hasattr(turntable, "close"):
             turntable.close()
 

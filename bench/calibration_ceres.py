@@ -18,9 +18,10 @@ chained through the camera graph). Then, timed one after the other on the same m
   board is the world), one image per (camera, pose) seen, one Point3D per board corner, held constant (the board's
   known geometry), principal points refined, trivial loss; for each Ceres linear solver named.
 
-Lens models: with --distortion 8 both solve the same model (our 8 coefficients k1 k2 p1 p2 k3 k4 k5 k6 = COLMAP's
-FULL_OPENCV). With 5 (our default) COLMAP has no 5-coefficient model: its OPENCV (k1 k2 p1 p2, k3 = 0) is compared
-with ours (k3 free); the sim's lenses have k3 = 0, so that favours COLMAP slightly.
+Lens models: with --distortion 5 (the default, as our solver's) COLMAP has no 5-coefficient model: its OPENCV (k1 k2
+p1 p2, k3 = 0) is compared with ours (k3 free); the sim's lenses have k3 = 0, so that favours COLMAP slightly. With
+--distortion 8 both solve the same model (our k1 k2 p1 p2 k3 k4 k5 k6 = COLMAP's FULL_OPENCV), but on this set
+neither converges in 100 iterations (measured; the rational terms are nearly degenerate with k1..k3).
 
 Figures per solver: wall time, iterations, RMS (all computed by our projection on the result), focal %, principal
 point px, rotation deg and translation mm against the truth (bench/calibration.py's `errors`), and the largest
@@ -121,7 +122,7 @@ def colmap_reconstruction(observations, guess, distortion: int):
     return reconstruction, camera_ids, image_ids, point_ids
 
 
-def colmap_solve(reconstruction, point_ids, reference_camera_id: int, solver: str, threads: int) -> dict:
+def colmap_solve(reconstruction, point_ids, solver: str, threads: int) -> dict:
     """Bundle-adjust in place: intrinsics (principal point included), sensor_from_rig, rig_from_world; the board's
     points constant. Returns the Ceres summary figures and the solve time."""
     import pycolmap
@@ -260,8 +261,8 @@ def main() -> None:
     parser.add_argument("--cols", type=int, default=8)
     parser.add_argument("--noise", type=float, default=0.2)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--distortion", type=int, choices=(5, 8), default=8)
-    parser.add_argument("--solvers", default="auto,SPARSE_SCHUR,DENSE_SCHUR,SPARSE_NORMAL_CHOLESKY,ITERATIVE_SCHUR")
+    parser.add_argument("--distortion", type=int, choices=(5, 8), default=5)
+    parser.add_argument("--solvers", default="auto,SPARSE_SCHUR,DENSE_SCHUR,SPARSE_NORMAL_CHOLESKY")
     parser.add_argument("--threads", type=int, default=len(os.sched_getaffinity(0)))
     parser.add_argument("--skip-full", action="store_true", help="skip the full calibrate_rig run")
     args = parser.parse_args()
@@ -338,7 +339,7 @@ def main() -> None:
         reconstruction, camera_ids, _, point_ids = colmap_reconstruction(observations, guess, args.distortion)
         build_s = time.perf_counter() - t0
         try:
-            run = colmap_solve(reconstruction, point_ids, camera_ids[guess.reference], solver, args.threads)
+            run = colmap_solve(reconstruction, point_ids, solver, args.threads)
         except Exception as exc:  # a solver Ceres refuses for this problem: say so and go on
             colmap_runs[solver] = {"failed": f"{type(exc).__name__}: {exc}"[:500]}
             continue

@@ -45,6 +45,7 @@ def main() -> None:
     parser.add_argument("--photos", type=Path, default=CUBE / "images", help="the folder of photos")
     parser.add_argument("--reference", type=Path, default=CUBE, help="the COLMAP model with proxy.obj to compare to")
     parser.add_argument("--max-image-size", type=int, default=1000, help="longest side for SIFT features (px)")
+    parser.add_argument("--cameras", default="photo", help="photo: one camera per photo; size: one per image size")
     parser.add_argument("--scale", type=float, default=0.25, help="resampling of the views for the held-out ULR")
     parser.add_argument("--no-variants", action="store_true", help="only reference and ours in the held-out test")
     args = parser.parse_args()
@@ -56,9 +57,15 @@ def main() -> None:
     from pipeline.surface_distance import chamfer_distance
     from rig.geometry.mesh import TriangleMesh
 
-    report: dict = {"photos": str(args.photos), "max_image_size": args.max_image_size, "scale": args.scale}
+    report: dict = {
+        "photos": str(args.photos),
+        "max_image_size": args.max_image_size,
+        "cameras": args.cameras,
+        "scale": args.scale,
+    }
     reference = import_colmap(args.reference)
-    settings = PhotoLumigraphSettings(sfm=SfMSettings(max_image_size=args.max_image_size))
+    sfm = SfMSettings(max_image_size=args.max_image_size, camera_model="SIMPLE_RADIAL")
+    settings = PhotoLumigraphSettings(sfm=sfm, cameras=args.cameras)
     started = time.perf_counter()
     built = build_lumigraph_from_photos(args.photos, None, settings)
     report["build_s"] = round(time.perf_counter() - started, 2)

@@ -4,10 +4,11 @@ pycolmap on the CPU (`pipeline.photogrammetry`), a proxy mesh through its triang
 lumigraph written in the stage layout (`pipeline.lumigraph.save`) with `photo_lumigraph.json` (what was done).
 
 Photos: every file in the folder (not its sub-folders) whose name ends in one of PHOTO_SUFFIXES, in name order, the
-view named by the file name without its extension. Each photo gets its own camera (COLMAP's SIMPLE_RADIAL per
-image: focal length, principal point, k1), so photos of different sizes, crops or zoom settings are accepted;
-the cameras are converted to OpenCV's with pixel centres at integer coordinates (COLMAP's at 0.5). Features are
-found on copies downscaled to `SfMSettings.max_image_size`; the cameras are those of the photos at full size.
+view named by the file name without its extension. By default each photo gets its own camera (COLMAP's
+SIMPLE_RADIAL per image: focal length, principal point, k1), so photos of different sizes, crops or zoom settings
+are accepted; `cameras="size"` shares one camera among the photos of each size instead. The cameras are converted
+to OpenCV's with pixel centres at integer coordinates (COLMAP's at 0.5). Features are found on copies downscaled to
+`SfMSettings.max_image_size`; the cameras are those of the photos at full size.
 
 The output frame (`rig` in `CameraModel.T_cam_rig`, the proxy's frame): origin at the point nearest to every
 camera's optical axis (what the photos look at), z up, x along the cameras' mean x axis made horizontal. Up is the
@@ -44,6 +45,7 @@ log = logging.getLogger(__name__)
 PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp")
 MIN_PHOTOS = 3
 INFO_FILE = "photo_lumigraph.json"
+CAMERA_SHARING = ("photo", "size")
 
 
 @dataclass(frozen=True)
@@ -52,13 +54,16 @@ class PhotoLumigraphSettings:
     does not register is an error (default: it is left out, listed in info["left_out"], with a warning).
     camera_spread: the cameras' RMS distance from their mean in output units (see the module). plane_tolerance /
     plane_min_share: the dominant plane for the up direction (a fraction of the points' median distance from their
-    median; the share of the points on it)."""
+    median; the share of the points on it). cameras: "photo" (one SIMPLE_RADIAL camera per photo: the default, best on
+    the real cube's hand-held photos) or "size" (one camera shared by the photos of each image size: photos from one
+    fixed camera, e.g. a turntable sweep; 0.99 % of the ring's spread on the sim person where "photo" gave 11.5 %)."""
 
-    sfm: SfMSettings = field(default_factory=lambda: SfMSettings(max_image_size=1000))
+    sfm: SfMSettings = field(default_factory=lambda: SfMSettings(max_image_size=1000, camera_model="SIMPLE_RADIAL"))
     require_all: bool = False
     camera_spread: float = 1.0
     plane_tolerance: float = 0.02
     plane_min_share: float = 0.2
+    cameras: str = "photo"
 
     def check(self) -> None:
         """ConfigError for a setting out of range (before any work)."""
@@ -66,6 +71,8 @@ class PhotoLumigraphSettings:
             raise ConfigError(f"camera_spread {self.camera_spread}: give a positive length (output units)")
         if self.sfm.max_image_size < 64:
             raise ConfigError(f"max_image_size {self.sfm.max_image_size}: give at least 64 pixels")
+        if self.cameras not in CAMERA_SHARING:
+            raise ConfigError(f"cameras {self.cameras!r}: give one of {', '.join(CAMERA_SHARING)}")
         if self.sfm.threads < 1:
             raise ConfigError(f"threads {self.sfm.threads}: give at least 1")
 
@@ -137,7 +144,8 @@ def build_lumigraph_from_photos(
     names = [photo.stem for photo in photos]
     read_s = time.perf_counter() - started
 
-    result = structure_from_motion(images, names, settings=settings.sfm, progress=report)
+    groups = [f"{image.shape[1]}x{image.shape[0]}" for image in images] if settings.cameras == "size" else None
+    result = structure_from_motion(images, names, groups=groups, settings=settings.sfm, progress=report)
     left_out = [name for name in names if name not in set(result.names)]
     if left_out and settings.require_all:
         raise ConfigError(
@@ -183,7 +191,11 @@ def build_lumigraph_from_photos(
         "sfm": result.info,
         "proxy": {key: value for key, value in proxy_stats.items() if key != "settings"},
         "frame": frame,
-        "settings": {"camera_spread": settings.camera_spread, "sfm": _jsonable(asdict(settings.sfm))},
+        "settings": {
+            "camera_spread": settings.camera_spread,
+            "cameras": settings.cameras,
+            "sfm": _jsonable(asdict(settings.sfm)),
+        },
         "timings": {"read_s": round(read_s, 3), "proxy_s": round(proxy_s, 3), "depth_s": round(depth_s, 3)},
     }
     if target is not None:

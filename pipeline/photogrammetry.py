@@ -38,7 +38,9 @@ class SfMSettings:
     """peak_threshold: SIFT's contrast threshold (COLMAP's default 0.0067; lower finds more features on weak
     texture). max_image_size: images are downscaled to this longest side for features. min_registered: fewest
     registered views accepted. threads: CPU threads (1 on this shared 2-core VM: see ReconstructSettings). seed: the
-    mapper's random seed. proxy: the reconstruction settings for the sparse points' proxy
+    mapper's random seed. max_mapping_s: stop incremental mapping after this long and keep what it registered (COLMAP's
+    max_runtime_seconds; None: no limit). camera_model: COLMAP's camera model (None: OPENCV for grouped views,
+    SIMPLE_RADIAL per view otherwise). proxy: the reconstruction settings for the sparse points' proxy
     (`pipeline.point_proxy.POINT_PROXY_SETTINGS`: no merging, depth 7, low-density faces trimmed)."""
 
     peak_threshold: float = 0.0067
@@ -46,6 +48,8 @@ class SfMSettings:
     min_registered: int = 3
     threads: int = 1
     seed: int = 0
+    max_mapping_s: int | None = None
+    camera_model: str | None = None
     proxy: ReconstructSettings = field(default_factory=lambda: POINT_PROXY_SETTINGS)
 
 
@@ -159,7 +163,7 @@ def _run_colmap(
         root = Path(scratch)
         relative = _write_inputs(root, images, names, masks, groups)
         reader = pycolmap.ImageReaderOptions()
-        reader.camera_model = "OPENCV" if groups is not None else "SIMPLE_RADIAL"
+        reader.camera_model = settings.camera_model or ("OPENCV" if groups is not None else "SIMPLE_RADIAL")
         if masks is not None:
             reader.mask_path = str(root / "masks")
         extraction = pycolmap.FeatureExtractionOptions()
@@ -189,6 +193,8 @@ def _run_colmap(
         mapping = pycolmap.IncrementalPipelineOptions()
         mapping.num_threads = settings.threads
         mapping.random_seed = settings.seed
+        if settings.max_mapping_s is not None:
+            mapping.max_runtime_seconds = int(settings.max_mapping_s)
         registered = [0]
 
         def count(views: int) -> Callable[[], None]:

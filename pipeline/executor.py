@@ -197,7 +197,9 @@ class WorkJournal:
                 raise StorageError(
                     f"{self.path}: the journal of {what} is unreadable ({error}); remove {self.base} to start over"
                 ) from None
-            found = differences(before, json.loads(json.dumps(identity)))
+            now = json.loads(json.dumps(identity))
+            later = {*self._added(before), "_added_later"}  # what `update` added: checked there
+            found = differences({k: v for k, v in before.items() if k in now or k not in later}, now)
             if found:
                 raise ConfigError(
                     f"cannot resume {what}: it was made with other settings or inputs ({'; '.join(found)}); resume "
@@ -206,6 +208,10 @@ class WorkJournal:
             return True
         self.write(self.path, identity)
         return False
+
+    @staticmethod
+    def _added(journal: dict[str, Any]) -> list[str]:
+        return list(journal.get("_added_later", []))
 
     def update(self, identity: dict[str, Any], what: str) -> None:
         """Add keys to the identity (what is known only after some work, e.g. the correspondences used): checked
@@ -219,7 +225,8 @@ class WorkJournal:
                 f"the same ones, or remove {self.base} to start over"
             )
         if any(k not in before for k in now):
-            self.write(self.path, {**before, **now})
+            added = sorted({*self._added(before), *now})
+            self.write(self.path, {**before, **now, "_added_later": added})
 
     def finished(self, kind: str, name: str) -> dict[str, Any] | None:
         """The record of unit `kind/name` when it is there and every file it lists still hashes as recorded, else

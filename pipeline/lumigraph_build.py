@@ -121,8 +121,11 @@ def build(
     masks: str = "auto",
     background: str | Path | None = None,
     hull_resolution: int = 128,
+    proxy_cache: Any = None,
 ) -> BuildResult:
-    """`from_capture`, returning a BuildResult."""
+    """`from_capture`, returning a BuildResult. proxy_cache: where an interrupted build kept its proxy (resume), an
+    object with load() -> TriangleMesh | None and save(mesh); used only where the proxy leaves the views as they are
+    (not for photogrammetry without a calibration, which also makes the cameras)."""
     capture_dir = Path(capture_dir)
     kind = _proxy_kind(proxy)
     has_truth = (capture_dir / "ground_truth" / "cameras.json").is_file()
@@ -143,7 +146,11 @@ def build(
         else:
             kind = "colmap"
     info: dict[str, Any] = {**sweep.info, "proxy": kind}
-    if kind == "ground-truth":
+    cacheable = proxy_cache is not None and sweep.cameras is not None
+    mesh = proxy_cache.load() if cacheable else None
+    if mesh is not None:
+        info["proxy_resumed"] = True
+    elif kind == "ground-truth":
         mesh = ground_truth_proxy(capture_dir, sweep)
     elif kind == "hull":
         mesh = hull_proxy(sweep, hull_resolution, info)
@@ -152,6 +159,8 @@ def build(
     else:
         mesh = _read_mesh(Path(kind), capture_dir)
         info["proxy"] = str(kind)
+    if cacheable and "proxy_resumed" not in info:
+        proxy_cache.save(mesh)
     assert sweep.cameras is not None  # photogrammetry filled them in
     lumigraph = Lumigraph(mesh, sweep.names, sweep.cameras, sweep.images, sweep.depths)
     if lumigraph.depths is None:

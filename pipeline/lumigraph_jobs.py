@@ -1,16 +1,24 @@
 """The lumigraph work a command or a daemon job asks for by paths: a morph between two lumigraphs (or captures, or
 COLMAP models) into a morph directory, a lumigraph built from a capture, one imported from a COLMAP model. Each
-checks its inputs before any work, refuses an occupied output directory, and returns its JSON summary."""
+checks its inputs before any work, refuses an occupied output directory, and returns its JSON summary. A morph and a
+lumigraph build keep a resume journal in `out/.resume/` until they are finished: `resume=True` continues the
+interrupted work (finished views, stages and the proxy kept), to the same bytes as an uninterrupted run."""
 
 from __future__ import annotations
 
+import io
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pipeline.morph import MorphSettings
+import numpy as np
+
+from pipeline.executor import WorkJournal, file_sha256
+from pipeline.morph import RESUME_DIR, MorphSettings
+from rig import __version__
+from rig.atomic import write_atomic
 from rig.errors import ConfigError, StorageError
 
 PROXIES = ("auto", "ground-truth", "hull", "colmap")
@@ -25,11 +33,28 @@ def _check_proxy(proxy: str) -> None:
         raise ConfigError(f"--proxy {proxy!r}: choose one of {', '.join(PROXIES)} or give a mesh file that exists")
 
 
-def _check_new_output(out: Path, what: str) -> None:
+def _check_new_output(out: Path, what: str, resume: bool = False) -> None:
+    """A new or empty `out`; one holding an interrupted `what` (its resume journal) with `resume`."""
     if out.exists() and not out.is_dir():
         raise StorageError(f"--out {out} exists and is not a directory; choose a new directory for the {what}")
-    if out.exists() and any(out.iterdir()):
-        raise StorageError(f"--out {out} already exists and is not empty; choose a new directory for the {what}")
+    interrupted = (out / RESUME_DIR / "journal.json").is_file()
+    if interrupted and not resume:
+        raise StorageError(
+            f"--out {out} holds an interrupted {what} ({RESUME_DIR}/journal.json); run the same command again with "
+            f"--resume to continue it, or remove {out} to start over"
+        )
+    if not interrupted and out.exists() and any(out.iterdir()):
+        hint = f" and holds no interrupted {what} to resume" if resume else ""
+        raise StorageError(f"--out {out} already exists and is not empty{hint}; choose a new directory for the {what}")
+
+
+def _input_sha256(path: Path) -> str | None:
+    """The sha256 of what identifies a capture, lumigraph or COLMAP model (manifest.json, cameras.json or
+    images.txt), for a resume journal."""
+    for name in ("manifest.json", "cameras.json", "images.txt"):
+        if (path / name).is_file():
+            return file_sha256(path / name)
+    return None
 
 
 @dataclass(frozen=True)
@@ -50,10 +75,13 @@ def morph_paths(
     settings: MorphSettings,
     opening: LumigraphSource = LumigraphSource(),
     progress: Callable[[str, int, int], None] | None = None,
+    resume: bool = False,
 ) -> dict[str, Any]:
     """Morph `source` into `target` (captures, lumigraphs or COLMAP models) into the new directory `out` with
-    `settings` (stages, Poisson depth, pairs, workers); `correspondences`: a correspondence file or "auto"."""
-    from pipeline.morph import open_lumigraph, run_morph
+    `settings` (stages, Poisson depth, pairs, workers); `correspondences`: a correspondence file or "auto".
+    resume: continue the morph interrupted in `out` (pipeline.morph's journal; other settings or inputs refused
+    before the lumigraphs load)."""
+    from pipeline.morph import morph_identity, morph_journal, open_lumigraph, run_morph
 
     calibration, proxy, scale = opening.calibration, opening.proxy, opening.scale
 
@@ -66,10 +94,20 @@ def morph_paths(
     if not (0 < scale <= 1):  # NaN fails too
         raise ConfigError(f"--scale {scale}: give a factor in (0, 1] (the views are resampled by it)")
     settings.check()  # --stages, --poisson-depth, --max-pairs before any work
-    _check_new_output(out, "morph")
+    _check_new_output(out, "morph", resume)
     for path, role in ((source, "source"), (target, "target")):
         if not path.is_dir():
             raise StorageError(f"{role} {path}: no such directory; give a capture, a lumigraph or a COLMAP model")
+    inputs: dict[str, Any] = {"source": str(source), "target": str(target), "proxy": proxy, "scale": scale}
+    inputs.update(
+        calibration=None if calibration is None else str(calibration),
+        calibration_sha256=file_sha256(Path(calibration)) if calibration is not None else None,
+        source_sha256=_input_sha256(source),
+        target_sha256=_input_sha256(target),
+    )
+    journal = morph_journal(out)
+    if resume and journal.exists():  # other settings or inputs refused now, not after the lumigraphs loaded
+        journal.begin(morph_identity(settings, correspondences, inputs), f"the morph in {out}")
     # the file is parsed before the lumigraphs load (minutes for big sweeps); its points are checked against the
     # proxies once they are there
     spec: str | Any = correspondences
@@ -90,7 +128,8 @@ def morph_paths(
         out,
         settings,
         report,
-        inputs={"source": str(source), "target": str(target), "proxy": proxy, "scale": scale, "load_s": load_s},
+        inputs={**inputs, "load_s": load_s},
+        resume=resume,
     )
     return {
         "ok": True,
@@ -111,25 +150,91 @@ def build_lumigraph(
     proxy: str,
     scale: float,
     progress: Callable[[str, int, int], None] | None = None,
+    resume: bool = False,
 ) -> dict[str, Any]:
-    """The lumigraph of the capture in `capture_dir` (pipeline.lumigraph_build.from_capture) saved into the new
-    directory `out`; `progress(phase, done, total)` hears each step. Returns the JSON summary."""
-    from pipeline.lumigraph import save
-    from pipeline.lumigraph_build import from_capture
+    """The lumigraph of the capture in `capture_dir` (pipeline.lumigraph_build.build) saved into the new
+    directory `out`; `progress(phase, done, total)` hears each step. Returns the JSON summary. resume: continue
+    the build interrupted in `out`: its proxy (out/.resume/proxy.npz) and the views it saved are kept."""
+    from pipeline.lumigraph_build import build
 
     report = progress or _silent
     _check_proxy(proxy)
     if not (0 < scale <= 1):
         raise ConfigError(f"--scale {scale}: give a factor in (0, 1] (the views are resampled by it)")
-    _check_new_output(out, "lumigraph")
+    _check_new_output(out, "lumigraph", resume)
+    journal = WorkJournal(out / RESUME_DIR, out)
+    identity = {
+        "software": __version__,
+        "capture": str(Path(capture_dir).absolute()),
+        "manifest_sha256": _input_sha256(Path(capture_dir)),
+        "calibration": None if calibration is None else str(Path(calibration).absolute()),
+        "calibration_sha256": file_sha256(Path(calibration)) if calibration is not None else None,
+        "proxy": proxy,
+        "proxy_sha256": file_sha256(Path(proxy)) if Path(proxy).is_file() else None,
+        "scale": scale,
+    }
+    resumed = journal.begin(identity, f"the lumigraph build in {out}")
     started = time.perf_counter()
     report("building the lumigraph", 0, 1)
-    lumigraph = from_capture(capture_dir, calibration=calibration, proxy=proxy, scale=scale)
+    cache = _ProxyCache(journal, resumed)
+    lumigraph = build(capture_dir, calibration=calibration, proxy=proxy, scale=scale, proxy_cache=cache).lumigraph
     report("building the lumigraph", 1, 1)
-    report("saving", 0, 1)
-    save(lumigraph, out)
-    report("saving", 1, 1)
+    _save_resumable(lumigraph, out, journal, resumed, report)
+    journal.remove()
     return _summary(lumigraph, out, started)
+
+
+class _ProxyCache:
+    """A lumigraph build's proxy kept in its resume journal (`proxy.npz`: the exact arrays, not the PLY's float32)."""
+
+    def __init__(self, journal: WorkJournal, resumed: bool) -> None:
+        self.journal, self.resumed = journal, resumed
+        self.path = journal.directory / "proxy.npz"
+
+    def load(self) -> Any:
+        from rig.geometry.mesh import TriangleMesh
+
+        if not self.resumed or self.journal.finished("proxy", "proxy") is None:
+            return None
+        with np.load(self.path) as arrays:
+            colours = arrays["vertex_colors"] if "vertex_colors" in arrays.files else None
+            return TriangleMesh(arrays["vertices"], arrays["faces"], colours)
+
+    def save(self, mesh: Any) -> None:
+        arrays = {"vertices": mesh.vertices, "faces": mesh.faces}
+        if mesh.vertex_colors is not None:
+            arrays["vertex_colors"] = mesh.vertex_colors
+        buffer = io.BytesIO()
+        np.savez(buffer, **arrays)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            write_atomic(self.path, buffer.getvalue())
+        except OSError as error:
+            raise StorageError(f"cannot write {self.path}: {error}") from None
+        self.journal.record("proxy", "proxy", {}, [self.path])
+
+
+def _save_resumable(
+    lumigraph: Any, out: Path, journal: WorkJournal, resumed: bool, report: Callable[[str, int, int], None]
+) -> None:
+    """pipeline.lumigraph.save, one view at a time with a journal record each (views already saved by an
+    interrupted build are kept), the mesh and cameras.json last."""
+    from pipeline.lumigraph import depth_scale_for, write_cameras, write_mesh, write_view
+
+    scale = depth_scale_for(lumigraph.depths)
+    total = len(lumigraph)
+    for index, (name, image) in enumerate(zip(lumigraph.names, lumigraph.images, strict=True)):
+        report("saving", index, total)
+        record = journal.finished("views", name) if resumed else None
+        if record is not None and record.get("depth_scale_m") == scale:
+            continue
+        depth = None if lumigraph.depths is None else lumigraph.depths[index]
+        write_view(out, name, image, depth, scale)
+        written = [out / "views" / f"{name}.png"] + ([out / "depth" / f"{name}.png"] if depth is not None else [])
+        journal.record("views", name, {"depth_scale_m": scale}, written)
+    write_mesh(out, lumigraph.proxy)
+    write_cameras(out, lumigraph.names, lumigraph.cameras, scale)
+    report("saving", total, total)
 
 
 def import_lumigraph(

@@ -11,10 +11,16 @@
    complete lumigraph L_α (mesh.ply, views/, depth/, cameras.json; `pipeline.lumigraph.load` reads it);
 5. `DIR/morph.json`: stages, α, the spec used, per-stage point counts and timings. Written last: a morph directory
    without it is incomplete.
+
+Resume: `DIR/.resume/` journals what the morph is made from and every finished view (its files in every stage, by
+sha256) and stage (mesh and views); `run_morph(..., resume=True)` keeps those and does the rest, so the result is
+byte for byte the uninterrupted run's (morph.json's `created` and timings aside). The journal goes before morph.json
+is written.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 import time
@@ -27,7 +33,7 @@ import cv2
 import numpy as np
 
 from pipeline import lumigraph as lumigraph_io
-from pipeline.executor import run_tasks
+from pipeline.executor import WorkJournal, file_sha256, run_tasks
 from pipeline.lumigraph import Lumigraph
 from rig import __version__
 from rig.errors import ConfigError, StorageError
@@ -37,6 +43,7 @@ Progress = Callable[[str, int, int], None]  # (phase, done, total)
 MAX_STAGES = 1000
 MAX_POISSON_DEPTH = 14
 MAX_PAIRS = 100_000
+RESUME_DIR = ".resume"
 
 
 @dataclass(frozen=True)
@@ -194,6 +201,30 @@ def _reconstruct_stage_task(task: _StageTask) -> dict[str, Any]:
     }
 
 
+def morph_identity(settings: MorphSettings, correspondences: Any, inputs: dict[str, Any] | None) -> dict[str, Any]:
+    """What a morph is made from, for its resume journal: the settings that shape the result, the correspondences'
+    source (auto, or the file with its sha256) and the caller's `inputs` (timings, keys ending in _s, left out)."""
+    where = "auto" if str(correspondences) == "auto" else _spec_source(correspondences)
+    digest = file_sha256(Path(where)) if where != "auto" and Path(where).is_file() else None
+    return {
+        "software": __version__,
+        "settings": {
+            "stages": settings.stages,
+            "poisson_depth": settings.poisson_depth,
+            "max_pairs": settings.max_pairs,
+            "seed": settings.seed,
+            "extra": settings.extra,
+        },
+        "correspondences": {"source": where, "sha256": digest},
+        "inputs": {k: v for k, v in (inputs or {}).items() if not k.endswith("_s")},
+    }
+
+
+def morph_journal(out: str | Path) -> WorkJournal:
+    """The resume journal of a morph into `out`."""
+    return WorkJournal(Path(out) / RESUME_DIR, Path(out))
+
+
 def run_morph(
     source: Lumigraph,
     target: Lumigraph,
@@ -202,13 +233,24 @@ def run_morph(
     settings: MorphSettings = MorphSettings(),
     progress: Progress | None = None,
     inputs: dict[str, Any] | None = None,
+    resume: bool = False,
 ) -> dict[str, Any]:
     """Morph `source` into `target` in `settings.stages` stages under `out` (DESIGN.md's layout); returns morph.json's
     content. `correspondences`: "auto", a correspondence file, or a MorphSpec loaded from one. `out` must not already
-    hold a morph (StorageError); a failed run leaves no morph.json."""
+    hold a morph (StorageError); a failed run leaves no morph.json. resume: continue the interrupted morph in `out`
+    (its journal, see the module doc), ConfigError naming what differs when it was made from other settings or
+    inputs; without resume an interrupted morph in `out` is refused (StorageError naming --resume)."""
     out = Path(out)
     if (out / "morph.json").exists():
         raise StorageError(f"{out} already holds a morph (morph.json); choose another --out or remove it")
+    journal = morph_journal(out)
+    if journal.exists() and not resume:
+        raise StorageError(
+            f"{out} holds an interrupted morph ({RESUME_DIR}/journal.json); run the same morph again with --resume to "
+            f"continue it, or remove {out} to start over"
+        )
+    what = f"the morph in {out}"
+    resumed = journal.begin(morph_identity(settings, correspondences, inputs), what)
     report = progress or (lambda phase, done, total: None)
     alphas = settings.alphas()
     timings: dict[str, float] = {}
@@ -233,9 +275,15 @@ def run_morph(
         raise ConfigError(f"the morph needs at least 3 correspondence pairs, got {len(spec.source_points)}")
 
     stage_dirs = [out / "stages" / f"{k:02d}" for k in range(len(alphas))]
-    if (out / "stages").exists():
-        shutil.rmtree(out / "stages")  # left by a failed run (no morph.json): start clean
+    if (out / "stages").exists() and not resumed:
+        shutil.rmtree(out / "stages")  # left by a run from before resume journals (no morph.json): start clean
     depth_scale = lumigraph_io.depth_scale_for([*source.depths, *target.depths])
+    from pipeline.morph_spec import save_spec
+
+    save_spec(spec, out / "correspondences.json")  # its bytes say whether a resume has the same correspondences
+    cameras = hashlib.sha256(json.dumps([c.to_json() for c in source.cameras]).encode()).hexdigest()
+    derived = {"views": source.names, "cameras_sha256": cameras, "depth_scale_m": depth_scale}
+    journal.update({"derived": {**derived, "spec_sha256": file_sha256(out / "correspondences.json")}}, what)
     for directory in stage_dirs:
         lumigraph_io.write_cameras(directory, source.names, source.cameras, depth_scale)
 
@@ -256,11 +304,20 @@ def run_morph(
     ]
     tick = time.perf_counter()
     views: list[dict[str, Any]] = [{} for _ in tasks]
-    report("2d-morph", 0, len(tasks))
-    for done, (index, result) in enumerate(
-        run_tasks(_morph_view_task, tasks, settings.scheduler, settings.workers), start=1
-    ):
-        views[index] = result
+    for index, name in enumerate(source.names):
+        record = journal.finished("views", name) if resumed else None
+        if record is not None:
+            views[index] = record["result"]
+    todo = [i for i, v in enumerate(views) if not v]
+    resumed_views = len(tasks) - len(todo)
+    report("2d-morph", len(tasks) - len(todo), len(tasks))
+    results = run_tasks(_morph_view_task, [tasks[i] for i in todo], settings.scheduler, settings.workers)
+    for done, (k, result) in enumerate(results, start=len(tasks) - len(todo) + 1):
+        index = todo[k]
+        views[index] = {**result, "info": {"fallback": result["info"].get("fallback")}}
+        name = source.names[index]
+        written = [d / kind / f"{name}.png" for d in stage_dirs for kind in ("views", "depth")]
+        journal.record("views", name, {"result": views[index]}, written)
         report("2d-morph", done, len(tasks))
     timings["morph2d_wall_s"] = time.perf_counter() - tick
     timings["morph2d_per_view_stage_ms"] = 1e3 * sum(v["morph_s"] for v in views) / (len(tasks) * len(alphas))
@@ -273,13 +330,24 @@ def run_morph(
     ]
     tick = time.perf_counter()
     stages: list[dict[str, Any]] = [{} for _ in stage_tasks]
-    report("reconstruct", 0, len(stage_tasks))
-    for done, (index, result) in enumerate(
-        run_tasks(_reconstruct_stage_task, stage_tasks, settings.scheduler, settings.workers), start=1
-    ):
+    for index in range(len(stage_tasks)):
+        record = journal.finished("stages", f"{index:02d}") if resumed else None
+        if record is not None:
+            stages[index] = record["result"]
+    todo = [i for i, stage in enumerate(stages) if not stage]
+    report("reconstruct", len(stages) - len(todo), len(stage_tasks))
+    results = run_tasks(_reconstruct_stage_task, [stage_tasks[i] for i in todo], settings.scheduler, settings.workers)
+    for done, (k, result) in enumerate(results, start=len(stages) - len(todo) + 1):
+        index = todo[k]
         stages[index] = {**result, "dir": str(stage_dirs[index].relative_to(out))}
+        directory = stage_dirs[index]
+        written = [directory / "mesh.ply", directory / "cameras.json"]
+        written += [directory / kind / f"{name}.png" for name in source.names for kind in ("views", "depth")]
+        journal.record("stages", f"{index:02d}", {"result": stages[index]}, written)
         report("reconstruct", done, len(stage_tasks))
     timings["reconstruct_wall_s"] = time.perf_counter() - tick
+    # not times: what an interrupted run had finished (0 for a run that went through)
+    timings["resumed_views"], timings["resumed_stages"] = resumed_views, len(stages) - len(todo)
     timings["total_s"] = time.perf_counter() - started
 
     document = {
@@ -304,9 +372,7 @@ def run_morph(
         "fallback_views": fallbacks,
         "timings": timings,
     }
-    from pipeline.morph_spec import save_spec
-
-    save_spec(spec, out / "correspondences.json")
+    journal.remove()
     temporary = out / "morph.json.partial"
     temporary.write_text(json.dumps(document, indent=1))
     temporary.replace(out / "morph.json")

@@ -57,6 +57,10 @@ def morph(
     ] = 400,
     workers: WorkersOption = None,
     scheduler: SchedulerOption = None,
+    resume: Annotated[
+        bool,
+        typer.Option("--resume", help="Continue the morph interrupted in --out: finished views and stages are kept."),
+    ] = False,
     as_json: JsonOption = False,
 ) -> None:
     """Morph one lumigraph into another (3D shape and texture, seed 001): per view 2D morphs of colour and depth,
@@ -71,7 +75,7 @@ def morph(
             stages=stages, poisson_depth=poisson_depth, max_pairs=max_pairs, scheduler=scheduler, workers=workers
         )
         opening = LumigraphSource(calibration, proxy, scale)
-        result = morph_paths(source, target, correspondences, out, settings, opening, phase_progress())
+        result = morph_paths(source, target, correspondences, out, settings, opening, phase_progress(), resume)
         emit(result, as_json, f"morph: {out} ({result['stages']} stages, {result['views']} views)")
 
     run(as_json, body)
@@ -101,6 +105,10 @@ def lumigraph_build(
     scale: Annotated[
         float, typer.Option("--scale", metavar="FACTOR", help="Resample every view by this factor (0, 1].")
     ] = 1.0,
+    resume: Annotated[
+        bool,
+        typer.Option("--resume", help="Continue the build interrupted in --out: its proxy and saved views are kept."),
+    ] = False,
     as_json: JsonOption = False,
 ) -> None:
     """A lumigraph from a capture: one view per camera and table angle, cameras in the table frame."""
@@ -109,7 +117,7 @@ def lumigraph_build(
         from pipeline.lumigraph_jobs import build_lumigraph
         from rigctl.display import phase_progress
 
-        result = build_lumigraph(capture_dir, out, calibration, proxy, scale, phase_progress())
+        result = build_lumigraph(capture_dir, out, calibration, proxy, scale, phase_progress(), resume)
         emit(result, as_json, f"lumigraph: {out} ({result['views']} views)")
 
     run(as_json, body)

@@ -14,6 +14,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 import pytest
@@ -165,3 +166,91 @@ def test_model_resume_without_out_other_settings_and_nothing_to_resume(model_roo
     assert fingerprint(Path(resumed["model_dir"])) == model_reference
     fresh = rig(*MODEL, "--out", "fresh", "--resume", cwd=model_root)  # nothing to resume: it simply runs
     assert fingerprint(Path(fresh["model_dir"])) == model_reference
+
+
+# --- rig morph and rig lumigraph build ------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def sweeps(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
+    root = tmp_path_factory.mktemp("resume-morph")
+    (root / "rig.toml").write_text(RIG.format(rows=2, cols=2, width=160, height=120).replace("0.08\n", "0.3\n", 2))
+    found = []
+    for scene in ("sphere", "torus"):
+        common = ["--rig", "rig.toml", "--data", "data", "--subject", "1", "--sweep", "0:360:90", "--sim-scene", scene]
+        found.append(Path(rig("capture", *common, cwd=root)["capture_dir"]))
+    return root, found[0], found[1]
+
+
+def morph_command(sweeps: tuple[Path, Path, Path], out: Path, *extra: str) -> list[str]:
+    _, sphere, torus = sweeps
+    arguments = ["morph", str(sphere), str(torus), "--correspondences", "auto", "--stages", "3", "--scale", "0.5"]
+    return [*arguments, "--workers", "2", "--out", str(out), *extra]
+
+
+@pytest.fixture(scope="module")
+def morph_reference(sweeps: tuple[Path, Path, Path]) -> dict[str, object]:
+    root = sweeps[0]
+    assert rig(*morph_command(sweeps, root / "reference"), cwd=root)["ok"]
+    return fingerprint(root / "reference")
+
+
+@pytest.mark.parametrize(
+    "point",
+    [
+        ("early", 0, 0, lambda journal: (journal / "journal.json").is_file()),
+        ("mid-way", 8, 0, lambda journal: records(journal, "views") >= 8),
+        ("near the end", 16, 1, lambda journal: records(journal, "stages") >= 1),
+    ],
+    ids=lambda point: point[0],
+)
+def test_a_killed_morph_resumes_to_the_same_bytes(sweeps, morph_reference: dict, point) -> None:
+    name, views, stages, ready = point
+    root = sweeps[0]
+    out = root / f"killed-{name.replace(' ', '-')}"
+    kill_when(morph_command(sweeps, out), root, lambda: ready(out / ".resume"), name)
+    assert not (out / "morph.json").exists()
+    refused = run_rig(*morph_command(sweeps, out), cwd=root, env=environment(), check=False)
+    assert refused.returncode == 1 and "--resume" in refused.stderr and "Traceback" not in refused.stderr
+    resumed = rig(*morph_command(sweeps, out, "--resume"), cwd=root)
+    assert resumed["ok"] and resumed["timings"]["resumed_views"] >= views
+    assert resumed["timings"]["resumed_stages"] >= stages
+    assert fingerprint(out) == morph_reference
+
+
+def test_morph_resume_refuses_other_settings_and_simply_runs_without_work(sweeps, morph_reference) -> None:
+    root = sweeps[0]
+    out = root / "other-settings"
+    kill_when(morph_command(sweeps, out), root, lambda: records(out / ".resume", "views") >= 2, "mid-way")
+    other = morph_command(sweeps, out, "--resume", "--poisson-depth", "7")
+    refused = run_rig(*other, cwd=root, env=environment(), check=False)
+    assert refused.returncode == 1 and "settings.poisson_depth: 8 then, 7 now" in refused.stderr, refused.stderr
+    assert "Traceback" not in refused.stderr
+    unrelated = root / "unrelated"
+    unrelated.mkdir()
+    (unrelated / "notes.txt").write_text("mine")
+    refused = run_rig(*morph_command(sweeps, unrelated, "--resume"), cwd=root, env=environment(), check=False)
+    assert refused.returncode == 1 and "holds no interrupted morph to resume" in refused.stderr, refused.stderr
+    fresh = rig(*morph_command(sweeps, root / "fresh", "--resume"), cwd=root)
+    assert fresh["ok"] and fingerprint(root / "fresh") == morph_reference
+
+
+LUMIGRAPH = ["lumigraph", "build", "--proxy", "hull", "--scale", "0.5"]
+
+
+def test_a_killed_lumigraph_build_resumes_to_the_same_bytes(sweeps) -> None:
+    root, sphere, _ = sweeps
+    assert rig(*LUMIGRAPH, str(sphere), "--out", "lumigraph-reference", cwd=root)["ok"]
+    reference = fingerprint(root / "lumigraph-reference")
+    assert "mesh.ply" in reference and len([k for k in reference if k.startswith("views/")]) == 16
+    points = {
+        "early": lambda journal: (journal / "journal.json").is_file(),
+        "after the proxy": lambda journal: records(journal, "proxy") == 1,
+    }
+    for name, ready in points.items():
+        out = root / f"lumigraph-{name.replace(' ', '-')}"
+        kill_when([*LUMIGRAPH, str(sphere), "--out", str(out)], root, partial(ready, out / ".resume"), name)
+        refused = run_rig(*LUMIGRAPH, str(sphere), "--out", str(out), cwd=root, env=environment(), check=False)
+        assert refused.returncode == 1 and "--resume" in refused.stderr and "Traceback" not in refused.stderr
+        other = run_rig(*LUMIGRAPH[:-1], "0.25", str(sphere), "--out", str(out), "--resume", cwd=root, check=False)
+        assert other.returncode == 1 and "scale: 0.5 then, 0.25 now" in other.stderr, other.stderr
+        assert rig(*LUMIGRAPH, str(sphere), "--out", str(out), "--resume", cwd=root)["ok"]
+        assert fingerprint(out) == reference, name

@@ -247,3 +247,19 @@ def test_import_without_proxy_uses_points3d(tmp_path: Path, reference: Lumigraph
     chamfer = chamfer_distance(imported.proxy, reference.proxy, samples=5_000)
     # 4000 of the proxy's own vertices meshed at depth 7 (a cell ~1 % of the diagonal)
     assert chamfer["chamfer"] < 0.015 * chamfer["diagonal"], chamfer
+
+
+def test_photos_of_one_size_can_share_a_camera(tmp_path: Path) -> None:
+    names = ["2021-04-30_08.06.33", "2021-04-30_08.06.37", HELD_OUT, "2021-04-30_08.06.44"]
+    folder = _photos(tmp_path, names)
+    with pytest.raises(ConfigError, match="cameras 'each': give one of photo, size"):
+        build_lumigraph_from_photos(folder, None, PhotoLumigraphSettings(cameras="each"))
+    settings = PhotoLumigraphSettings(sfm=SfMSettings(max_image_size=500, camera_model="SIMPLE_RADIAL"), cameras="size")
+    result = build_lumigraph_from_photos(folder, None, settings)
+    assert result.info["registered"] == 4
+    by_size: dict[tuple[int, int], list] = {}
+    for camera in result.lumigraph.cameras:
+        by_size.setdefault(camera.image_size, []).append(camera)
+    assert len(by_size) == 2  # 500 x 374 (3 photos) and 500 x 375 (08.06.37)
+    for cameras in by_size.values():
+        assert all(np.array_equal(c.K, cameras[0].K) and np.array_equal(c.dist, cameras[0].dist) for c in cameras)

@@ -222,9 +222,8 @@ def _save_resumable(
     from pipeline.lumigraph import depth_scale_for, write_cameras, write_mesh, write_view
 
     scale = depth_scale_for(lumigraph.depths)
-    total = len(lumigraph)
+    report("saving", 0, 1)
     for index, (name, image) in enumerate(zip(lumigraph.names, lumigraph.images, strict=True)):
-        report("saving", index, total)
         record = journal.finished("views", name) if resumed else None
         if record is not None and record.get("depth_scale_m") == scale:
             continue
@@ -234,7 +233,7 @@ def _save_resumable(
         journal.record("views", name, {"depth_scale_m": scale}, written)
     write_mesh(out, lumigraph.proxy)
     write_cameras(out, lumigraph.names, lumigraph.cameras, scale)
-    report("saving", total, total)
+    report("saving", 1, 1)
 
 
 def import_lumigraph(

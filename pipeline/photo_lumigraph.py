@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.lumigraph import Lumigraph, save
+from pipeline.lumigraph import Lumigraph, resize, save
 from pipeline.photogrammetry import SfMSettings, structure_from_motion
 from pipeline.point_proxy import proxy_from_points
 from rig.errors import ConfigError, StorageError
@@ -56,7 +56,8 @@ class PhotoLumigraphSettings:
     plane_min_share: the dominant plane for the up direction (a fraction of the points' median distance from their
     median; the share of the points on it). cameras: "photo" (one SIMPLE_RADIAL camera per photo: the default, best on
     the real cube's hand-held photos) or "size" (one camera shared by the photos of each image size: photos from one
-    fixed camera, e.g. a turntable sweep; 0.99 % of the ring's spread on the sim person where "photo" gave 11.5 %)."""
+    fixed camera, e.g. a turntable sweep; 0.99 % of the ring's spread on the sim person where "photo" gave 11.5 %).
+    scale: the lumigraph's views are the photos resampled by this factor in (0, 1] (SfM always sees the photos)."""
 
     sfm: SfMSettings = field(default_factory=lambda: SfMSettings(max_image_size=1000, camera_model="SIMPLE_RADIAL"))
     require_all: bool = False
@@ -64,6 +65,7 @@ class PhotoLumigraphSettings:
     plane_tolerance: float = 0.02
     plane_min_share: float = 0.2
     cameras: str = "photo"
+    scale: float = 1.0
 
     def check(self) -> None:
         """ConfigError for a setting out of range (before any work)."""
@@ -71,6 +73,8 @@ class PhotoLumigraphSettings:
             raise ConfigError(f"camera_spread {self.camera_spread}: give a positive length (output units)")
         if self.sfm.max_image_size < 64:
             raise ConfigError(f"max_image_size {self.sfm.max_image_size}: give at least 64 pixels")
+        if not (0 < self.scale <= 1):  # NaN fails too
+            raise ConfigError(f"scale {self.scale}: give a factor in (0, 1] (the views are resampled by it)")
         if self.cameras not in CAMERA_SHARING:
             raise ConfigError(f"cameras {self.cameras!r}: give one of {', '.join(CAMERA_SHARING)}")
         if self.sfm.threads < 1:
@@ -169,6 +173,8 @@ def build_lumigraph_from_photos(
     proxy = TriangleMesh(scale * T_out_colmap.apply(mesh.vertices), mesh.faces, mesh.vertex_colors)
     kept = [names.index(name) for name in result.names]
     lumigraph = Lumigraph(proxy, result.names, cameras, [images[i] for i in kept])
+    if settings.scale != 1:
+        lumigraph = resize(lumigraph, settings.scale)
     began = time.perf_counter()
     depths = []
     for index, camera in enumerate(lumigraph.cameras):
@@ -194,6 +200,7 @@ def build_lumigraph_from_photos(
         "settings": {
             "camera_spread": settings.camera_spread,
             "cameras": settings.cameras,
+            "scale": settings.scale,
             "sfm": _jsonable(asdict(settings.sfm)),
         },
         "timings": {"read_s": round(read_s, 3), "proxy_s": round(proxy_s, 3), "depth_s": round(depth_s, 3)},

@@ -254,12 +254,17 @@ def test_photos_of_one_size_can_share_a_camera(tmp_path: Path) -> None:
     folder = _photos(tmp_path, names)
     with pytest.raises(ConfigError, match="cameras 'each': give one of photo, size"):
         build_lumigraph_from_photos(folder, None, PhotoLumigraphSettings(cameras="each"))
-    settings = PhotoLumigraphSettings(sfm=SfMSettings(max_image_size=500, camera_model="SIMPLE_RADIAL"), cameras="size")
-    result = build_lumigraph_from_photos(folder, None, settings)
+    with pytest.raises(ConfigError, match=r"scale 0: give a factor in \(0, 1\]"):
+        build_lumigraph_from_photos(folder, None, PhotoLumigraphSettings(scale=0))
+    sfm = SfMSettings(max_image_size=500, camera_model="SIMPLE_RADIAL")
+    result = build_lumigraph_from_photos(folder, None, PhotoLumigraphSettings(sfm=sfm, cameras="size", scale=0.5))
     assert result.info["registered"] == 4
+    views = result.lumigraph
+    for camera, image, depth in zip(views.cameras, views.images, views.depths, strict=True):
+        assert camera.image_size == (250, image.shape[0]) and depth.shape == image.shape[:2]
     by_size: dict[tuple[int, int], list] = {}
     for camera in result.lumigraph.cameras:
         by_size.setdefault(camera.image_size, []).append(camera)
-    assert len(by_size) == 2  # 500 x 374 (3 photos) and 500 x 375 (08.06.37)
+    assert len(by_size) == 2  # 500 x 374 (3 photos) and 500 x 375 (08.06.37), resampled to 250 x 187 and 188
     for cameras in by_size.values():
         assert all(np.array_equal(c.K, cameras[0].K) and np.array_equal(c.dist, cameras[0].dist) for c in cameras)

@@ -28,6 +28,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -213,6 +214,25 @@ def build_lumigraph_from_photos(
     points = scale * T_out_colmap.apply(result.points)
     viewpoints = scale * T_out_colmap.apply(result.viewpoints)
     return PhotoLumigraph(lumigraph, info, target, points, result.colours, viewpoints)
+
+
+def photo_lumigraph_summary(built: PhotoLumigraph) -> dict[str, Any]:
+    """What `rig lumigraph build --photos` prints of a built lumigraph (JSON-ready)."""
+    info = built.info
+    return {
+        "ok": True,
+        "lumigraph_dir": None if built.directory is None else str(built.directory),
+        "views": len(built.lumigraph),
+        "photos": info["photos"],
+        "registered": info["registered"],
+        "left_out": info["left_out"],
+        "image_sizes": info["image_sizes"],
+        "up_from": info["frame"].get("up_from"),
+        "scale": info["frame"].get("scale"),
+        "points": info["sfm"].get("points"),
+        "proxy_faces": info["proxy"].get("faces"),
+        "timings": info["timings"],
+    }
 
 
 def upright_frame(

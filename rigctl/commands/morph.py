@@ -86,8 +86,42 @@ lumigraph_app = command_group("Lumigraphs (proxy mesh, cameras, colour and depth
 
 @lumigraph_app.command("build")
 def lumigraph_build(
-    capture_dir: Annotated[Path, typer.Argument(metavar="DIR", help="A capture directory (a turntable sweep).")],
-    out: Annotated[Path, typer.Option("--out", metavar="DIR", help="Lumigraph directory (new).")],
+    capture_dir: Annotated[
+        Path | None,
+        typer.Argument(metavar="[CAPTURE_DIR]", help="A capture directory (a turntable sweep); or give --photos."),
+    ] = None,
+    out: Annotated[Path | None, typer.Option("--out", metavar="DIR", help="Lumigraph directory (new).")] = None,
+    photos: Annotated[
+        Path | None,
+        typer.Option(
+            "--photos",
+            metavar="DIR",
+            help="Instead of a capture: a folder of photos (hand-held or turntable, no calibration): structure from "
+            "motion, a proxy from its points, an upright frame.",
+            show_default=False,
+        ),
+    ] = None,
+    cameras: Annotated[
+        str,
+        typer.Option("--cameras", metavar="photo|size", help="--photos: one camera per photo, or one per image size."),
+    ] = "photo",
+    max_image_size: Annotated[
+        int,
+        typer.Option(
+            "--max-image-size", metavar="PX", help="--photos: features found at this size (longest side).", min=100
+        ),
+    ] = 1000,
+    camera_spread: Annotated[
+        float,
+        typer.Option(
+            "--camera-spread",
+            metavar="LENGTH",
+            help="--photos: the cameras' RMS distance from their mean in the output's units (metres if you know it).",
+        ),
+    ] = 1.0,
+    require_all: Annotated[
+        bool, typer.Option("--require-all", help="--photos: a photo that does not register is an error.")
+    ] = False,
     calibration: Annotated[
         Path | None,
         typer.Option(
@@ -111,11 +145,39 @@ def lumigraph_build(
     ] = False,
     as_json: JsonOption = False,
 ) -> None:
-    """A lumigraph from a capture: one view per camera and table angle, cameras in the table frame."""
+    """A lumigraph from a capture (one view per camera and table angle, cameras in the table frame), or from a folder
+    of photos with --photos (structure from motion: cameras with their distortion, a proxy from the reconstruction)."""
 
     def body() -> None:
-        from pipeline.lumigraph_jobs import build_lumigraph
+        from rig.errors import ConfigError
         from rigctl.display import phase_progress
+
+        if out is None:
+            raise ConfigError("--out DIR is required: the new lumigraph's directory")
+        if (capture_dir is None) == (photos is None):
+            raise ConfigError("give a capture directory or --photos DIR (one of them)")
+        if photos is not None:
+            from pipeline.photo_lumigraph import (
+                PhotoLumigraphSettings,
+                build_lumigraph_from_photos,
+                photo_lumigraph_summary,
+            )
+            from pipeline.photogrammetry import SfMSettings
+
+            if cameras not in ("photo", "size"):
+                raise ConfigError(f"--cameras {cameras!r}: photo (one camera per photo) or size (one per image size)")
+            settings = PhotoLumigraphSettings(
+                sfm=SfMSettings(max_image_size=max_image_size, camera_model="SIMPLE_RADIAL"),
+                require_all=require_all,
+                camera_spread=camera_spread,
+                cameras=cameras,
+                scale=scale,
+            )
+            result = photo_lumigraph_summary(build_lumigraph_from_photos(photos, out, settings, phase_progress()))
+            text = f"lumigraph: {out} ({result['registered']} of {result['photos']} photos registered)"
+            emit(result, as_json, text)
+            return
+        from pipeline.lumigraph_jobs import build_lumigraph
 
         result = build_lumigraph(capture_dir, out, calibration, proxy, scale, phase_progress(), resume)
         emit(result, as_json, f"lumigraph: {out} ({result['views']} views)")
@@ -126,7 +188,12 @@ def lumigraph_build(
 @lumigraph_app.command("import")
 def lumigraph_import(
     directory: Annotated[
-        Path, typer.Argument(metavar="DIR", help="A COLMAP text model: cameras.txt, images.txt, images/, proxy.")
+        Path,
+        typer.Argument(
+            metavar="DIR",
+            help="A COLMAP text model: cameras.txt, images.txt, images/ and optionally a proxy mesh "
+            "(else one is made from points3D.txt or the tracks).",
+        ),
     ],
     out: Annotated[Path, typer.Option("--out", metavar="DIR", help="Lumigraph directory (new).")],
     images: Annotated[
@@ -137,7 +204,8 @@ def lumigraph_import(
     ] = 1.0,
     as_json: JsonOption = False,
 ) -> None:
-    """Import a COLMAP text model with its photos and proxy mesh; depth is rendered from the proxy."""
+    """Import a COLMAP text model with its photos (and its proxy mesh, or one built from its points); depth is rendered
+    from the proxy."""
 
     def body() -> None:
         from pipeline.lumigraph_jobs import import_lumigraph

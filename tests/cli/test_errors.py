@@ -246,3 +246,15 @@ def test_videos_have_bounded_frames(world: Path, tmp_path: Path) -> None:
         ),
         "1..100000 frames",
     )
+
+
+def test_lumigraph_build_takes_a_capture_or_photos_and_names_what_is_wrong(world: Path, tmp_path: Path) -> None:
+    refused(rig("lumigraph", "build", "--out", str(tmp_path / "a")), "a capture directory or --photos")
+    both = rig("lumigraph", "build", str(tmp_path), "--photos", str(tmp_path), "--out", str(tmp_path / "b"))
+    refused(both, "one of them")
+    refused(rig("lumigraph", "build", "--photos", str(tmp_path)), "--out DIR is required")
+    one = tmp_path / "one"
+    one.mkdir()
+    cv2.imwrite(str(one / "a.png"), np.full((64, 64, 3), 128, np.uint8))
+    refused(rig("lumigraph", "build", "--photos", str(one), "--out", str(tmp_path / "c")), "photo")
+    assert not (tmp_path / "c").exists()

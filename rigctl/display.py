@@ -167,3 +167,28 @@ def phase_progress(quiet: bool = False, stream: Any = None) -> Any:
         last.update(phase=phase, shown=now)
 
     return report
+
+
+def configure_logging(verbose: int, log_file: Any = None) -> None:
+    """The log on stderr at WARNING, INFO (-v) or DEBUG (-vv), and appended to `log_file` when given (at INFO, or
+    DEBUG with -vv). The daemon's own INFO log goes to the same handlers."""
+    import logging
+
+    from rig.errors import ConfigError
+
+    level = logging.DEBUG if verbose >= 2 else logging.INFO if verbose == 1 else logging.WARNING
+    handlers: list[logging.Handler] = [logging.StreamHandler(sys.stderr)]
+    handlers[0].setLevel(level)
+    if log_file is not None:
+        try:
+            file_handler = logging.FileHandler(log_file, encoding="utf-8")
+        except OSError as exc:
+            raise ConfigError(f"--log-file {log_file}: cannot write it ({exc.strerror})") from None
+        file_handler.setLevel(logging.DEBUG if verbose >= 2 else logging.INFO)
+        handlers.append(file_handler)
+    logging.basicConfig(
+        level=min(h.level for h in handlers),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        handlers=handlers,
+        force=True,
+    )

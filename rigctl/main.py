@@ -9,6 +9,7 @@ import importlib.abc
 import signal
 import sys
 import threading
+from pathlib import Path
 from typing import Any
 
 import typer
@@ -44,10 +45,21 @@ def root(
     show_version: bool = typer.Option(
         False, "--version", help="Print the version and exit.", callback=_version, is_eager=True
     ),
+    verbose: int = typer.Option(
+        0, "--verbose", "-v", count=True, help="Log more on stderr: -v the steps (INFO), -vv everything (DEBUG)."
+    ),
+    log_file: Path | None = typer.Option(
+        None, "--log-file", help="Also write the log to FILE (appended; DEBUG with -vv).", metavar="FILE"
+    ),
 ) -> None:
     """Light-field capture rig: capture subjects on the 6x8 camera array (or the built-in simulated rig), browse the
     capture store, probe devices, calibrate, export captures to COLMAP and nerfstudio, build light field morphable
     models, match an image to one and render virtual views."""
+    if verbose or log_file is not None:
+        from rigctl.display import configure_logging
+        from rigctl.options import run
+
+        run(False, lambda: configure_logging(verbose, log_file))
 
 
 for module in (capture, probe, captures, calibrate, export, model, render, morph, daemon, turntable, doctor):

@@ -40,3 +40,15 @@ def test_version() -> None:
 
     result = CliRunner().invoke(app, ["--version"])
     assert result.exit_code == 0 and result.output.strip() == f"rig (lightfield-rig) {version('lightfield-rig')}"
+
+
+def test_log_file_and_verbosity(tmp_path, monkeypatch) -> None:
+    from tests.rig_command import run_rig
+
+    (tmp_path / "rig.toml").write_text("[rig]\nrows = 2\ncols = 2\n[cameras]\nwidth = 96\nheight = 72\n")
+    env = {**__import__("os").environ, "RIG_DAEMON": "off"}
+    run_rig("-v", "--log-file", "rig.log", "capture", "-s", "2", "--rig", "rig.toml", cwd=tmp_path, env=env)
+    logged = (tmp_path / "rig.log").read_text()
+    assert "INFO capture.runner: start: capturing one light field" in logged and "frameset 0 exposed" in logged
+    bad = run_rig("--log-file", str(tmp_path / "missing" / "x.log"), "probe", cwd=tmp_path, env=env, check=False)
+    assert bad.returncode == 1 and "--log-file" in bad.stderr and "Traceback" not in bad.stderr

@@ -53,6 +53,7 @@ HISTORY = 512  # pulse reports kept for the clock fit and the matching (17 s at 
 REPORT_WAIT_S = 0.25  # how long after a frame's window closes its pulse's report may still arrive
 ESTIMATE_FRAMES = 8  # frames pooled to measure the delay when delay_us is unset ...
 ESTIMATE_WAIT_S = 0.3  # ... or what arrived this long after the first of them
+FIT_WINDOWS, FIT_REPORTS, FIT_WINDOW_US = 8, 10, 250_000  # at most 8 windows, each >= 10 reports and >= 0.25 s
 _POLL_S = 0.005
 
 
@@ -246,8 +247,13 @@ class TriggerSession:
             del self._pulses[: len(self._pulses) - HISTORY]
         if changed:
             reported = [p for p in self._pulses if p.id not in self._inferred]
-            if len(reported) >= 2 and reported[-1].board_time_us > reported[0].board_time_us:
-                self._fit = fit_board_clock(reported)
+            span_us = reported[-1].board_time_us - reported[0].board_time_us if reported else 0
+            if len(reported) >= 2 and span_us > 0:
+                # Each window's fastest report must be a fast one: a few windows while the history is short (a line
+                # through late minima extrapolates to the newest pulse milliseconds off), one while it is shorter
+                # than half a second (the drift then taken as zero: 50 ppm is 25 us there).
+                windows = max(1, min(FIT_WINDOWS, len(reported) // FIT_REPORTS, span_us // FIT_WINDOW_US))
+                self._fit = fit_board_clock(reported, windows=windows)
                 self._fit_times = pulse_host_times_ns(self._fit, self._pulses)
 
     def _decide(self, final: bool) -> None:

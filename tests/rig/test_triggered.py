@@ -4,7 +4,6 @@ dropped frames, lost reports, a camera left free-running), the runner's captures
 
 from __future__ import annotations
 
-import itertools
 import threading
 import time
 from collections.abc import Callable
@@ -101,13 +100,15 @@ class PulsedCamera(StreamingCamera):
 
 
 class DirectPulsedCamera:
-    """A triggered camera read per trigger (no software grouping): `trigger()` completes with the frame of the first
-    pulse that fires after it, timestamped `delay_ns` (+ jitter) after the edge (rig.protocols.Camera)."""
+    """A triggered camera read per trigger with a queue of buffers (no software grouping): it exposes at every pulse
+    from staging on, timestamped `DELAY_NS` (+ jitter) after the edge, and each `trigger()` takes the oldest frame
+    not handed out yet (or waits for the next) (rig.protocols.Camera)."""
 
     def __init__(self, view: CameraId, pulses: PulseSource, seed: int = 0):
         self.view, self.pulses = view, pulses
         self.rng = np.random.default_rng(seed)
-        self._waiting: list[tuple[int, Status]] = []
+        self._frames: list[Frame] = []
+        self._waiting: list[Status] = []
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -119,7 +120,7 @@ class DirectPulsedCamera:
 
     def stage(self) -> None:
         self._stop.clear()
-        self._thread = threading.Thread(target=self._expose, daemon=True)
+        self._thread = threading.Thread(target=self._expose, args=(len(self.pulses()),), daemon=True)
         self._thread.start()
 
     def unstage(self) -> None:
@@ -130,7 +131,11 @@ class DirectPulsedCamera:
     def trigger(self) -> Status:
         status = Status(f"camera {self.view} exposure")
         with self._lock:
-            self._waiting.append((time.monotonic_ns(), status))
+            frame = self._frames.pop(0) if self._frames else None
+            if frame is None:
+                self._waiting.append(status)
+        if frame is not None:
+            status.set_finished(frame)
         return status
 
     def read(self) -> Frame:
@@ -139,8 +144,7 @@ class DirectPulsedCamera:
     def read_configuration(self) -> dict:
         return {"width": 8, "height": 8, "read_timeout_s": 2.0}
 
-    def _expose(self) -> None:
-        seen = len(self.pulses())
+    def _expose(self, seen: int) -> None:
         while not self._stop.wait(0.002):
             fired = self.pulses()
             for pulse_id, edge_ns in fired[seen:]:
@@ -150,10 +154,11 @@ class DirectPulsedCamera:
                     self.view, np.zeros((8, 8, 3), np.uint8), stamp, pulse_id, metadata={"true_pulse_id": pulse_id}
                 )
                 with self._lock:
-                    due = [status for asked, status in self._waiting if asked < edge_ns]
-                    self._waiting = [(asked, status) for asked, status in self._waiting if asked >= edge_ns]
-                for status in due:
-                    status.set_finished(frame)
+                    waiting = self._waiting.pop(0) if self._waiting else None
+                    if waiting is None:
+                        self._frames.append(frame)
+                if waiting is not None:
+                    waiting.set_finished(frame)
             seen = len(fired)
 
 
@@ -244,8 +249,7 @@ def test_triggered_views_carry_their_pulse_in_the_manifest_and_the_others_are_un
         manifest = capture(devices, tmp_path, 4)
         assert not emulator.armed and board.status().state == "idle"  # stopped when the cameras were unstaged
         fired = dict(emulator_pulses(board)())
-        reports = devices.session._pulses  # type: ignore[attr-defined]
-        median_latency = np.median([p.host_time_ns - fired[p.id] for p in reports])
+        reported = {p.id: p.host_time_ns for p in devices.session._pulses}  # type: ignore[attr-defined]
     assert manifest["complete"]
     settings = manifest["camera_settings"]
     assert settings["r0c0"]["sync"]["kind"] == "hardware trigger" and settings["r0c0"]["sync"]["rate_hz"] == FPS
@@ -261,9 +265,10 @@ def test_triggered_views_carry_their_pulse_in_the_manifest_and_the_others_are_un
             assert entry["trigger_pulse_id"] == entry["true_pulse_id"]
             assert entry["sync"] == "hardware trigger" and entry["trigger_delay_ns"] == DELAY_NS
             # The pulse's edge on the host clock, from the fitted board clock, against the emulator's truth: the fit
-            # sits on the lower envelope of the reports' latency, so no later than their median latency (on a busy
-            # machine the emulator's thread wakes up to milliseconds late), never much before the edge.
-            assert -200_000 <= entry["trigger_host_time_ns"] - fired[entry["trigger_pulse_id"]] <= median_latency
+            # is the lower envelope of the reports, so the edge is put no later than its own report was read (on a
+            # busy machine the emulator's thread wakes up to milliseconds late), and not before the edge itself.
+            pulse_id = entry["trigger_pulse_id"]
+            assert -200_000 <= entry["trigger_host_time_ns"] - fired[pulse_id] <= reported[pulse_id] - fired[pulse_id]
             assert abs(entry["trigger_error_ns"]) < 5 * JITTER_NS + 1_000_000
             assert "trigger_unmatched" not in entry
         assert not any(key.startswith("trigger_") for key in views["r0c3"])  # the free-running webcam: untouched
@@ -290,10 +295,7 @@ def test_consecutive_triggers_take_consecutive_pulses_and_lost_reports_are_inter
     first = [pair[0].metadata for pair in frames]
     assert all(m["trigger_pulse_id"] == m["true_pulse_id"] for pair in frames for m in (p.metadata for p in pair))
     ids = [m["trigger_pulse_id"] for m in first]
-    # Each trigger took the next pulse, except after a frame that had to wait one period for a report: the first
-    # (the board's clock needs two reports) and those of lost reports (interpolated once the next report came).
-    waited = {ids[0]} | {m["trigger_pulse_id"] for m in first if m.get("trigger_pulse_inferred")}
-    assert [b - a for a, b in itertools.pairwise(ids)] == [2 if a in waited else 1 for a in ids[:-1]]
+    assert ids == list(range(ids[0], ids[0] + 24))  # frames of consecutive pulses, tagged with consecutive ids
     inferred = {m["trigger_pulse_id"] for m in first if m.get("trigger_pulse_inferred")}
     assert inferred == lost & set(ids) and inferred  # the board's missing reports, still tagged
     assert set(board.missing) >= inferred

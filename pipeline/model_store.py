@@ -85,6 +85,7 @@ class StoreBuild:
     background: Path | None = None
     workers: int | None = None
     scheduler: str | None = None
+    resume: bool = False  # continue an interrupted build of the same inputs and settings (pipeline.model)
 
 
 def build_model_from_store(
@@ -118,7 +119,16 @@ def build_model_from_store(
     target = Path(out) if out else root / "models" / model_id
     started = time.perf_counter()
     directory = build_model(
-        captures, target, settings, document, calibration_id, plate, build.scheduler, build.workers, progress
+        captures,
+        target,
+        settings,
+        document,
+        calibration_id,
+        plate,
+        build.scheduler,
+        build.workers,
+        progress,
+        resume=build.resume,
     )
     info = json.loads((directory / "model.json").read_text())
     store.catalog.record_model(directory.name, str(directory), info["created"], info)

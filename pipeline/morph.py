@@ -74,8 +74,8 @@ class MorphSettings:
     def alphas(self) -> list[float]:
         if not 2 <= self.stages <= MAX_STAGES:
             raise ConfigError(
-                f"--stages {self.stages}: a morph has 2..{MAX_STAGES} stages (α = 0 and α = 1 at least; each stage "
-                "is a whole lumigraph on disk)"
+                f"--stages {self.stages}: a morph has 2..{MAX_STAGES} stages, at least 2 stages (α = 0 and α = 1) "
+                "and at most that many (each stage is a whole lumigraph on disk)"
             )
         return [k / (self.stages - 1) for k in range(self.stages)]
 

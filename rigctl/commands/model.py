@@ -93,8 +93,10 @@ def model_build(
         working = parse_size(size)
         if max(working) > MAX_WORKING_SIDE:
             raise ConfigError(f"--size {size}: at most {MAX_WORKING_SIDE} px a side (the model is kept in memory)")
-        settings = BuildSettings(size=working, method=flow, mask_source=masks, pca_variance=pca, resume=resume)
-        build = StoreBuild(tuple(parse_subjects(subjects)), settings, out, calibration, background, workers, scheduler)
+        settings = BuildSettings(size=working, method=flow, mask_source=masks, pca_variance=pca)
+        build = StoreBuild(
+            tuple(parse_subjects(subjects)), settings, out, calibration, background, workers, scheduler, resume
+        )
         store = CaptureStore(data or default_data_root())
         try:
             result = build_model_from_store(store, build, phase_progress())

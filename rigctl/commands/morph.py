@@ -157,6 +157,8 @@ def lumigraph_build(
         if (capture_dir is None) == (photos is None):
             raise ConfigError("give a capture directory or --photos DIR (one of them)")
         if photos is not None:
+            if resume:
+                raise ConfigError("--resume continues a build from a capture; a --photos build starts over")
             from pipeline.photo_lumigraph import (
                 PhotoLumigraphSettings,
                 build_lumigraph_from_photos,

@@ -50,8 +50,9 @@ from capture.daemon.specs import (
     subject_of,
 )
 from capture.daemon.thumbnails import Thumbnail, ThumbnailSheet
+from capture.recovery import recover_capture
 from capture.runner import CaptureEvent, Runner
-from capture.store import CaptureStore, now_iso, read_manifest, recover_capture
+from capture.store import CaptureStore, now_iso, read_manifest
 from rig.errors import CaptureAborted, JobCancelled, JobConflict, RigError, StorageError
 from rig.protocols import RigDevices
 

@@ -95,7 +95,8 @@ def captures_recover(
     that are missing, rewrite its manifest and update the catalog. Complete only when truly complete."""
 
     def body() -> None:
-        from capture.store import CaptureStore, recover_capture
+        from capture.recovery import recover_capture
+        from capture.store import CaptureStore
         from rig.config import default_data_root
 
         store = CaptureStore(data or default_data_root())

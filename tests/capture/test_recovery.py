@@ -21,7 +21,8 @@ import pytest
 from capture.catalog import Catalog, rebuild_catalog
 from capture.daemon.jobs import JobQueue
 from capture.daemon.worker import Daemon
-from capture.store import JOURNAL, CaptureStore, read_manifest, recover_capture, verify_capture
+from capture.recovery import recover_capture
+from capture.store import JOURNAL, CaptureStore, read_manifest, verify_capture
 from rig.errors import CatalogCorrupt, ConfigError, StorageError
 from rig.types import CameraId, Frame, grid_ids
 

@@ -255,6 +255,8 @@ class TriggerSession:
                 windows = max(1, min(FIT_WINDOWS, len(reported) // FIT_REPORTS, span_us // FIT_WINDOW_US))
                 self._fit = fit_board_clock(reported, windows=windows)
                 self._fit_times = pulse_host_times_ns(self._fit, self._pulses)
+            else:  # too few reports since the (re)start: no clock yet
+                self._fit, self._fit_times = None, np.zeros(0, dtype=np.int64)
 
     def _decide(self, final: bool) -> None:
         """Complete the pending frames that can be decided (all of them when `final`), under the lock."""

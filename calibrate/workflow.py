@@ -225,3 +225,40 @@ def write_calibration(document: dict[str, Any], result: Any, directory: Path) ->
             shutil.rmtree(partial)
         raise
     return directory / Path(report).name
+
+
+def calibrate_into_store(
+    inputs: CalibrationInputs,
+    store: Any,
+    distortion: int = 5,
+    out: Path | None = None,
+    progress: Progress | None = None,
+) -> dict[str, Any]:
+    """Solve, write the calibration directory (`out`, default DATA/calibrations/<id>) and record it in `store`'s
+    catalog (capture.store.CaptureStore): the JSON summary `rig calibrate solve` and the daemon's solve jobs print."""
+    inputs.check()
+    document, result = solve_calibration(inputs, distortion, progress)
+    calibration_id = document["calibration_id"]
+    directory = Path(out) if out else store.root / "calibrations" / calibration_id
+    if progress is not None:
+        progress("writing the report", 0, 1)
+    report = write_calibration(document, result, directory)
+    if progress is not None:
+        progress("writing the report", 1, 1)
+    info = {"cameras": len(result.cameras)}
+    store.catalog.record_calibration(calibration_id, str(directory), document["created"], result.rms_px, info)
+    counts = {key: document[key] for key in ("images", "images_with_board") if key in document}
+    truth = document.get("vs_ground_truth")
+    return {
+        "ok": True,
+        "calibration_dir": str(directory),
+        "calibration_id": calibration_id,
+        "rms_px": round(result.rms_px, 4),
+        "cameras": len(result.cameras),
+        "observations": result.observations.count,
+        "outliers": int((~result.inlier).sum()),
+        "warnings": document["warnings"],
+        "report": str(report),
+        **counts,
+        **({"vs_ground_truth": truth} if truth else {}),
+    }

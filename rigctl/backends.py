@@ -187,36 +187,17 @@ def processors(config: RigConfig, scheduler: str | None = None, workers: int | N
     del config  # the processing reads the captures' own manifests and calibrations, not the rig config
 
     def solve(task: Any, progress: Any, cancelled: Any) -> dict[str, Any]:
-        from calibrate.workflow import CalibrationInputs, solve_calibration, write_calibration
+        from calibrate.workflow import CalibrationInputs, calibrate_into_store
         from capture.store import CaptureStore
 
-        inputs = CalibrationInputs(tuple(task.inputs["captures"]))
-        inputs.check()
-        document, result = solve_calibration(inputs, task.request.distortion, progress)
-        calibration_id = document["calibration_id"]
-        directory = task.data_root / "calibrations" / calibration_id
-        progress("writing the report", 0, 1)
-        report = write_calibration(document, result, directory)
-        progress("writing the report", 1, 1)
         store = CaptureStore(task.data_root)
         try:
-            store.catalog.record_calibration(
-                calibration_id, str(directory), document["created"], result.rms_px, {"cameras": len(result.cameras)}
+            result = calibrate_into_store(
+                CalibrationInputs(tuple(task.inputs["captures"])), store, task.request.distortion, None, progress
             )
         finally:
             store.close()
-        return {
-            "ok": True,
-            "calibration_dir": str(directory),
-            "calibration_id": calibration_id,
-            "rms_px": round(result.rms_px, 4),
-            "cameras": len(result.cameras),
-            "observations": result.observations.count,
-            "outliers": int((~result.inlier).sum()),
-            "warnings": document["warnings"],
-            "report": Path(report).name,
-            **({"vs_ground_truth": document["vs_ground_truth"]} if document.get("vs_ground_truth") else {}),
-        }
+        return {**result, "report": Path(result["report"]).name}  # the page links it inside the calibration
 
     def model(task: Any, progress: Any, cancelled: Any) -> dict[str, Any]:
         from capture.store import CaptureStore

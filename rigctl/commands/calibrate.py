@@ -222,8 +222,8 @@ def run_calibration_solve(
     images: Path | None = None,
     caliscope: Path | None = None,
 ) -> dict[str, Any]:
-    """Solve (calibrate.workflow), write the calibration directory, record it in the catalog; the JSON summary."""
-    from calibrate.workflow import CalibrationInputs, solve_calibration, write_calibration
+    """Solve (calibrate.workflow.calibrate_into_store): the calibration directory written and recorded; its summary."""
+    from calibrate.workflow import CalibrationInputs, calibrate_into_store
     from capture.store import CaptureStore
     from rig.config import default_data_root
     from rigctl.display import phase_progress
@@ -232,29 +232,9 @@ def run_calibration_solve(
     inputs.check()
     store = CaptureStore(data or default_data_root())
     try:
-        document, result = solve_calibration(inputs, distortion, phase_progress())
-        calibration_id = document["calibration_id"]
-        directory = Path(out) if out else store.root / "calibrations" / calibration_id
-        report = str(write_calibration(document, result, directory))
-        info = {"cameras": len(result.cameras)}
-        store.catalog.record_calibration(calibration_id, str(directory), document["created"], result.rms_px, info)
+        return calibrate_into_store(inputs, store, distortion, out, phase_progress())
     finally:
         store.close()
-    counts = {key: document[key] for key in ("images", "images_with_board") if key in document}
-    truth = document.get("vs_ground_truth")
-    return {
-        "ok": True,
-        "calibration_dir": str(directory),
-        "calibration_id": calibration_id,
-        "rms_px": round(result.rms_px, 4),
-        "cameras": len(result.cameras),
-        "observations": result.observations.count,
-        "outliers": int((~result.inlier).sum()),
-        "warnings": document["warnings"],
-        "report": report,
-        **counts,
-        **({"vs_ground_truth": truth} if truth else {}),
-    }
 
 
 CalibrationArgument = Annotated[

@@ -12,6 +12,6 @@ Modules (import what you need; this package imports nothing heavy by itself):
 - `capture.daemon.app`: the FastAPI application (needs fastapi).
 - `capture.daemon.client`: a small stdlib client (what `rig capture` uses to submit to a running daemon).
 
-The daemon never imports `sim`: the composition root (`rig daemon`, rig/cli/daemon_cmd.py) passes in a `RigProvider`
+The daemon never imports `sim`: the composition root (`rig daemon`, rigctl/backends.py) passes in a `RigProvider`
 that opens the devices of each job.
 """

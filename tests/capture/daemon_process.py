@@ -15,7 +15,7 @@ from typing import Any
 from capture.daemon.client import DaemonClient, StreamEvent
 
 ROOT = Path(__file__).resolve().parents[2]
-# The `rig` command's module: the composition root `rigctl` (python -m rig before it moved out of rig/cli).
+# The `rig` command's module: the composition root `rigctl`.
 CLI_MODULE = "rigctl"  # the `rig` command: python -m rigctl
 
 
@@ -36,7 +36,7 @@ def clean_environment(**extra: str) -> dict[str, str]:
 
 
 class DaemonProcess:
-    """`python -m rig daemon --port 0 --data DATA --rig RIG`; `start()` waits for the URL it prints."""
+    """`python -m rigctl daemon --port 0 --data DATA --rig RIG`; `start()` waits for the URL it prints."""
 
     def __init__(self, data: Path, rig: Path, cwd: Path | None = None, env: dict[str, str] | None = None):
         self.data = Path(data)

@@ -38,6 +38,7 @@ Windows of 5, 9, 11, 15 and 21 px with the check: 7 was best on the smooth and h
 
 from __future__ import annotations
 
+import functools
 import os
 import threading
 from collections.abc import Callable
@@ -101,6 +102,9 @@ def compute_flow(
     if method == "dis":
         name = preset or "medium"
         dis = _cached(("dis", name), lambda: cv2.DISOpticalFlow_create(DIS_PRESETS[name]))
+        # OpenCV's DIS lowers its finest scale for good when an image is too small for it (a 32x24 image takes it
+        # from 1 to 0), which would change every later flow of the cached object: the preset's scale every call
+        dis.setFinestScale(_dis_finest_scale(name))
         flow = dis.calc(reference_grey, image_grey, None)
     elif method == "deepflow":
         flow = _cached(("deepflow",), cv2.optflow.createOptFlow_DeepFlow).calc(reference_grey, image_grey, None)
@@ -160,6 +164,12 @@ def _grey_pair(reference: np.ndarray, image: np.ndarray) -> tuple[np.ndarray, np
             f"optical flow needs images of one size: reference is {reference_shape}, image is {image_shape}"
         )
     return to_grey_uint8(reference, "reference"), to_grey_uint8(image, "image")
+
+
+@functools.cache
+def _dis_finest_scale(preset: str) -> int:
+    """The finest scale a fresh DIS object of `preset` starts with."""
+    return int(cv2.DISOpticalFlow_create(DIS_PRESETS[preset]).getFinestScale())
 
 
 def _cached(key: tuple[str, ...], factory: Callable[[], Any]) -> Any:

@@ -264,3 +264,13 @@ def test_flow_is_the_same_in_worker_processes_and_threads(
         thread.join()
     for flow in in_threads:
         np.testing.assert_array_equal(flow, smooth_flows["dis"])
+
+
+def test_a_tiny_image_does_not_change_later_flows(smooth_warp: tuple[np.ndarray, np.ndarray, np.ndarray]) -> None:
+    """OpenCV's DIS lowers its finest scale for an image too small for it and keeps it: the cached object must not
+    carry that into the next, larger flow."""
+    reference, image = smooth_warp[:2]
+    before = compute_flow(reference, image, "dis")
+    tiny = cv2.resize(np.asarray(reference), (32, 24), interpolation=cv2.INTER_AREA)
+    compute_flow(tiny, tiny, "dis")
+    np.testing.assert_array_equal(compute_flow(reference, image, "dis"), before)

@@ -109,13 +109,14 @@ def run_tasks(
 
 
 def _stop_pool(pool: ProcessPoolExecutor) -> None:
-    """Cancel what has not started, end the worker processes (SIGTERM) and wait for them, so no worker outlives the
-    call and every queue and semaphore of the pool is released."""
+    """Cancel what has not started, end the worker processes (SIGKILL: a task may have imported a library that
+    installs its own SIGTERM handler, as pycolmap does with glog's C stack dump, and their work is not wanted) and
+    wait for them, so no worker outlives the call and every queue and semaphore of the pool is released."""
     processes = list((getattr(pool, "_processes", None) or {}).values())  # no public way before Python 3.14
     pool.shutdown(wait=False, cancel_futures=True)
     for process in processes:
         if process.is_alive():
-            process.terminate()
+            process.kill()
     for process in processes:
         process.join(timeout=10)
     pool.shutdown(wait=True)

@@ -11,7 +11,7 @@ from rig.config import RigConfig
 
 # The real recordings the tests read, vendored with their licences and checksums (tests/data/README.md, SHA256SUMS).
 TEST_DATA = Path(__file__).resolve().parent / "data"
-# The folder whose data/ holds them, for paths written SHARED / "data" / NAME (the lab's common folder held them before).
+# The folder whose data/ holds them, for paths written SHARED / "data" / NAME (the lab's common folder before).
 SHARED = TEST_DATA.parent
 
 

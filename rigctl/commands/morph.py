@@ -10,6 +10,28 @@ import typer
 
 from rigctl.options import JsonOption, SchedulerOption, WorkersOption, check_video, command_group, emit, run
 
+# The options of everything that opens captures as lumigraphs (rig morph, rig lumigraph build), declared once.
+CalibrationOption = Annotated[
+    Path | None,
+    typer.Option(
+        "--calibration",
+        metavar="FILE",
+        help="calibration.json of captures (default: sim ground truth).",
+        show_default=False,
+    ),
+]
+ProxyOption = Annotated[
+    str,
+    typer.Option(
+        "--proxy",
+        metavar="auto|ground-truth|hull|colmap|FILE",
+        help="Proxy of captures: auto, ground-truth (sim), hull (visual hull), colmap, or a mesh file.",
+    ),
+]
+ScaleOption = Annotated[
+    float, typer.Option("--scale", metavar="FACTOR", help="Resample every view by this factor (0, 1].")
+]
+
 
 def morph(
     source: Annotated[
@@ -29,26 +51,9 @@ def morph(
         Path, typer.Option("--out", metavar="DIR", help="Morph directory (new): stages/<kk>/ and morph.json.")
     ],
     stages: Annotated[int, typer.Option("--stages", metavar="M", help="Stages M, alpha = k/(M-1).")] = 15,
-    calibration: Annotated[
-        Path | None,
-        typer.Option(
-            "--calibration",
-            metavar="FILE",
-            help="calibration.json for captures (default: sim ground truth).",
-            show_default=False,
-        ),
-    ] = None,
-    proxy: Annotated[
-        str,
-        typer.Option(
-            "--proxy",
-            metavar="auto|ground-truth|hull|colmap|FILE",
-            help="Proxy of captures: auto, ground-truth, hull, colmap or a mesh file.",
-        ),
-    ] = "auto",
-    scale: Annotated[
-        float, typer.Option("--scale", metavar="FACTOR", help="Resample every view by this factor (0, 1].")
-    ] = 1.0,
+    calibration: CalibrationOption = None,
+    proxy: ProxyOption = "auto",
+    scale: ScaleOption = 1.0,
     poisson_depth: Annotated[
         int, typer.Option("--poisson-depth", metavar="N", help="Screened Poisson octree depth.")
     ] = 8,
@@ -122,23 +127,9 @@ def lumigraph_build(
     require_all: Annotated[
         bool, typer.Option("--require-all", help="--photos: a photo that does not register is an error.")
     ] = False,
-    calibration: Annotated[
-        Path | None,
-        typer.Option(
-            "--calibration", metavar="FILE", help="calibration.json (default: sim ground truth).", show_default=False
-        ),
-    ] = None,
-    proxy: Annotated[
-        str,
-        typer.Option(
-            "--proxy",
-            metavar="auto|ground-truth|hull|colmap|FILE",
-            help="auto, ground-truth (sim), hull (visual hull), colmap, or a mesh file.",
-        ),
-    ] = "auto",
-    scale: Annotated[
-        float, typer.Option("--scale", metavar="FACTOR", help="Resample every view by this factor (0, 1].")
-    ] = 1.0,
+    calibration: CalibrationOption = None,
+    proxy: ProxyOption = "auto",
+    scale: ScaleOption = 1.0,
     resume: Annotated[
         bool,
         typer.Option("--resume", help="Continue the build interrupted in --out: its proxy and saved views are kept."),
@@ -201,9 +192,7 @@ def lumigraph_import(
     images: Annotated[
         str, typer.Option("--images", metavar="NAME", help="The photos' folder inside the model.")
     ] = "images",
-    scale: Annotated[
-        float, typer.Option("--scale", metavar="FACTOR", help="Resample every view by this factor (0, 1].")
-    ] = 1.0,
+    scale: ScaleOption = 1.0,
     as_json: JsonOption = False,
 ) -> None:
     """Import a COLMAP text model with its photos (and its proxy mesh, or one built from its points); depth is rendered

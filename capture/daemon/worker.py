@@ -425,22 +425,28 @@ class Daemon:
                     if not self._stopping:
                         self._state.wait(0.5)
                 continue
-            with self._state:  # claimed under the state lock: a pause or e-stop never lands between the two
-                if self._stopping or self._paused or self._estop is not None:
-                    continue
-                claimed = self._queue.claim(job.id)
-                if claimed is None:
-                    continue  # cancelled meanwhile
-                running = self._running = _Running(claimed)
-            try:
-                self._run(running)
-            except Exception:  # never let one job end the worker
-                log.exception("job %d: unexpected error in the worker", claimed.id)
-            finally:
-                with self._state:
-                    self._running = None
-                    self._state.notify_all()
-                self._status_changed()
+            self._claim_and_run(job, "_running", self._run, "the worker")
+
+    def _claim_and_run(self, job: Job, slot: str, body: Callable[[_Running], None], where: str) -> None:
+        """Claim `job` under the state lock (a pause or e-stop never lands between the check and the claim), keep it
+        in `slot` (_running or _processing) while `body` runs it, and free the slot whatever happens."""
+        with self._state:
+            if self._stopping or self._paused or self._estop is not None:
+                return
+            claimed = self._queue.claim(job.id)
+            if claimed is None:
+                return  # cancelled meanwhile
+            running = _Running(claimed)
+            setattr(self, slot, running)
+        try:
+            body(running)
+        except Exception:  # never let one job end the worker
+            log.exception("job %d: unexpected error in %s", claimed.id, where)
+        finally:
+            with self._state:
+                setattr(self, slot, None)
+                self._state.notify_all()
+            self._status_changed()
 
     def _run(self, running: _Running) -> None:
         job = running.job
@@ -513,22 +519,7 @@ class Daemon:
                     if not self._stopping:
                         self._state.wait(0.5)
                 continue
-            with self._state:
-                if self._stopping or self._paused or self._estop is not None:
-                    continue
-                claimed = self._queue.claim(job.id)
-                if claimed is None:
-                    continue  # cancelled meanwhile
-                running = self._processing = _Running(claimed)
-            try:
-                self._process(running)
-            except Exception:  # never let one job end the worker
-                log.exception("job %d: unexpected error in the processing worker", claimed.id)
-            finally:
-                with self._state:
-                    self._processing = None
-                    self._state.notify_all()
-                self._status_changed()
+            self._claim_and_run(job, "_processing", self._process, "the processing worker")
 
     def _process(self, running: _Running) -> None:
         job = running.job

@@ -50,16 +50,6 @@ Subject = Annotated[
     ),
     _checked(values.check_subject, "subject"),
 ]
-Degrees = Annotated[
-    float,
-    Field(
-        strict=True,
-        allow_inf_nan=False,
-        description="Degrees.",
-        json_schema_extra={"minimum": -values.MAX_ABS_DEG, "maximum": values.MAX_ABS_DEG},
-    ),
-    _checked(values.check_degrees, "turntable_deg"),
-]
 SweepDegrees = Annotated[
     float,
     Field(
@@ -69,6 +59,7 @@ SweepDegrees = Annotated[
         json_schema_extra={"minimum": -values.MAX_ABS_DEG, "maximum": values.MAX_ABS_DEG},
     ),
 ]
+Degrees = Annotated[SweepDegrees, _checked(values.check_degrees, "turntable_deg")]
 Seed = Annotated[
     int | None,
     Field(

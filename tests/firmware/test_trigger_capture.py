@@ -6,6 +6,7 @@ the board is stopped after the capture and after an abort."""
 
 from __future__ import annotations
 
+import collections
 import threading
 import time
 
@@ -35,8 +36,15 @@ EDGE_CYCLES = 5  # simavr's edges land up to one instruction (5 cycles) after th
 
 class EdgeWatcher:
     """The harness's D9 rising edges as pulses: (id, edge on the host's monotonic clock, ns). Ids count the rises
-    since the watcher started (the board was opened, and so reset, just before: its ids start at 1). The cycle
-    counter is put on the host clock at each poll (the midpoint of a `cycle` query: sub-millisecond)."""
+    since the watcher started (the board was opened, and so reset, just before: its ids start at 1).
+
+    The cycle counter is put on the host clock as a board's crystal would be: one line, host = offset + cycle / 16
+    MHz, its offset the lower envelope of (the midpoint of a `cycle` query - its cycle) over the last POLLS polls.
+    The simulation keeps its time to the wall clock (at most 0.5 ms ahead), but a busy host can hold its process up
+    for milliseconds: such a poll reads a late cycle, and mapped on its own it would put the edges that late (10 ms
+    was measured with three busy processes beside the suite on 2 cores), which no crystal does."""
+
+    POLLS = 32  # 0.3 s of polls: a lagging stretch is outlasted, a rebased simulation (> 0.5 s behind) is followed
 
     def __init__(self, harness: TriggerHarness):
         self.harness = harness
@@ -44,6 +52,7 @@ class EdgeWatcher:
         self._pulses: list[tuple[int, int]] = []
         self._lock = threading.Lock()
         self._stop = threading.Event()
+        self._offsets: collections.deque[float] = collections.deque(maxlen=self.POLLS)
         harness.edges()  # what happened before (nothing fires while idle)
         self.reset_cycle = harness.cycle()[1]
         self._thread = threading.Thread(target=self._poll, daemon=True)
@@ -53,13 +62,14 @@ class EdgeWatcher:
         while not self._stop.wait(0.01):
             before = time.monotonic_ns()
             cycle_now = self.harness.cycle()[0]
-            host_now = (before + time.monotonic_ns()) // 2
+            host_now = (before + time.monotonic_ns()) / 2
+            self._offsets.append(host_now - cycle_now * 1000 / CYCLES_PER_US)
+            offset = min(self._offsets)
             rises = [cycle for pin, level, cycle in self.harness.edges() if pin == 0 and level == 1]
             with self._lock:
                 for cycle in rises:
                     self.rises.append(cycle)
-                    edge_ns = host_now + round((cycle - cycle_now) * 1000 / CYCLES_PER_US)
-                    self._pulses.append((len(self.rises), edge_ns))
+                    self._pulses.append((len(self.rises), round(offset + cycle * 1000 / CYCLES_PER_US)))
 
     def pulses(self) -> list[tuple[int, int]]:
         with self._lock:

@@ -257,7 +257,8 @@ def test_traversal_as_mp4_and_image_sequence(model: LightFieldModel, tmp_path: P
     capture.release()
     assert len(decoded) == 12 and decoded[0].shape == (120, 160, 3)
     errors = [np.abs(d.astype(np.float32) - to_uint8(f)).mean() for d, f in zip(decoded, frames, strict=True)]
-    assert max(errors) < 3.0, errors  # mp4v is lossy: measured at most 0.96 grey levels mean absolute error
+    # H.264 at crf 18 is lossy: measured at most 0.84 grey levels mean absolute error (decoded here by OpenCV)
+    assert max(errors) < 3.0, errors
 
     summary = write_video(iter(frames), tmp_path / "walk", fps=12)
     assert summary["format"] == "png-sequence" and summary["frames"] == 12
@@ -298,7 +299,7 @@ def test_write_video_refuses_bad_output(tmp_path: Path, monkeypatch: pytest.Monk
         write_video([frame], tmp_path / "full")
     with pytest.raises(StorageError, match="cannot create"):
         write_video([frame], tmp_path / "taken.mp4" / "inside.mp4")
-    monkeypatch.setattr(video, "VIDEO_FOURCC", "ZZZZ")  # what a build without the codec does
+    monkeypatch.setattr(video, "VIDEO_CODEC", "no-such-encoder")  # what a PyAV without libx264 does
     with pytest.raises(StorageError, match="give a folder instead"):
         write_video([frame], tmp_path / "nocodec.mp4")
     assert not (tmp_path / "nocodec.mp4").exists() and not list(tmp_path.glob("*.partial*"))

@@ -9,11 +9,13 @@ root (a shared filesystem) as the client.
 
 from __future__ import annotations
 
+import gc
 import hashlib
 import json
 import multiprocessing
 import os
 import shutil
+import socket
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
@@ -122,19 +124,47 @@ def _stop_pool(pool: ProcessPoolExecutor) -> None:
     pool.shutdown(wait=True)
 
 
+def _scheduler_endpoint(scheduler: str) -> tuple[str, str, int]:
+    """(scheme, host, port) of a dask scheduler address, checked before any Client is made. ConfigError naming what
+    is wrong: the address is the user's text (`--scheduler`)."""
+    from distributed.comm.addressing import parse_address, parse_host_port
+
+    hint = "give tcp://host:port (the address `dask scheduler` prints)"
+    try:
+        scheme, location = parse_address(scheduler.strip())
+        host, port = parse_host_port(location)
+    except (ValueError, TypeError) as error:  # no port, an unknown scheme, ...
+        raise ConfigError(f"--scheduler {scheduler!r} is not a dask scheduler address ({error}); {hint}") from None
+    if scheme not in ("tcp", "tls"):
+        raise ConfigError(f"--scheduler {scheduler!r}: the scheme {scheme!r} is not supported here; {hint}")
+    if not host or not 0 < int(port) < 65536:
+        raise ConfigError(f"--scheduler {scheduler!r}: needs a host and a port in 1-65535; {hint}")
+    return scheme, host, int(port)
+
+
 def _run_dask(function: Callable[[Any], T], tasks: Sequence[Any], scheduler: str) -> Iterator[tuple[int, T]]:
     try:
         from distributed import Client, as_completed
     except ImportError as error:  # pragma: no cover - distributed is a dependency
         raise ConfigError(f"--scheduler needs dask.distributed ({error})") from None
+    _scheme, host, port = _scheduler_endpoint(scheduler)
+    # A first TCP connection of our own: a refused or unresolvable address fails at once with the system's reason.
+    # Handing it to Client instead was measured to go wrong three ways: it retries a refused port for its whole
+    # timeout (10 s), some bad addresses ('0:360:0') end in a bare AssertionError from inside distributed after that
+    # time, and a Client that failed to start was finalized (Client.__del__) inside the next Client's start and
+    # deadlocked it (seen in the CLI fuzz under pytest-xdist).
+    try:
+        socket.create_connection((host, port), timeout=5).close()
+    except OSError as error:
+        raise ConfigError(
+            f"cannot reach the dask scheduler at {scheduler}: {error.strerror or error}; is `dask scheduler` "
+            "running there, and is the port open?"
+        ) from None
     try:
         client = Client(scheduler, timeout="10s")
-    except OSError as error:
-        raise ConfigError(f"cannot reach the dask scheduler at {scheduler}: {error}") from None
-    except (ValueError, TypeError) as error:  # dask's address parser: no port, an unknown scheme, ...
-        raise ConfigError(
-            f"--scheduler {scheduler!r} is not a dask scheduler address ({error}); give tcp://host:port"
-        ) from None
+    except (OSError, TimeoutError, AssertionError) as error:
+        gc.collect()  # finalize the half-started client now, not inside some later Client's start
+        raise ConfigError(f"cannot reach the dask scheduler at {scheduler}: {error or type(error).__name__}") from None
     try:
         futures = client.map(_call, [function] * len(tasks), tasks, pure=False)
         index_of = {future.key: index for index, future in enumerate(futures)}

@@ -239,6 +239,26 @@ def test_a_scheduler_that_is_not_an_address_is_refused(world: Path, tmp_path: Pa
     )
 
 
+@pytest.mark.parametrize(
+    ("address", "phrase"),
+    [
+        ("0:360:0", "is not a dask scheduler address"),  # distributed itself ended in a bare AssertionError after 10 s
+        ("tcp://127.0.0.1:1", "Connection refused"),  # distributed retried the refused port for its whole 10 s
+        ("tcp://127.0.0.1:0", "port in 1-65535"),
+        ("ucx://127.0.0.1:8786", "is not supported here"),
+    ],
+)
+def test_a_scheduler_that_cannot_be_used_is_refused_at_once(world: Path, tmp_path: Path, address: str, phrase: str):
+    started = time.monotonic()
+    out = tmp_path / "m"
+    refused(
+        rig("model", "build", "--subjects", "1-3", "--size", "32x24", "--out", str(out), "--scheduler", address),
+        phrase,
+    )
+    assert time.monotonic() - started < 8  # not the 10 s connect timeout distributed waited out
+    assert not out.exists()
+
+
 def test_videos_have_bounded_frames(world: Path, tmp_path: Path) -> None:
     refused(
         rig(

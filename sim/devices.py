@@ -24,6 +24,11 @@ from sim.render import SceneRenderer
 from sim.scene import Scene
 from sim.sensor import expose
 
+# A trigger call this long after the one before starts a new pulse (SimWorld.trigger_pulse_ns): longer than a busy
+# host holds up a burst of calls (40 ms measured). Consecutive framesets are told apart by the cameras themselves (a
+# camera's second call takes a new pulse); this only separates calls for other cameras that come much later.
+PULSE_GAP_NS = 100_000_000
+
 
 class SimWorld:
     """The shared state of the simulated lab: the array, the scene on the table, the table angle, the render pool."""
@@ -40,6 +45,8 @@ class SimWorld:
         self.noise_key = zlib.crc32(scene.name.encode())
         self._lock = threading.Lock()
         self._pulse_ns = 0
+        self._pulse_last_call_ns = 0
+        self._pulse_views: set[int] = set()
         _single_threaded_blas()
         self.executor = ThreadPoolExecutor(max_workers=workers or _cpu_count(), thread_name_prefix="sim-render")
 
@@ -63,13 +70,20 @@ class SimWorld:
         rendered = self.renderer.render(truth.camera, T_cam_scene, R_scene_world)
         return rendered.color, rendered.depth, rendered.mask
 
-    def trigger_pulse_ns(self) -> int:
-        """The time of the current trigger pulse: the sim array is hardware-triggered, so cameras triggered within
-        the same 10 ms share one pulse (their timestamps then differ by exposure jitter only)."""
+    def trigger_pulse_ns(self, camera: int) -> int:
+        """The time of the trigger pulse camera `camera` (its index) takes: the sim array is hardware-triggered, so
+        the cameras of one burst of trigger calls share one pulse (their timestamps then differ by exposure jitter
+        only). A camera that already took the current pulse starts the next one (no camera exposes twice on one
+        pulse), and so does a call PULSE_GAP_NS after the one before. It was a 10 ms window counted from a burst's
+        first call: on a busy host (two test processes on 2 cores) one burst of six calls was measured to take 30-40
+        ms, with gaps of up to 40 ms between calls, and split into pulses that no hardware trigger gives."""
         now = time.monotonic_ns()
         with self._lock:
-            if now - self._pulse_ns > 10_000_000:
+            if now - self._pulse_last_call_ns > PULSE_GAP_NS or camera in self._pulse_views:
                 self._pulse_ns = now
+                self._pulse_views = set()
+            self._pulse_last_call_ns = now
+            self._pulse_views.add(camera)
             return self._pulse_ns
 
     def close(self) -> None:
@@ -139,6 +153,7 @@ class SimCamera:
         """Expose one frame at the table's current angle; the status completes with the Frame."""
         sequence = self.sequence
         self.sequence += 1
+        trigger_ns = self.world.trigger_pulse_ns(self.index)  # first: a dropped frame was exposed on its pulse too
         status = Status(f"exposure of camera {self.view}")
         if self._disconnects_after is not None and sequence >= self._disconnects_after:
             status.set_exception(CameraDisconnected(f"camera {self.view} disconnected (sim fault: device vanished)"))
@@ -150,7 +165,6 @@ class SimCamera:
             status.set_exception(FrameDropped(f"camera {self.view} delivered no frame for trigger {sequence}"))
             self._last = status
             return status
-        trigger_ns = self.world.trigger_pulse_ns()
         jitter_ns = int(rng.normal(0.0, sim.timing.jitter_us * 1e3))
         table_deg = self.world.table_deg
         scene_pose = self.world.scene_pose

@@ -10,11 +10,16 @@ cached under BUILD_ROOT by a hash of the sources, the options and the compiler f
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import functools
 import hashlib
 import shutil
 import subprocess
 import sys
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[2]
 GRBL = ROOT / "third_party" / "grbl-1.1h" / "grbl"
@@ -61,12 +66,35 @@ def _digest(*parts: bytes) -> str:
     return digest.hexdigest()[:16]
 
 
+@contextlib.contextmanager
+def _build_lock() -> Iterator[None]:
+    """One build at a time across processes (pytest-xdist's workers share BUILD_ROOT): each build function checks
+    its cached output again once it holds the lock, so the second worker finds the first one's build."""
+    BUILD_ROOT.mkdir(parents=True, exist_ok=True)
+    with open(BUILD_ROOT / ".lock", "w") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def _locked(build: Callable[..., Path]) -> Callable[..., Path]:
+    @functools.wraps(build)
+    def run(*args: Any, **kwargs: Any) -> Path:
+        with _build_lock():
+            return build(*args, **kwargs)
+
+    return run
+
+
 def _run(command: list[str], cwd: Path) -> None:
     result = subprocess.run(command, cwd=cwd, capture_output=True, text=True)
     if result.returncode != 0:
         raise RuntimeError(f"{' '.join(command)} failed in {cwd}:\n{result.stdout}{result.stderr}")
 
 
+@_locked
 def build_firmware(variant: str = "turntable") -> Path:
     """The firmware ELF of one VARIANTS entry (built once, then cached)."""
     overlay = VARIANTS[variant]
@@ -95,6 +123,7 @@ def build_firmware(variant: str = "turntable") -> Path:
     return elf
 
 
+@_locked
 def build_board() -> Path:
     """The simavr harness executable (tests/firmware/grbl_board.c)."""
     flags = ["-O2", "-Wall", "-Wno-unused-parameter", "-I/usr/include/simavr"]
@@ -126,6 +155,7 @@ def missing_trigger_tools() -> str | None:
     return problem
 
 
+@_locked
 def build_trigger_firmware(variant: str = "batched") -> Path:
     """The trigger firmware's ELF, built by its own Makefile (firmware/trigger/Makefile) into the build cache."""
     extra = TRIGGER_VARIANTS[variant]
@@ -146,6 +176,7 @@ def build_trigger_firmware(variant: str = "batched") -> Path:
     return elf
 
 
+@_locked
 def build_trigger_harness() -> Path:
     """The simavr harness of the trigger board (tests/firmware/trigger_board_harness.c)."""
     flags = ["-O2", "-Wall", "-Wno-unused-parameter", "-I/usr/include/simavr"]

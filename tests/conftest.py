@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 from pathlib import Path
 
 import pytest
@@ -51,6 +52,15 @@ def clean_env(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> dict[str, str]
             monkeypatch.delenv(key)
     monkeypatch.chdir(tmp_path)
     return dict(os.environ)
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    # A shell that starts the suite in the background (`cmd &` without job control) leaves SIGINT ignored, and an
+    # ignored signal stays ignored across exec: the Ctrl-C tests' `rig` children then never see theirs (3 tests
+    # failed in a fresh clone run as `bash -c '... bash .ci/run' &`). Handled here instead, so that every child
+    # starts with the default action, as a command typed at a terminal does.
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

@@ -268,8 +268,12 @@ def test_triggered_views_carry_their_pulse_in_the_manifest_and_the_others_are_un
             # is the lower envelope of the reports, so the edge is put no later than its own report was read (on a
             # busy machine the emulator's thread wakes up to milliseconds late), and not before the edge itself.
             pulse_id = entry["trigger_pulse_id"]
-            assert -200_000 <= entry["trigger_host_time_ns"] - fired[pulse_id] <= reported[pulse_id] - fired[pulse_id]
-            assert abs(entry["trigger_error_ns"]) < 5 * JITTER_NS + 1_000_000
+            late_ns = entry["trigger_host_time_ns"] - fired[pulse_id]
+            assert -200_000 <= late_ns <= reported[pulse_id] - fired[pulse_id]
+            # The match error is the frame's jitter seen through the fitted clock: what is left once the fit's own
+            # lateness (above) is taken out is the jitter alone. (Not the error itself against a fixed allowance for
+            # the lateness: two test workers on 2 cores hold the emulator's reports up by more than 1 ms.)
+            assert abs(entry["trigger_error_ns"] + late_ns) < 5 * JITTER_NS
             assert "trigger_unmatched" not in entry
         assert not any(key.startswith("trigger_") for key in views["r0c3"])  # the free-running webcam: untouched
         ids.append(pulse_ids.pop())
@@ -313,11 +317,13 @@ def test_dropped_frames_and_a_free_running_camera_in_trigger_views(tmp_path) -> 
         misses = (lambda pulse_id: pulse_id % 3 == 0) if view == CameraId(0, 1) else (lambda pulse_id: False)
         return PulsedCamera(view, sync, pulses, misses=misses, seed=view.col)
 
-    with make_rig(config, TriggerBoard("trigger-emu://", timeout_s=1.0), camera) as devices:
+    board = TriggerBoard("trigger-emu://", timeout_s=1.0)
+    with make_rig(config, board, camera) as devices:
         manifest = capture(devices, tmp_path, 6, retries=3)
         assert not devices.session.armed  # type: ignore[attr-defined]
         missed = devices.cameras[CameraId(0, 1)].camera.missed
         assert missed, "the double missed no pulse"
+        fired = dict(emulator_pulses(board)())
     for frameset in manifest["framesets"]:
         views = frameset["views"]
         assert frameset["trigger_unmatched"] == ["r0c3"]
@@ -326,7 +332,10 @@ def test_dropped_frames_and_a_free_running_camera_in_trigger_views(tmp_path) -> 
         )
         for view in ("r0c0", "r0c1", "r0c2"):
             assert views[view]["trigger_pulse_id"] == views[view]["true_pulse_id"]
-            assert views[view]["trigger_delay_ns"] == pytest.approx(DELAY_NS, abs=500_000)  # measured, median
+            # The delay is measured against the fitted clock, which is late by the reports' fastest latency (the
+            # test's truth: the fitted edge against the emulator's): the measured delay is the true one less that.
+            late_ns = views[view]["trigger_host_time_ns"] - fired[views[view]["true_pulse_id"]]
+            assert views[view]["trigger_delay_ns"] == pytest.approx(DELAY_NS - late_ns, abs=500_000)  # median
         assert views["r0c1"]["trigger_pulse_id"] % 3 != 0 and views["r0c1"]["trigger_pulse_id"] not in missed
 
 

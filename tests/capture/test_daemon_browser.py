@@ -6,40 +6,25 @@ Skipped, with the reason, where /usr/bin/chromium is absent (.ci/run installs De
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
+from tests.browser import chromium_page, needs_chromium
 from tests.capture.daemon_process import DaemonProcess, rig_toml, wait_for, wait_job
 
-CHROMIUM = Path("/usr/bin/chromium")
-ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
-pytestmark = pytest.mark.skipif(
-    not CHROMIUM.exists(), reason=f"{CHROMIUM} is absent: install Debian's chromium (apt-get install chromium)"
-)
+pytestmark = needs_chromium
 ALL_LOADED = "[...document.querySelectorAll('#sheet img')].every(i => i.complete && i.naturalWidth > 0)"
 SLOW = "[sim.timing]\ndegrees_per_s = 60.0\n"  # 0.5 s per 30 deg move: time to watch
 VERSIONS = "Object.fromEntries([...document.querySelectorAll('#sheet img')].map(i => [i.alt, +i.dataset.version]))"
 
 
 @pytest.fixture
-def page(tmp_path: Path):
-    sync_api = pytest.importorskip("playwright.sync_api")
-    with sync_api.sync_playwright() as playwright:
-        browser = playwright.chromium.launch(executable_path=str(CHROMIUM), args=ARGS)
-        try:
-            yield browser.new_page(viewport={"width": 1400, "height": 1000})
-        finally:
-            browser.close()
+def page() -> Iterator[Any]:
+    with chromium_page(viewport={"width": 1400, "height": 1000}) as new_page:
+        yield new_page
 
 
 def test_contact_sheet_fills_and_updates_during_a_capture_and_the_estop_button_works(page, tmp_path: Path) -> None:

@@ -1,7 +1,7 @@
 """`pipeline.video`'s .mp4: decoded here with PyAV on its own (not through the module's helpers) to check that it is
 H.264 in yuv420p with the moov atom first, the frames, the size (odd frames padded), the pixels and the frame rate; what
-a failed write leaves (nothing); and once in headless Chromium (Debian's /usr/bin/chromium driven by playwright, as
-tests/capture/test_daemon_browser.py does; skipped where it is absent) that a browser plays it."""
+a failed write leaves (nothing); and once in headless Chromium (tests/browser.py: Debian's /usr/bin/chromium driven by
+playwright; skipped where it is absent) that a browser plays it."""
 
 from __future__ import annotations
 
@@ -20,9 +20,7 @@ import pytest
 from pipeline import video
 from pipeline.video import frame_rate, write_video
 from rig.errors import ConfigError, StorageError
-
-CHROMIUM = Path("/usr/bin/chromium")
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking"]
+from tests.browser import chromium_page, needs_chromium
 
 
 def gradient(n: int, w: int, h: int) -> list[np.ndarray]:
@@ -195,9 +193,8 @@ def avc1(path: Path) -> str:
     return "avc1." + data[at : at + 3].hex().upper()
 
 
-@pytest.mark.skipif(not CHROMIUM.exists(), reason=f"{CHROMIUM} is absent: install Debian's chromium")
+@needs_chromium
 def test_headless_chromium_plays_the_mp4(tmp_path: Path) -> None:
-    sync_api = pytest.importorskip("playwright.sync_api")
     order = np.arange(8)
     frames = [patches(order)] * 6 + [patches(order[::-1])] * 6  # the patches reversed halfway
     write_video(frames, tmp_path / "clip.mp4", fps=24)
@@ -208,23 +205,18 @@ def test_headless_chromium_plays_the_mp4(tmp_path: Path) -> None:
     server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(quiet, directory=str(tmp_path)))
     threading.Thread(target=server.serve_forever, daemon=True).start()
     try:
-        with sync_api.sync_playwright() as playwright:
-            browser = playwright.chromium.launch(executable_path=str(CHROMIUM), args=ARGS)
-            try:
-                page = browser.new_page()
-                page.goto(f"http://127.0.0.1:{server.server_port}/index.html")
-                for codec in ("avc1.42E01E", codecs):  # Baseline, and this file's own profile and level
-                    assert page.evaluate(f"v.canPlayType('video/mp4; codecs=\"{codec}\"')") != "", codec
-                page.wait_for_function("v.readyState >= 2 || v.error !== null", timeout=10_000)  # loadeddata
-                assert page.evaluate("[v.error, v.videoWidth, v.videoHeight]") == [None, 132, 66]
-                assert page.evaluate("v.duration") == pytest.approx(0.5, abs=0.05)
-                shown = [rendered(page.evaluate(DRAWN))]
-                page.evaluate("v.play()")
-                page.wait_for_function("v.ended || v.error !== null", timeout=10_000)
-                assert page.evaluate("v.error") is None
-                shown.append(rendered(page.evaluate(DRAWN)))
-            finally:
-                browser.close()
+        with chromium_page() as page:
+            page.goto(f"http://127.0.0.1:{server.server_port}/index.html")
+            for codec in ("avc1.42E01E", codecs):  # Baseline, and this file's own profile and level
+                assert page.evaluate(f"v.canPlayType('video/mp4; codecs=\"{codec}\"')") != "", codec
+            page.wait_for_function("v.readyState >= 2 || v.error !== null", timeout=10_000)  # loadeddata
+            assert page.evaluate("[v.error, v.videoWidth, v.videoHeight]") == [None, 132, 66]
+            assert page.evaluate("v.duration") == pytest.approx(0.5, abs=0.05)
+            shown = [rendered(page.evaluate(DRAWN))]
+            page.evaluate("v.play()")
+            page.wait_for_function("v.ended || v.error !== null", timeout=10_000)
+            assert page.evaluate("v.error") is None
+            shown.append(rendered(page.evaluate(DRAWN)))
     finally:
         server.shutdown()
         server.server_close()

@@ -124,8 +124,8 @@ def _stop_pool(pool: ProcessPoolExecutor) -> None:
     pool.shutdown(wait=True)
 
 
-def _scheduler_endpoint(scheduler: str) -> tuple[str, str, int]:
-    """(scheme, host, port) of a dask scheduler address, checked before any Client is made. ConfigError naming what
+def _scheduler_endpoint(scheduler: str) -> tuple[str, int]:
+    """(host, port) of a dask scheduler address, checked before any Client is made. ConfigError naming what
     is wrong: the address is the user's text (`--scheduler`)."""
     from distributed.comm.addressing import parse_address, parse_host_port
 
@@ -139,7 +139,7 @@ def _scheduler_endpoint(scheduler: str) -> tuple[str, str, int]:
         raise ConfigError(f"--scheduler {scheduler!r}: the scheme {scheme!r} is not supported here; {hint}")
     if not host or not 0 < int(port) < 65536:
         raise ConfigError(f"--scheduler {scheduler!r}: needs a host and a port in 1-65535; {hint}")
-    return scheme, host, int(port)
+    return host, int(port)
 
 
 def _run_dask(function: Callable[[Any], T], tasks: Sequence[Any], scheduler: str) -> Iterator[tuple[int, T]]:
@@ -147,7 +147,7 @@ def _run_dask(function: Callable[[Any], T], tasks: Sequence[Any], scheduler: str
         from distributed import Client, as_completed
     except ImportError as error:  # pragma: no cover - distributed is a dependency
         raise ConfigError(f"--scheduler needs dask.distributed ({error})") from None
-    _scheme, host, port = _scheduler_endpoint(scheduler)
+    host, port = _scheduler_endpoint(scheduler)
     # A first TCP connection of our own: a refused or unresolvable address fails at once with the system's reason.
     # Handing it to Client instead was measured to go wrong three ways: it retries a refused port for its whole
     # timeout (10 s), some bad addresses ('0:360:0') end in a bare AssertionError from inside distributed after that

@@ -441,9 +441,10 @@ img { max-width: 100%; }
 """
 
 
-def write_report(result: CalibrationResult, out_dir: str | Path) -> Path:
+def write_report(result: CalibrationResult, out_dir: str | Path, document: dict | None = None) -> Path:
     """Write report.html and its PNGs (rms.png, residuals.png, coverage.png, uncertainty.png) into out_dir (created
-    if needed); returns the path of report.html."""
+    if needed); returns the path of report.html. `document` is the calibration document (calibration.json's
+    content: colour, vs_ground_truth, turntable, plan_advice) when the caller has it."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     summaries, maps = summarize(result)

@@ -216,7 +216,7 @@ def write_calibration(document: dict[str, Any], result: Any, directory: Path) ->
     partial.mkdir()
     try:
         write_calibration_file(partial / "calibration.json", document)
-        report = write_report(result, partial)
+        report = write_report(result, partial, document)
         if directory.exists():
             directory.rmdir()
         partial.rename(directory)

@@ -26,7 +26,7 @@ DOCUMENT = {
 def test_a_failed_write_leaves_nothing_that_looks_like_a_calibration(tmp_path: Path, monkeypatch) -> None:
     import calibrate.report
 
-    def broken_report(result: object, directory: Path) -> Path:
+    def broken_report(result: object, directory: Path, document: dict | None = None) -> Path:
         (directory / "report.html").write_text("<html>half")
         raise RuntimeError("the report's plot failed")
 

@@ -1,4 +1,5 @@
-"""ChArUco board detection: saddle corners by id, in this project's pixel convention (pixel centres at integers).
+"""Board detection: saddle corners by id, in this project's pixel convention (pixel centres at integers): ChArUco
+boards here, Kalibr's AprilGrid through `calibrate.aprilgrid` (`detect_board` takes either spec).
 
 OpenCV's ChArUco corners already use integer pixel centres; the sim's ground truth confirms it (tests measure the
 residual against the exact projection and find no 0.5 px offset), so no shift is applied here.
@@ -23,7 +24,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from rig.boards import BoardSpec
+from rig.boards import AnyBoard, AprilGridSpec, BoardSpec
 from rig.errors import ConfigError
 
 MIN_CORNERS_FOR_A_BOARD = 4  # below this a detection counts as "almost nothing" (too few for a homography)
@@ -31,12 +32,13 @@ MIN_CORNERS_FOR_A_BOARD = 4  # below this a detection counts as "almost nothing"
 
 @dataclass(frozen=True)
 class BoardDetection:
-    """The ChArUco corners found in one image.
+    """The board corners found in one image.
 
-    ids: (N,) int32 corner ids (OpenCV's ChArUco ids, see `BoardSpec.chessboard_corners`), sorted ascending.
+    ids: (N,) int32 corner ids (OpenCV's ChArUco ids, or Kalibr's AprilGrid point indices: see the spec's
+    `chessboard_corners`), sorted ascending.
     corners: (N, 2) float64 pixel positions (x, y), integer pixel centres.
-    marker_count: how many markers were decoded.
-    inverted: whether the image was inverted (255 - gray) to find the board.
+    marker_count: how many markers (AprilGrid: tags of the grid) were decoded.
+    inverted: whether the image was inverted (255 - gray) to find the board (never, for an AprilGrid).
     image_size: (width, height) of the image, pixels.
     """
 
@@ -86,15 +88,22 @@ def _detect_gray(gray: np.ndarray, spec: BoardSpec) -> tuple[np.ndarray, np.ndar
     return ids[order], corners[order], marker_count
 
 
-def detect_board(image: np.ndarray, spec: BoardSpec) -> BoardDetection:
-    """Find `spec`'s ChArUco corners in `image` ((H, W) gray or (H, W, 3) BGR uint8).
+def detect_board(image: np.ndarray, spec: AnyBoard) -> BoardDetection:
+    """Find `spec`'s corners in `image` ((H, W) gray or (H, W, 3) BGR uint8).
 
-    An inverted spec (white-on-black print) is detected on the inverted image. If a plain spec finds fewer than
-    MIN_CORNERS_FOR_A_BOARD corners, the inverted image is tried too and the better result kept (`inverted` says
-    which). Finding nothing is not an error: the detection then has N = 0.
+    ChArUco: an inverted spec (white-on-black print) is detected on the inverted image. If a plain spec finds fewer
+    than MIN_CORNERS_FOR_A_BOARD corners, the inverted image is tried too and the better result kept (`inverted` says
+    which). AprilGrid: `calibrate.aprilgrid` (tag corners refined as saddles). Finding nothing is not an error: the
+    detection then has N = 0.
     """
     gray = _gray(image)
     height, width = gray.shape
+    if isinstance(spec, AprilGridSpec):
+        from calibrate.aprilgrid import aprilgrid_corners, find_tags
+
+        tags = find_tags(gray, spec)
+        ids, corners = aprilgrid_corners(tags, spec)
+        return BoardDetection(ids, corners, len(tags.ids), False, (width, height))
     first_inverted = bool(spec.inverted)
     ids, corners, markers = _detect_gray(255 - gray if first_inverted else gray, spec)
     inverted = first_inverted
@@ -105,12 +114,12 @@ def detect_board(image: np.ndarray, spec: BoardSpec) -> BoardDetection:
     return BoardDetection(ids, corners, markers, inverted, (width, height))
 
 
-def detect_images(images: Mapping[str, np.ndarray], spec: BoardSpec) -> dict[str, BoardDetection]:
+def detect_images(images: Mapping[str, np.ndarray], spec: AnyBoard) -> dict[str, BoardDetection]:
     """`detect_board` on each image, keyed as given (e.g. by view name or file name)."""
     return {name: detect_board(image, spec) for name, image in images.items()}
 
 
-def require_detections(detections: Mapping[str, BoardDetection], spec: BoardSpec, min_fraction: float = 0.05) -> None:
+def require_detections(detections: Mapping[str, BoardDetection], spec: AnyBoard, min_fraction: float = 0.05) -> None:
     """Raise ConfigError when the whole set found (almost) no board: fewer than MIN_CORNERS_FOR_A_BOARD corners in all
     but a `min_fraction` of the images. That is nearly always the wrong board spec (dictionary, size, inversion)."""
     if not detections:
@@ -120,9 +129,6 @@ def require_detections(detections: Mapping[str, BoardDetection], spec: BoardSpec
         total_markers = sum(d.marker_count for d in detections.values())
         raise ConfigError(
             f"the calibration board was found in {found} of {len(detections)} images tried "
-            f"({total_markers} markers decoded in all); check the board spec: "
-            f"ChArUco {spec.squares_x}x{spec.squares_y} squares of {spec.square_m * 1000:g} mm, "
-            f"markers {spec.marker_m * 1000:g} mm, dictionary {spec.dictionary}, "
-            f"{'inverted' if spec.inverted else 'not inverted'}; pass the spec of the board that was actually filmed "
-            "(--board FILE)"
+            f"({total_markers} markers decoded in all); check the board spec: {spec.describe()}; pass the spec of the "
+            "board that was actually filmed (--board FILE)"
         )

@@ -70,20 +70,23 @@ class Gathered:
 def gather_observations(inputs: CalibrationInputs, on_image: Callable[[int, int], None] | None = None) -> Gathered:
     """Detect the board in every frame of `inputs` (on_image(done, total) after each image)."""
     from calibrate.from_captures import board_spec_of, observations_from_captures
+    from rig.boards import load_board  # either kind: ChArUco, or an AprilGrid (ours or Kalibr's target.yaml)
 
     inputs.check()
     if inputs.caliscope is not None:
         from calibrate.caliscope import caliscope_board, caliscope_recording
 
         project = Path(inputs.caliscope)
-        spec = BoardSpec.load(inputs.board_file) if inputs.board_file is not None else caliscope_board(project)
+        spec = load_board(inputs.board_file) if inputs.board_file is not None else caliscope_board(project)
         recording = caliscope_recording(project, spec)
         counts = {"images": recording.images, "images_with_board": recording.images_with_board}
         return Gathered(spec, recording.observations, counts, frame_times_s=recording.frame_times_s)
     if inputs.board_file is not None:
-        spec = BoardSpec.load(inputs.board_file)
+        spec = load_board(inputs.board_file)
     elif inputs.images is not None:
-        raise ConfigError("--images needs the board's spec: --board FILE (JSON or TOML, see docs/calibration.md)")
+        raise ConfigError(
+            "--images needs the board's spec: --board FILE (JSON, TOML or Kalibr's target.yaml; docs/calibration.md)"
+        )
     else:
         found = board_spec_of(inputs.captures[0])
         if found is None:

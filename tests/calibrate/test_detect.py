@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 from calibrate.detect import BoardDetection, detect_board, detect_images, require_detections
-from rig.boards import BoardSpec
+from rig.boards import AnyBoard, BoardSpec
 from rig.errors import ConfigError
 from rig.geometry.transforms import Transform, rotation_about_axis
 from rig.types import CameraId
 from sim.array import TABLE_AXIS_WORLD, build_array
-from sim.board import T_table_board_default, make_board_scene
+from sim.board import T_table_board_default, board_centre_m, make_board_scene
 from sim.render import SceneRenderer
 from sim.sensor import expose
 from tests.conftest import TEST_DATA, small_config
@@ -26,10 +26,10 @@ POSES = {(640, 480): [(25, 0, 10), (-20, 15, -15)], (1280, 960): [(10, -25, 20)]
 VIEWS = (CameraId(0, 0), CameraId(1, 2))
 
 
-def board_pose(spec: BoardSpec, tilt_y_deg: float, tilt_x_deg: float) -> Transform:
-    """The default upright board turned about its own centre."""
+def board_pose(spec: AnyBoard, tilt_y_deg: float, tilt_x_deg: float) -> Transform:
+    """The default upright board (ChArUco or AprilGrid) turned about its own centre."""
     base = T_table_board_default(spec)
-    centre = np.array([spec.size_m[0] / 2, spec.size_m[1] / 2, 0.0])
+    centre = board_centre_m(spec)
     R_turn = rotation_about_axis(np.array([0.0, 1.0, 0.0]), np.radians(tilt_y_deg)) @ rotation_about_axis(
         np.array([1.0, 0.0, 0.0]), np.radians(tilt_x_deg)
     )
@@ -38,7 +38,7 @@ def board_pose(spec: BoardSpec, tilt_y_deg: float, tilt_x_deg: float) -> Transfo
 
 
 @lru_cache(maxsize=16)
-def sim_view(spec: BoardSpec, size: tuple[int, int], pose_index: int, view: CameraId) -> tuple[np.ndarray, np.ndarray]:
+def sim_view(spec: AnyBoard, size: tuple[int, int], pose_index: int, view: CameraId) -> tuple[np.ndarray, np.ndarray]:
     """(image (H, W, 3) uint8 BGR with sensor noise, true corners (K, 2) float64 px by corner id) for POSES[size]."""
     config = small_config(width=size[0], height=size[1])
     array = build_array(config)

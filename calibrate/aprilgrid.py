@@ -13,14 +13,14 @@ exact projection, mean (x, y) and RMS, at 320x240 / 640x480 / 1280x960):
   (max 0.28 / 0.19 / 0.14 px); 4 / 5 / 14 ms an image.
 
 The marker corners are cut ~2 px inwards where the tag's border touches the corner squares (the thresholded outline
-rounds there), at every scale. apriltag's quad fit carries the known +0.5 px offset in x and y (as if its pixel
-centres were at 0.5), loses a third of the tags here (520 of 768 corners at 640x480) and is 15-30x slower. At 320x240
-the tags are ~17 px wide and 110 of the 192 tags in view are decoded (440 of 768 corners). The saddle refinement starts from the
-contour-refined corners (which have no offset and are within ~2 px) with a window of 0.15 of the tag's shortest side
-in pixels (at least 2 px, half-width): the nearest other edge, the inner edge of the 2-bit border, is 0.2 of a side
-away. Windows of 0.1 / 0.2 of a side gave 0.093 / 0.094 px at 640x480; starting from the unrefined corners needs the
-larger window and misses some corners at 320x240 (max error 3.2 px). A refined corner that moved more than 0.2 of a
-side, or whose window leaves the image, is dropped (it may have found another edge).
+rounds there), at every scale. apriltag's quad fit carries the known +0.5 px offset in x and y (as if its pixel centres
+were at 0.5), loses a third of the tags here (520 of 768 corners at 640x480) and is 15-30x slower. At 320x240 the tags
+are ~17 px wide and 110 of the 192 tags in view are decoded (440 of 768 corners). The saddle refinement starts from the
+contour-refined corners (which have no offset and are within ~2 px) with a window of 0.15 of the tag's shortest side in
+pixels (at least 2 px, half-width): the nearest other edge, the inner edge of the 2-bit border, is 0.2 of a side away.
+Windows of 0.1 / 0.2 of a side gave 0.093 / 0.094 px at 640x480; starting from the unrefined corners needs the larger
+window and misses some corners at 320x240 (max error 3.2 px). A refined corner that moved more than 0.2 of a side, or
+whose window leaves the image, is dropped (it may have found another edge).
 """
 
 from __future__ import annotations

@@ -1,0 +1,634 @@
+"""Board poses planned by uncertainty: which pose to take next so that the worst camera's calibration improves most,
+and when to stop (pure: cameras and board poses in, standard deviations and poses out).
+
+The information a board pose brings. Every corner a camera sees gives two residuals; their derivatives with respect
+to that camera's parameters (fx, fy, cx, cy, the d distortion coefficients and, for every camera but the reference,
+a small rotation w and shift s of its pose: R_cam_rig = exp(w) R, t_cam_rig = t + s) and to the board pose (a small
+rotation and shift of T_rig_board in the rig frame) are differenced numerically, one parameter of every camera at
+once. The board pose is a nuisance: its 6 unknowns are eliminated (Schur complement), so a pose adds
+`D - B Hpp^-1 B^T` to the cameras' information, D block-diagonal (one block per camera that saw it) and the second
+term of rank 6. Summed over the poses and inverted (times the corner noise sigma^2), it is the Gauss-Markov
+covariance of the joint solve (`calibrate.solver`), which the solver's own standard deviations follow (tested). A weak
+prior (`PRIOR_STD`) keeps it invertible before every camera has seen enough.
+
+What is judged, per camera: the standard deviation of the focal length (relative), of the principal point (per axis,
+sqrt(trace / 2)), of the rotation (sqrt(trace / 3), in degrees) and of the position t_cam_rig (sqrt(trace / 3), mm)
+— the figures `calibrate.truth` compares with the sim's truth — each as a ratio to its target (`SigmaTargets`), and
+the projection uncertainty over the image (as mrcal defines it: the spread of a pixel's projection through the lens
+parameters, here the intrinsic block, at a grid of image points) reported beside. A camera is done when every ratio
+is <= 1. The defaults are the issue's error targets divided by 3: over 48 cameras the largest of 48 independent
+errors is about 3 of their standard deviations.
+
+The planner (`plan_poses`) is greedy: at each step it scores candidate poses — random reachable poses, and poses
+aimed at the worst camera's image corners and edges at several distances and tilts — by the largest ratio over all
+cameras after adding each (ties by the sum of squared ratios above 1), and keeps the best. A principal point and a
+small turn of a narrow-lens camera move its image almost alike (they differ by about (x / f)^2 at the edge), so the
+principal point needs corners near the image's edges and corners seen with the board strongly tilted: that is what
+the aimed candidates give.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.linalg import cho_factor, cho_solve
+
+from calibrate.projection import distort
+from rig.geometry.camera import CameraModel
+from rig.geometry.transforms import Transform, rotation_about_axis
+
+POSE = 6
+# The prior (one standard deviation) that keeps the information invertible: far wider than any solve's result.
+# A distortion coefficient's is what moves the image's corner by `dist_edge_px` (k3 multiplies r^7 there, so its
+# prior is wide: a fixed 1.0 for every coefficient was measured to bind k1..k3 and the focal length with them).
+PRIOR_STD = {"focal_rel": 0.2, "pp_px": 100.0, "dist_edge_px": 100.0, "rot_rad": 0.2, "pos_m": 0.2}
+# the power of the normalised radius each distortion coefficient moves a point by (OpenCV's order)
+DISTORTION_POWERS = (3, 5, 2, 2, 7, 3, 5, 7, 2, 4, 2, 4)
+
+
+@dataclass(frozen=True)
+class SigmaTargets:
+    """Per-camera standard deviations a calibration must reach (the issue's error targets / 3)."""
+
+    focal_rel: float = 0.05e-2 / 3  # fx, relative
+    principal_point_px: float = 0.3 / 3  # per axis
+    rotation_deg: float = 0.05 / 3  # per axis
+    position_mm: float = 0.5 / 3  # per axis, of t_cam_rig
+
+    def to_json(self) -> dict[str, float]:
+        return {
+            "focal_pct": 100 * self.focal_rel,
+            "principal_point_px": self.principal_point_px,
+            "rotation_deg": self.rotation_deg,
+            "position_mm": self.position_mm,
+        }
+
+
+KINDS = ("focal", "principal_point", "rotation", "position")
+
+
+@dataclass(frozen=True)
+class Reach:
+    """Where the board can be put, in the rig frame (x right, y down, z from the array towards the subject): its
+    centre's distance from the array, how far off the array's axis (as a fraction of the cameras' half field of
+    view at that distance, beyond 1 the board reaches out of the middle cameras' views), its tilt from facing the
+    array and its roll about its own normal."""
+
+    distance_m: tuple[float, float] = (0.45, 1.5)
+    lateral: float = 1.3
+    tilt_deg: tuple[float, float] = (0.0, 50.0)
+    roll_deg: tuple[float, float] = (-45.0, 45.0)
+
+
+@dataclass
+class CameraSigmas:
+    """One camera's predicted standard deviations (see the module docstring)."""
+
+    view: str
+    focal_rel: float
+    principal_point_px: float
+    rotation_deg: float
+    position_mm: float
+    projection_px: float = float("nan")  # the worst over the image of the intrinsic projection uncertainty
+
+    def ratios(self, targets: SigmaTargets) -> dict[str, float]:
+        return {
+            "focal": self.focal_rel / targets.focal_rel,
+            "principal_point": self.principal_point_px / targets.principal_point_px,
+            "rotation": self.rotation_deg / targets.rotation_deg,
+            "position": self.position_mm / targets.position_mm,
+        }
+
+    def to_json(self) -> dict[str, float]:
+        return {
+            "focal_pct": 100 * self.focal_rel,
+            "principal_point_px": self.principal_point_px,
+            "rotation_deg": self.rotation_deg,
+            "position_mm": self.position_mm,
+            "projection_px": self.projection_px,
+        }
+
+
+@dataclass
+class FrameInformation:
+    """What one board pose adds to the cameras' information (before the noise scale): `cameras` that saw it, D
+    blocks (p x p) and B blocks (p x 6) per camera, Hpp (6 x 6), and the corners each camera saw."""
+
+    cameras: list[int]
+    D: dict[int, np.ndarray]
+    B: dict[int, np.ndarray]
+    Hpp: np.ndarray
+    corners: dict[int, np.ndarray] = field(default_factory=dict)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) cross-product matrices of (N, 3) vectors: _skew(v) @ u = v x u."""
+    S = np.zeros((len(v), 3, 3))
+    S[:, 0, 1], S[:, 0, 2] = -v[:, 2], v[:, 1]
+    S[:, 1, 0], S[:, 1, 2] = v[:, 2], -v[:, 0]
+    S[:, 2, 0], S[:, 2, 1] = -v[:, 1], v[:, 0]
+    return S
+
+
+class InformationModel:
+    """The cameras' information matrix over board poses (see the module docstring). cameras: the current estimate
+    (or the rig's nominal design) in the rig frame of `reference`; board_points (M, 3) in the board frame."""
+
+    def __init__(
+        self,
+        cameras: Sequence[CameraModel],
+        views: Sequence[str],
+        reference: int,
+        board_points: np.ndarray,
+        distortion: int = 5,
+        sigma_px: float = 0.15,
+        corner_margin_m: float = 0.0,
+        min_corners: int = 8,
+    ):
+        self.cameras = list(cameras)
+        self.views = list(views)
+        self.reference = reference
+        self.board = np.asarray(board_points, dtype=np.float64)
+        self.distortion = distortion
+        self.sigma_px = sigma_px
+        self.min_corners = min_corners
+        self.corner_margin_m = corner_margin_m  # a corner counts only if the board around it is in the image too
+        self.n_intrinsic = 4 + distortion
+        self.sizes = [self.n_intrinsic + (0 if c == reference else POSE) for c in range(len(self.cameras))]
+        self.starts = np.concatenate([[0], np.cumsum(self.sizes)]).astype(int)
+        self.size = int(self.starts[-1])
+        self.K = np.array([[c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2]] for c in self.cameras])
+        self.dist = np.zeros((len(self.cameras), distortion))
+        for c, camera in enumerate(self.cameras):
+            coefficients = np.asarray(camera.dist, dtype=np.float64).ravel()[:distortion]
+            self.dist[c, : len(coefficients)] = coefficients
+        self.R = np.stack([c.T_cam_rig.R for c in self.cameras])
+        self.t = np.stack([c.T_cam_rig.t for c in self.cameras])
+        self.H = np.diag(self._prior())
+        self.frames = 0
+        self.view_counts: dict[int, int] = {}  # camera index -> the poses it saw
+        if corner_margin_m > 0:
+            offsets = corner_margin_m * np.array([[1, 1, 0], [1, -1, 0], [-1, 1, 0], [-1, -1, 0]], dtype=np.float64)
+            self._around = self.board[:, None, :] + offsets[None]
+        else:
+            self._around = None
+
+    def _prior(self) -> np.ndarray:
+        values = []
+        for c, camera in enumerate(self.cameras):
+            fx, fy = self.K[c, :2]
+            w, h = camera.image_size
+            edge = np.hypot(w / 2 / fx, h / 2 / fy)  # the image corner's normalised radius
+            p = [
+                fx * PRIOR_STD["focal_rel"],
+                fy * PRIOR_STD["focal_rel"],
+                PRIOR_STD["pp_px"],
+                PRIOR_STD["pp_px"],
+                *(PRIOR_STD["dist_edge_px"] / (fx * edge**power) for power in DISTORTION_POWERS[: self.distortion]),
+            ]
+            if c != self.reference:
+                p += [PRIOR_STD["rot_rad"]] * 3 + [PRIOR_STD["pos_m"]] * 3
+            values += p
+        # information in units of the corner noise: H = J^T J / sigma^2 is kept as J^T J, so the prior is scaled
+        return (self.sigma_px / np.array(values)) ** 2
+
+    # -- what a pose shows each camera -------------------------------------------------------------------------
+
+    def visible(self, T_rig_board: Transform) -> dict[int, np.ndarray]:
+        """Per camera index: the ids of the corners it would detect with the board at this pose (inside the image
+        by 2 px, the board's printed side facing it, at least `min_corners`, on 3 rows and 3 columns)."""
+        seen = {}
+        points = T_rig_board.apply(self.board)
+        around = None if self._around is None else T_rig_board.apply(self._around.reshape(-1, 3))
+        for c, camera in enumerate(self.cameras):
+            normal = (self.R[c] @ T_rig_board.R)[:, 2]
+            if normal[2] < 0.3:  # beyond ~73 deg from face-on a detector no longer reads the markers
+                continue
+            inside = self._inside(camera, points)
+            if around is not None:
+                inside &= self._inside(camera, around).reshape(-1, 4).all(axis=1)
+            ids = np.nonzero(inside)[0]
+            if len(ids) < self.min_corners:
+                continue
+            rows = len(np.unique(np.round(self.board[ids, 1], 6)))
+            cols = len(np.unique(np.round(self.board[ids, 0], 6)))
+            if min(rows, cols) < 3:
+                continue
+            seen[c] = ids
+        return seen
+
+    @staticmethod
+    def _inside(camera: CameraModel, points: np.ndarray) -> np.ndarray:
+        pixel, z = camera.project(points)
+        w, h = camera.image_size
+        with np.errstate(invalid="ignore"):
+            return (z > 0) & (pixel[:, 0] > 2) & (pixel[:, 0] < w - 3) & (pixel[:, 1] > 2) & (pixel[:, 1] < h - 3)
+
+    # -- derivatives ------------------------------------------------------------------------------------------
+
+    def _jacobians(self, cam: np.ndarray, p_rig: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Derivatives of the pixels of rig points p_rig (N, 3) seen by cameras cam (N,): (N, 2, n + 6) for the
+        camera's intrinsics, rotation w and shift s; (N, 2, 6) for the board pose's rotation and shift in the rig
+        frame. The chain rule through the camera point, whose pixel derivative and the distortion's are
+        differenced (the distortion is cheap; the rest is exact)."""
+        n = len(cam)
+        Rp = np.einsum("nij,nj->ni", self.R[cam], p_rig)
+        p_cam = Rp + self.t[cam]
+        K, dist = self.K[cam], self.dist[cam]
+
+        def pixels(points: np.ndarray, coefficients: np.ndarray) -> np.ndarray:
+            x, y = points[:, 0] / points[:, 2], points[:, 1] / points[:, 2]
+            xd, yd = distort(x, y, coefficients)
+            return np.stack([K[:, 0] * xd + K[:, 2], K[:, 1] * yd + K[:, 3]], axis=1)
+
+        base = pixels(p_cam, dist)
+        d_point = np.zeros((n, 2, 3))  # d pixel / d p_cam
+        for j in range(3):
+            step = 1e-7 * np.maximum(np.abs(p_cam[:, 2]), 1e-3)
+            shifted = p_cam.copy()
+            shifted[:, j] += step
+            d_point[:, :, j] = (pixels(shifted, dist) - base) / step[:, None]
+        ni = self.n_intrinsic
+        J_cam = np.zeros((n, 2, ni + POSE))
+        x, y = p_cam[:, 0] / p_cam[:, 2], p_cam[:, 1] / p_cam[:, 2]
+        xd, yd = distort(x, y, dist)
+        J_cam[:, 0, 0], J_cam[:, 1, 1] = xd, yd
+        J_cam[:, 0, 2], J_cam[:, 1, 3] = 1.0, 1.0
+        for j in range(self.distortion):
+            shifted = dist.copy()
+            shifted[:, j] += 1e-6
+            J_cam[:, :, 4 + j] = (pixels(p_cam, shifted) - base) / 1e-6
+        # exp(w) R p + t + s: d/dw_j = e_j x (R p), d/ds_j = e_j
+        J_cam[:, :, ni : ni + 3] = -np.einsum("nij,njk->nik", d_point, _skew(Rp))
+        J_cam[:, :, ni + 3 :] = d_point
+        # the board: exp(phi) p_rig + rho, in the camera R_cam (.)
+        d_rig = np.einsum("nij,njk->nik", d_point, self.R[cam])
+        J_pose = np.concatenate([-np.einsum("nij,njk->nik", d_rig, _skew(p_rig)), d_rig], axis=2)
+        return J_cam, J_pose
+
+    def frame_information(self, T_rig_board: Transform, corners: dict[int, np.ndarray] | None = None):
+        """The information of one pose (see FrameInformation); `corners` (camera index -> corner ids) as detected,
+        else as `visible` predicts. None if no camera sees it."""
+        corners = self.visible(T_rig_board) if corners is None else corners
+        corners = {c: np.asarray(ids) for c, ids in corners.items() if len(ids)}
+        if not corners:
+            return None
+        cams = sorted(corners)
+        cam = np.concatenate([np.full(len(corners[c]), c) for c in cams])
+        p_rig = T_rig_board.apply(self.board[np.concatenate([corners[c] for c in cams])])
+        J_cam, J_pose = self._jacobians(cam, p_rig)
+        ni = self.n_intrinsic
+        D, B = {}, {}
+        Hpp = np.zeros((POSE, POSE))
+        offset = 0
+        for c in cams:
+            k = len(corners[c])
+            Jc = J_cam[offset : offset + k].reshape(2 * k, -1)
+            Jp = J_pose[offset : offset + k].reshape(2 * k, POSE)
+            if c == self.reference:
+                Jc = Jc[:, :ni]
+            D[c] = Jc.T @ Jc
+            B[c] = Jc.T @ Jp
+            Hpp += Jp.T @ Jp
+            offset += k
+        return FrameInformation(cams, D, B, Hpp, corners)
+
+    def contribution(self, info: FrameInformation) -> np.ndarray:
+        """The frame's information as a full (size, size) matrix (pose eliminated)."""
+        H = np.zeros((self.size, self.size))
+        index = np.concatenate([np.arange(self.starts[c], self.starts[c + 1]) for c in info.cameras])
+        Bs = np.concatenate([info.B[c] for c in info.cameras])
+        block = -Bs @ np.linalg.solve(info.Hpp, Bs.T)
+        H[np.ix_(index, index)] += block
+        for c in info.cameras:
+            s = slice(self.starts[c], self.starts[c + 1])
+            H[s, s] += info.D[c]
+        return H
+
+    def add(self, info: FrameInformation | None) -> None:
+        if info is not None:
+            self.H += self.contribution(info)
+            self.frames += 1
+            for c in info.cameras:
+                self.view_counts[c] = self.view_counts.get(c, 0) + 1
+
+    # -- standard deviations ----------------------------------------------------------------------------------
+
+    def sigmas(self, H: np.ndarray | None = None, projection: bool = False) -> list[CameraSigmas]:
+        H = self.H if H is None else H
+        covariance = cho_solve(cho_factor(H), np.eye(self.size)) * self.sigma_px**2
+        return self._sigmas_from(covariance, projection)
+
+    def _sigmas_from(self, covariance: np.ndarray, projection: bool = False) -> list[CameraSigmas]:
+        out = self._sigmas_from_diagonal(np.diag(covariance))
+        if projection:
+            ni = self.n_intrinsic
+            for c, sig in enumerate(out):
+                s = self.starts[c]
+                sig.projection_px = self.projection_uncertainty(c, covariance[s : s + ni, s : s + ni])
+        return out
+
+    def _sigmas_from_diagonal(self, diagonal: np.ndarray) -> list[CameraSigmas]:
+        out = []
+        ni = self.n_intrinsic
+        for c, view in enumerate(self.views):
+            s = self.starts[c]
+            diag = diagonal[s : self.starts[c + 1]]
+            focal = np.sqrt(diag[0]) / self.K[c, 0]
+            pp = np.sqrt((diag[2] + diag[3]) / 2)
+            if c == self.reference:
+                rot = pos = 0.0
+            else:
+                rot = np.degrees(np.sqrt(diag[ni : ni + 3].sum() / 3))
+                pos = 1000 * np.sqrt(diag[ni + 3 : ni + 6].sum() / 3)
+            out.append(CameraSigmas(view, float(focal), float(pp), float(rot), float(pos)))
+        return out
+
+    def projection_uncertainty(self, c: int, intrinsic_covariance: np.ndarray, grid: int = 9) -> float:
+        """The largest over a grid of image points of sqrt(trace(J C J^T) / 2): how far the projection of a fixed
+        ray moves through the lens parameters' uncertainty (mrcal's projection uncertainty, without the pose)."""
+        camera = self.cameras[c]
+        w, h = camera.image_size
+        u, v = np.meshgrid(np.linspace(0, w - 1, grid), np.linspace(0, h - 1, grid))
+        pixels = np.stack([u.ravel(), v.ravel()], axis=1)
+        rays = camera.undistort_points(pixels)  # normalised (x, y)
+        p_cam = np.concatenate([rays, np.ones((len(rays), 1))], axis=1)
+        cam = np.full(len(p_cam), c)
+        q0 = np.concatenate([self.K[cam], self.dist[cam]], axis=1)
+        base = self._pixels(p_cam, q0)
+        J = np.zeros((len(p_cam), 2, self.n_intrinsic))
+        for j in range(self.n_intrinsic):
+            step = 1e-6 * max(abs(q0[0, j]), 1e-2)
+            q = q0.copy()
+            q[:, j] += step
+            J[:, :, j] = (self._pixels(p_cam, q) - base) / step
+        spread = np.einsum("nij,jk,nik->n", J, intrinsic_covariance, J)
+        return float(np.sqrt(spread.max() / 2))
+
+    @staticmethod
+    def _pixels(p_cam: np.ndarray, q: np.ndarray) -> np.ndarray:
+        x, y = p_cam[:, 0] / p_cam[:, 2], p_cam[:, 1] / p_cam[:, 2]
+        xd, yd = distort(x, y, q[:, 4:])
+        return np.stack([q[:, 0] * xd + q[:, 2], q[:, 1] * yd + q[:, 3]], axis=1)
+
+
+def worst_ratio(sigmas: Sequence[CameraSigmas], targets: SigmaTargets) -> tuple[float, float]:
+    """(largest ratio over cameras and kinds, sum of squared ratios above 1): the planner's score, lower is better."""
+    ratios = np.array([list(s.ratios(targets).values()) for s in sigmas])
+    return float(ratios.max()), float(np.sum(np.maximum(ratios, 1.0) ** 2 - 1.0))
+
+
+# -- candidate poses ---------------------------------------------------------------------------------------------
+
+
+def board_pose(centre_rig: np.ndarray, tilt_deg: float, tilt_azimuth_deg: float, roll_deg: float, board_centre):
+    """T_rig_board with the board's centre at centre_rig and its printed side facing the array (board z along rig
+    z): rolled by roll_deg about its normal, then tilted by tilt_deg about the in-plane axis at tilt_azimuth_deg
+    from rig x (0: about rig x, tipped up/down; 90: about rig y, turned left/right)."""
+    azimuth = np.radians(tilt_azimuth_deg)
+    R = rotation_about_axis(np.array([np.cos(azimuth), np.sin(azimuth), 0.0]), np.radians(tilt_deg)) @ (
+        rotation_about_axis(np.array([0.0, 0.0, 1.0]), np.radians(roll_deg))
+    )
+    return Transform(R, np.asarray(centre_rig, dtype=np.float64) - R @ board_centre)
+
+
+@dataclass
+class Candidate:
+    T_rig_board: Transform
+    centre_rig: np.ndarray
+    tilt_deg: float
+    tilt_azimuth_deg: float
+    roll_deg: float
+    aimed_at: str | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "centre_rig_m": [round(float(v), 4) for v in self.centre_rig],
+            "tilt_deg": round(self.tilt_deg, 2),
+            "tilt_azimuth_deg": round(self.tilt_azimuth_deg, 2),
+            "roll_deg": round(self.roll_deg, 2),
+            "T_rig_board": self.T_rig_board.as_matrix().tolist(),
+            **({"aimed_at": self.aimed_at} if self.aimed_at else {}),
+        }
+
+
+def random_candidates(
+    model: InformationModel, count: int, rng: np.random.Generator, reach: Reach, half_fov: tuple[float, float]
+) -> list[Candidate]:
+    centre = model.board.mean(axis=0)
+    out = []
+    for _ in range(count):
+        z = rng.uniform(*reach.distance_m)
+        x = rng.uniform(-1, 1) * reach.lateral * z * np.tan(half_fov[0])
+        y = rng.uniform(-1, 1) * reach.lateral * z * np.tan(half_fov[1])
+        tilt = np.degrees(np.arccos(rng.uniform(np.cos(np.radians(reach.tilt_deg[1])), 1.0)))
+        tilt = float(np.clip(tilt, *reach.tilt_deg))
+        azimuth, roll = rng.uniform(0, 360), rng.uniform(*reach.roll_deg)
+        p = np.array([x, y, z])
+        out.append(Candidate(board_pose(p, tilt, azimuth, roll, centre), p, tilt, azimuth, roll))
+    return out
+
+
+def aimed_candidates(
+    model: InformationModel, c: int, count: int, rng: np.random.Generator, reach: Reach
+) -> list[Candidate]:
+    """Poses that put the board over an edge or a corner of camera c's image (where a principal point shows),
+    strongly tilted, at distances where the board fills a third to a whole of the image."""
+    camera = model.cameras[c]
+    w, h = camera.image_size
+    centre = model.board.mean(axis=0)
+    size = np.ptp(model.board[:, :2], axis=0).max()
+    f = camera.K[0, 0]
+    T_rig_cam = camera.T_cam_rig.inverse()
+    out = []
+    for _ in range(count):
+        # a target pixel near the image's border: each coordinate at an edge with probability 0.7
+        u = rng.choice([rng.uniform(0.0, 0.2), rng.uniform(0.8, 1.0)]) if rng.random() < 0.7 else rng.uniform()
+        v = rng.choice([rng.uniform(0.0, 0.2), rng.uniform(0.8, 1.0)]) if rng.random() < 0.7 else rng.uniform()
+        pixel = np.array([[u * (w - 1), v * (h - 1)]])
+        ray = np.append(camera.undistort_points(pixel)[0], 1.0)
+        fill = rng.uniform(0.4, 1.2)  # the board's size in the image as a fraction of the width
+        depth = f * size / (fill * w)
+        p_rig = T_rig_cam.apply((ray * depth)[None])[0]
+        if not reach.distance_m[0] <= p_rig[2] <= reach.distance_m[1]:
+            continue
+        tilt = float(rng.uniform(max(reach.tilt_deg[0], 15.0), reach.tilt_deg[1]))
+        azimuth, roll = rng.uniform(0, 360), rng.uniform(*reach.roll_deg)
+        out.append(
+            Candidate(board_pose(p_rig, tilt, azimuth, roll, centre), p_rig, tilt, azimuth, roll, model.views[c])
+        )
+    return out
+
+
+@dataclass
+class PlanStep:
+    candidate: Candidate
+    worst_ratio: float
+    worst_camera: str
+    cameras_seeing: int
+
+
+class _Scorer:
+    """Scores candidates against the model's current covariance. Exactly (`exact`: the whole information matrix
+    with the pose added, inverted: 0.25 s for 48 cameras here) or, to rank many candidates, per camera: each
+    camera's current marginal information inv(Sigma_cc) plus what the pose adds to that camera with the board pose
+    eliminated (D_c - B_c Hpp^-1 B_c^T), i.e. the other cameras' parameters held at their estimates for this one
+    pose (a few ms). The planner ranks by the second and decides among the best few by the first."""
+
+    def __init__(self, model: InformationModel):
+        self.model = model
+        self.covariance = cho_solve(cho_factor(model.H), np.eye(model.size))  # in units of sigma_px^2
+        self.information = {}
+        self.diagonal = np.diag(self.covariance).copy()
+        for c in range(len(model.cameras)):
+            s = slice(model.starts[c], model.starts[c + 1])
+            self.information[c] = np.linalg.inv(self.covariance[s, s])
+
+    def approximate(self, info: FrameInformation, targets: SigmaTargets) -> tuple[float, float]:
+        model = self.model
+        diagonal = self.diagonal.copy()
+        Hpp_inv = np.linalg.inv(info.Hpp)
+        for c in info.cameras:
+            added = info.D[c] - info.B[c] @ Hpp_inv @ info.B[c].T
+            diagonal[model.starts[c] : model.starts[c + 1]] = np.diag(np.linalg.inv(self.information[c] + added))
+        return worst_ratio(model._sigmas_from_diagonal(diagonal * model.sigma_px**2), targets)
+
+    def exact(self, info: FrameInformation, targets: SigmaTargets) -> tuple[float, float]:
+        return worst_ratio(self.model.sigmas(self.model.H + self.model.contribution(info)), targets)
+
+
+def next_pose(
+    model: InformationModel,
+    targets: SigmaTargets,
+    rng: np.random.Generator,
+    reach: Reach | None = None,
+    random_count: int = 60,
+    aimed_count: int = 60,
+    exact_count: int = 6,
+) -> tuple[Candidate, FrameInformation, tuple[float, float]] | None:
+    """The candidate pose that lowers the planner's score most (see the module docstring), with its information
+    and the score after it; None when no candidate is seen by any camera."""
+    reach = reach or Reach()
+    sigmas = model.sigmas()
+    ratios = [max(s.ratios(targets).values()) for s in sigmas]
+    order = np.argsort(ratios)[::-1]
+    camera = model.cameras[int(order[0])]
+    half_fov = (
+        np.arctan(camera.image_size[0] / 2 / camera.K[0, 0]),
+        np.arctan(camera.image_size[1] / 2 / camera.K[1, 1]),
+    )
+    candidates = random_candidates(model, random_count, rng, reach, half_fov)
+    for rank, c in enumerate(order[:3]):  # aimed at the three worst cameras, most at the worst
+        candidates += aimed_candidates(model, int(c), aimed_count // (rank + 1), rng, reach)
+    scorer = _Scorer(model)
+    ranked = []
+    for candidate in candidates:
+        info = model.frame_information(candidate.T_rig_board)
+        if info is not None:
+            ranked.append((scorer.approximate(info, targets), candidate, info))
+    if not ranked:
+        return None
+    ranked.sort(key=lambda item: item[0])
+    best = None
+    for _, candidate, info in ranked[:exact_count]:
+        score = scorer.exact(info, targets)
+        if best is None or score < best[2]:
+            best = (candidate, info, score)
+    return best
+
+
+def plan_poses(
+    model: InformationModel,
+    targets: SigmaTargets | None = None,
+    max_poses: int = 200,
+    seed: int = 0,
+    reach: Reach | None = None,
+    on_step: Callable[[PlanStep], None] | None = None,
+) -> list[PlanStep]:
+    """Greedy poses added to `model` (changed in place) until every camera meets `targets` or max_poses."""
+    targets = targets or SigmaTargets()
+    rng = np.random.default_rng(seed)
+    steps: list[PlanStep] = []
+    while len(steps) < max_poses:
+        found = next_pose(model, targets, rng, reach)
+        if found is None:
+            break
+        candidate, info, (worst, _) = found
+        model.add(info)
+        sigmas = model.sigmas()
+        ratios = [max(s.ratios(targets).values()) for s in sigmas]
+        step = PlanStep(candidate, worst, model.views[int(np.argmax(ratios))], len(info.cameras))
+        steps.append(step)
+        if on_step is not None:
+            on_step(step)
+        if worst <= 1.0:
+            break
+    return steps
+
+
+# -- after a solve, and from a solve's observations ---------------------------------------------------------------
+
+
+def model_from_result(result: Any, sigma_px: float | None = None, distortion: int | None = None) -> InformationModel:
+    """The information of a solved calibration (calibrate.solver.CalibrationResult): its cameras, its board poses
+    and the inlier corners each camera saw. sigma_px: the corner noise, by default the solve's inlier RMS per
+    coordinate (rms / sqrt 2)."""
+    obs = result.observations
+    views = list(obs.views)
+    cameras = [result.cameras[v] for v in views]
+    d = distortion or len(np.asarray(cameras[0].dist).ravel())
+    sigma = sigma_px if sigma_px is not None else max(float(result.rms_px) / np.sqrt(2), 1e-3)
+    model = InformationModel(cameras, views, views.index(result.reference), obs.board_points, d, sigma)
+    inlier = np.asarray(result.inlier, dtype=bool)
+    for f, name in enumerate(obs.frames):
+        mine = (obs.frame == f) & inlier
+        if not mine.any():
+            continue
+        corners = {int(c): obs.corner[mine & (obs.camera == c)] for c in np.unique(obs.camera[mine])}
+        model.add(model.frame_information(result.board_poses[name], corners))
+    return model
+
+
+NEEDS = {
+    "principal_point": "views with the board over the edges and corners of its image, tilted 30-50 deg (a principal "
+    "point shows only there: at the centre it moves the image as a small turn of the camera does)",
+    "focal": "views with the board tilted 30-50 deg from facing it, at near and far distances",
+    "rotation": "views shared with its neighbours: the board where its image and theirs overlap, tilted",
+    "position": "views shared with its neighbours: the board where its image and theirs overlap, at several distances",
+}
+
+
+def advice(model: InformationModel, targets: SigmaTargets | None = None) -> list[dict[str, Any]]:
+    """One entry per camera short of `targets`: its predicted sigmas and their targets, the kind it is shortest in,
+    what views it needs (`needs`), and `views_more`: how many more views of the kind it has now would bring its
+    worst ratio r to 1 (views x (r^2 - 1): a standard deviation falls as one over the square root of the views; the
+    planner's aimed views need fewer)."""
+    targets = targets or SigmaTargets()
+    views_per_camera = np.zeros(len(model.cameras), dtype=int)
+    for c, count in model.view_counts.items():
+        views_per_camera[c] = count
+    out = []
+    for c, sig in enumerate(model.sigmas(projection=True)):
+        ratios = sig.ratios(targets)
+        kind = max(ratios, key=ratios.get)
+        worst = ratios[kind]
+        if worst <= 1.0:
+            continue
+        have = int(views_per_camera[c])
+        out.append(
+            {
+                "view": sig.view,
+                "short_in": [k for k in KINDS if ratios[k] > 1.0],
+                "worst_kind": kind,
+                "worst_ratio": round(worst, 3),
+                "views": have,
+                "views_more": int(np.ceil(max(have, 1) * (worst**2 - 1))),
+                "needs": NEEDS[kind],
+                "sigma": {k: round(v, 6) for k, v in sig.to_json().items()},
+                "targets": targets.to_json(),
+            }
+        )
+    return out

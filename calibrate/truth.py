@@ -14,9 +14,10 @@ from rig.geometry.camera import CameraModel
 from rig.geometry.transforms import angle_between_rotations_rad
 
 
-def compare_with_truth(capture_dir: Path, result: Any, color_document: dict | None = None) -> dict[str, float] | None:
+def compare_with_truth(capture_dir: Path, result: Any, color_document: dict | None = None) -> dict[str, Any] | None:
     """Errors of `result` (calibrate.solver.CalibrationResult) against the true cameras of the sim capture in
-    `capture_dir` (ground_truth/cameras.json), in the estimated rig frame; None when the capture has no truth."""
+    `capture_dir` (ground_truth/cameras.json), in the estimated rig frame; None when the capture has no truth. The
+    largest of each kind, and under "cameras" every camera's errors and the same in the solver's sigmas."""
     path = capture_dir / "ground_truth" / "cameras.json"
     if not path.is_file():
         return None
@@ -24,6 +25,7 @@ def compare_with_truth(capture_dir: Path, result: Any, color_document: dict | No
     truth = {v: CameraModel.from_json(e) for v, e in document["cameras"].items()}
     reference = truth[result.reference]
     focal, principal, rotation, translation, sigmas = [], [], [], [], []
+    cameras: dict[str, dict[str, float]] = {}
     for view, camera in result.cameras.items():
         true = truth[view]
         std_intrinsic, std_pose = result.intrinsic_std[view], result.extrinsic_std[view]
@@ -35,10 +37,22 @@ def compare_with_truth(capture_dir: Path, result: Any, color_document: dict | No
         rotation.append(np.degrees(angle))
         translation.append(float(np.linalg.norm(camera.T_cam_rig.t - T.t)))
         # The same errors in units of the solver's own standard deviations (is its uncertainty honest?).
-        sigmas.append(abs(camera.K[0, 0] - true.K[0, 0]) / std_intrinsic[0])
-        sigmas += list(pp_error / std_intrinsic[2:4])
+        own = [abs(camera.K[0, 0] - true.K[0, 0]) / std_intrinsic[0], *(pp_error / std_intrinsic[2:4])]
+        entry = {
+            "focal_error_percent": 100 * focal[-1],
+            "focal_error_percent_sigmas": float(own[0]),
+            "principal_point_error_px": principal[-1],
+            "principal_point_error_px_sigmas": float(max(own[1:])),
+            "rotation_error_deg": float(rotation[-1]),
+            "translation_error_mm": 1000 * translation[-1],
+        }
         if view != result.reference:
-            sigmas += [angle / np.linalg.norm(std_pose[:3]), translation[-1] / np.linalg.norm(std_pose[3:])]
+            pose_sigmas = [angle / np.linalg.norm(std_pose[:3]), translation[-1] / np.linalg.norm(std_pose[3:])]
+            own += pose_sigmas
+            entry["rotation_error_deg_sigmas"] = float(pose_sigmas[0])
+            entry["translation_error_mm_sigmas"] = float(pose_sigmas[1])
+        sigmas += own
+        cameras[view] = entry
     return {
         "max_focal_error_percent": 100 * max(focal),
         "max_principal_point_error_px": max(principal),
@@ -47,6 +61,7 @@ def compare_with_truth(capture_dir: Path, result: Any, color_document: dict | No
         "worst_error_in_sigmas": float(max(sigmas)),
         **_turntable_errors(result, reference, document.get("turntable")),
         **_color_errors(color_document, document.get("color")),
+        "cameras": cameras,
     }
 
 

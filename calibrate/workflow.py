@@ -118,7 +118,11 @@ def color_correction(
 
     from calibrate.color import color_json, fit_gain_offset, square_samples
     from capture.store import read_manifest
+    from rig.boards import AprilGridSpec
     from rig.errors import ColorCalibrationError
+
+    if isinstance(spec, AprilGridSpec):
+        return None, "the colour correction samples a ChArUco board's squares; an AprilGrid has none"
 
     frameset = read_manifest(capture_dir)["framesets"][0]
     samples = {}
@@ -251,7 +255,8 @@ def calibrate_into_store(
     info = {"cameras": len(result.cameras)}
     store.catalog.record_calibration(calibration_id, str(directory), document["created"], result.rms_px, info)
     counts = {key: document[key] for key in ("images", "images_with_board") if key in document}
-    truth = document.get("vs_ground_truth")
+    # the worst of each kind; every camera's errors are in calibration.json
+    truth = {key: value for key, value in document.get("vs_ground_truth", {}).items() if key != "cameras"}
     return {
         "ok": True,
         "calibration_dir": str(directory),

@@ -118,7 +118,7 @@ def guided_capture(
         if event.kind == "start":
             display.message(
                 f"guided calibration capture into {event.data.get('capture_dir')}: hold the "
-                f"{spec.squares_x}x{spec.squares_y} board in front of the cameras; "
+                f"{spec.describe()} in front of the cameras; "
                 + (f"a frameset every {settings.interval_s:g} s" if settings.interval_s else "Enter takes a frameset")
                 + ", q then Enter finishes, Ctrl-C abandons"
             )

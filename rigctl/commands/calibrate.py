@@ -370,4 +370,7 @@ def calibrate_list(
 
 
 def register(root: typer.Typer) -> None:
+    from rigctl.commands.calibrate_board import register as register_board
+
+    register_board(app)
     root.add_typer(app, name="calibrate")

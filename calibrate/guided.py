@@ -20,6 +20,7 @@ import numpy as np
 
 from calibrate.coverage import Coverage, CoverageTargets
 from calibrate.detect import BoardDetection, detect_board
+from calibrate.planning import Candidate, LivePlan, describe_pose
 from capture.plans import Acquire, Kept, OperatorPlan
 from capture.runner import CaptureEvent, Runner
 from capture.store import CaptureStore
@@ -63,6 +64,8 @@ def guided_capture(
     settings: GuidedSettings = GuidedSettings(),
     commands: Iterable[str] | None = None,
     operator: Callable[[RigDevices, int], None] | None = None,
+    planner: LivePlan | None = None,
+    on_suggestion: Callable[[Candidate], None] | None = None,
 ) -> dict[str, Any]:
     """Run the guided capture into `store` (a calibration capture) through the capture Runner, as an OperatorPlan,
     and return its JSON summary.
@@ -70,6 +73,9 @@ def guided_capture(
     commands: the operator's lines (default stdin): Enter takes a frameset, q finishes (the capture is then complete,
     with the targets not met named in its manifest); Ctrl-C, the end of the input or an error leave it incomplete.
     operator(devices, attempt): called before each frameset (tests: a scripted operator moving the sim's board).
+    planner: the uncertainty planner (calibrate.planning.LivePlan): after each kept frameset it is told the
+    detections and suggests where to hold the board next (shown, and passed to `on_suggestion`); the capture then
+    ends when the coverage targets and its sigma targets are both met.
     """
     cameras = {str(v): c for v, c in devices.cameras.items()}
     camera_settings = {view: camera.read_configuration() for view, camera in cameras.items()}
@@ -93,7 +99,7 @@ def guided_capture(
                 operator(devices, attempt)
             attempt += 1
             yield Acquire(coverage.framesets)
-            if coverage.complete:
+            if coverage.complete and (planner is None or planner.met):
                 state["ended"] = "targets met"
                 break
         else:
@@ -103,16 +109,27 @@ def guided_capture(
         state["done"] = True
 
     def judge(index: int, frames: dict[str, Frame]) -> Kept | None:
-        seen = coverage.add_frameset(detect_frames(frames, spec))
+        detections = detect_frames(frames, spec)
+        seen = coverage.add_frameset(detections)
         if not seen:
             display.message("no camera saw the board: frameset not kept")
             return None
         display.coverage(coverage, index, len(seen))
+        if planner is not None:
+            planner.add_frameset(detections)
+            suggestion = planner.suggest()
+            if suggestion is None:
+                display.message("every camera meets the σ targets")
+            else:
+                display.message(f"next: {describe_pose(suggestion)} (worst σ ratio {planner.worst:.2f})")
+                if on_suggestion is not None:
+                    on_suggestion(suggestion)
         board = {"board": float(holder.locate())} if holder is not None else {}
         return Kept(info={"board_views": len(seen)}, settings=board)
 
     def manifest() -> dict[str, Any]:
-        return {"guided": {**coverage.to_json(), **({"ended": state["ended"]} if state["done"] else {})}}
+        plan = {"plan": planner.to_json()} if planner is not None else {}
+        return {"guided": {**coverage.to_json(), **plan, **({"ended": state["ended"]} if state["done"] else {})}}
 
     def on_event(event: CaptureEvent) -> None:
         if event.kind == "start":
@@ -145,8 +162,11 @@ def guided_capture(
         "kind": result.manifest["kind"],
         "guided": True,
         "ended": state["ended"],
-        "targets_met": coverage.complete,
+        "targets_met": coverage.complete and (planner is None or planner.met),
         "cameras_short": dict(pending.items()),
+        **(
+            {"sigma_targets_met": planner.met, "worst_sigma_ratio": planner.to_json()["worst_ratio"]} if planner else {}
+        ),
     }
 
 

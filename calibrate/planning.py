@@ -29,7 +29,7 @@ the aimed candidates give.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -147,8 +147,12 @@ class InformationModel:
         sigma_px: float = 0.15,
         corner_margin_m: float = 0.0,
         min_corners: int = 8,
+        front: np.ndarray | None = None,
     ):
         self.cameras = list(cameras)
+        # R_front_board: the board frame in the frame of its printed front (x along it, y down, z into the sheet):
+        # identity for ChArUco, a half turn about x for an AprilGrid (Kalibr's z comes out of the sheet)
+        self.front = np.eye(3) if front is None else np.asarray(front, dtype=np.float64)
         self.views = list(views)
         self.reference = reference
         self.board = np.asarray(board_points, dtype=np.float64)
@@ -204,7 +208,7 @@ class InformationModel:
         points = T_rig_board.apply(self.board)
         around = None if self._around is None else T_rig_board.apply(self._around.reshape(-1, 3))
         for c, camera in enumerate(self.cameras):
-            normal = (self.R[c] @ T_rig_board.R)[:, 2]
+            normal = self.R[c] @ T_rig_board.R @ self.front.T[:, 2]  # into the sheet, in the camera
             if normal[2] < 0.3:  # beyond ~73 deg from face-on a detector no longer reads the markers
                 continue
             inside = self._inside(camera, points)
@@ -384,7 +388,21 @@ def worst_ratio(sigmas: Sequence[CameraSigmas], targets: SigmaTargets) -> tuple[
 # -- candidate poses ---------------------------------------------------------------------------------------------
 
 
-def board_pose(centre_rig: np.ndarray, tilt_deg: float, tilt_azimuth_deg: float, roll_deg: float, board_centre):
+def front_of(spec: Any) -> np.ndarray:
+    """R_front_board of a board spec (see InformationModel)."""
+    from rig.boards import AprilGridSpec
+
+    return np.diag([1.0, -1.0, -1.0]) if isinstance(spec, AprilGridSpec) else np.eye(3)
+
+
+def board_pose(
+    centre_rig: np.ndarray,
+    tilt_deg: float,
+    tilt_azimuth_deg: float,
+    roll_deg: float,
+    board_centre,
+    front: np.ndarray | None = None,
+):
     """T_rig_board with the board's centre at centre_rig and its printed side facing the array (board z along rig
     z): rolled by roll_deg about its normal, then tilted by tilt_deg about the in-plane axis at tilt_azimuth_deg
     from rig x (0: about rig x, tipped up/down; 90: about rig y, turned left/right)."""
@@ -392,6 +410,8 @@ def board_pose(centre_rig: np.ndarray, tilt_deg: float, tilt_azimuth_deg: float,
     R = rotation_about_axis(np.array([np.cos(azimuth), np.sin(azimuth), 0.0]), np.radians(tilt_deg)) @ (
         rotation_about_axis(np.array([0.0, 0.0, 1.0]), np.radians(roll_deg))
     )
+    if front is not None:
+        R = R @ front
     return Transform(R, np.asarray(centre_rig, dtype=np.float64) - R @ board_centre)
 
 
@@ -403,6 +423,13 @@ class Candidate:
     tilt_azimuth_deg: float
     roll_deg: float
     aimed_at: str | None = None
+
+    @property
+    def front_normal(self) -> np.ndarray:
+        """The direction into the sheet from its printed side, in the rig frame."""
+        azimuth = np.radians(self.tilt_azimuth_deg)
+        axis = np.array([np.cos(azimuth), np.sin(azimuth), 0.0])
+        return rotation_about_axis(axis, np.radians(self.tilt_deg)) @ np.array([0.0, 0.0, 1.0])
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -428,7 +455,7 @@ def random_candidates(
         tilt = float(np.clip(tilt, *reach.tilt_deg))
         azimuth, roll = rng.uniform(0, 360), rng.uniform(*reach.roll_deg)
         p = np.array([x, y, z])
-        out.append(Candidate(board_pose(p, tilt, azimuth, roll, centre), p, tilt, azimuth, roll))
+        out.append(Candidate(board_pose(p, tilt, azimuth, roll, centre, model.front), p, tilt, azimuth, roll))
     return out
 
 
@@ -458,7 +485,9 @@ def aimed_candidates(
         tilt = float(rng.uniform(max(reach.tilt_deg[0], 15.0), reach.tilt_deg[1]))
         azimuth, roll = rng.uniform(0, 360), rng.uniform(*reach.roll_deg)
         out.append(
-            Candidate(board_pose(p_rig, tilt, azimuth, roll, centre), p_rig, tilt, azimuth, roll, model.views[c])
+            Candidate(
+                board_pose(p_rig, tilt, azimuth, roll, centre, model.front), p_rig, tilt, azimuth, roll, model.views[c]
+            )
         )
     return out
 
@@ -547,8 +576,10 @@ def plan_poses(
     seed: int = 0,
     reach: Reach | None = None,
     on_step: Callable[[PlanStep], None] | None = None,
+    stop_when_met: bool = True,
 ) -> list[PlanStep]:
-    """Greedy poses added to `model` (changed in place) until every camera meets `targets` or max_poses."""
+    """Greedy poses added to `model` (changed in place) until every camera meets `targets` (unless not
+    `stop_when_met`) or max_poses."""
     targets = targets or SigmaTargets()
     rng = np.random.default_rng(seed)
     steps: list[PlanStep] = []
@@ -564,7 +595,7 @@ def plan_poses(
         steps.append(step)
         if on_step is not None:
             on_step(step)
-        if worst <= 1.0:
+        if worst <= 1.0 and stop_when_met:
             break
     return steps
 
@@ -632,3 +663,98 @@ def advice(model: InformationModel, targets: SigmaTargets | None = None) -> list
             }
         )
     return out
+
+
+# -- the planner live, in a guided capture --------------------------------------------------------------------------
+
+
+def describe_pose(candidate: Candidate) -> str:
+    """The pose in words for an operator standing at the subject's place, facing the array (their left is the
+    array's right): where the board's centre goes, how far from the array, and how it is turned."""
+    x, y, z = candidate.centre_rig
+    side = f"{abs(x):.2f} m to your {'left' if x > 0 else 'right'}" if abs(x) >= 0.01 else "centred left-right"
+    height = f"{abs(y):.2f} m {'below' if y > 0 else 'above'} the array's centre" if abs(y) >= 0.01 else "at its height"
+    normal = candidate.front_normal  # into the sheet: away from the array when it faces it
+    turns = []
+    if abs(normal[0]) > 0.05:
+        turns.append(f"its {'left' if normal[0] > 0 else 'right'} edge (as you hold it) nearer the array")
+    if abs(normal[1]) > 0.05:
+        turns.append(f"its {'bottom' if normal[1] > 0 else 'top'} edge nearer the array")
+    tilt = f"tilted {candidate.tilt_deg:.0f}°: " + " and ".join(turns) if turns else "facing the array"
+    aimed = f" (for camera {candidate.aimed_at})" if candidate.aimed_at else ""
+    return f"hold the board's centre {side}, {height}, {z:.2f} m from the array, {tilt}{aimed}"
+
+
+class LivePlan:
+    """The planner during a guided capture: each kept frameset's detections are added at the board pose its best
+    camera's PnP gives (the rig's nominal cameras: no calibration exists yet), and the next pose is suggested.
+    `met` when every camera meets the sigma targets."""
+
+    def __init__(
+        self,
+        cameras: Sequence[CameraModel],
+        views: Sequence[str],
+        board_points: np.ndarray,
+        targets: SigmaTargets | None = None,
+        sigma_px: float = 0.15,
+        reach: Reach | None = None,
+        seed: int = 0,
+        front: np.ndarray | None = None,
+    ):
+        self.model = InformationModel(cameras, views, 0, board_points, sigma_px=sigma_px, front=front)
+        self.targets = targets or SigmaTargets()
+        self.reach = reach or Reach()
+        self.rng = np.random.default_rng(seed)
+        self.suggested: list[Candidate] = []
+        self.worst = float("inf")
+
+    def add_frameset(self, detections: Mapping[str, Any]) -> bool:
+        """Add a frameset's detections (view -> BoardDetection with ids, corners); False when no camera saw enough
+        of the board to place it."""
+        import cv2
+
+        model = self.model
+        index = {view: c for c, view in enumerate(model.views)}
+        seen = {v: d for v, d in detections.items() if len(d.ids) >= model.min_corners and v in index}
+        if not seen:
+            return False
+        best = max(seen, key=lambda v: len(seen[v].ids))
+        camera = model.cameras[index[best]]
+        ok, rvec, tvec = cv2.solvePnP(
+            model.board[seen[best].ids], np.asarray(seen[best].corners, np.float64), camera.K, camera.dist
+        )
+        if not ok:
+            return False
+        T_rig_board = camera.T_cam_rig.inverse() @ Transform.from_rvec(rvec.ravel(), tvec.ravel())
+        model.add(model.frame_information(T_rig_board, {index[v]: np.asarray(d.ids) for v, d in seen.items()}))
+        self.worst = worst_ratio(model.sigmas(), self.targets)[0]
+        return True
+
+    @property
+    def met(self) -> bool:
+        return self.worst <= 1.0
+
+    def suggest(self) -> Candidate | None:
+        """The next pose to take (also kept in `suggested`), None when the targets are met."""
+        if self.met:
+            return None
+        found = next_pose(self.model, self.targets, self.rng, self.reach)
+        if found is None:
+            return None
+        self.suggested.append(found[0])
+        return found[0]
+
+    def to_json(self) -> dict[str, Any]:
+        sigmas = self.model.sigmas()
+        return {
+            "targets": self.targets.to_json(),
+            "corner_noise_px": self.model.sigma_px,
+            "framesets": self.model.frames,
+            "worst_ratio": None if not np.isfinite(self.worst) else round(self.worst, 3),
+            "targets_met": self.met,
+            "worst_sigma": {
+                k: max(s.to_json()[k] for s in sigmas)
+                for k in ("focal_pct", "principal_point_px", "rotation_deg", "position_mm")
+            },
+            "suggested": [c.to_json() for c in self.suggested],
+        }

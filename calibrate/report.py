@@ -2,7 +2,8 @@
 
 `write_report(result, out_dir, document)` writes `report.html` with, in order: a Problems section (cameras whose
 inlier RMS is above twice the median, cameras whose corners cover under half of the image, cameras without inliers,
-cameras far above the others in projection uncertainty, the solver's warnings, the cameras the plan advice names);
+cameras far above the others in projection uncertainty, the solver's warnings, how many cameras the plan advice
+names);
 from the calibration document (calibration.json's content, when given): the plan's advice for cameras short of the
 accuracy targets, the comparison with a sim capture's ground truth against the targets (per camera where the
 comparison has it), the rig in 3D (`scene.png`: camera frustums, board poses, turntable axis and table), the
@@ -1072,9 +1073,11 @@ def write_report(result: CalibrationResult, out_dir: str | Path, document: dict 
     found = problems(result, summaries)
     advice = document.get("plan_advice")
     if advice:
+        # counted, not named: the cameras Problems names are the ones far off the others (a narrow lens leaves every
+        # camera short of the principal point's target, and naming all would hide the one on a loose mount)
         found.append(
-            f"plan: {len(advice)} camera{'s' if len(advice) != 1 else ''} short of the accuracy targets "
-            f"({', '.join(str(a.get('view')) for a in advice)}) — see Plan advice for the views each still needs"
+            f"plan: {len(advice)} of {len(result.cameras)} cameras short of the accuracy targets — see Plan advice "
+            "for the views each still needs"
         )
     turntable = document.get("turntable", result.turntable)
     truth = document.get("vs_ground_truth")

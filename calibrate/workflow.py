@@ -159,6 +159,7 @@ def solve_calibration(
 ) -> tuple[dict[str, Any], Any]:
     """The calibration document (calibration.json's content: cameras, turntable, rms_px, board, counts, colour,
     warnings and, for sim captures, vs_ground_truth) and the solver's CalibrationResult."""
+    from calibrate.planning import SigmaTargets, advice, model_from_result
     from calibrate.solver import calibrate_rig
     from calibrate.truth import compare_with_truth
     from capture.store import now_iso
@@ -206,6 +207,8 @@ def solve_calibration(
     truth = compare_with_truth(Path(inputs.captures[0]), result, color) if inputs.captures else None
     if truth is not None:
         document["vs_ground_truth"] = truth
+    document["plan_targets"] = SigmaTargets().to_json()
+    document["plan_advice"] = advice(model_from_result(result))
     return document, result
 
 
@@ -269,4 +272,6 @@ def calibrate_into_store(
         "report": str(report),
         **counts,
         **({"vs_ground_truth": truth} if truth else {}),
+        # cameras short of the sigma targets (calibrate.planning), with the views each needs
+        "cameras_short": {a["view"]: f"{a['views_more']} more views: {a['needs']}" for a in document["plan_advice"]},
     }

@@ -6,7 +6,7 @@ where (`name`: the CLI option, e.g. "--subject", or the request field, e.g. "sub
 - seed: 0..2**32-1 (what numpy's generators take as a 32-bit seed);
 - table angle: finite degrees, |deg| <= 36000 (a hundred turns);
 - sweep START:STOP:STEP: three such angles, STEP moving from START towards STOP, at most 3600 framesets;
-- board poses of a calibration capture: 3..64.
+- board poses of a calibration capture: 3..400.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ MIN_SUBJECT, MAX_SUBJECT = 1, 9999
 MAX_SEED = 2**32 - 1
 MAX_ABS_DEG = 36000.0  # a hundred turns: beyond any sweep, far from float overflow
 MAX_SWEEP_FRAMESETS = 3600
-MIN_BOARD_POSES, MAX_BOARD_POSES = 3, 64
+MIN_BOARD_POSES, MAX_BOARD_POSES = 3, 400
 SWEEP_FORMAT = "expected START:STOP:STEP in degrees, e.g. 0:360:10"
 
 
@@ -123,12 +123,10 @@ def _sweep(spec: str, name: str, values: tuple[Any, Any, Any]) -> tuple[float, f
 
 
 def check_board_poses(value: Any, name: str = "--poses") -> int:
-    """The board poses of a calibration capture, 3..64 (30-40 is typical)."""
+    """The board poses of a calibration capture, 3..400 (the planner stops earlier when the σ targets are met)."""
     number = _integer(value, name, "a number of board poses")
     if not MIN_BOARD_POSES <= number <= MAX_BOARD_POSES:
-        raise ConfigError(
-            f"{name} {number}: a calibration takes {MIN_BOARD_POSES}..{MAX_BOARD_POSES} board poses (30-40 is typical)"
-        )
+        raise ConfigError(f"{name} {number}: a calibration takes {MIN_BOARD_POSES}..{MAX_BOARD_POSES} board poses")
     return number
 
 

@@ -137,8 +137,9 @@ class BackendRig:
     """The daemon's RigProvider for `config`'s backend: opens the devices of each job (the sim builds the subject's
     scene; a board for calibration jobs, the empty rig for background jobs)."""
 
-    def __init__(self, config: RigConfig):
+    def __init__(self, config: RigConfig, data_root: Path | None = None):
         self.config = config
+        self.data_root = data_root  # where calibration plans are cached (planned_board_scene)
         self.rig_info: dict[str, Any] = config.rig_info()
 
     def open(self, request: Any) -> Any:
@@ -160,10 +161,10 @@ class BackendRig:
                     "rig calibrate solve --images"
                 )
             from rig.boards import CALIBRATION_BOARD, BoardSpec
-            from sim.board import make_board_scene
 
             spec = BoardSpec(**CALIBRATION_BOARD)
-            devices = open_devices(config, make_board_scene(spec))
+            scene = planned_board_scene(config, spec, request.poses, self.data_root, stop_when_met=False)
+            devices = open_devices(config, scene)
             info["board"] = spec.to_json()
             scene_name = "board"
         else:
@@ -272,3 +273,109 @@ def open_table(config: RigConfig, section: TurntableSection) -> tuple[Any, Any]:
         return devices.turntable, devices.close
     table = open_turntable(section)
     return table, table.close  # type: ignore[union-attr]
+
+
+def nominal_array(config: RigConfig, fov_deg: float | None = None) -> Any:
+    """The rig's design (a sim.array.SimArray): the array's layout of `config` (rows, columns, spacing, distance,
+    aim) with every manufacturing jitter zero, and a horizontal field of view of `fov_deg` if given."""
+    from sim.array import build_array
+
+    jitters = ("focal_jitter", "principal_point_jitter_px", "distortion_jitter", "position_jitter_m")
+    updates: dict[str, Any] = {**{k: 0.0 for k in jitters}, "rotation_jitter_deg": 0.0}
+    if fov_deg is not None:
+        updates["horizontal_fov_deg"] = fov_deg
+    return build_array(config.with_updates(sim=updates))
+
+
+def nominal_cameras(config: RigConfig, fov_deg: float | None = None) -> tuple[list[str], list[Any]]:
+    """The views and CameraModels of `nominal_array`."""
+    array = nominal_array(config, fov_deg)
+    return [str(v) for v in array.cameras], [truth.camera for truth in array.cameras.values()]
+
+
+def planned_board_scene(
+    config: RigConfig,
+    spec: Any,
+    poses: int,
+    data_root: Path | None = None,
+    progress: Any = None,
+    stop_when_met: bool = True,
+) -> Any:
+    """The sim's board scene with its holder's poses planned by uncertainty (`calibrate.planning` on the rig's
+    nominal design: the config with every manufacturing jitter zero): pose 0 the board as placed (facing the
+    array, for the colour correction), then up to `poses - 1` planned poses, fewer when every camera meets the σ
+    targets first. The plan is kept in DATA/cache/calibration-plans/ by a hash of what it depends on, so a second
+    capture of the same rig starts at once. `progress(phase, done, total)` is called while planning.
+    `stop_when_met=False` plans all `poses` (a daemon job's plan has its count fixed when it is accepted)."""
+    import dataclasses
+    import hashlib
+    import json
+
+    from calibrate.planning import InformationModel, SigmaTargets, front_of, plan_poses
+    from rig.atomic import write_atomic
+    from rig.geometry.transforms import Transform
+    from sim.board import T_table_board_default, make_board_scene
+
+    scene = make_board_scene(spec)
+    targets = SigmaTargets()
+    key = {
+        "version": 2,
+        "rig": config.rig_info(),
+        "sim": config.sim.model_dump(exclude={"seed"}),
+        "board": spec.to_json(),
+        "poses": poses,
+        "targets": targets.to_json(),
+        "seed": config.sim.seed,
+        "stop_when_met": stop_when_met,
+    }
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    cache = Path(data_root) / "cache" / "calibration-plans" / f"{digest}.json" if data_root is not None else None
+    if cache is not None and cache.is_file():
+        plan = json.loads(cache.read_text())
+    else:
+        array = nominal_array(config)
+        views = [str(v) for v in array.cameras]
+        cameras = [truth.camera for truth in array.cameras.values()]
+        T_rig_table0, T_table_board = array.T_rig_table(0.0), T_table_board_default(spec)
+        board = spec.chessboard_corners()
+        model = InformationModel(cameras, views, 0, board, sigma_px=PLAN_CORNER_NOISE_PX, front=front_of(spec))
+        model.add(model.frame_information(T_rig_table0 @ T_table_board))
+
+        def on_step(step: Any) -> None:
+            if progress is not None:
+                progress("planning the board poses", len(steps_done) + 2, poses)
+            steps_done.append(step)
+
+        steps_done: list[Any] = []
+        steps = plan_poses(
+            model, targets, max_poses=poses - 1, seed=config.sim.seed, on_step=on_step, stop_when_met=stop_when_met
+        )
+        if progress is not None:
+            progress("planning the board poses", poses, poses)
+        sigmas = model.sigmas()
+        worst = {
+            kind: max(s.to_json()[kind] for s in sigmas) for kind in sigmas[0].to_json() if kind != "projection_px"
+        }
+        inverse_table, inverse_board = T_rig_table0.inverse(), T_table_board.inverse()
+        plan = {
+            "key": key,
+            "corner_noise_px": PLAN_CORNER_NOISE_PX,
+            "predicted_worst_sigma": worst,
+            "targets_met": bool(steps) and steps[-1].worst_ratio <= 1.0,
+            "poses": [Transform.identity().as_matrix().tolist()]
+            + [(inverse_table @ s.candidate.T_rig_board @ inverse_board).as_matrix().tolist() for s in steps],
+        }
+        if cache is not None:
+            cache.parent.mkdir(parents=True, exist_ok=True)
+            write_atomic(cache, json.dumps(plan).encode(), durable=False)
+    metadata = {
+        **scene.metadata,
+        "holder_poses": plan["poses"],
+        "pose_plan": {k: plan[k] for k in ("corner_noise_px", "predicted_worst_sigma", "targets_met")},
+    }
+    return dataclasses.replace(scene, metadata=metadata)
+
+
+# The corner noise the sim's plan assumes, per coordinate: a 48-camera 640x480 sim capture solved to an inlier RMS
+# of 0.077 px (2D), 0.054 px a coordinate (docs/calibration.md).
+PLAN_CORNER_NOISE_PX = 0.055

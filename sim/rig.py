@@ -28,7 +28,8 @@ class SimGroundTruth:
         return self.array.calibration_json()
 
     def scene_info(self) -> dict[str, Any]:
-        return {"name": self.scene.name, "description": self.scene.description, **self.scene.metadata}
+        facts = {k: v for k, v in self.scene.metadata.items() if k != "holder_poses"}  # each frameset records its own
+        return {"name": self.scene.name, "description": self.scene.description, **facts}
 
     def scene_mesh(self) -> TriangleMesh:
         return self.scene.combined_mesh()
@@ -54,7 +55,10 @@ def build_sim_rig(
     extras = {}
     poses: list[Transform] = []
     if scene_object.name == "board":
-        poses = calibration_poses(config.sim.seed, 64)
+        planned = scene_object.metadata.get("holder_poses")  # a plan's poses (T_table_scene), else the fixed set
+        poses = (
+            [Transform.from_matrix(np.array(m)) for m in planned] if planned else calibration_poses(config.sim.seed, 64)
+        )
         extras["board"] = SimBoardHolder(world, poses)
     truth = SimGroundTruth(array, scene_object, poses)
     return RigDevices("sim", cameras, turntable, truth, on_close=world.close, extras=extras)

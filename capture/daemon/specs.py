@@ -29,7 +29,7 @@ from rig import values
 
 MAX_SUBJECT = values.MAX_SUBJECT  # subjects/<NNNN>/: four digits
 MAX_SWEEP_FRAMESETS = values.MAX_SWEEP_FRAMESETS  # the same bound as `rig capture --sweep`
-MAX_BOARD_POSES = values.MAX_BOARD_POSES  # the sim's board holder knows 64 poses
+MAX_BOARD_POSES = values.MAX_BOARD_POSES
 SCENES = ("person", "sphere", "torus", "chair")  # sim scenes a subject's capture may show (sim backend only)
 
 
@@ -74,7 +74,7 @@ Poses = Annotated[
     int,
     Field(
         strict=True,
-        description="Board poses (sim: the board holder's poses 0..N-1).",
+        description="Board poses (sim: the board as placed, then N-1 poses planned by uncertainty).",
         json_schema_extra={"minimum": values.MIN_BOARD_POSES, "maximum": values.MAX_BOARD_POSES},
     ),
     _checked(values.check_board_poses, "poses"),

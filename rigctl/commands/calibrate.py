@@ -12,12 +12,25 @@ from rigctl.options import DataOption, JsonOption, RigOption, SeedOption, comman
 
 app = command_group("Calibrate the camera array from board captures.")
 
+# the table sweep of a sim calibration capture unless --sweep says otherwise: 8 angles over 105 deg (the axis)
+DEFAULT_CALIBRATION_SWEEP = "-45:60:15"
+
 
 @app.command("capture")
 def calibrate_capture(
     data: DataOption = None,
     rig_file: RigOption = None,
-    poses: Annotated[int, typer.Option("--poses", metavar="N", help="Board poses (framesets).")] = 40,
+    poses: Annotated[
+        int | None,
+        typer.Option(
+            "--poses",
+            metavar="N",
+            help="Sim: at most N board poses (framesets): the board as placed, then poses planned by uncertainty "
+            "until every camera meets the σ targets (docs/calibration.md). Default: until they are met (at most "
+            "400; the 48-camera sim needs about 230). The plan is cached per rig in DATA/cache.",
+            show_default=False,
+        ),
+    ] = None,
     board: Annotated[
         Path | None,
         typer.Option(
@@ -30,7 +43,9 @@ def calibrate_capture(
         typer.Option(
             "--sweep",
             metavar="START:STOP:STEP",
-            help="Then turn the table START:STOP:STEP deg with the board on it, for the axis (e.g. -45:60:15).",
+            help="Then turn the table START:STOP:STEP deg with the board on it, for the axis; 'none' skips it. "
+            f"Default (sim with a turntable): {DEFAULT_CALIBRATION_SWEEP}.",
+            show_default=False,
         ),
     ] = None,
     guided: Annotated[
@@ -111,7 +126,7 @@ def calibrate_solve(
 def run_calibration_capture(
     data: Path | None,
     rig_file: Path | None,
-    poses: int,
+    poses: int | None,
     board_file: Path | None,
     seed: int | None,
     sweep: str | None = None,
@@ -125,24 +140,32 @@ def run_calibration_capture(
     from rig.boards import CALIBRATION_BOARD, BoardSpec
     from rig.config import default_data_root, resolve_config
     from rig.errors import ConfigError
-    from rig.values import check_board_poses, check_seed
-    from rigctl.backends import open_store_and_devices
+    from rig.values import MAX_BOARD_POSES, check_board_poses, check_seed
+    from rigctl.backends import open_store_and_devices, planned_board_scene
     from rigctl.commands.capture import capture_plan
-    from sim.board import make_board_scene
+    from rigctl.display import phase_progress
 
     seed = None if seed is None else check_seed(seed)
     config = resolve_config(rig_file)
     if guided or config.rig.backend != "sim":
-        if sweep:
+        if sweep and sweep.lower() != "none":
             raise ConfigError("--sweep drives the sim's board holder and turntable; the guided capture takes no sweep")
+        if poses is not None:
+            raise ConfigError("--poses is the sim's board holder's plan; in the guided capture the operator moves it")
         return run_guided_calibration_capture(data, rig_file, board_file, seed, interval_s, fov_deg)
     if interval_s is not None or fov_deg is not None:
         raise ConfigError("--interval and --fov apply to the guided capture (--guided, or any hardware backend)")
     if seed is not None:
         config = config.with_updates(sim={"seed": seed})
     spec = BoardSpec.load(board_file) if board_file else BoardSpec(**CALIBRATION_BOARD)
-    plan = board_pose_plan(check_board_poses(poses), parse_sweep(sweep) if sweep else None)
-    store, devices = open_store_and_devices(config, data or default_data_root(), make_board_scene(spec))
+    limit = MAX_BOARD_POSES if poses is None else check_board_poses(poses)
+    if sweep is None and config.turntable.enabled:
+        sweep = DEFAULT_CALIBRATION_SWEEP
+    sweep_range = parse_sweep(sweep) if sweep and sweep.lower() != "none" else None
+    data_root = data or default_data_root()
+    scene = planned_board_scene(config, spec, limit, data_root, phase_progress())
+    plan = board_pose_plan(len(scene.metadata["holder_poses"]), sweep_range)
+    store, devices = open_store_and_devices(config, data_root, scene)
     info = {"scene": devices.ground_truth.scene_info(), "board": spec.to_json()}
     summary = capture_plan(config, store, devices, plan, None, info)
     return {"ok": True, **{k: v for k, v in summary.items() if k not in ("subject", "complete")}}
@@ -159,9 +182,12 @@ def run_guided_calibration_capture(
     commands: Any = None,
     operator: Any = None,
     console: Any = None,
+    sigma_targets: Any = "default",
+    on_suggestion: Any = None,
 ) -> dict[str, Any]:
     """The operator guide (calibrate.guided) on the configured rig, under the rig lock; `console`: a rich Console
-    for the display (default stderr)."""
+    for the display (default stderr). `sigma_targets` (calibrate.planning.SigmaTargets; the default ones unless
+    given; None: no planner) are what the uncertainty planner suggests poses for, on the rig's nominal cameras."""
     from calibrate.coverage import CoverageTargets
     from calibrate.guided import DEFAULT_FOV_DEG, GuidedSettings, guided_capture
     from capture.daemon.lock import RigLock
@@ -205,8 +231,17 @@ def run_guided_calibration_capture(
     try:
         if devices.ground_truth is not None:
             info["scene"] = devices.ground_truth.scene_info()
+        planner = None
+        if sigma_targets is not None:
+            from calibrate.planning import LivePlan, SigmaTargets, front_of
+            from rigctl.backends import nominal_cameras
+
+            views, cameras = nominal_cameras(config, settings.fov_deg)
+            targets = SigmaTargets() if sigma_targets == "default" else sigma_targets
+            board = spec.chessboard_corners()
+            planner = LivePlan(cameras, views, board, targets, seed=config.sim.seed, front=front_of(spec))
         display = GuidedConsole(console)
-        return guided_capture(store, devices, spec, info, display, settings, commands, operator)
+        return guided_capture(store, devices, spec, info, display, settings, commands, operator, planner, on_suggestion)
     finally:
         devices.close()
         store.close()

@@ -73,7 +73,7 @@ def run_daemon(
     sys.setswitchinterval(0.001)
     config = resolve_config(rig_file)
     store = open_store(config, data or default_data_root())
-    daemon = Daemon(store, BackendRig(config), processors=processors(config, scheduler, workers))
+    daemon = Daemon(store, BackendRig(config, store.root), processors=processors(config, scheduler, workers))
     try:
         daemon.start()  # the rig lock first: RigBusy when another daemon or capture drives this rig
     except BaseException:

@@ -376,11 +376,47 @@ def test_an_aprilgrid_sim_capture_solves_within_its_own_sigmas(tmp_path: Path) -
     scene = json.loads((capture_dir / "ground_truth" / "scene.json").read_text())
     assert scene["board"]["type"] == "aprilgrid"
     gathered = gather_observations(CalibrationInputs((capture_dir,)))  # the board as the capture records it
-    assert gathered.spec == AprilGridSpec() and gathered.counts["images_with_board"] >= 40
-    assert gathered.observations.count > 1500
+    assert gathered.spec == AprilGridSpec()
+    # the board is found in (nearly) every image where the sim's exact projection puts 8 or more corners inside it,
+    # with the corners the truth has there (the poses are planned, so some cameras miss some of them)
+    in_view, corners_in_view = _truly_in_view(capture_dir, AprilGridSpec())
+    assert gathered.counts["images_with_board"] >= 0.9 * in_view, (gathered.counts, in_view)
+    assert gathered.observations.count > 0.8 * corners_in_view, (gathered.observations.count, corners_in_view)
     result = calibrate_rig(gathered.observations)
     truth = compare_with_truth(capture_dir, result)
     assert result.rms_px < 0.2
     assert truth["worst_error_in_sigmas"] < 4.0
     assert truth["max_focal_error_percent"] < 0.5 and truth["max_rotation_error_deg"] < 0.5
     assert truth["max_translation_error_mm"] < 2.0
+
+
+def _truly_in_view(capture_dir: Path, spec: AprilGridSpec, min_corners: int = 8) -> tuple[int, int]:
+    """(images, corners): the (view, frameset) images of a sim capture in which at least `min_corners` of the
+    board's corners project inside the image with the board facing the camera, and those corners, from the
+    capture's ground truth."""
+    from rig.geometry.camera import CameraModel
+    from rig.geometry.transforms import Transform
+
+    scene = json.loads((capture_dir / "ground_truth" / "scene.json").read_text())
+    cameras = json.loads((capture_dir / "ground_truth" / "cameras.json").read_text())["cameras"]
+    T_table_board = Transform.from_matrix(np.array(scene["T_table_board"]))
+    points = spec.chessboard_corners()
+    images = corners = 0
+    for frameset in scene["framesets"].values():
+        T_rig_board = (
+            Transform.from_matrix(np.array(frameset["T_rig_table"]))
+            @ Transform.from_matrix(np.array(frameset["T_table_scene"]))
+            @ T_table_board
+        )
+        for entry in cameras.values():
+            camera = CameraModel.from_json(entry)
+            if (camera.T_cam_rig.R @ T_rig_board.R)[2, 2] <= 0:
+                continue
+            pixels, z = camera.project(T_rig_board.apply(points))
+            w, h = camera.image_size
+            inside = (z > 0) & (pixels[:, 0] >= 0) & (pixels[:, 0] <= w - 1) & (pixels[:, 1] >= 0)
+            inside &= pixels[:, 1] <= h - 1
+            if inside.sum() >= min_corners:
+                images += 1
+                corners += int(inside.sum())
+    return images, corners

@@ -426,13 +426,15 @@ def test_truth_table_shows_each_cameras_errors_median_worst_and_highlights(docum
     assert {v for v in PER_CAMERA_TRUTH if "bad-camera" in page.classes[f"truth-{v}"]} >= {"r0c1", "r1c1"}
 
 
-def test_plan_advice_lists_the_short_cameras_and_is_named_in_problems(documented) -> None:
+def test_plan_advice_lists_the_short_cameras_and_is_counted_in_problems(documented, result) -> None:
     _, page, document = documented
     advice = document["plan_advice"][0]
     row = _words(page.text[f"advice-{advice['view']}"])
     assert row.startswith(f"{advice['view']} 4 the board in the lower-left corner; tilt the board up/down too")
     assert "focal_percent 0.090 / 0.05" in row and "principal_point_px 0.200 / 0.3" in row
-    assert f"plan: 1 camera short of the accuracy targets ({advice['view']})" in _words(page.text["problems"])
+    problems = _words(page.text["problems"])
+    assert f"plan: 1 of {len(result.cameras)} cameras short of the accuracy targets" in problems
+    assert advice["view"] not in problems  # counted there, named in its own section
 
 
 def test_an_empty_plan_advice_says_every_camera_meets_the_targets(result, tmp_path: Path) -> None:

@@ -156,7 +156,7 @@ def test_every_api_endpoint_needs_the_token_but_the_challenge_and_the_public_sta
         ({"kind": "capture", "subject": 1, "path": "/tmp/x"}, 422, ["path", "not permitted"]),
         ({"kind": "sweep", "subject": 1, "step_deg": 0}, 422, ["STEP must be non-zero"]),
         ({"kind": "sweep", "subject": 1, "step_deg": 0.01}, 422, ["more than 3600"]),
-        ({"kind": "calibration", "poses": 2}, 422, ["poses 2: a calibration takes 3..64 board poses"]),
+        ({"kind": "calibration", "poses": 2}, 422, ["poses 2: a calibration takes 3..400 board poses"]),
         ({"kind": "calibration", "poses": True}, 422, ["poses", "valid integer"]),
         ("not json", 422, ["JSON"]),
         ('{"kind": "capture", "subject": 1, "turntable_deg": NaN}', 422, ["turntable_deg", "finite number", "nan"]),

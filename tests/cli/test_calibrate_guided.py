@@ -99,6 +99,7 @@ def test_scripted_operator_reaches_the_targets_and_coverage_matches_the_truth(ri
         commands=io.StringIO("\n" * 40 + "q\n"),
         operator=operator,
         console=Console(file=screen, width=120),
+        sigma_targets=None,  # the coverage targets alone end it (the planner's test is below)
     )
     assert result["ended"] == "targets met" and result["targets_met"] and result["complete"]
     assert result["cameras_short"] == {}
@@ -202,3 +203,64 @@ def test_cli_input_ending_leaves_the_capture_visibly_incomplete(rig_file: Path, 
     assert len(manifest["framesets"]) == 1 and (capture_dir / "frames" / "000" / "r0c0.png").is_file()
     wrong = rig_cli("calibrate", "capture", "--rig", str(rig_file), "--interval", "2", stdin="", cwd=tmp_path)
     assert wrong.returncode == 1 and "--guided" in wrong.stderr
+
+
+def test_an_operator_who_follows_the_planner_meets_the_sigma_targets_sooner(rig_file: Path, tmp_path: Path) -> None:
+    """The planner suggests where to hold the board after each frameset (on the terminal, and to on_suggestion); a
+    scripted operator who puts the sim's board there ends the capture when every camera meets the sigma targets,
+    in fewer framesets than the fixed poses of the scripted operator above need for the same targets."""
+    from calibrate.planning import Candidate, SigmaTargets
+    from rig.config import load_config
+    from sim.array import build_array
+
+    targets = SigmaTargets(focal_rel=0.006, principal_point_px=3.0, rotation_deg=0.25, position_mm=2.0)
+    config = load_config(rig_file)
+    T_rig_table0 = build_array(config).T_rig_table(0.0)
+    T_table_board = T_table_board_default(SPEC)
+    suggestions: list[Candidate] = []
+
+    def operator(devices, attempt: int) -> None:  # holds the board where the planner said, after the first view
+        holder = devices.extras["board"]
+        if suggestions:
+            T = T_rig_table0.inverse() @ suggestions[-1].T_rig_board @ T_table_board.inverse()
+            holder.poses.append(T)
+            holder.set(len(holder.poses) - 1).wait(5)
+        else:
+            holder.set(0).wait(5)
+
+    screen = io.StringIO()
+    result = run_guided_calibration_capture(
+        tmp_path / "data",
+        rig_file,
+        None,
+        targets=CoverageTargets(views=3, corners_per_cell=1, tilted_views=1, tilt_deg=15.0),
+        commands=io.StringIO("\n" * 40 + "q\n"),
+        operator=operator,
+        console=Console(file=screen, width=160),
+        sigma_targets=targets,
+        on_suggestion=suggestions.append,
+    )
+    assert result["ended"] == "targets met" and result["sigma_targets_met"] and result["worst_sigma_ratio"] <= 1.0
+    followed = result["framesets"]
+    assert (
+        "next: hold the board's centre" in screen.getvalue() and "every camera meets the σ targets" in screen.getvalue()
+    )
+    plan = json.loads((Path(result["capture_dir"]) / "manifest.json").read_text())["guided"]["plan"]
+    assert plan["targets_met"] and len(plan["suggested"]) == len(suggestions) == followed - 1
+
+    # The same targets with the fixed poses 1, 2, 3, ... of the operator above, through the same loop (measured:
+    # 13 framesets followed against 16 fixed).
+    def fixed_operator(devices, attempt: int) -> None:
+        devices.extras["board"].set(1 + attempt % 63).wait(5)
+
+    fixed = run_guided_calibration_capture(
+        tmp_path / "fixed",
+        rig_file,
+        None,
+        targets=CoverageTargets(views=3, corners_per_cell=1, tilted_views=1, tilt_deg=15.0),
+        commands=io.StringIO("\n" * 60 + "q\n"),
+        operator=fixed_operator,
+        console=Console(file=io.StringIO()),
+        sigma_targets=targets,
+    )
+    assert fixed["ended"] == "targets met" and followed < fixed["framesets"], (followed, fixed["framesets"])

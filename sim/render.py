@@ -24,6 +24,7 @@ _RGSS_OFFSETS = np.array([[-0.375, -0.125], [0.125, -0.375], [0.375, 0.125], [-0
 _EDGE_CONTRAST = 0.06  # colour step (of 1.0) between neighbours that triggers supersampling
 _CONTINUE_EPS_M = 1e-5
 _HIGHLIGHT_MIN_LIGHT = 0.3  # only lights at least this strong draw specular highlights (the key light)
+BACKDROP_UPS = 4  # the backdrop images kept: per camera, for this many scene orientations (framesets in flight)
 
 
 @dataclass(frozen=True)
@@ -95,7 +96,7 @@ class SceneRenderer:
         normal_array = np.concatenate(normals) if normals else np.zeros((0, 3))
         # One (V, 6) table so a hit gathers albedo and normal in one pass.
         self.vertex_table = np.concatenate([albedo_array, normal_array], axis=1).astype(np.float32)
-        self._backdrops: dict[tuple, np.ndarray] = {}
+        self._backdrops: dict[tuple, dict[int, np.ndarray]] = {}  # world up in the frame -> camera -> image
         self.surface_of_face = np.concatenate(surface_of_face) if surface_of_face else np.zeros(0, np.int32)
         materials = [s.material for s in scene.surfaces]
         self.specular = np.array([m.specular for m in materials], dtype=np.float32)
@@ -124,11 +125,23 @@ class SceneRenderer:
         up_table = lighting.up_table
         R_table_cam = T_table_cam.R.T.astype(np.float32)
         all_rays = camera.pixel_rays()
-        # The backdrop and the lights do not move with the table, so a camera's backdrop image never changes.
-        key = (id(camera), tuple(np.round(up_table, 9)))
-        if key not in self._backdrops:
-            self._backdrops[key] = self._backdrop(all_rays.reshape(-1, 3) @ R_table_cam, up_table).reshape(h, w, 3)
-        color = self._backdrops[key].copy()
+        # The backdrop and the lights do not move with the table, so a camera's backdrop image is the same for every
+        # frameset with the same world up in this frame: cached per camera for the latest BACKDROP_UPS of them (a
+        # board holder moves the scene, and so its frame, at every pose: unbounded, this cache held 3.7 MB per camera
+        # and pose, 24 GB by pose 170 of a 48-camera calibration, measured).
+        up_key = tuple(np.round(up_table, 9))
+        with self._lighting_lock:
+            images = self._backdrops.get(up_key)
+            if images is None:
+                images = self._backdrops[up_key] = {}
+                while len(self._backdrops) > BACKDROP_UPS:
+                    del self._backdrops[next(iter(self._backdrops))]  # the oldest (dicts keep insertion order)
+        backdrop = images.get(id(camera))
+        if backdrop is None:
+            backdrop = images[id(camera)] = self._backdrop(all_rays.reshape(-1, 3) @ R_table_cam, up_table).reshape(
+                h, w, 3
+            )
+        color = backdrop.copy()
         depth = np.zeros((h, w), dtype=np.float32)
         triangle = np.full((h, w), -1, dtype=np.int32)
 

@@ -129,3 +129,26 @@ def test_supersampling_modes_render(mode: str) -> None:
     view, _, _ = render(make_sphere(0.1), config, antialias=mode)
     assert view.color.shape == (120, 160, 3) and view.color.dtype == np.float32
     assert 0 < view.mask.mean() < 1
+
+
+def test_the_backdrop_cache_stays_bounded_when_the_scene_moves_and_renders_the_same() -> None:
+    """A board holder gives the scene a new orientation at every pose, so every pose is a new world-up in the
+    scene's frame: the cached backdrop images stay at BACKDROP_UPS orientations per camera (unbounded, a 48-camera
+    calibration of 170 poses grew to 24 GB), and an image rendered again after its entry was dropped is the same."""
+    from rig.geometry.transforms import rotation_from_rvec
+    from sim.render import BACKDROP_UPS
+
+    config = small_config(width=160, height=120)
+    array = build_array(config)
+    renderer = SceneRenderer(make_scene("empty"), config.sim.background_bgr)
+    truth = array.cameras[CameraId(0, 0)]
+    T_cam_table = truth.camera.T_cam_rig @ array.T_rig_table(0.0)
+    tilts = [rotation_from_rvec(np.array([0.05 * k, 0.02 * k, 0.0])) for k in range(12)]
+    first = renderer.render(truth.camera, T_cam_table, tilts[0]).color
+    for R in tilts[1:]:
+        renderer.render(truth.camera, T_cam_table, R)
+        assert len(renderer._backdrops) <= BACKDROP_UPS
+    assert sum(len(images) for images in renderer._backdrops.values()) <= BACKDROP_UPS
+    again = renderer.render(truth.camera, T_cam_table, tilts[0]).color  # its entry was dropped long ago
+    np.testing.assert_array_equal(first, again)
+    assert not np.array_equal(first, renderer.render(truth.camera, T_cam_table, tilts[6]).color)  # up differs

@@ -147,7 +147,7 @@ def solve(array, board, poses_rig, sweep_deg, T_table_board, noise, seed):
         axis_true = ref.R @ true_axis
         axis = np.array(result.turntable["axis_rig"])
         out["axis_err_deg"] = round(float(np.degrees(np.arccos(np.clip(abs(axis @ axis_true), -1, 1)))), 4)
-    out["meets"] = {
+    meets = {
         "focal": out["focal_err_pct"]["worst"] <= TARGETS["focal_pct"],
         "principal_point": out["principal_point_err_px"]["worst"] <= TARGETS["principal_point_px"],
         "rotation": out["rotation_err_deg"]["worst"] <= TARGETS["rotation_deg"],
@@ -155,6 +155,8 @@ def solve(array, board, poses_rig, sweep_deg, T_table_board, noise, seed):
         **({"axis": out["axis_err_deg"] <= TARGETS["axis_deg"]} if "axis_err_deg" in out else {}),
         "solve_time": solve_s <= 60.0,
     }
+    out["meets"] = {key: bool(value) for key, value in meets.items()}
+    print(json.dumps(out), file=sys.stderr, flush=True)  # each solve as it ends (they take minutes)
     return out
 
 

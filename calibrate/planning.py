@@ -4,8 +4,9 @@ and when to stop (pure: cameras and board poses in, standard deviations and pose
 The information a board pose brings. Every corner a camera sees gives two residuals; their derivatives with respect
 to that camera's parameters (fx, fy, cx, cy, the d distortion coefficients and, for every camera but the reference,
 a small rotation w and shift s of its pose: R_cam_rig = exp(w) R, t_cam_rig = t + s) and to the board pose (a small
-rotation and shift of T_rig_board in the rig frame) are differenced numerically, one parameter of every camera at
-once. The board pose is a nuisance: its 6 unknowns are eliminated (Schur complement), so a pose adds
+rotation and shift of T_rig_board in the rig frame) follow by the chain rule through the camera-frame point (exact
+for the pose and K; the distortion's and the projection's own derivatives differenced, vectorised over every
+corner). The board pose is a nuisance: its 6 unknowns are eliminated (Schur complement), so a pose adds
 `D - B Hpp^-1 B^T` to the cameras' information, D block-diagonal (one block per camera that saw it) and the second
 term of rank 6. Summed over the poses and inverted (times the corner noise sigma^2), it is the Gauss-Markov
 covariance of the joint solve (`calibrate.solver`), which the solver's own standard deviations follow (tested). A weak
@@ -19,12 +20,18 @@ parameters, here the intrinsic block, at a grid of image points) reported beside
 is <= 1. The defaults are the issue's error targets divided by 3: over 48 cameras the largest of 48 independent
 errors is about 3 of their standard deviations.
 
-The planner (`plan_poses`) is greedy: at each step it scores candidate poses — random reachable poses, and poses
-aimed at the worst camera's image corners and edges at several distances and tilts — by the largest ratio over all
-cameras after adding each (ties by the sum of squared ratios above 1), and keeps the best. A principal point and a
-small turn of a narrow-lens camera move its image almost alike (they differ by about (x / f)^2 at the edge), so the
-principal point needs corners near the image's edges and corners seen with the board strongly tilted: that is what
-the aimed candidates give.
+The planner (`plan_poses`) is greedy: at each step it scores candidate poses — 60 random reachable poses, and 110
+aimed at the three worst cameras' image corners and edges at several distances and tilts — by the largest ratio over
+all cameras after adding each (ties by the sum of squared ratios above 1): ranked by a per-camera update (a few ms a
+candidate), the best 6 scored exactly (the whole matrix inverted again), the best of those kept. About 1.8 s a step
+for 48 cameras on 2 cores.
+
+Why the principal point is the hard part (measured on the 48-camera sim): a principal point shift and a small turn
+of a narrow-lens camera move its image alike to first order, and their second-order difference (about (x / f)^2 at
+the image's edge) is most of what the tangential coefficients p1, p2 also do. With p1, p2 held the principal point's
+sigma falls 2.6x (0.69 -> 0.26 px worst, the present 40 poses at 0.12 px noise); fixing k1..k3 or fx, fy changes it
+by under 1 %. So the principal point needs many corners near the image's edges and corners: that is what the aimed
+candidates give.
 """
 
 from __future__ import annotations

@@ -548,7 +548,8 @@ def next_pose(
     """The candidate pose that lowers the planner's score most (see the module docstring), with its information
     and the score after it; None when no candidate is seen by any camera."""
     reach = reach or Reach()
-    sigmas = model.sigmas()
+    scorer = _Scorer(model)
+    sigmas = model._sigmas_from_diagonal(scorer.diagonal * model.sigma_px**2)
     ratios = [max(s.ratios(targets).values()) for s in sigmas]
     order = np.argsort(ratios)[::-1]
     camera = model.cameras[int(order[0])]
@@ -559,7 +560,6 @@ def next_pose(
     candidates = random_candidates(model, random_count, rng, reach, half_fov)
     for rank, c in enumerate(order[:3]):  # aimed at the three worst cameras, most at the worst
         candidates += aimed_candidates(model, int(c), aimed_count // (rank + 1), rng, reach)
-    scorer = _Scorer(model)
     ranked = []
     for candidate in candidates:
         info = model.frame_information(candidate.T_rig_board)

@@ -6,9 +6,11 @@ tests/firmware/test_trigger_firmware.py). Pulses of an armed train fire at t_arm
 (microseconds since reset, running `drift_ppm` fast against the host's monotonic clock); the pulses due at one moment
 are reported together, as the firmware batches them: `P <id> <board_time_us>[ <dt_us> ...]` (up to 8 a line).
 
-URL options: baud=115200, boot_s=0 (delay before the banner), drift_ppm=0, mute=1 (never answers), seed=0, and the
-faults (each fires once; LINE is a 1-based line count or a prefix such as ARM): drop=N (the report of pulse N is
-lost; the pulse itself fired), lose_ok=LINE, garble=LINE, vanish=LINE, vanish_after_s=S.
+URL options: baud=115200, boot_s=0 (delay before the banner), drift_ppm=0, mute=1 (never answers), seed=0,
+hold_s=S (the link holds the pulse reports for S seconds after each ARM, then delivers them at once, in order: what
+a busy host, or simavr's UART under load, does to the first reports of a train), and the faults (each fires once;
+LINE is a 1-based line count or a prefix such as ARM): drop=N (the report of pulse N is lost; the pulse itself
+fired), lose_ok=LINE, garble=LINE, vanish=LINE, vanish_after_s=S.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from sim.emulators.port import (
     reject_unknown,
 )
 
-OPTIONS = "baud, boot_s, drift_ppm, mute, seed, drop, lose_ok, garble, vanish, vanish_after_s"
+OPTIONS = "baud, boot_s, drift_ppm, mute, seed, hold_s, drop, lose_ok, garble, vanish, vanish_after_s"
 BATCH_MAX = 8  # pulses per report line, as the firmware
 WIDTH_RANGE_US = (100, 100_000)
 GAP_MIN_US = 50  # the low time a train keeps between pulses: width <= period - this
@@ -46,6 +48,7 @@ class TriggerBoardEmulator(LoopDevice):
         drift_ppm: float = 0.0,
         mute: bool = False,
         seed: int = 0,
+        hold_s: float = 0.0,
         drop: set[int] | None = None,
         lose_ok: str | None = None,
         garble: str | None = None,
@@ -56,6 +59,9 @@ class TriggerBoardEmulator(LoopDevice):
         self.baudrate = baudrate
         self.boot_s, self.drift_ppm, self.mute = boot_s, drift_ppm, mute
         self.drop = set(drop or ())
+        self.hold_s = hold_s
+        self._held: list[str] = []  # report lines the link holds until _hold_until
+        self._hold_until = 0.0
         self._rx = bytearray()
         self.lines_received = 0
         self.fired: list[tuple[int, int]] = []  # (id, board_time_us) of every pulse that fired, for tests
@@ -114,7 +120,10 @@ class TriggerBoardEmulator(LoopDevice):
                     self._booted = True
                     self._boot(now)
                 self._fire_due(now)
+                self._release_held(now)
                 waits = []
+                if self._held:
+                    waits.append(self._hold_until - now)
                 if self.armed:
                     waits.append(self._host_time(self._next_train_us()) - now)
                 if not self._booted and not self.mute:
@@ -154,7 +163,18 @@ class TriggerBoardEmulator(LoopDevice):
     def _report(self, batch: list[tuple[int, int]]) -> None:
         if batch:
             steps = [f" {b - a}" for (_, a), (_, b) in itertools.pairwise(batch)]
-            self._send(f"P {batch[0][0]} {batch[0][1]}{''.join(steps)}")
+            line = f"P {batch[0][0]} {batch[0][1]}{''.join(steps)}"
+            if time.monotonic() < self._hold_until:
+                self._held.append(line)
+            else:
+                self._release_held(time.monotonic())
+                self._send(line)
+
+    def _release_held(self, now: float) -> None:
+        if self._held and now >= self._hold_until:
+            held, self._held = self._held, []
+            for line in held:
+                self._send(line)
 
     # --- lines ---------------------------------------------------------------------------------------------------
     def _handle(self, raw: str, now: float) -> None:
@@ -201,6 +221,7 @@ class TriggerBoardEmulator(LoopDevice):
         if command == "ARM":
             if not self.armed:
                 self.armed, self._armed_at_us, self._train_k = True, self.board_us(now), 0
+                self._hold_until = now + self.hold_s
             return answer("OK")
         if command == "STOP":
             self.armed = False
@@ -230,7 +251,7 @@ class TriggerBoardSerial(EmulatedSerial):
 
     def make_device(self, name: str, options: dict[str, str]) -> TriggerBoardEmulator:
         kwargs: dict[str, Any] = pop_fault_options(options)
-        for key in ("boot_s", "drift_ppm"):
+        for key in ("boot_s", "drift_ppm", "hold_s"):
             value = option_float(options, key, None)
             if value is not None:
                 kwargs[key] = value

@@ -402,3 +402,19 @@ def test_the_composition_root_wires_the_board_for_the_hardware_backends() -> Non
     bad = trigger_config(["r0c1"], cols=2)
     with pytest.raises(ConfigError, match=r"trigger.views names r0c1, which the rig has no camera for"):
         _hardware_rig(bad, {CameraId(0, 0): cameras[CameraId(0, 0)]})
+
+
+@pytest.mark.parametrize("hold_s", [0.03, 0.2])
+def test_first_reports_held_up_by_the_link_still_tag_every_frame(hold_s: float) -> None:
+    """The link holds the train's first reports (a busy host, simavr's UART under load) and then delivers them at
+    once: the clock fitted from them alone puts the first pulses late. The first frames wait for the reports that
+    follow instead of being flagged unmatched, and every frame gets its own pulse."""
+    config = trigger_config(["r0c0"], cols=1, delay_us=DELAY_NS / 1000)
+    board = TriggerBoard(f"trigger-emu://?hold_s={hold_s}", timeout_s=1.0)
+    with make_rig(config, board, lambda view, sync, pulses: DirectPulsedCamera(view, pulses, seed=1)) as rig:
+        camera = rig.cameras[CameraId(0, 0)]
+        camera.stage()
+        frames = [camera.trigger().wait(3.0) for _ in range(16)]
+        camera.unstage()
+    assert all("trigger_pulse_id" in f.metadata for f in frames), [f.metadata.get("trigger_reason") for f in frames]
+    assert [f.metadata["trigger_pulse_id"] for f in frames] == [f.metadata["true_pulse_id"] for f in frames]

@@ -36,18 +36,23 @@ class InitialGuess:
     per_camera_rms_px: dict[int, float]
 
 
+START_VIEWS = 40  # the most views a camera's own OpenCV calibration (the joint solve's start) takes
+
+
 def calibrate_each_camera(
     observations: BoardObservations,
 ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray], dict[tuple[int, int], Transform], dict[int, float]]:
     """Per camera: K, dist (5) and T_cam_board per frame it saw, from OpenCV's single-camera calibration."""
     K, dist, poses, rms = {}, {}, {}, {}
     planar = _flattened(observations.board_points)
+    views = _view_rows(observations)
     for c, view in enumerate(observations.views):
         mine = observations.camera == c
         frames = []
-        for f in np.unique(observations.frame[mine]):
-            rows = mine & (observations.frame == f)
-            if rows.sum() >= MIN_CORNERS_PER_VIEW and _spread(observations.board_points[observations.corner[rows]]):
+        for (camera, f), rows in views.items():
+            if camera != c:
+                continue
+            if len(rows) >= MIN_CORNERS_PER_VIEW and _spread(observations.board_points[observations.corner[rows]]):
                 frames.append((int(f), rows))
         if not mine.any():
             raise ConfigError(f"camera {view} never sees the board; check its view, focus and exposure")
@@ -59,13 +64,42 @@ def calibrate_each_camera(
         object_points = [planar[observations.corner[rows]].astype(np.float32) for _, rows in frames]
         image_points = [observations.pixel[rows].astype(np.float32) for _, rows in frames]
         size = tuple(observations.image_sizes[view])
+        # The start needs a good K, not every view in it: past START_VIEWS views (evenly chosen) the rest get their
+        # poses by PnP with that K. calibrateCamera's time grows with the views (5.5 of the 21.7 s of a 48-camera,
+        # 40-pose solve here; a planned 228-pose capture has ~235 views a camera).
+        chosen = np.unique(np.linspace(0, len(frames) - 1, min(len(frames), START_VIEWS)).round().astype(int))
         error, K_c, dist_c, rvecs, tvecs = cv2.calibrateCamera(
-            object_points, image_points, size, None, None, flags=cv2.CALIB_FIX_K3
+            [object_points[i] for i in chosen],
+            [image_points[i] for i in chosen],
+            size,
+            None,
+            None,
+            flags=cv2.CALIB_FIX_K3,
         )
         K[c], dist[c], rms[c] = K_c, dist_c.ravel()[:5], float(error)
-        for (f, _), rvec, tvec in zip(frames, rvecs, tvecs, strict=True):
-            poses[(c, f)] = Transform.from_rvec(rvec.ravel(), tvec.ravel())
+        found = dict(zip(chosen.tolist(), zip(rvecs, tvecs, strict=True), strict=True))
+        for i, (f, _) in enumerate(frames):
+            if i in found:
+                rvec, tvec = found[i]
+            else:
+                _, rvec, tvec = cv2.solvePnP(object_points[i], image_points[i], K_c, dist_c)
+            poses[(c, f)] = Transform.from_rvec(np.asarray(rvec).ravel(), np.asarray(tvec).ravel())
     return K, dist, poses, rms
+
+
+def _view_rows(observations: BoardObservations) -> dict[tuple[int, int], np.ndarray]:
+    """(camera, frame) -> the indices of its observations, ascending, in (camera, frame) order: one sort instead of a
+    scan of every observation per view (which took 11 of 25 s of a 228-pose, 48-camera start)."""
+    if observations.count == 0:
+        return {}
+    key = observations.camera.astype(np.int64) * (len(observations.frames) + 1) + observations.frame
+    order = np.argsort(key, kind="stable")
+    starts = np.flatnonzero(np.r_[True, np.diff(key[order]) != 0])
+    ends = np.r_[starts[1:], len(order)]
+    return {
+        (int(observations.camera[order[a]]), int(observations.frame[order[a]])): order[a:b]
+        for a, b in zip(starts, ends, strict=True)
+    }
 
 
 def _flattened(points: np.ndarray) -> np.ndarray:
@@ -174,10 +208,9 @@ def initial_guess(observations: BoardObservations, reference: int | None = None)
                 heapq.heappush(queue, (cost + step, o))
 
     T_ref_board = {}
+    counts = {key: len(rows) for key, rows in _view_rows(observations).items()}
     for f in range(len(observations.frames)):
-        seen = [
-            (int(((observations.camera == c) & (observations.frame == f)).sum()), c) for c in cameras if (c, f) in poses
-        ]
+        seen = [(counts.get((c, f), 0), c) for c in cameras if (c, f) in poses]
         if seen:
             c = max(seen)[1]
             T_ref_board[f] = T_cam_ref[c].inverse() @ poses[(c, f)]

@@ -32,7 +32,7 @@ from calibrate.initialize import InitialGuess, initial_guess
 from calibrate.layout import POSE, TURNTABLE, ParameterLayout
 from calibrate.motion import frame_timing, moved_points
 from calibrate.observations import BoardObservations
-from calibrate.projection import DISTORTION_SIZES, project, rotations_from_rvecs
+from calibrate.projection import DISTORTION_SIZES, distort, project, rotations_from_rvecs
 from rig.errors import ConfigError
 from rig.geometry.camera import CameraModel
 from rig.geometry.transforms import Transform, rotation_from_rvec, rvec_from_rotation
@@ -111,6 +111,117 @@ def _residuals(x: np.ndarray, layout: ParameterLayout, obs: BoardObservations) -
 
 
 def _jacobian(x: np.ndarray, base: np.ndarray, layout: ParameterLayout, obs: BoardObservations) -> csr_matrix:
+    """(2N, P) sparse: by the chain rule (`_jacobian_chain`) without the moving-board model, else by differences."""
+    if layout.timing is None:
+        return _jacobian_chain(x, layout, obs)
+    return _jacobian_differenced(x, base, layout, obs)
+
+
+def _left_jacobians(rvecs: np.ndarray) -> np.ndarray:
+    """(K, 3, 3) left Jacobians of SO(3) at axis-angle vectors (K, 3): R(r + d) = exp([J_l(r) d]x) R(r) to first
+    order, so d(R(r) p) / dr = -[R(r) p]x J_l(r)."""
+    theta = np.linalg.norm(rvecs, axis=1)
+    K = _skew(rvecs)
+    small = theta < 1e-5
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 0.5 - theta**2 / 24, (1 - np.cos(safe)) / safe**2)
+    b = np.where(small, 1 / 6 - theta**2 / 120, (safe - np.sin(safe)) / safe**3)
+    return np.eye(3)[None] + a[:, None, None] * K + b[:, None, None] * (K @ K)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    S = np.zeros((len(v), 3, 3))
+    S[:, 0, 1], S[:, 0, 2] = -v[:, 2], v[:, 1]
+    S[:, 1, 0], S[:, 1, 2] = v[:, 2], -v[:, 0]
+    S[:, 2, 0], S[:, 2, 1] = -v[:, 1], v[:, 0]
+    return S
+
+
+def _jacobian_chain(x: np.ndarray, layout: ParameterLayout, obs: BoardObservations) -> csr_matrix:
+    """The Jacobian by the chain rule through the camera-frame point: exact for K, the camera and free-frame poses
+    (rotation vectors through SO(3)'s left Jacobian); the distortion's and the projection's own derivatives and the
+    turntable unknowns (only their frames' observations) differenced. Equal to `_jacobian_differenced` to its
+    differencing error (tested); one pass instead of 4 + d + 12 evaluations of every residual (+10 on a turntable)."""
+    intrinsics, camera_rvecs, camera_tvecs, frame_poses = layout.unpack(x)
+    R_cam = rotations_from_rvecs(camera_rvecs)
+    R_frame = rotations_from_rvecs(frame_poses[:, :3])
+    cam, frame = obs.camera, obs.frame
+    n = obs.count
+    Rf_X = np.einsum("nij,nj->ni", R_frame[frame], obs.board_points[obs.corner])
+    p_rig = Rf_X + frame_poses[frame, 3:]
+    Rc_p = np.einsum("nij,nj->ni", R_cam[cam], p_rig)
+    p_cam = Rc_p + camera_tvecs[cam]
+    q = intrinsics[cam]
+    valid = p_cam[:, 2] > 0
+    p_cam = np.where(valid[:, None], p_cam, np.array([0.0, 0.0, 1.0]))
+
+    def pixels(points: np.ndarray, dist: np.ndarray) -> np.ndarray:
+        xd, yd = distort(points[:, 0] / points[:, 2], points[:, 1] / points[:, 2], dist)
+        return np.stack([q[:, 0] * xd + q[:, 2], q[:, 1] * yd + q[:, 3]], axis=1)
+
+    dist = q[:, 4:]
+    base = pixels(p_cam, dist)
+    d_point = np.empty((n, 2, 3))
+    for j in range(3):
+        step = 1e-7 * np.maximum(np.abs(p_cam[:, 2]), 1e-3)
+        shifted = p_cam.copy()
+        shifted[:, j] += step
+        d_point[:, :, j] = (pixels(shifted, dist) - base) / step[:, None]
+    xd, yd = distort(p_cam[:, 0] / p_cam[:, 2], p_cam[:, 1] / p_cam[:, 2], dist)
+    d_intrinsic = np.zeros((n, 2, layout.intrinsic_size))
+    d_intrinsic[:, 0, 0], d_intrinsic[:, 1, 1] = xd, yd
+    d_intrinsic[:, 0, 2], d_intrinsic[:, 1, 3] = 1.0, 1.0
+    for j in range(layout.distortion):
+        step = 1e-6 * np.maximum(np.abs(dist[:, j]), 1e-2)
+        shifted = dist.copy()
+        shifted[:, j] += step
+        d_intrinsic[:, :, 4 + j] = (pixels(p_cam, shifted) - base) / step[:, None]
+    d_rig = np.einsum("nij,njk->nik", d_point, R_cam[cam])  # d pixel / d p_rig
+    d_camera = np.concatenate(
+        [-np.einsum("nij,njk->nik", d_point, _skew(Rc_p) @ _left_jacobians(camera_rvecs)[cam]), d_point], axis=2
+    )
+    d_frame = np.concatenate(
+        [-np.einsum("nij,njk->nik", d_rig, _skew(Rf_X) @ _left_jacobians(frame_poses[:, :3])[frame]), d_rig], axis=2
+    )
+    # CSR built directly (COO's conversion was 12 of 60 s of a 228-pose solve): every observation's two rows have the
+    # same columns, in the layout's order (intrinsics, camera pose, frame pose, turntable), so sorted already.
+    ni = layout.intrinsic_size
+    table_width = layout.offsets_start - layout.turntable_start
+    width = ni + 2 * POSE + table_width
+    columns = np.full((n, width), -1, dtype=np.int64)
+    values = np.zeros((n, 2, width))
+    columns[:, :ni] = cam[:, None] * ni + np.arange(ni)
+    values[:, :, :ni] = d_intrinsic
+    slots = np.array([layout.extrinsic_slot.get(c, -1) for c in range(layout.cameras)])[cam]
+    moving = slots >= 0
+    columns[moving, ni : ni + POSE] = layout.extrinsics_start + slots[moving, None] * POSE + np.arange(POSE)
+    values[:, :, ni : ni + POSE] = d_camera
+    frame_slots = layout.frame_slot[frame]
+    free = frame_slots >= 0
+    columns[free, ni + POSE : ni + 2 * POSE] = layout.frames_start + frame_slots[free, None] * POSE + np.arange(POSE)
+    values[:, :, ni + POSE : ni + 2 * POSE] = d_frame
+    on_table = ~free
+    if layout.turntable_rad and on_table.any():
+        table_obs = obs.select(on_table)
+        table_base = _residuals(x, layout, table_obs)
+        columns[on_table, ni + 2 * POSE :] = layout.turntable_start + np.arange(table_width)
+        for k, column in enumerate(range(layout.turntable_start, layout.offsets_start)):
+            step = 1e-6 * max(abs(x[column]), 1e-2)
+            shifted = x.copy()
+            shifted[column] += step
+            delta = ((_residuals(shifted, layout, table_obs) - table_base) / step).reshape(-1, 2)
+            values[on_table, :, ni + 2 * POSE + k] = delta
+    columns[~valid] = -1  # a point behind its camera: a constant residual
+    used = np.repeat(columns >= 0, 2, axis=0)
+    indices = np.repeat(columns, 2, axis=0)[used]
+    data = values.reshape(2 * n, width)[used]
+    indptr = np.concatenate([[0], np.cumsum(used.sum(axis=1))])
+    return csr_matrix((data, indices, indptr), shape=(2 * n, len(x)))
+
+
+def _jacobian_differenced(
+    x: np.ndarray, base: np.ndarray, layout: ParameterLayout, obs: BoardObservations
+) -> csr_matrix:
     """Forward differences, one evaluation per column group; (2N, P) sparse."""
     rows, cols, values = [], [], []
     observation_rows = np.arange(obs.count)
@@ -202,7 +313,10 @@ def _parameter_std(
         JTJ[np.diag_indices_from(JTJ)] += prior
     dof = max(len(residual) - len(x), 1)
     variance = float(residual @ residual) / dof
-    covariance = np.linalg.pinv(JTJ) * variance
+    try:  # the gauge is fixed (the reference camera), so J^T J is positive definite: Cholesky, 5x faster than pinv
+        covariance = cho_solve(cho_factor(JTJ), np.eye(len(JTJ))) * variance
+    except np.linalg.LinAlgError:
+        covariance = np.linalg.pinv(JTJ) * variance
     std = np.sqrt(np.maximum(np.diag(covariance), 0))
     extrinsic = np.zeros((layout.cameras, POSE))
     extrinsic[layout.moving] = std[layout.extrinsics_start : layout.frames_start].reshape(-1, POSE)

@@ -147,6 +147,56 @@ def test_fronto_parallel_poses_warn_about_focal_length() -> None:
 
 def test_turntable_axis_is_recovered_inside_the_adjustment() -> None:
     """A board standing on the table, seen at 7 commanded angles over a 90 deg arc, plus free poses."""
+    observations, array, angles = turntable_observations()
+    result = calibrate_rig(observations, turntable_deg={f"table{k}": a for k, a in enumerate(angles)})
+    assert result.turntable is not None
+    T_ref_rig = array.cameras[next(v for v in array.cameras if str(v) == result.reference)].camera.T_cam_rig
+    axis_true = T_ref_rig.R @ np.array(array.turntable_json()["axis_rig"])
+    point_true = T_ref_rig.apply(np.array(array.turntable_json()["point_rig"]))
+    axis = np.array(result.turntable["axis_rig"])
+    angle_error = np.degrees(np.arccos(np.clip(axis @ axis_true, -1, 1)))
+    offset = np.array(result.turntable["point_rig"]) - point_true
+    offset -= (offset @ axis_true) * axis_true  # distance between the two (nearly parallel) lines
+    # Measured here (6 cameras, 7 angles over 90 deg, 0.2 px): 0.039 deg and 0.35 mm.
+    assert angle_error < 0.05, angle_error
+    assert np.linalg.norm(offset) < 0.5e-3, offset
+    assert abs(result.rms_px - NOISE_PX * np.sqrt(2)) < 0.1 * NOISE_PX * np.sqrt(2)
+
+
+def test_the_chain_rule_jacobian_equals_the_differenced_one() -> None:
+    """The adjustment's Jacobian by the chain rule (camera and free-frame poses through SO(3)'s left Jacobian, the
+    turntable unknowns differenced on their frames) equals forward differences of every column group, at the start
+    and at a point moved off it (rotation vectors of every size), on a rig with turntable frames."""
+    from calibrate.initialize import initial_guess
+    from calibrate.layout import ParameterLayout
+    from calibrate.solver import _jacobian_chain, _jacobian_differenced, _pack, _residuals
+
+    observations, _, angles = turntable_observations()
+    guess = initial_guess(observations, None)
+    table = {observations.frames.index(f"table{k}"): a for k, a in enumerate(angles)}
+    layout = ParameterLayout(
+        len(observations.views),
+        len(observations.frames),
+        guess.reference,
+        5,
+        table,
+        None,
+        None,
+        observations.board_points.mean(axis=0),
+    )
+    x0 = _pack(guess, layout)
+    moved = x0 + np.random.default_rng(1).normal(0, 1e-3, len(x0)) * np.maximum(np.abs(x0), 1e-2)
+    for x in (x0, moved):
+        chain = _jacobian_chain(x, layout, observations).toarray()
+        differenced = _jacobian_differenced(x, _residuals(x, layout, observations), layout, observations).toarray()
+        scale = np.abs(differenced).max(axis=0) + 1e-9  # per column
+        assert np.abs(chain - differenced).max(axis=0).max() > 0  # two computations, not one
+        assert (np.abs(chain - differenced).max(axis=0) / scale).max() < 1e-4
+        assert ((chain != 0) <= (differenced != 0) | (np.abs(chain) < 1e-6 * scale)).all()
+
+
+def turntable_observations():
+    """Synthetic corners of 14 free poses and of a board on the table at 7 angles over 90 deg (2x3 cameras)."""
     config = small_config(rows=2, cols=3, width=640, height=480)
     free, array, _ = synthetic_observations(config, poses=14, seed=5)
     rng = np.random.default_rng(6)
@@ -180,19 +230,7 @@ def test_turntable_axis_is_recovered_inside_the_adjustment() -> None:
         np.concatenate(corners),
         np.concatenate(pixels),
     )
-    result = calibrate_rig(observations, turntable_deg={f"table{k}": a for k, a in enumerate(angles)})
-    assert result.turntable is not None
-    T_ref_rig = array.cameras[next(v for v in array.cameras if str(v) == result.reference)].camera.T_cam_rig
-    axis_true = T_ref_rig.R @ np.array(array.turntable_json()["axis_rig"])
-    point_true = T_ref_rig.apply(np.array(array.turntable_json()["point_rig"]))
-    axis = np.array(result.turntable["axis_rig"])
-    angle_error = np.degrees(np.arccos(np.clip(axis @ axis_true, -1, 1)))
-    offset = np.array(result.turntable["point_rig"]) - point_true
-    offset -= (offset @ axis_true) * axis_true  # distance between the two (nearly parallel) lines
-    # Measured here (6 cameras, 7 angles over 90 deg, 0.2 px): 0.039 deg and 0.35 mm.
-    assert angle_error < 0.05, angle_error
-    assert np.linalg.norm(offset) < 0.5e-3, offset
-    assert abs(result.rms_px - NOISE_PX * np.sqrt(2)) < 0.1 * NOISE_PX * np.sqrt(2)
+    return observations, array, angles
 
 
 def test_a_view_of_one_row_of_corners_does_not_break_the_start() -> None:

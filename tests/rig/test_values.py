@@ -95,8 +95,8 @@ def test_check_sweep_refuses_what_parse_sweep_refuses() -> None:
 
 
 def test_board_poses() -> None:
-    assert values.check_board_poses(3) == 3 and values.check_board_poses(64) == 64
-    for bad in (2, 65, -1, True):
+    assert values.check_board_poses(3) == 3 and values.check_board_poses(400) == 400
+    for bad in (2, 401, -1, True):
         with pytest.raises(ConfigError, match="--poses"):
             values.check_board_poses(bad)
 

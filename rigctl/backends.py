@@ -330,9 +330,15 @@ def planned_board_scene(
     }
     digest = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
     cache = Path(data_root) / "cache" / "calibration-plans" / f"{digest}.json" if data_root is not None else None
+    plan = None
     if cache is not None and cache.is_file():
-        plan = json.loads(cache.read_text())
-    else:
+        try:
+            plan = json.loads(cache.read_text())
+            if not isinstance(plan, dict) or not plan.get("poses"):
+                plan = None
+        except (OSError, ValueError):
+            plan = None  # unreadable: planned again and rewritten
+    if plan is None:
         array = nominal_array(config)
         views = [str(v) for v in array.cameras]
         cameras = [truth.camera for truth in array.cameras.values()]

@@ -12,7 +12,7 @@ from rigctl.options import DataOption, JsonOption, RigOption, SeedOption, comman
 
 app = command_group("Calibrate the camera array from board captures.")
 
-# the table sweep of a sim calibration capture unless --sweep says otherwise: 8 angles over 105 deg (the axis)
+# the table sweep of a sim calibration capture unless --sweep says otherwise: 7 angles over 90 deg (the axis)
 DEFAULT_CALIBRATION_SWEEP = "-45:60:15"
 
 

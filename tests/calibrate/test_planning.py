@@ -166,3 +166,23 @@ def test_advice_counts_the_views_a_short_camera_needs(monkeypatch):
     assert ratio_after(int(np.ceil(repeats))) <= 1.0 + 1e-3
     assert ratio_after(int(np.ceil(repeats)) - 1) > 1.0
     assert worst_ratio(model.sigmas(), targets)[0] == pytest.approx(worst["worst_ratio"], rel=1e-3)
+
+
+def test_the_sims_plan_is_cached_and_a_broken_cache_is_planned_again(tmp_path) -> None:
+    """rigctl.backends.planned_board_scene: the same plan twice (deterministic per seed), read back from
+    DATA/cache/calibration-plans/ the second time, planned again when that file is broken; pose 0 is the board as
+    placed; the poses are T_table_scene matrices the sim's board holder takes."""
+    from rigctl.backends import planned_board_scene
+
+    config = RigConfig.model_validate({"rig": {"rows": 2, "cols": 2}, "cameras": {"width": 96, "height": 72}})
+    spec = BoardSpec(**CALIBRATION_BOARD)
+    first = planned_board_scene(config, spec, 5, tmp_path)
+    poses = first.metadata["holder_poses"]
+    assert len(poses) == 5 and np.allclose(poses[0], np.eye(4))
+    (cached,) = (tmp_path / "cache" / "calibration-plans").iterdir()
+    assert planned_board_scene(config, spec, 5, tmp_path).metadata["holder_poses"] == poses
+    cached.write_text("{broken")
+    assert planned_board_scene(config, spec, 5, tmp_path).metadata["holder_poses"] == poses
+    assert np.allclose(planned_board_scene(config, spec, 5, None).metadata["holder_poses"], poses)  # no cache at all
+    other = planned_board_scene(config.with_updates(sim={"seed": 9}), spec, 5, tmp_path)
+    assert other.metadata["holder_poses"] != poses

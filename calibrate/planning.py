@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 
-from calibrate.projection import distort
+from calibrate.projection import projection_derivatives, skew
 from rig.geometry.camera import CameraModel
 from rig.geometry.transforms import Transform, rotation_about_axis
 
@@ -129,15 +129,6 @@ class FrameInformation:
     B: dict[int, np.ndarray]
     Hpp: np.ndarray
     corners: dict[int, np.ndarray] = field(default_factory=dict)
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) cross-product matrices of (N, 3) vectors: _skew(v) @ u = v x u."""
-    S = np.zeros((len(v), 3, 3))
-    S[:, 0, 1], S[:, 0, 2] = -v[:, 2], v[:, 1]
-    S[:, 1, 0], S[:, 1, 2] = v[:, 2], -v[:, 0]
-    S[:, 2, 0], S[:, 2, 1] = -v[:, 1], v[:, 0]
-    return S
 
 
 class InformationModel:
@@ -245,39 +236,17 @@ class InformationModel:
         camera's intrinsics, rotation w and shift s; (N, 2, 6) for the board pose's rotation and shift in the rig
         frame. The chain rule through the camera point, whose pixel derivative and the distortion's are
         differenced (the distortion is cheap; the rest is exact)."""
-        n = len(cam)
         Rp = np.einsum("nij,nj->ni", self.R[cam], p_rig)
-        p_cam = Rp + self.t[cam]
-        K, dist = self.K[cam], self.dist[cam]
-
-        def pixels(points: np.ndarray, coefficients: np.ndarray) -> np.ndarray:
-            x, y = points[:, 0] / points[:, 2], points[:, 1] / points[:, 2]
-            xd, yd = distort(x, y, coefficients)
-            return np.stack([K[:, 0] * xd + K[:, 2], K[:, 1] * yd + K[:, 3]], axis=1)
-
-        base = pixels(p_cam, dist)
-        d_point = np.zeros((n, 2, 3))  # d pixel / d p_cam
-        for j in range(3):
-            step = 1e-7 * np.maximum(np.abs(p_cam[:, 2]), 1e-3)
-            shifted = p_cam.copy()
-            shifted[:, j] += step
-            d_point[:, :, j] = (pixels(shifted, dist) - base) / step[:, None]
+        d_point, d_intrinsic = projection_derivatives(Rp + self.t[cam], self.K[cam], self.dist[cam])
         ni = self.n_intrinsic
-        J_cam = np.zeros((n, 2, ni + POSE))
-        x, y = p_cam[:, 0] / p_cam[:, 2], p_cam[:, 1] / p_cam[:, 2]
-        xd, yd = distort(x, y, dist)
-        J_cam[:, 0, 0], J_cam[:, 1, 1] = xd, yd
-        J_cam[:, 0, 2], J_cam[:, 1, 3] = 1.0, 1.0
-        for j in range(self.distortion):
-            shifted = dist.copy()
-            shifted[:, j] += 1e-6
-            J_cam[:, :, 4 + j] = (pixels(p_cam, shifted) - base) / 1e-6
+        J_cam = np.zeros((len(cam), 2, ni + POSE))
+        J_cam[:, :, :ni] = d_intrinsic
         # exp(w) R p + t + s: d/dw_j = e_j x (R p), d/ds_j = e_j
-        J_cam[:, :, ni : ni + 3] = -np.einsum("nij,njk->nik", d_point, _skew(Rp))
+        J_cam[:, :, ni : ni + 3] = -np.einsum("nij,njk->nik", d_point, skew(Rp))
         J_cam[:, :, ni + 3 :] = d_point
         # the board: exp(phi) p_rig + rho, in the camera R_cam (.)
         d_rig = np.einsum("nij,njk->nik", d_point, self.R[cam])
-        J_pose = np.concatenate([-np.einsum("nij,njk->nik", d_rig, _skew(p_rig)), d_rig], axis=2)
+        J_pose = np.concatenate([-np.einsum("nij,njk->nik", d_rig, skew(p_rig)), d_rig], axis=2)
         return J_cam, J_pose
 
     def frame_information(self, T_rig_board: Transform, corners: dict[int, np.ndarray] | None = None):
@@ -368,22 +337,9 @@ class InformationModel:
         rays = camera.undistort_points(pixels)  # normalised (x, y)
         p_cam = np.concatenate([rays, np.ones((len(rays), 1))], axis=1)
         cam = np.full(len(p_cam), c)
-        q0 = np.concatenate([self.K[cam], self.dist[cam]], axis=1)
-        base = self._pixels(p_cam, q0)
-        J = np.zeros((len(p_cam), 2, self.n_intrinsic))
-        for j in range(self.n_intrinsic):
-            step = 1e-6 * max(abs(q0[0, j]), 1e-2)
-            q = q0.copy()
-            q[:, j] += step
-            J[:, :, j] = (self._pixels(p_cam, q) - base) / step
+        _, J = projection_derivatives(p_cam, self.K[cam], self.dist[cam])
         spread = np.einsum("nij,jk,nik->n", J, intrinsic_covariance, J)
         return float(np.sqrt(spread.max() / 2))
-
-    @staticmethod
-    def _pixels(p_cam: np.ndarray, q: np.ndarray) -> np.ndarray:
-        x, y = p_cam[:, 0] / p_cam[:, 2], p_cam[:, 1] / p_cam[:, 2]
-        xd, yd = distort(x, y, q[:, 4:])
-        return np.stack([q[:, 0] * xd + q[:, 2], q[:, 1] * yd + q[:, 3]], axis=1)
 
 
 def worst_ratio(sigmas: Sequence[CameraSigmas], targets: SigmaTargets) -> tuple[float, float]:

@@ -64,3 +64,47 @@ def project(points_cam: np.ndarray, intrinsics: np.ndarray, dist: np.ndarray) ->
     if intrinsics.ndim == 1:
         intrinsics = np.broadcast_to(intrinsics, (len(x), 4))
     return np.stack([intrinsics[:, 0] * xd + intrinsics[:, 2], intrinsics[:, 1] * yd + intrinsics[:, 3]], axis=1)
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) cross-product matrices of (N, 3) vectors: skew(v) @ u = v x u."""
+    v = np.asarray(v, dtype=np.float64).reshape(-1, 3)
+    S = np.zeros((len(v), 3, 3))
+    S[:, 0, 1], S[:, 0, 2] = -v[:, 2], v[:, 1]
+    S[:, 1, 0], S[:, 1, 2] = v[:, 2], -v[:, 0]
+    S[:, 2, 0], S[:, 2, 1] = -v[:, 1], v[:, 0]
+    return S
+
+
+def projection_derivatives(
+    points_cam: np.ndarray, intrinsics: np.ndarray, dist: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Derivatives of `project` at camera-frame points (N, 3) with z > 0, per point's intrinsics (N, 4) and
+    distortion (N, n): d pixel / d point (N, 2, 3) and d pixel / d (fx, fy, cx, cy, dist...) (N, 2, 4 + n). K's are
+    exact; the point's and the distortion's are forward differences (the distortion is cheap to evaluate)."""
+    points_cam = np.asarray(points_cam, dtype=np.float64)
+    q = np.asarray(intrinsics, dtype=np.float64)
+    dist = np.asarray(dist, dtype=np.float64)
+    n = len(points_cam)
+
+    def pixels(points: np.ndarray, coefficients: np.ndarray) -> np.ndarray:
+        xd, yd = distort(points[:, 0] / points[:, 2], points[:, 1] / points[:, 2], coefficients)
+        return np.stack([q[:, 0] * xd + q[:, 2], q[:, 1] * yd + q[:, 3]], axis=1)
+
+    base = pixels(points_cam, dist)
+    d_point = np.empty((n, 2, 3))
+    for j in range(3):
+        step = 1e-7 * np.maximum(np.abs(points_cam[:, 2]), 1e-3)
+        shifted = points_cam.copy()
+        shifted[:, j] += step
+        d_point[:, :, j] = (pixels(shifted, dist) - base) / step[:, None]
+    xd, yd = distort(points_cam[:, 0] / points_cam[:, 2], points_cam[:, 1] / points_cam[:, 2], dist)
+    d_intrinsic = np.zeros((n, 2, 4 + dist.shape[1]))
+    d_intrinsic[:, 0, 0], d_intrinsic[:, 1, 1] = xd, yd
+    d_intrinsic[:, 0, 2], d_intrinsic[:, 1, 3] = 1.0, 1.0
+    for j in range(dist.shape[1]):
+        step = 1e-6 * np.maximum(np.abs(dist[:, j]), 1e-2)
+        shifted = dist.copy()
+        shifted[:, j] += step
+        d_intrinsic[:, :, 4 + j] = (pixels(points_cam, shifted) - base) / step[:, None]
+    return d_point, d_intrinsic

@@ -32,7 +32,7 @@ from calibrate.initialize import InitialGuess, initial_guess
 from calibrate.layout import POSE, TURNTABLE, ParameterLayout
 from calibrate.motion import frame_timing, moved_points
 from calibrate.observations import BoardObservations
-from calibrate.projection import DISTORTION_SIZES, distort, project, rotations_from_rvecs
+from calibrate.projection import DISTORTION_SIZES, project, projection_derivatives, rotations_from_rvecs, skew
 from rig.errors import ConfigError
 from rig.geometry.camera import CameraModel
 from rig.geometry.transforms import Transform, rotation_from_rvec, rvec_from_rotation
@@ -121,20 +121,12 @@ def _left_jacobians(rvecs: np.ndarray) -> np.ndarray:
     """(K, 3, 3) left Jacobians of SO(3) at axis-angle vectors (K, 3): R(r + d) = exp([J_l(r) d]x) R(r) to first
     order, so d(R(r) p) / dr = -[R(r) p]x J_l(r)."""
     theta = np.linalg.norm(rvecs, axis=1)
-    K = _skew(rvecs)
+    K = skew(rvecs)
     small = theta < 1e-5
     safe = np.where(small, 1.0, theta)
     a = np.where(small, 0.5 - theta**2 / 24, (1 - np.cos(safe)) / safe**2)
     b = np.where(small, 1 / 6 - theta**2 / 120, (safe - np.sin(safe)) / safe**3)
     return np.eye(3)[None] + a[:, None, None] * K + b[:, None, None] * (K @ K)
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    S = np.zeros((len(v), 3, 3))
-    S[:, 0, 1], S[:, 0, 2] = -v[:, 2], v[:, 1]
-    S[:, 1, 0], S[:, 1, 2] = v[:, 2], -v[:, 0]
-    S[:, 2, 0], S[:, 2, 1] = -v[:, 1], v[:, 0]
-    return S
 
 
 def _jacobian_chain(x: np.ndarray, layout: ParameterLayout, obs: BoardObservations) -> csr_matrix:
@@ -151,37 +143,15 @@ def _jacobian_chain(x: np.ndarray, layout: ParameterLayout, obs: BoardObservatio
     p_rig = Rf_X + frame_poses[frame, 3:]
     Rc_p = np.einsum("nij,nj->ni", R_cam[cam], p_rig)
     p_cam = Rc_p + camera_tvecs[cam]
-    q = intrinsics[cam]
     valid = p_cam[:, 2] > 0
     p_cam = np.where(valid[:, None], p_cam, np.array([0.0, 0.0, 1.0]))
-
-    def pixels(points: np.ndarray, dist: np.ndarray) -> np.ndarray:
-        xd, yd = distort(points[:, 0] / points[:, 2], points[:, 1] / points[:, 2], dist)
-        return np.stack([q[:, 0] * xd + q[:, 2], q[:, 1] * yd + q[:, 3]], axis=1)
-
-    dist = q[:, 4:]
-    base = pixels(p_cam, dist)
-    d_point = np.empty((n, 2, 3))
-    for j in range(3):
-        step = 1e-7 * np.maximum(np.abs(p_cam[:, 2]), 1e-3)
-        shifted = p_cam.copy()
-        shifted[:, j] += step
-        d_point[:, :, j] = (pixels(shifted, dist) - base) / step[:, None]
-    xd, yd = distort(p_cam[:, 0] / p_cam[:, 2], p_cam[:, 1] / p_cam[:, 2], dist)
-    d_intrinsic = np.zeros((n, 2, layout.intrinsic_size))
-    d_intrinsic[:, 0, 0], d_intrinsic[:, 1, 1] = xd, yd
-    d_intrinsic[:, 0, 2], d_intrinsic[:, 1, 3] = 1.0, 1.0
-    for j in range(layout.distortion):
-        step = 1e-6 * np.maximum(np.abs(dist[:, j]), 1e-2)
-        shifted = dist.copy()
-        shifted[:, j] += step
-        d_intrinsic[:, :, 4 + j] = (pixels(p_cam, shifted) - base) / step[:, None]
+    d_point, d_intrinsic = projection_derivatives(p_cam, intrinsics[cam, :4], intrinsics[cam, 4:])
     d_rig = np.einsum("nij,njk->nik", d_point, R_cam[cam])  # d pixel / d p_rig
     d_camera = np.concatenate(
-        [-np.einsum("nij,njk->nik", d_point, _skew(Rc_p) @ _left_jacobians(camera_rvecs)[cam]), d_point], axis=2
+        [-np.einsum("nij,njk->nik", d_point, skew(Rc_p) @ _left_jacobians(camera_rvecs)[cam]), d_point], axis=2
     )
     d_frame = np.concatenate(
-        [-np.einsum("nij,njk->nik", d_rig, _skew(Rf_X) @ _left_jacobians(frame_poses[:, :3])[frame]), d_rig], axis=2
+        [-np.einsum("nij,njk->nik", d_rig, skew(Rf_X) @ _left_jacobians(frame_poses[:, :3])[frame]), d_rig], axis=2
     )
     # CSR built directly (COO's conversion was 12 of 60 s of a 228-pose solve): every observation's two rows have the
     # same columns, in the layout's order (intrinsics, camera pose, frame pose, turntable), so sorted already.

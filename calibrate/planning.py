@@ -66,15 +66,26 @@ class SigmaTargets:
     position_mm: float = 0.5 / 3  # per axis, of t_cam_rig
 
     def to_json(self) -> dict[str, float]:
-        return {
-            "focal_pct": 100 * self.focal_rel,
-            "principal_point_px": self.principal_point_px,
-            "rotation_deg": self.rotation_deg,
-            "position_mm": self.position_mm,
-        }
+        return _figures_json(self)
 
 
-KINDS = ("focal", "principal_point", "rotation", "position")
+# each kind judged, and the field SigmaTargets and CameraSigmas keep it in
+KINDS = {
+    "focal": "focal_rel",
+    "principal_point": "principal_point_px",
+    "rotation": "rotation_deg",
+    "position": "position_mm",
+}
+
+
+def _figures_json(figures: SigmaTargets | CameraSigmas) -> dict[str, float]:
+    """The four figures as the documents write them (focal in percent)."""
+    return {
+        "focal_pct": 100 * figures.focal_rel,
+        "principal_point_px": figures.principal_point_px,
+        "rotation_deg": figures.rotation_deg,
+        "position_mm": figures.position_mm,
+    }
 
 
 @dataclass(frozen=True)
@@ -102,21 +113,10 @@ class CameraSigmas:
     projection_px: float = float("nan")  # the worst over the image of the intrinsic projection uncertainty
 
     def ratios(self, targets: SigmaTargets) -> dict[str, float]:
-        return {
-            "focal": self.focal_rel / targets.focal_rel,
-            "principal_point": self.principal_point_px / targets.principal_point_px,
-            "rotation": self.rotation_deg / targets.rotation_deg,
-            "position": self.position_mm / targets.position_mm,
-        }
+        return {kind: getattr(self, name) / getattr(targets, name) for kind, name in KINDS.items()}
 
     def to_json(self) -> dict[str, float]:
-        return {
-            "focal_pct": 100 * self.focal_rel,
-            "principal_point_px": self.principal_point_px,
-            "rotation_deg": self.rotation_deg,
-            "position_mm": self.position_mm,
-            "projection_px": self.projection_px,
-        }
+        return {**_figures_json(self), "projection_px": self.projection_px}
 
 
 @dataclass
@@ -670,6 +670,7 @@ class LivePlan:
         self.rng = np.random.default_rng(seed)
         self.suggested: list[Candidate] = []
         self.worst = float("inf")
+        self._sigmas: list[CameraSigmas] | None = None
 
     def add_frameset(self, detections: Mapping[str, Any]) -> bool:
         """Add a frameset's detections (view -> BoardDetection with ids, corners); False when no camera saw enough
@@ -690,7 +691,8 @@ class LivePlan:
             return False
         T_rig_board = camera.T_cam_rig.inverse() @ Transform.from_rvec(rvec.ravel(), tvec.ravel())
         model.add(model.frame_information(T_rig_board, {index[v]: np.asarray(d.ids) for v, d in seen.items()}))
-        self.worst = worst_ratio(model.sigmas(), self.targets)[0]
+        self._sigmas = model.sigmas()  # kept: the manifest and the summary read them after every frameset
+        self.worst = worst_ratio(self._sigmas, self.targets)[0]
         return True
 
     @property
@@ -708,7 +710,7 @@ class LivePlan:
         return found[0]
 
     def to_json(self) -> dict[str, Any]:
-        sigmas = self.model.sigmas()
+        sigmas = self._sigmas if self._sigmas is not None else self.model.sigmas()
         return {
             "targets": self.targets.to_json(),
             "corner_noise_px": self.model.sigma_px,

@@ -228,18 +228,21 @@ def test_an_operator_who_follows_the_planner_meets_the_sigma_targets_sooner(rig_
         else:
             holder.set(0).wait(5)
 
+    def guided(data: Path, operator, lines: int, console: Console, **options) -> dict:
+        return run_guided_calibration_capture(
+            data,
+            rig_file,
+            None,
+            targets=CoverageTargets(views=3, corners_per_cell=1, tilted_views=1, tilt_deg=15.0),
+            commands=io.StringIO("\n" * lines + "q\n"),
+            operator=operator,
+            console=console,
+            sigma_targets=targets,
+            **options,
+        )
+
     screen = io.StringIO()
-    result = run_guided_calibration_capture(
-        tmp_path / "data",
-        rig_file,
-        None,
-        targets=CoverageTargets(views=3, corners_per_cell=1, tilted_views=1, tilt_deg=15.0),
-        commands=io.StringIO("\n" * 40 + "q\n"),
-        operator=operator,
-        console=Console(file=screen, width=160),
-        sigma_targets=targets,
-        on_suggestion=suggestions.append,
-    )
+    result = guided(tmp_path / "data", operator, 40, Console(file=screen, width=160), on_suggestion=suggestions.append)
     assert result["ended"] == "targets met" and result["sigma_targets_met"] and result["worst_sigma_ratio"] <= 1.0
     followed = result["framesets"]
     assert (
@@ -253,14 +256,5 @@ def test_an_operator_who_follows_the_planner_meets_the_sigma_targets_sooner(rig_
     def fixed_operator(devices, attempt: int) -> None:
         devices.extras["board"].set(1 + attempt % 63).wait(5)
 
-    fixed = run_guided_calibration_capture(
-        tmp_path / "fixed",
-        rig_file,
-        None,
-        targets=CoverageTargets(views=3, corners_per_cell=1, tilted_views=1, tilt_deg=15.0),
-        commands=io.StringIO("\n" * 60 + "q\n"),
-        operator=fixed_operator,
-        console=Console(file=io.StringIO()),
-        sigma_targets=targets,
-    )
+    fixed = guided(tmp_path / "fixed", fixed_operator, 60, Console(file=io.StringIO()))
     assert fixed["ended"] == "targets met" and followed < fixed["framesets"], (followed, fixed["framesets"])

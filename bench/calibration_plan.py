@@ -45,30 +45,23 @@ def predicted(model) -> dict:
     }
 
 
-def progression(cameras, views, board, poses_rig, noise, checkpoints):
-    """Predicted worst sigmas after each checkpoint count of poses_rig (in order)."""
+def trajectory(cameras, views, board, poses_rig, noise, checkpoints) -> dict[int, dict]:
+    """Predicted worst sigmas after every second pose of poses_rig (in order), the last and the checkpoints: one
+    pass of the information model."""
     from calibrate.planning import InformationModel
 
     model = InformationModel(cameras, views, 0, board, sigma_px=noise)
-    out, added = {}, 0
+    out = {}
     for k, T in enumerate(poses_rig, start=1):
         model.add(model.frame_information(T))
-        added = k
-        if k in checkpoints:
+        if k % 2 == 0 or k == len(poses_rig) or k in checkpoints:
             out[k] = predicted(model)
-    return out, model, added
+    return out
 
 
-def first_reaching(cameras, views, board, poses_rig, noise, pp_sigma):
-    """How many of poses_rig (in order) bring the worst principal point sigma to pp_sigma or below."""
-    from calibrate.planning import InformationModel
-
-    model = InformationModel(cameras, views, 0, board, sigma_px=noise)
-    for k, T in enumerate(poses_rig, start=1):
-        model.add(model.frame_information(T))
-        if (k % 2 == 0 or k == len(poses_rig)) and max(s.principal_point_px for s in model.sigmas()) <= pp_sigma:
-            return k
-    return None
+def first_reaching(path: dict[int, dict], pp_sigma: float) -> int | None:
+    """The fewest poses of a trajectory whose worst principal point sigma is pp_sigma or below."""
+    return next((k for k in sorted(path) if path[k]["principal_point_px"] <= pp_sigma), None)
 
 
 def solve(array, board, poses_rig, sweep_deg, T_table_board, noise, seed):
@@ -195,8 +188,11 @@ def main() -> None:
     present = [T0 @ T @ T_table_board for T in calibration_poses(config.sim.seed, 64)]
 
     checkpoints = {10, 20, 40, 64, 100, 150, 200, 250, 300, len(planned)}
-    planned_sigmas, _, _ = progression(nominal, views, board, planned, args.noise, checkpoints)
-    present_sigmas, _, _ = progression(nominal, views, board, present, args.noise, {10, 20, 40, 64})
+    planned_path = trajectory(nominal, views, board, planned, args.noise, checkpoints)
+    planned_sigmas = {k: v for k, v in planned_path.items() if k in checkpoints}
+    present_sigmas = {
+        k: v for k, v in trajectory(nominal, views, board, present, args.noise, set()).items() if k in (10, 20, 40, 64)
+    }
     pp40, pp64 = present_sigmas[40]["principal_point_px"], present_sigmas[64]["principal_point_px"]
     # the present design's sigmas fall as 1/sqrt(n): its count for the principal point target, extrapolated
     target_pp_sigma = 0.3 / 3
@@ -220,8 +216,8 @@ def main() -> None:
             "present": {str(k): v for k, v in sorted(present_sigmas.items())},
         },
         "planned_poses_to_match_present": {
-            "40": first_reaching(nominal, views, board, planned, args.noise, pp40),
-            "64": first_reaching(nominal, views, board, planned, args.noise, pp64),
+            "40": first_reaching(planned_path, pp40),
+            "64": first_reaching(planned_path, pp64),
         },
         "present_poses_for_targets_extrapolated": present_needed,
         "present_sigma_exponent": round(float(exponent), 3),

@@ -178,6 +178,90 @@ class BackendRig:
             info["sim"] = {"seed": config.sim.seed, "scene": scene_name}
         return OpenedRig(devices, info)
 
+    def open_guided(self, request: Any, control: Any) -> Any:
+        """The devices and the guided loop (calibrate.guided.guided_plan) of a guided job request, around the
+        daemon's GuidedControl `control` (its commands, display and live state): the default ChArUco board, the
+        request's coverage and sigma targets, the uncertainty planner on the rig's nominal cameras. Sim backend:
+        the board scene, and a simulated operator who holds the board where the planner last suggested (as placed
+        before the first frameset)."""
+        from calibrate.coverage import CoverageTargets
+        from calibrate.guided import DEFAULT_FOV_DEG, GuidedSettings, guided_plan
+        from calibrate.planning import LivePlan, SigmaTargets, front_of
+        from capture.daemon.worker import OpenedRig
+        from rig.boards import CALIBRATION_BOARD, BoardSpec
+
+        config = self.config
+        sim = config.rig.backend == "sim"
+        if request.seed is not None:
+            if not sim:
+                raise ConfigError(f"seed applies to the sim backend only ({config.source}: {config.rig.backend})")
+            config = config.with_updates(sim={"seed": request.seed})
+        spec = BoardSpec(**CALIBRATION_BOARD)
+        fov_deg = request.fov_deg or (config.sim.horizontal_fov_deg if sim else DEFAULT_FOV_DEG)
+        coverage = request.coverage.model_dump(exclude_none=True) if request.coverage else {}
+        sigma = request.sigma.model_dump(exclude_none=True) if request.sigma else {}
+        if "focal_pct" in sigma:
+            sigma["focal_rel"] = sigma.pop("focal_pct") / 100.0
+        settings = GuidedSettings(
+            fov_deg=fov_deg,
+            targets=CoverageTargets(**coverage),
+            max_framesets=request.max_framesets,
+            controls="Take takes a frameset, Stop finishes (the capture complete), Cancel abandons it",
+        )
+        views, cameras = nominal_cameras(config, fov_deg)
+        planner = LivePlan(
+            cameras, views, spec.chessboard_corners(), SigmaTargets(**sigma), seed=config.sim.seed, front=front_of(spec)
+        )
+        scene = None
+        suggestions: list[Any] = []
+        operator = None
+        if sim:
+            from sim.board import make_board_scene
+
+            scene = make_board_scene(spec)
+            operator = _sim_operator_following(config, spec, suggestions)
+        devices = open_devices(config, scene)
+        try:
+            guided = guided_plan(
+                devices,
+                spec,
+                control,
+                settings,
+                control,
+                operator,
+                planner,
+                on_suggestion=suggestions.append,
+                on_state=control.update,
+            )
+        except BaseException:
+            devices.close()
+            raise
+        info: dict[str, Any] = {"board": spec.to_json()}
+        if devices.ground_truth is not None:
+            info["scene"] = devices.ground_truth.scene_info()
+        if sim:
+            info["sim"] = {"seed": config.sim.seed, "scene": "board", "operator": "follows the planner"}
+        return OpenedRig(devices, info, plan=guided.plan, on_event=guided.on_event, summary=guided.summary)
+
+
+def _sim_operator_following(config: RigConfig, spec: Any, suggestions: list[Any]) -> Any:
+    """The sim's operator of a guided job: before each frameset, the board holder holds the board where the
+    planner last suggested (the suggestion's T_rig_board on the table at 0 deg), or as placed before the first."""
+    from sim.board import T_table_board_default
+
+    T_rig_table0 = nominal_array(config).T_rig_table(0.0)
+    T_board_table = T_table_board_default(spec).inverse()
+
+    def operator(devices: RigDevices, attempt: int) -> None:
+        holder = devices.extras["board"]
+        if not suggestions:
+            holder.set(0).wait(5)
+            return
+        holder.poses.append(T_rig_table0.inverse() @ suggestions[-1].T_rig_board @ T_board_table)
+        holder.set(len(holder.poses) - 1).wait(5)
+
+    return operator
+
 
 def processors(config: RigConfig, scheduler: str | None = None, workers: int | None = None) -> dict[str, Any]:
     """The daemon's processing jobs by kind, each `fn(task, progress, cancelled) -> dict` (capture.daemon.worker's

@@ -373,6 +373,27 @@ def create_app(daemon: Daemon, token: str, allowed_hosts: Iterable[str] = ()) ->
     def cancel(job_id: JobId) -> JSONResponse:
         return JSONResponse(daemon.cancel(job_id).to_json())
 
+    guided_errors = {404: {"description": "no such job"}, 409: {"description": "not a running guided job"}}
+
+    @app.post(
+        "/api/jobs/{job_id}/take",
+        status_code=202,
+        dependencies=[Authorized],
+        responses=guided_errors,
+        summary="A guided calibration job: take the next frameset (the terminal's Enter)",
+    )
+    def take(job_id: JobId) -> JSONResponse:
+        return JSONResponse(daemon.guided_take(job_id), 202)
+
+    @app.post(
+        "/api/jobs/{job_id}/stop",
+        dependencies=[Authorized],
+        responses=guided_errors,
+        summary="A guided calibration job: finish after the frameset in progress, the capture complete (q)",
+    )
+    def stop(job_id: JobId) -> JSONResponse:
+        return JSONResponse(daemon.guided_stop(job_id).to_json())
+
     @app.get("/api/events", summary="Server-Sent Events: status, job, progress, thumbnail", dependencies=[Authorized])
     async def events(
         job: Annotated[int | None, Query(ge=1, le=MAX_ID, description="Only this job's events.")] = None,

@@ -156,6 +156,14 @@ class DaemonClient:
     def cancel(self, job_id: int) -> dict[str, Any]:
         return self.request("POST", f"/api/jobs/{int(job_id)}/cancel")
 
+    def take(self, job_id: int) -> dict[str, Any]:
+        """A guided calibration job's next frameset: {job, takes_pending}."""
+        return self.request("POST", f"/api/jobs/{int(job_id)}/take")
+
+    def stop(self, job_id: int) -> dict[str, Any]:
+        """Finish a guided calibration job (its capture complete); the job, ended unless it took over 10 s."""
+        return self.request("POST", f"/api/jobs/{int(job_id)}/stop")
+
     def events(
         self, job: int | None = None, since: int | None = None, idle_timeout_s: float = 60.0
     ) -> Iterator[StreamEvent]:

@@ -6,6 +6,8 @@ the filesystem.
     {"kind": "sweep", "subject": 12, "start_deg": 0, "stop_deg": 360, "step_deg": 10}
     {"kind": "calibration", "poses": 40, "sweep": {"start_deg": -45, "stop_deg": 60, "step_deg": 15}}
     {"kind": "background"}                                                the empty rig (background plates)
+    {"kind": "guided", "coverage": {"views": 6}, "sigma": {"focal_pct": 0.6}}   the operator guide: framesets on
+        POST /api/jobs/{id}/take until the coverage and sigma targets are met or POST /api/jobs/{id}/stop
 
 Processing jobs (run by the processors the composition root injects; they name inputs by id, never by path):
 
@@ -146,6 +148,54 @@ class CalibrationRequest(_Request):
         return value
 
 
+Positive = Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0.0)]
+
+
+class CoverageTargetsSpec(_Request):
+    """When a camera has seen enough of the board (calibrate.coverage.CoverageTargets; a field left out keeps the
+    guided capture's default, docs/calibration.md)."""
+
+    views: int | None = Field(None, strict=True, ge=1, le=values.MAX_BOARD_POSES, description="Views per camera.")
+    corners_per_cell: int | None = Field(None, strict=True, ge=1, le=10_000, description="In each of 4 x 3 cells.")
+    tilted_views: int | None = Field(None, strict=True, ge=0, le=values.MAX_BOARD_POSES)
+    tilt_deg: float | None = Field(None, strict=True, allow_inf_nan=False, gt=0.0, lt=90.0)
+    both_tilt_directions: bool | None = Field(None, strict=True)
+
+
+class SigmaTargetsSpec(_Request):
+    """The per-camera standard deviations the uncertainty planner aims for (calibrate.planning.SigmaTargets, in
+    the units its JSON writes: focal in percent); a field left out keeps the default."""
+
+    focal_pct: Annotated[Positive, Field(le=100.0)] | None = None
+    principal_point_px: Annotated[Positive, Field(le=1000.0)] | None = None
+    rotation_deg: Annotated[Positive, Field(le=90.0)] | None = None
+    position_mm: Annotated[Positive, Field(le=10_000.0)] | None = None
+
+
+class GuidedRequest(_Request):
+    """A guided calibration capture (`rig calibrate capture --guided`): the operator holds the board in front of
+    the cameras; each take (POST /api/jobs/{id}/take, the terminal's Enter) takes a frameset, the board is
+    detected and the planner suggests the next pose; the job ends when the coverage and sigma targets are met, at
+    `max_framesets`, or at a stop (POST /api/jobs/{id}/stop, the terminal's q). Sim backend: the simulated
+    operator puts the board where the planner suggests before each take."""
+
+    kind: Literal["guided"]
+    coverage: CoverageTargetsSpec | None = None
+    sigma: SigmaTargetsSpec | None = None
+    max_framesets: int = Field(
+        values.MAX_BOARD_POSES, strict=True, ge=1, le=values.MAX_BOARD_POSES, description="The most kept."
+    )
+    fov_deg: float | None = Field(
+        None,
+        strict=True,
+        allow_inf_nan=False,
+        gt=1.0,
+        lt=179.0,
+        description="The lenses' nominal horizontal field of view for the live tilt (default: the sim's, or 60).",
+    )
+    seed: Seed = None
+
+
 class BackgroundRequest(_Request):
     """Background plates of the empty rig (no subject), optionally at each angle of a sweep."""
 
@@ -255,6 +305,7 @@ JobRequest = Annotated[
     | SweepRequest
     | CalibrationRequest
     | BackgroundRequest
+    | GuidedRequest
     | SolveRequest
     | ModelRequest
     | MatchRequest
@@ -262,7 +313,7 @@ JobRequest = Annotated[
     | LumigraphRequest,
     Field(discriminator="kind"),
 ]
-CAPTURE_KINDS = ("capture", "sweep", "calibration", "background")  # need the rig (and its lock)
+CAPTURE_KINDS = ("capture", "sweep", "calibration", "background", "guided")  # need the rig (and its lock)
 PROCESSING_KINDS = ("solve", "model", "match", "morph", "lumigraph")  # need only the data root
 KINDS = CAPTURE_KINDS + PROCESSING_KINDS
 _ADAPTER: TypeAdapter[Any] = TypeAdapter(JobRequest)
@@ -294,6 +345,8 @@ def plan_for(request: Any) -> CapturePlan:
         return board_pose_plan(request.poses, request.sweep.angles() if request.sweep else None)
     if isinstance(request, BackgroundRequest):
         return background_plan(request.sweep.angles() if request.sweep else None)
+    if isinstance(request, GuidedRequest):
+        raise TypeError("a guided job's plan is the operator's loop (the provider's open_guided), not a fixed plan")
     raise TypeError(f"not a job request: {request!r}")
 
 
@@ -309,6 +362,8 @@ def describe(request: Any) -> str:
         return f"sweep {request.start_deg:g}:{request.stop_deg:g}:{request.step_deg:g} of subject {request.subject}"
     if isinstance(request, CalibrationRequest):
         return f"calibration capture, {request.poses} board poses" + (" and a table sweep" if request.sweep else "")
+    if isinstance(request, GuidedRequest):
+        return "guided calibration capture (the operator holds the board; framesets on take)"
     if isinstance(request, SolveRequest):
         return f"calibration solve of {len(request.captures)} capture(s)"
     if isinstance(request, ModelRequest):

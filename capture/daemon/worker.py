@@ -20,6 +20,11 @@ files); captures queued after it run beside it. Each processor is called as `fn(
 `progress(phase, done, total)` to report (it raises CaptureAborted once the job is cancelled or the daemon stops, so
 a library that reports progress is stopped at its next report), `cancelled()` to poll; it returns the JSON result.
 Pause and e-stop hold the start of processing jobs as of captures; a running processing job is not paused.
+
+Guided calibration jobs (kind `guided`) are capture jobs whose framesets the operator calls for while the job runs:
+the provider's `open_guided(request, control)` builds the loop (calibrate.guided, through the composition root)
+around a `GuidedControl` (capture.daemon.guided), which `take()` and `stop()` feed (POST /api/jobs/{id}/take,
+/stop); the loop's state (suggestion, coverage and sigma progress, framesets) is the job's `progress.guided`.
 """
 
 from __future__ import annotations
@@ -35,7 +40,8 @@ from typing import Any, Protocol
 
 import rig
 from capture.daemon.events import EventHub
-from capture.daemon.jobs import Job, JobQueue
+from capture.daemon.guided import GuidedControl
+from capture.daemon.jobs import FINAL_STATES, Job, JobQueue
 from capture.daemon.lock import RigLock, daemon_dir, write_json_atomic
 from capture.daemon.specs import (
     CAPTURE_KINDS,
@@ -50,8 +56,9 @@ from capture.daemon.specs import (
     subject_of,
 )
 from capture.daemon.thumbnails import Thumbnail, ThumbnailSheet
+from capture.plans import OperatorPlan
 from capture.recovery import recover_capture
-from capture.runner import CaptureEvent, Runner
+from capture.runner import CaptureEvent, CaptureResult, Runner
 from capture.store import CaptureStore, now_iso, read_manifest
 from rig.errors import CaptureAborted, JobCancelled, JobConflict, RigError, StorageError
 from rig.protocols import RigDevices
@@ -61,14 +68,21 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class OpenedRig:
-    """The devices for one job and what its manifest should record about them (scene, sim seed, board, ...)."""
+    """The devices for one job and what its manifest should record about them (scene, sim seed, board, ...).
+    A guided job's also carry its `plan` (the operator's loop, run instead of the request's plan), the plan's own
+    `on_event` (its messages) and `summary(result)`, what its job's result adds to the capture's summary."""
 
     devices: RigDevices
     info: dict[str, Any] = field(default_factory=dict)
+    plan: OperatorPlan | None = None
+    on_event: Callable[[CaptureEvent], None] | None = None
+    summary: Callable[[CaptureResult], dict[str, Any]] | None = None
 
 
 class RigProvider(Protocol):
-    """What the composition root gives the daemon: the rig's description and a way to open its devices."""
+    """What the composition root gives the daemon: the rig's description and a way to open its devices. A provider
+    that also has `open_guided(request, control) -> OpenedRig` (the devices and the guided loop around the
+    GuidedControl `control`) runs guided calibration jobs; without it they are refused."""
 
     rig_info: dict[str, Any]  # name, backend, rows, cols, config, move_timeout_s, sync (the runner's rig_info)
 
@@ -111,6 +125,14 @@ class _Running:
     end_state: str | None = None  # set by cancel / e-stop / shutdown before the runner is aborted
     end_reason: str = ""
     last_saved: float = 0.0
+    guided: GuidedControl | None = None  # a guided job's commands and live state
+
+    def abort(self, reason: str) -> None:
+        """Abort the capture (its runner) and end a guided job's wait for the operator's next command."""
+        if self.runner is not None:
+            self.runner.abort(reason)
+        if self.guided is not None:
+            self.guided.abandon(reason)
 
 
 class Daemon:
@@ -239,8 +261,8 @@ class Daemon:
                 if active is not None and active.end_state is None:
                     active.end_state, active.end_reason = "interrupted", reason
             self._state.notify_all()
-        if running is not None and running.runner is not None:
-            running.runner.abort(reason)
+        if running is not None:
+            running.abort(reason)
         # The event streams end once the job's last event is out (the server waits for open streams to close).
         threading.Thread(target=self._close_streams, name="daemon-close-streams", daemon=True).start()
 
@@ -268,6 +290,11 @@ class Daemon:
             raise JobConflict(
                 f"this daemon runs no {request.kind!r} jobs (processing jobs it runs: {offered}); `rig daemon` wires "
                 "them all, an embedded daemon only those it was given"
+            )
+        if request.kind == "guided" and not hasattr(self.provider, "open_guided"):
+            raise JobConflict(
+                "this daemon's rig provider runs no guided calibration jobs (it has no open_guided); `rig daemon` "
+                "wires them (rigctl.backends.BackendRig)"
             )
         job = self._queue.submit(request.kind, request.model_dump(mode="json"))
         self.hub.publish("job", {"job_id": job.id, "job": job.to_json()})
@@ -298,10 +325,8 @@ class Daemon:
             if running is not None and running.end_state is None:
                 running.end_state = "cancelled"
                 running.end_reason = f"cancelled by the operator (POST /api/jobs/{job_id}/cancel)"
-            runner = running.runner if running is not None else None
         if running is not None:
-            if runner is not None:
-                runner.abort(running.end_reason)
+            running.abort(running.end_reason)
             self._wait_for_end(job_id, 10.0)
             return self.job(job_id)
         if self._queue.cancel_queued(job_id):
@@ -345,14 +370,13 @@ class Daemon:
             if running is not None and running.end_state is None:
                 running.end_state, running.end_reason = "cancelled", f"stopped by the e-stop ({reason})"
             devices = running.devices if running else None
-            runner = running.runner if running else None
         if devices is not None and devices.turntable is not None:
             try:
                 devices.turntable.stop(emergency=True)
             except Exception:
                 log.exception("the turntable's emergency stop failed")
-        if runner is not None:
-            runner.abort(running.end_reason)
+        if running is not None:
+            running.abort(running.end_reason)
         if running is not None and not self._wait_for_end(running.job.id, 3.0) and devices is not None:
             for camera in devices.cameras.values():  # the runner did not get there in time: unstage here
                 try:
@@ -455,13 +479,29 @@ class Daemon:
         opened: OpenedRig | None = None
         try:
             request = parse_request(job.request)
-            plan = plan_for(request)
             log.info("job %d: %s", job.id, describe(request))
-            opened = self.provider.open(request)
+            if request.kind == "guided":
+                control = GuidedControl(lambda state: self._on_guided(running, state))
+                with self._state:
+                    running.guided = control
+                opened = self.provider.open_guided(request, control)  # type: ignore[attr-defined]
+                if opened.plan is None:
+                    raise TypeError("the provider's open_guided gave no plan")
+                plan: Any = opened.plan
+            else:
+                plan = plan_for(request)
+                opened = self.provider.open(request)
+            plan_events = opened.on_event
+
+            def on_event(event: CaptureEvent) -> None:
+                if plan_events is not None:
+                    plan_events(event)
+                self._on_event(running, event)
+
             runner = Runner(
                 opened.devices,
                 self.store,
-                on_event=lambda event: self._on_event(running, event),
+                on_event=on_event,
                 rig_info=self.provider.rig_info,
                 on_frame=self._on_frame,
             )
@@ -474,7 +514,11 @@ class Daemon:
                 raise CaptureAborted("before the capture started")
             result = runner.run(plan, subject_of(request), opened.info)
             summary = {**result.summary(), "backend": opened.devices.backend}
-            job.progress = {**job.progress, "frames_done": result.frames, "fraction": 1.0}
+            if opened.summary is not None:
+                summary = {**summary, **opened.summary(result)}
+            job.progress = {**job.progress, "frames_done": summary.get("frames", result.frames), "fraction": 1.0}
+            if running.guided is not None:
+                job.progress["guided"] = running.guided.state()
             self._queue.finish(
                 job.id,
                 "succeeded",
@@ -615,6 +659,9 @@ class Daemon:
             "event": event.kind,
             "message": event.message if event.kind != "frame" else job.progress.get("message", ""),
         }
+        if running.guided is not None:  # its length is the operator's: the fraction is the targets' progress
+            guided = job.progress.get("guided") or running.guided.state()
+            progress.update(fraction=float(guided.get("fraction") or 0.0), guided=guided)
         job.progress = progress
         now = time.monotonic()
         if event.kind == "start":
@@ -626,6 +673,54 @@ class Daemon:
             self._queue.update(job.id, progress=progress)
             running.last_saved = now
         self.hub.publish("progress", {"job_id": job.id, "capture_id": event.capture_id, **progress, **event.data})
+
+    def _on_guided(self, running: _Running, state: dict[str, Any]) -> None:
+        """A guided job's live state changed (a take asked for, a frameset judged, a suggestion, a message): kept in
+        its progress (`guided`; `fraction` the targets' progress) and published as a `progress` event `guided`."""
+        job = running.job
+        progress = {
+            **job.progress,
+            "event": "guided",
+            "fraction": float(state.get("fraction") or 0.0),
+            "message": state["messages"][-1] if state.get("messages") else job.progress.get("message", ""),
+            "guided": state,
+        }
+        job.progress = progress
+        self._queue.update(job.id, progress=progress)
+        running.last_saved = time.monotonic()
+        self.hub.publish("progress", {"job_id": job.id, "capture_id": job.capture_id, **progress})
+
+    # --- a guided job's commands -----------------------------------------------------------------------------------
+    def guided_take(self, job_id: int) -> dict[str, Any]:
+        """Take the next frameset of the running guided job (the terminal's Enter): {job, takes_pending}."""
+        pending = self._guided_control(job_id, "take").take()
+        return {"job": self.job(job_id).to_json(), "takes_pending": pending}
+
+    def guided_stop(self, job_id: int, timeout_s: float = 10.0) -> Job:
+        """Finish the running guided job after its frameset in progress (the terminal's q); the capture is kept
+        complete with what it has. Waits up to `timeout_s` for the job to end and returns it."""
+        self._guided_control(job_id, "stop").stop(f"POST /api/jobs/{job_id}/stop")
+        self._wait_for_end(job_id, timeout_s)
+        return self.job(job_id)
+
+    def _guided_control(self, job_id: int, action: str) -> GuidedControl:
+        """The GuidedControl of running guided job `job_id`; JobNotFound, or JobConflict saying why there is none."""
+        job = self._queue.get(job_id)
+        if job.kind != "guided":
+            hint = f"; to end it use POST /api/jobs/{job_id}/cancel" if action == "stop" else ""
+            raise JobConflict(
+                f"job {job_id} is a {job.kind!r} job: {action} applies to guided calibration jobs "
+                f'({{"kind": "guided"}}) only{hint}'
+            )
+        running = self._active(job_id)
+        if running is not None and running.guided is not None and running.end_state is None:
+            return running.guided
+        if job.state == "queued":
+            hint = "" if action == "take" else f"; to drop it use POST /api/jobs/{job_id}/cancel"
+            raise JobConflict(f"job {job_id} is queued: it takes framesets once it runs{hint}")
+        if job.state in FINAL_STATES or (running is not None and running.end_state is not None):
+            raise JobConflict(f"job {job_id} has ended ({job.state}): it takes no {action}")
+        raise JobConflict(f"job {job_id} is starting (its devices are opening): {action} again in a moment")
 
     def _on_frame(self, index: int, frame: Any) -> None:
         self.thumbnails.offer(index, frame)

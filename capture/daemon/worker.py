@@ -126,6 +126,7 @@ class _Running:
     end_reason: str = ""
     last_saved: float = 0.0
     guided: GuidedControl | None = None  # a guided job's commands and live state
+    progress_lock: threading.Lock = field(default_factory=threading.Lock)
 
     def abort(self, reason: str) -> None:
         """Abort the capture (its runner) and end a guided job's wait for the operator's next command."""
@@ -481,7 +482,7 @@ class Daemon:
             request = parse_request(job.request)
             log.info("job %d: %s", job.id, describe(request))
             if request.kind == "guided":
-                control = GuidedControl(lambda state: self._on_guided(running, state))
+                control = GuidedControl(lambda state: self._on_guided(running))
                 with self._state:
                     running.guided = control
                 opened = self.provider.open_guided(request, control)  # type: ignore[attr-defined]
@@ -659,36 +660,42 @@ class Daemon:
             "event": event.kind,
             "message": event.message if event.kind != "frame" else job.progress.get("message", ""),
         }
-        if running.guided is not None:  # its length is the operator's: the fraction is the targets' progress
-            guided = job.progress.get("guided") or running.guided.state()
-            progress.update(fraction=float(guided.get("fraction") or 0.0), guided=guided)
-        job.progress = progress
-        now = time.monotonic()
-        if event.kind == "start":
-            job.capture_id = event.capture_id
-            job.capture_dir = event.data.get("capture_dir")
-            self._queue.update(job.id, capture_id=job.capture_id, capture_dir=job.capture_dir, progress=progress)
-            running.last_saved = now
-        elif event.kind != "frame" or now - running.last_saved >= self.progress_interval_s:
-            self._queue.update(job.id, progress=progress)
-            running.last_saved = now
-        self.hub.publish("progress", {"job_id": job.id, "capture_id": event.capture_id, **progress, **event.data})
+        with running.progress_lock:  # the writer threads' frame events and a guided job's state, in turn
+            if running.guided is not None:  # its length is the operator's: the fraction is the targets' progress
+                guided = running.guided.state()
+                progress.update(fraction=float(guided.get("fraction") or 0.0), guided=guided)
+            job.progress = progress
+            now = time.monotonic()
+            if event.kind == "start":
+                job.capture_id = event.capture_id
+                job.capture_dir = event.data.get("capture_dir")
+                self._queue.update(job.id, capture_id=job.capture_id, capture_dir=job.capture_dir, progress=progress)
+                running.last_saved = now
+            elif event.kind != "frame" or now - running.last_saved >= self.progress_interval_s:
+                self._queue.update(job.id, progress=progress)
+                running.last_saved = now
+            self.hub.publish("progress", {"job_id": job.id, "capture_id": event.capture_id, **progress, **event.data})
 
-    def _on_guided(self, running: _Running, state: dict[str, Any]) -> None:
+    def _on_guided(self, running: _Running) -> None:
         """A guided job's live state changed (a take asked for, a frameset judged, a suggestion, a message): kept in
-        its progress (`guided`; `fraction` the targets' progress) and published as a `progress` event `guided`."""
+        its progress (`guided`; `fraction` the targets' progress) and published as a `progress` event `guided`. The
+        state is read under the progress lock, so whichever thread writes last writes the latest."""
         job = running.job
-        progress = {
-            **job.progress,
-            "event": "guided",
-            "fraction": float(state.get("fraction") or 0.0),
-            "message": state["messages"][-1] if state.get("messages") else job.progress.get("message", ""),
-            "guided": state,
-        }
-        job.progress = progress
-        self._queue.update(job.id, progress=progress)
-        running.last_saved = time.monotonic()
-        self.hub.publish("progress", {"job_id": job.id, "capture_id": job.capture_id, **progress})
+        if running.guided is None:
+            return
+        with running.progress_lock:
+            state = running.guided.state()
+            progress = {
+                **job.progress,
+                "event": "guided",
+                "fraction": float(state.get("fraction") or 0.0),
+                "message": state["messages"][-1] if state.get("messages") else job.progress.get("message", ""),
+                "guided": state,
+            }
+            job.progress = progress
+            self._queue.update(job.id, progress=progress)
+            running.last_saved = time.monotonic()
+            self.hub.publish("progress", {"job_id": job.id, "capture_id": job.capture_id, **progress})
 
     # --- a guided job's commands -----------------------------------------------------------------------------------
     def guided_take(self, job_id: int) -> dict[str, Any]:

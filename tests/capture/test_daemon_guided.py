@@ -198,6 +198,19 @@ def test_take_and_stop_are_refused_clearly_where_no_guided_job_runs(daemon: Daem
     assert wait_job(client, capture, ENDED)["state"] == "succeeded"  # the queue went on
 
 
+def test_the_estop_abandons_a_guided_job_that_waits_for_a_take(daemon: DaemonProcess) -> None:
+    client = daemon.client()
+    job_id = client.submit({"kind": "guided"})["id"]
+    ready(client, job_id, 0)
+    client.request("POST", "/api/estop")
+    try:
+        job = wait_job(client, job_id, ENDED, 10)
+        assert job["state"] == "cancelled" and "stopped by the e-stop" in job["error"]
+        assert manifest_of(job)["complete"] is False
+    finally:
+        client.request("POST", "/api/estop/clear")
+
+
 @pytest.mark.parametrize(
     ("request_body", "words"),
     [

@@ -150,3 +150,41 @@ def test_the_whole_workflow_through_the_page(page, tmp_path: Path) -> None:
             timeout=15_000,
         )
         page.screenshot(path=str(tmp_path / "restarted.png"), full_page=True)
+
+
+def test_a_guided_calibration_from_the_page_shows_the_suggestion_and_takes_and_stops(page, tmp_path: Path) -> None:
+    """Queue a guided calibration on the page; its panel shows the planner's suggestion and the targets' progress;
+    Take takes framesets (the sim's operator holds the board where the planner said) and Stop finishes the capture,
+    complete, its manifest saying the operator ended it."""
+    (tmp_path / "rig.toml").write_text(rig_toml(rows=2, cols=3, width=320, height=240))  # the board needs pixels
+    with DaemonProcess(tmp_path / "data", tmp_path / "rig.toml") as daemon:
+        client = daemon.client()
+        page.goto(f"{daemon.url}/#token={daemon.token}")
+        page.wait_for_selector("#state[data-state='idle']")
+        assert page.locator("#guided").is_hidden()
+        page.select_option("#kind", "guided")
+        assert page.locator("#subject").is_disabled()
+        page.click("#submit")
+        page.wait_for_selector("#guided[data-waiting='true']", timeout=30_000)
+        job_id = int(page.get_attribute("#guided", "data-job"))
+        assert client.job(job_id)["kind"] == "guided"
+        assert page.inner_text("#guided-suggestion").startswith("hold the ChArUco")
+        assert "0 of 6 cameras meet the targets" in page.inner_text("#guided-progress")
+        for framesets in (1, 2):
+            page.click("#guided-take")
+            page.wait_for_selector(f"#guided[data-framesets='{framesets}'][data-waiting='true']", timeout=30_000)
+            shown = page.inner_text("#guided-suggestion")
+            status = client.status()["job"]["progress"]["guided"]
+            assert status["framesets"] == framesets and shown == status["suggestion"]["text"]
+            assert shown.startswith("next: hold the board's centre")
+            assert page.inner_text("#guided-pose").startswith("board centre at (")
+            assert "worst ratio" in page.inner_text("#guided-progress")
+        page.screenshot(path=str(tmp_path / "guided.png"), full_page=True)
+        page.click("#guided-stop")
+        job = wait_job(client, job_id, ("succeeded", "failed", "cancelled"), 30)
+        assert job["state"] == "succeeded" and job["result"]["ended"] == "operator" and job["result"]["framesets"] == 2
+        page.wait_for_selector("#guided", state="hidden", timeout=10_000)
+        page.wait_for_selector(f"#recent tr[data-job='{job_id}']", timeout=10_000)
+        assert "operator" in page.inner_text(f"#recent tr[data-job='{job_id}']")
+        manifest = client.request("GET", f"/api/captures/{job['capture_id']}")["manifest"]
+        assert manifest["complete"] and manifest["guided"]["ended"] == "operator" and len(manifest["framesets"]) == 2

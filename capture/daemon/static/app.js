@@ -86,6 +86,11 @@ function describe(job) {
   if (job.kind === "capture") return `light field, subject ${r.subject}`;
   if (job.kind === "sweep") return `sweep ${r.start_deg}:${r.stop_deg}:${r.step_deg}, subject ${r.subject}`;
   if (job.kind === "calibration") return `calibration, ${r.poses} poses`;
+  if (job.kind === "guided") {
+    const g = (job.progress || {}).guided || {};
+    const ended = job.result && job.result.ended ? `, ${job.result.ended}` : "";
+    return `guided calibration, ${g.framesets || 0} frameset(s)${ended}`;
+  }
   if (job.kind === "solve") return `calibration solve, ${(r.captures || []).length} capture(s)`;
   if (job.kind === "model") return `model build, subjects ${r.subjects} at ${r.size}`;
   if (job.kind === "match") return `match to ${r.model}`;
@@ -186,10 +191,69 @@ function showStatus(status) {
 function showRunning(job) {
   if (!job) {
     $("running").textContent = "none";
+    hideGuided();
     return;
   }
   $("running").textContent = `job ${job.id}: ${describe(job)}`;
   showProgress(job.progress || {});
+  if (job.kind === "guided") showGuided(job.id, (job.progress || {}).guided || {});
+  else hideGuided();
+}
+
+// --- a guided calibration job: the planner's suggestion, the targets' progress, Take / Stop ------------------------
+function hideGuided() {
+  $("guided").hidden = true;
+  delete $("guided").dataset.job;
+}
+
+function guidedPhase(g) {
+  if (g.ended) return `ended: ${g.ended}`;
+  if (g.stopping) return "stopping after the frameset in progress";
+  if (g.waiting) return "waiting for Take";
+  return g.takes_pending ? `taking a frameset (${g.takes_pending} more asked for)` : "taking a frameset";
+}
+
+function showGuided(jobId, g) {
+  const box = $("guided");
+  box.hidden = false;
+  box.dataset.job = String(jobId);
+  box.dataset.waiting = g.waiting ? "true" : "false";
+  box.dataset.framesets = String(g.framesets || 0);
+  $("running").textContent = `job ${jobId}: ${describe({ kind: "guided", progress: { guided: g } })}`;
+  $("guided-state").textContent = `job ${jobId}: ${guidedPhase(g)}`;
+  const suggestion = g.suggestion;
+  $("guided-suggestion").textContent = suggestion ? suggestion.text : (g.targets_met ? "every camera meets the targets" : "");
+  const pose = suggestion && suggestion.pose;
+  $("guided-pose").textContent = pose ? `board centre at (${pose.centre_rig_m.map((v) => v.toFixed(2)).join(", ")}) m ` +
+    `in the rig's frame, tilted ${Number(pose.tilt_deg).toFixed(0)}°, rolled ${Number(pose.roll_deg).toFixed(0)}°` +
+    (pose.aimed_at ? `, for camera ${pose.aimed_at}` : "") : "";
+  const coverage = g.coverage || {};
+  const sigma = g.sigma;
+  $("guided-progress").replaceChildren(...[
+    ["framesets", `${g.framesets || 0} kept of ${g.attempts || 0} taken (at most ${text(g.max_framesets)})`],
+    ["coverage", coverage.cameras ? `${coverage.cameras_met} of ${coverage.cameras} cameras meet the targets` : ""],
+    ["σ", sigma ? (sigma.worst_ratio === null ? "no frameset yet" :
+      `worst ratio ${Number(sigma.worst_ratio).toFixed(2)} (≤ 1 meets the targets)`) : "no planner"],
+    ["last", g.last ? `frameset ${g.last.index}: ${g.last.kept ? `kept, ${g.last.views_seen} camera(s) saw the board` : "not kept"}` : ""],
+  ].flatMap(([k, v]) => [element("dt", k), element("dd", v)]));
+  $("guided-fraction").value = g.fraction || 0;
+  const needs = Object.entries(coverage.needs || {});
+  $("guided-needs").replaceChildren(...needs.map(([view, hints]) => element("li", `${view}: ${hints.join("; ")}`)));
+  $("guided-take").disabled = !!(g.stopping || g.ended);
+  $("guided-stop").disabled = !!(g.stopping || g.ended);
+}
+
+function guidedAction(action) {
+  const jobId = $("guided").dataset.job;
+  if (!jobId) return;
+  post(`/api/jobs/${jobId}/${action}`).then((answer) => {
+    if (action === "take") {
+      showGuided(jobId, ((answer.job || {}).progress || {}).guided || {});
+    } else {
+      showMessage(`guided job ${jobId} ${answer.state}` + (answer.result && answer.result.ended ? `: ${answer.result.ended}` : ""));
+      scheduleRefresh();
+    }
+  }).catch(() => {});
 }
 
 function showProcessing(job) {
@@ -210,7 +274,9 @@ function showProcessingProgress(p) {
 
 function showProgress(p) {
   $("progress").value = p.fraction || 0;
-  $("progress-text").textContent = p.frames_total ? `${p.frames_done} of ${p.frames_total} frames — ${text(p.message)}` : text(p.message);
+  let message = text(p.message);
+  if (p.guided && p.guided.suggestion && p.guided.suggestion.text === message) message = ""; // shown in its panel
+  $("progress-text").textContent = p.frames_total ? `${p.frames_done} of ${p.frames_total} frames — ${message}` : message;
 }
 
 function cell(row, value, className) {
@@ -319,7 +385,11 @@ function scheduleRefresh() {
 // format: "field: value" lines, an empty line ends an event); it reconnects after a second with ?since= the last id.
 const handlers = {
   thumbnail: (data) => queueThumb(data.view, data.version),
-  progress: (data) => (data.phase !== undefined ? showProcessingProgress(data) : showProgress(data)),
+  progress: (data) => {
+    if (data.phase !== undefined) return showProcessingProgress(data);
+    showProgress(data);
+    if (data.guided && String(data.job_id) === $("guided").dataset.job) showGuided(data.job_id, data.guided);
+  },
   job: () => scheduleRefresh(),
   status: () => scheduleRefresh(),
 };
@@ -685,7 +755,7 @@ function control(id, path) {
 
 function kindChanged() {
   const kind = $("kind").value;
-  $("subject").disabled = kind === "background" || kind === "calibration";
+  $("subject").disabled = kind === "background" || kind === "calibration" || kind === "guided";
   $("sweep-fields").hidden = kind !== "sweep";
   $("poses-field").hidden = kind !== "calibration";
 }
@@ -720,6 +790,8 @@ $("token-save").addEventListener("click", () => {
 });
 document.addEventListener("click", viewer);
 $("viewer-close").addEventListener("click", () => { $("viewer").hidden = true; });
+$("guided-take").addEventListener("click", () => guidedAction("take"));
+$("guided-stop").addEventListener("click", () => guidedAction("stop"));
 control("estop", "/api/estop");
 control("estop-clear", "/api/estop/clear");
 control("pause", "/api/pause");

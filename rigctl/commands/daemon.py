@@ -33,9 +33,10 @@ def daemon(
     workers: WorkersOption = None,
     scheduler: SchedulerOption = None,
 ) -> None:
-    """The lab capture daemon: owns the rig, runs queued captures one at a time and processing jobs (calibration
-    solve, model build, match, morph, lumigraph build) beside them, serves the HTTP API and the status page at
-    http://HOST:PORT/ (see docs/daemon.md). The token is created in DATA/daemon/token at the first start.
+    """The lab capture daemon: owns the rig, runs queued captures one at a time (guided calibrations too: the
+    page's Take / Stop) and processing jobs (calibration solve, model build, match, morph, lumigraph build) beside
+    them, serves the HTTP API and the status page at http://HOST:PORT/ (see docs/daemon.md). The token is created
+    in DATA/daemon/token at the first start.
     --workers / --scheduler: where the per-view work of model builds and morphs runs."""
 
     def body() -> None:

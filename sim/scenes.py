@@ -1,5 +1,6 @@
-"""Scenes by name: `person` (synthetic subject N), `sphere`, `torus`, `chair`, `board`, `empty` (nothing on the
-turntable: a background plate), or a mesh file path."""
+"""Scenes by name: `person` (synthetic subject N), `person-b` (subject N of the second family of faces,
+`sim.faces_b`), `sphere`, `torus`, `chair`, `board`, `empty` (nothing on the turntable: a background plate), or a
+mesh file path."""
 
 from __future__ import annotations
 
@@ -8,15 +9,20 @@ from pathlib import Path
 from rig.errors import ConfigError
 from sim.scene import Scene
 
-SCENE_NAMES = ("person", "sphere", "torus", "chair", "board", "empty")
+SCENE_NAMES = ("person", "person-b", "sphere", "torus", "chair", "board", "empty")
+PERSON_SCENES = ("person", "person-b")  # the scenes that need a subject number
 EMPTY_DESCRIPTION = "nothing on the turntable: the backdrop only (a background plate)"
 
 
 def make_scene(name: str = "person", subject: int | None = None) -> Scene:
-    """The scene `name` (a mesh file when it is a path); `person` needs the subject number (N >= 1)."""
-    if name == "person":
+    """The scene `name` (a mesh file when it is a path); `person` and `person-b` need the subject number (N >= 1)."""
+    if name in PERSON_SCENES:
         if subject is None:
-            raise ConfigError("the person scene needs a subject number (--subject N, N >= 1)")
+            raise ConfigError(f"the {name} scene needs a subject number (--subject N, N >= 1)")
+        if name == "person-b":
+            from sim.faces_b import make_face_b
+
+            return make_face_b(subject)
         from sim.heads import make_head
 
         return make_head(subject)

@@ -14,7 +14,20 @@ from typing import Any
 
 import typer
 
-from rigctl.commands import calibrate, capture, captures, daemon, doctor, export, model, morph, probe, render, turntable
+from rigctl.commands import (
+    calibrate,
+    capture,
+    captures,
+    daemon,
+    doctor,
+    export,
+    model,
+    morph,
+    probe,
+    render,
+    sim_photo,
+    turntable,
+)
 
 app = typer.Typer(
     name="rig",
@@ -62,7 +75,7 @@ def root(
         run(False, lambda: configure_logging(verbose, log_file))
 
 
-for module in (capture, probe, captures, calibrate, export, model, render, morph, daemon, turntable, doctor):
+for module in (capture, probe, captures, calibrate, export, model, render, morph, daemon, turntable, doctor, sim_photo):
     module.register(app)
 
 

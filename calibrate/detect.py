@@ -14,12 +14,26 @@ at 640x480, so the floor is the render, not the noise. Options tried on the same
 - `DetectorParameters.cornerRefinementMethod = CORNER_REFINE_SUBPIX` (marker corners): 0.108 px at 640x480 (not
   measured at 1280x960).
 None is a consistent, material gain, so the defaults are kept.
+
+Corners near the image's edge. OpenCV returns a ChArUco corner only when `CharucoParameters.minMarkers` of its two
+adjacent markers were decoded (default 2), and a marker only when it lies wholly in the image, 3 px from the border
+(`DetectorParameters.minDistanceToBorder`). With the default, no corner within about a square of the edge is found:
+on the 48-camera sim's planned calibration capture (19 of its 228 poses, 1,824 images; corners the exact projection
+puts in the image) 0 % of the corners within 10 px of the edge were found, 0.4 % at 10-20 px, 21 % at 20-40 px,
+85 % at 40-80 px, 99.6 % beyond. Those are the corners that separate a camera's principal point from its rotation
+and tangential distortion. With one marker enough (`CHARUCO_MIN_MARKERS = 1`), on 20 of those poses (RMS against
+the exact projection, px): 0-10 px from the edge 0.182 (max 2.5: the refinement window is cut by the border),
+10-20 px 0.132, 20-40 px 0.095, 40-80 px 0.063, beyond 0.058 (the same as with two markers). So corners closer than
+`EDGE_MARGIN_PX` to the border are dropped. Solved end to end on that capture (235 framesets, 11,280 images), the
+worst camera's principal point error fell from 0.54 to 0.32 px, with 334,488 corners instead of 272,811 at the same
+RMS (0.081 px).
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -28,6 +42,10 @@ from rig.boards import AnyBoard, AprilGridSpec, BoardSpec
 from rig.errors import ConfigError
 
 MIN_CORNERS_FOR_A_BOARD = 4  # below this a detection counts as "almost nothing" (too few for a homography)
+CHARUCO_MIN_MARKERS = 1  # adjacent markers a ChArUco corner needs (OpenCV's default is 2; see the module docstring)
+EDGE_MARGIN_PX = 10.0  # ChArUco corners nearer the image's border than this are dropped (see the module docstring)
+MARKER_BORDER_PX = 3.0  # OpenCV's DetectorParameters.minDistanceToBorder: a marker must lie this far inside
+SINGLE_MARKER_EDGE_PX = 30.0  # a corner with one marker decoded is kept this far inside (see the module docstring)
 
 
 @dataclass(frozen=True)
@@ -72,20 +90,82 @@ _DETECTORS: dict[BoardSpec, cv2.aruco.CharucoDetector] = {}
 def _detector(spec: BoardSpec) -> cv2.aruco.CharucoDetector:
     detector = _DETECTORS.get(spec)
     if detector is None:
-        detector = cv2.aruco.CharucoDetector(spec.opencv_board())
+        parameters = cv2.aruco.CharucoParameters()
+        parameters.minMarkers = CHARUCO_MIN_MARKERS
+        detector = cv2.aruco.CharucoDetector(spec.opencv_board(), parameters)
         _DETECTORS[spec] = detector
     return detector
 
 
 def _detect_gray(gray: np.ndarray, spec: BoardSpec) -> tuple[np.ndarray, np.ndarray, int]:
-    corners, ids, _, marker_ids = _detector(spec).detectBoard(gray)
+    corners, ids, marker_corners, marker_ids = _detector(spec).detectBoard(gray)
     marker_count = 0 if marker_ids is None else len(marker_ids)
     if ids is None or len(ids) == 0:
         return np.zeros(0, np.int32), np.zeros((0, 2), np.float64), marker_count
     ids = np.asarray(ids, dtype=np.int32).ravel()
     corners = np.asarray(corners, dtype=np.float64).reshape(-1, 2)
+    keep = _edge_corners_kept(spec, ids, corners, marker_corners, marker_ids, gray.shape)
+    ids, corners = ids[keep], corners[keep]
     order = np.argsort(ids, kind="stable")
     return ids[order], corners[order], marker_count
+
+
+_LAYOUTS: dict[BoardSpec, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
+def _marker_layout(spec: BoardSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(markers (Q, 4, 3), adjacent (N, 2): the spec's `corner_markers`; the dictionary id of each marker (Q,))."""
+    layout = _LAYOUTS.get(spec)
+    if layout is None:
+        markers, adjacent = spec.corner_markers()
+        layout = (markers, adjacent, np.asarray(spec.opencv_board().getIds(), dtype=np.int64).ravel())
+        _LAYOUTS[spec] = layout
+    return layout
+
+
+def _edge_corners_kept(
+    spec: BoardSpec,
+    ids: np.ndarray,
+    corners: np.ndarray,
+    marker_corners: Any,
+    marker_ids: Any,
+    shape: tuple[int, int],
+) -> np.ndarray:
+    """(N,) bool: the corners kept (see the module docstring). A corner both of whose markers were decoded is kept
+    EDGE_MARGIN_PX from the border. A corner with one is kept only where the other marker is cut by the image's edge
+    (its corners, carried through the decoded marker's homography, fall within MARKER_BORDER_PX of the border or
+    outside) and the corner lies SINGLE_MARKER_EDGE_PX inside: a lone marker elsewhere means the other was not read
+    (too small or too steep), and such corners were off by 0.2 px RMS at 640x480 and 0.9 px at 320x240."""
+    height, width = shape
+    x, y = corners[:, 0], corners[:, 1]
+    border = np.minimum.reduce([x, y, width - 1 - x, height - 1 - y])
+    keep = border >= EDGE_MARGIN_PX
+    markers, adjacent, board_ids = _marker_layout(spec)
+    decoded = {}
+    if marker_ids is not None:
+        decoded = {
+            int(m): np.asarray(c, np.float64).reshape(4, 2)
+            for m, c in zip(np.ravel(marker_ids), marker_corners, strict=True)
+        }
+    for k, corner_id in enumerate(ids):
+        pair = [int(board_ids[m]) for m in adjacent[corner_id]]
+        present = [m for m in pair if m in decoded]
+        if len(present) == 2 or not keep[k]:
+            continue
+        if len(present) == 0 or border[k] < SINGLE_MARKER_EDGE_PX:
+            keep[k] = False
+            continue
+        lone, other = (adjacent[corner_id][0], adjacent[corner_id][1])
+        if pair[0] != present[0]:
+            lone, other = other, lone
+        H, _ = cv2.findHomography(markers[lone][:, :2], decoded[present[0]])
+        if H is None:
+            keep[k] = False
+            continue
+        carried = cv2.perspectiveTransform(np.ascontiguousarray(markers[other][None, :, :2]), H)[0]
+        inside = (carried >= MARKER_BORDER_PX) & (carried <= np.array([width, height]) - 1 - MARKER_BORDER_PX)
+        keep[k] = not inside.all()
+    return keep
 
 
 def detect_board(image: np.ndarray, spec: AnyBoard) -> BoardDetection:

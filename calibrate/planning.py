@@ -17,8 +17,9 @@ sqrt(trace / 2)), of the rotation (sqrt(trace / 3), in degrees) and of the posit
 — the figures `calibrate.truth` compares with the sim's truth — each as a ratio to its target (`SigmaTargets`), and
 the projection uncertainty over the image (as mrcal defines it: the spread of a pixel's projection through the lens
 parameters, here the intrinsic block, at a grid of image points) reported beside. A camera is done when every ratio
-is <= 1. The defaults are the issue's error targets divided by 3: over 48 cameras the largest of 48 independent
-errors is about 3 of their standard deviations.
+is <= 1. The defaults are the issue's error targets divided by how far the largest of 48 cameras' errors reaches
+with 95 % confidence (`worst_of`: 3.27 standard deviations for a focal length, 3.70 for a principal point, 4.02 for a
+rotation or a position).
 
 The planner (`plan_poses`) is greedy: at each step it scores candidate poses — 60 random reachable poses, and 110
 aimed at the three worst cameras' image corners and edges at several distances and tilts — by the largest ratio over
@@ -43,7 +44,9 @@ from typing import Any
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 
+from calibrate.detect import EDGE_MARGIN_PX, MARKER_BORDER_PX, SINGLE_MARKER_EDGE_PX
 from calibrate.projection import projection_derivatives, skew
+from rig.boards import AprilGridSpec
 from rig.geometry.camera import CameraModel
 from rig.geometry.transforms import Transform, rotation_about_axis
 
@@ -56,14 +59,43 @@ PRIOR_STD = {"focal_rel": 0.2, "pp_px": 100.0, "dist_edge_px": 100.0, "rot_rad":
 DISTORTION_POWERS = (3, 5, 2, 2, 7, 3, 5, 7, 2, 4, 2, 4)
 
 
+def worst_of(cameras: int, dimensions: int, confidence: float = 0.95) -> float:
+    """How many standard deviations the largest of `cameras` independent errors of `dimensions` normal coordinates
+    (each of that standard deviation) stays under with probability `confidence`: the quantile of the chi
+    distribution at confidence^(1 / cameras). For 48 cameras at 95 %: 3.27 (a focal length), 3.70 (a principal
+    point), 4.02 (a rotation or a position)."""
+    from scipy.stats import chi
+
+    return float(chi(dimensions).ppf(confidence ** (1.0 / cameras)))
+
+
+# the errors a calibration of the 48-camera rig must stay under (issue 18), and the coordinates each error has
+ERROR_TARGETS = {
+    "focal_rel": (0.05e-2, 1),
+    "principal_point_px": (0.3, 2),
+    "rotation_deg": (0.05, 3),
+    "position_mm": (0.5, 3),
+}
+TARGET_CAMERAS = 48
+TARGET_CONFIDENCE = 0.95
+
+
+def _sigma_target(field_name: str) -> float:
+    error, dimensions = ERROR_TARGETS[field_name]
+    return error / worst_of(TARGET_CAMERAS, dimensions, TARGET_CONFIDENCE)
+
+
 @dataclass(frozen=True)
 class SigmaTargets:
-    """Per-camera standard deviations a calibration must reach (the issue's error targets / 3)."""
+    """Per-camera standard deviations (per coordinate) a calibration must reach: each error target divided by how
+    many standard deviations the worst of 48 cameras' errors stays under with 95 % confidence (`worst_of`). Dividing
+    every target by 3 instead (the rule before) left a 58 % chance of meeting the principal point's target and 24 %
+    for the rotation's, had they been reached exactly."""
 
-    focal_rel: float = 0.05e-2 / 3  # fx, relative
-    principal_point_px: float = 0.3 / 3  # per axis
-    rotation_deg: float = 0.05 / 3  # per axis
-    position_mm: float = 0.5 / 3  # per axis, of t_cam_rig
+    focal_rel: float = _sigma_target("focal_rel")  # fx, relative: 0.0153 %
+    principal_point_px: float = _sigma_target("principal_point_px")  # per axis: 0.081 px
+    rotation_deg: float = _sigma_target("rotation_deg")  # per axis: 0.0125 deg
+    position_mm: float = _sigma_target("position_mm")  # per axis, of t_cam_rig: 0.125 mm
 
     def to_json(self) -> dict[str, float]:
         return _figures_json(self)
@@ -143,9 +175,11 @@ class InformationModel:
         board_points: np.ndarray,
         distortion: int = 5,
         sigma_px: float = 0.15,
-        corner_margin_m: float = 0.0,
         min_corners: int = 8,
         front: np.ndarray | None = None,
+        markers: tuple[np.ndarray, np.ndarray] | None = None,
+        edge_px: float = 2.0,
+        lone_px: float = 2.0,
     ):
         self.cameras = list(cameras)
         # R_front_board: the board frame in the frame of its printed front (x along it, y down, z into the sheet):
@@ -157,7 +191,12 @@ class InformationModel:
         self.distortion = distortion
         self.sigma_px = sigma_px
         self.min_corners = min_corners
-        self.corner_margin_m = corner_margin_m  # a corner counts only if the board around it is in the image too
+        # what the detector needs to return a corner (the spec's `corner_markers`): one of its adjacent markers
+        # wholly in the image, and the corner itself EDGE_MARGIN_PX from the border (see calibrate.detect)
+        self.markers = None if markers is None else np.asarray(markers[0], dtype=np.float64).reshape(-1, 3)
+        self.adjacent = None if markers is None else np.asarray(markers[1], dtype=np.int64)
+        self.edge_px = edge_px
+        self.lone_px = lone_px
         self.n_intrinsic = 4 + distortion
         self.sizes = [self.n_intrinsic + (0 if c == reference else POSE) for c in range(len(self.cameras))]
         self.starts = np.concatenate([[0], np.cumsum(self.sizes)]).astype(int)
@@ -172,11 +211,6 @@ class InformationModel:
         self.H = np.diag(self._prior())
         self.frames = 0
         self.view_counts: dict[int, int] = {}  # camera index -> the poses it saw
-        if corner_margin_m > 0:
-            offsets = corner_margin_m * np.array([[1, 1, 0], [1, -1, 0], [-1, 1, 0], [-1, -1, 0]], dtype=np.float64)
-            self._around = self.board[:, None, :] + offsets[None]
-        else:
-            self._around = None
 
     def _prior(self) -> np.ndarray:
         values = []
@@ -200,18 +234,25 @@ class InformationModel:
     # -- what a pose shows each camera -------------------------------------------------------------------------
 
     def visible(self, T_rig_board: Transform) -> dict[int, np.ndarray]:
-        """Per camera index: the ids of the corners it would detect with the board at this pose (inside the image
-        by 2 px, the board's printed side facing it, at least `min_corners`, on 3 rows and 3 columns)."""
+        """Per camera index: the ids of the corners it would detect with the board at this pose: the board's printed
+        side facing it, each corner `edge_px` inside the image and (with `markers`) its adjacent markers wholly in
+        the image by the detector's MARKER_BORDER_PX (or one of two, the corner then `lone_px` inside); at least
+        `min_corners`, on 3 rows and 3 columns.
+        Measured against the detector on the sim in tests/calibrate/test_planning.py."""
         seen = {}
         points = T_rig_board.apply(self.board)
-        around = None if self._around is None else T_rig_board.apply(self._around.reshape(-1, 3))
+        marker_points = None if self.markers is None else T_rig_board.apply(self.markers)
         for c, camera in enumerate(self.cameras):
             normal = self.R[c] @ T_rig_board.R @ self.front.T[:, 2]  # into the sheet, in the camera
             if normal[2] < 0.3:  # beyond ~73 deg from face-on a detector no longer reads the markers
                 continue
-            inside = self._inside(camera, points)
-            if around is not None:
-                inside &= self._inside(camera, around).reshape(-1, 4).all(axis=1)
+            inside = self._inside(camera, points, self.edge_px)
+            if marker_points is not None:
+                whole = self._inside(camera, marker_points, MARKER_BORDER_PX).reshape(-1, 4).all(axis=1)
+                count = whole[self.adjacent].sum(axis=1)
+                # one of two markers: the other is cut by the edge, and the corner must be further in
+                lone = (count == 1) & (self.adjacent.shape[1] > 1)
+                inside &= (count == self.adjacent.shape[1]) | (lone & self._inside(camera, points, self.lone_px))
             ids = np.nonzero(inside)[0]
             if len(ids) < self.min_corners:
                 continue
@@ -223,11 +264,12 @@ class InformationModel:
         return seen
 
     @staticmethod
-    def _inside(camera: CameraModel, points: np.ndarray) -> np.ndarray:
+    def _inside(camera: CameraModel, points: np.ndarray, margin_px: float) -> np.ndarray:
         pixel, z = camera.project(points)
         w, h = camera.image_size
+        x, y = pixel[:, 0], pixel[:, 1]
         with np.errstate(invalid="ignore"):
-            return (z > 0) & (pixel[:, 0] > 2) & (pixel[:, 0] < w - 3) & (pixel[:, 1] > 2) & (pixel[:, 1] < h - 3)
+            return (z > 0) & (x >= margin_px) & (y >= margin_px) & (x <= w - 1 - margin_px) & (y <= h - 1 - margin_px)
 
     # -- derivatives ------------------------------------------------------------------------------------------
 
@@ -351,10 +393,21 @@ def worst_ratio(sigmas: Sequence[CameraSigmas], targets: SigmaTargets) -> tuple[
 # -- candidate poses ---------------------------------------------------------------------------------------------
 
 
+def detector_visibility(spec: Any) -> dict[str, Any]:
+    """The InformationModel keywords that make its `visible` predict what `calibrate.detect` finds of `spec`'s board:
+    its printed front, the markers each corner needs, and how far inside the ChArUco corners must lie
+    (EDGE_MARGIN_PX, SINGLE_MARKER_EDGE_PX with one marker; the AprilGrid's corners need only their whole tag)."""
+    charuco = not isinstance(spec, AprilGridSpec)
+    return {
+        "front": front_of(spec),
+        "markers": spec.corner_markers(),
+        "edge_px": EDGE_MARGIN_PX if charuco else 0.0,
+        "lone_px": SINGLE_MARKER_EDGE_PX if charuco else 0.0,
+    }
+
+
 def front_of(spec: Any) -> np.ndarray:
     """R_front_board of a board spec (see InformationModel)."""
-    from rig.boards import AprilGridSpec
-
     return np.diag([1.0, -1.0, -1.0]) if isinstance(spec, AprilGridSpec) else np.eye(3)
 
 
@@ -663,8 +716,22 @@ class LivePlan:
         reach: Reach | None = None,
         seed: int = 0,
         front: np.ndarray | None = None,
+        markers: tuple[np.ndarray, np.ndarray] | None = None,
+        edge_px: float = 2.0,
+        lone_px: float = 2.0,
     ):
-        self.model = InformationModel(cameras, views, 0, board_points, sigma_px=sigma_px, front=front)
+        """front, markers, edge_px, lone_px: as InformationModel's (`detector_visibility(spec)` gives them)."""
+        self.model = InformationModel(
+            cameras,
+            views,
+            0,
+            board_points,
+            sigma_px=sigma_px,
+            front=front,
+            markers=markers,
+            edge_px=edge_px,
+            lone_px=lone_px,
+        )
         self.targets = targets or SigmaTargets()
         self.reach = reach or Reach()
         self.rng = np.random.default_rng(seed)

@@ -77,6 +77,17 @@ class BoardSpec:
         """(N, 3) float64: the inner (ChArUco) corners in the board frame, indexed by corner id."""
         return np.asarray(self.opencv_board().getChessboardCorners(), dtype=np.float64).reshape(-1, 3)
 
+    def corner_markers(self) -> tuple[np.ndarray, np.ndarray]:
+        """What a detector needs to see to return each corner: (markers (Q, 4, 3) float64, every marker's corners in
+        the board frame; adjacent (N, 2) int64, the two markers each corner touches, by corner id). A ChArUco corner
+        is interpolated from its adjacent markers' homographies."""
+        markers = np.asarray(self.opencv_board().getObjPoints(), dtype=np.float64).reshape(-1, 4, 3)
+        centres = markers.mean(axis=1)
+        corners = self.chessboard_corners()
+        distance = np.linalg.norm(corners[:, None, :2] - centres[None, :, :2], axis=2)
+        # a corner's two markers sit on its diagonal, half a square's diagonal away; the next are 1.58 squares away
+        return markers, np.argsort(distance, axis=1, kind="stable")[:, :2].astype(np.int64)
+
     def describe(self) -> str:
         """The board in words, for messages: kind, size, square and marker, dictionary, inversion."""
         return (
@@ -185,6 +196,14 @@ class AprilGridSpec:
         x = (c // 2) * self.pitch_m + (c % 2) * self.tag_size_m
         y = (r // 2) * self.pitch_m + (r % 2) * self.tag_size_m
         return np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1).astype(np.float64)
+
+    def corner_markers(self) -> tuple[np.ndarray, np.ndarray]:
+        """As BoardSpec's: (markers (tag_count, 4, 3), every tag's corners in the board frame; adjacent (N, 1), the
+        tag each corner belongs to)."""
+        ids = self.tag_corner_ids()
+        adjacent = np.empty(4 * self.tag_count, np.int64)
+        adjacent[ids.ravel()] = np.repeat(np.arange(self.tag_count), 4)
+        return self.chessboard_corners()[ids], adjacent[:, None]
 
     def tag_corner_ids(self) -> np.ndarray:
         """(tag_count, 4) int64: for tag t, the corner ids of OpenCV's four detected marker corners in OpenCV's order

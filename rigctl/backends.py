@@ -186,7 +186,7 @@ class BackendRig:
         before the first frameset)."""
         from calibrate.coverage import CoverageTargets
         from calibrate.guided import DEFAULT_FOV_DEG, GuidedSettings, guided_plan
-        from calibrate.planning import LivePlan, SigmaTargets, front_of
+        from calibrate.planning import LivePlan, SigmaTargets, detector_visibility
         from capture.daemon.worker import OpenedRig
         from rig.boards import CALIBRATION_BOARD, BoardSpec
 
@@ -210,7 +210,12 @@ class BackendRig:
         )
         views, cameras = nominal_cameras(config, fov_deg)
         planner = LivePlan(
-            cameras, views, spec.chessboard_corners(), SigmaTargets(**sigma), seed=config.sim.seed, front=front_of(spec)
+            cameras,
+            views,
+            spec.chessboard_corners(),
+            SigmaTargets(**sigma),
+            seed=config.sim.seed,
+            **detector_visibility(spec),
         )
         scene = None
         suggestions: list[Any] = []
@@ -395,7 +400,7 @@ def planned_board_scene(
     import hashlib
     import json
 
-    from calibrate.planning import InformationModel, SigmaTargets, front_of, plan_poses
+    from calibrate.planning import InformationModel, SigmaTargets, detector_visibility, plan_poses
     from rig.atomic import write_atomic
     from rig.geometry.transforms import Transform
     from sim.board import T_table_board_default, make_board_scene
@@ -403,7 +408,7 @@ def planned_board_scene(
     scene = make_board_scene(spec)
     targets = SigmaTargets()
     key = {
-        "version": 2,
+        "version": 3,  # 3: the detector's visibility (calibrate.detect) and the 95 % targets
         "rig": config.rig_info(),
         "sim": config.sim.model_dump(exclude={"seed"}),
         "board": spec.to_json(),
@@ -428,7 +433,7 @@ def planned_board_scene(
         cameras = [truth.camera for truth in array.cameras.values()]
         T_rig_table0, T_table_board = array.T_rig_table(0.0), T_table_board_default(spec)
         board = spec.chessboard_corners()
-        model = InformationModel(cameras, views, 0, board, sigma_px=PLAN_CORNER_NOISE_PX, front=front_of(spec))
+        model = InformationModel(cameras, views, 0, board, sigma_px=PLAN_CORNER_NOISE_PX, **detector_visibility(spec))
         model.add(model.frame_information(T_rig_table0 @ T_table_board))
 
         def on_step(step: Any) -> None:

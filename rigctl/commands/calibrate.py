@@ -233,13 +233,13 @@ def run_guided_calibration_capture(
             info["scene"] = devices.ground_truth.scene_info()
         planner = None
         if sigma_targets is not None:
-            from calibrate.planning import LivePlan, SigmaTargets, front_of
+            from calibrate.planning import LivePlan, SigmaTargets, detector_visibility
             from rigctl.backends import nominal_cameras
 
             views, cameras = nominal_cameras(config, settings.fov_deg)
             targets = SigmaTargets() if sigma_targets == "default" else sigma_targets
             board = spec.chessboard_corners()
-            planner = LivePlan(cameras, views, board, targets, seed=config.sim.seed, front=front_of(spec))
+            planner = LivePlan(cameras, views, board, targets, seed=config.sim.seed, **detector_visibility(spec))
         display = GuidedConsole(console)
         return guided_capture(store, devices, spec, info, display, settings, commands, operator, planner, on_suggestion)
     finally:

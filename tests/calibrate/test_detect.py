@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from calibrate.detect import BoardDetection, detect_board, detect_images, require_detections
-from rig.boards import AnyBoard, BoardSpec
+from rig.boards import CALIBRATION_BOARD, AnyBoard, BoardSpec
 from rig.errors import ConfigError
 from rig.geometry.transforms import Transform, rotation_about_axis
 from rig.types import CameraId
@@ -87,6 +87,60 @@ def test_corners_match_the_exact_projection_in_our_pixel_convention(size: tuple[
     assert np.abs(mean).max() < 0.05, f"mean offset {mean} px at {size}: a pixel-convention shift?"
     worst = np.linalg.norm(errors, axis=1).max()
     print(f"{size}: corner RMS {rms:.3f} px, mean offset {mean.round(3)} px, max {worst:.3f} px")
+
+
+# board shifts (x, z in the table frame, metres) that push the default board over the image's edges (640x480: the
+# board spans most of the image), so that corners lie within a square of the border
+EDGE_SHIFTS = [
+    (0.16, 0.0),
+    (-0.15, 0.08),
+    (0.0, -0.12),
+    (0.13, 0.10),
+    (-0.16, 0.0),
+    (0.0, 0.11),
+    (-0.12, -0.09),
+    (0.15, -0.05),
+]
+
+
+def test_corners_near_the_edge_are_found_and_the_planner_predicts_which() -> None:
+    """A corner whose second marker is cut by the image's edge is found (CHARUCO_MIN_MARKERS = 1; OpenCV's default
+    of two finds none of these views' corners within 40 px of the border), and the planner's visibility model
+    (`detector_visibility`) names the corners the detector returns. Measured on these 16 views: 491 corners found,
+    493 predicted, 491 in common; 21 corners 10-40 px from the border, RMS 0.122 px."""
+    from calibrate.detect import EDGE_MARGIN_PX
+    from calibrate.planning import InformationModel, detector_visibility
+
+    spec = BoardSpec(**CALIBRATION_BOARD)
+    config = small_config(width=640, height=480)
+    array = build_array(config)
+    found, predicted, both, edge_errors = 0, 0, 0, []
+    for k, (dx, dz) in enumerate(EDGE_SHIFTS):
+        base = T_table_board_default(spec)
+        pose = Transform(base.R, base.t + np.array([dx, 0.0, dz]))
+        renderer = SceneRenderer(make_board_scene(spec, pose), config.sim.background_bgr, "3x3")
+        T_rig_board = array.T_rig_table(0.0) @ pose
+        for view in VIEWS:
+            camera = array.cameras[view].camera
+            rendered = renderer.render(camera, camera.T_cam_rig @ array.T_rig_table(0.0), np.eye(3))
+            rng = np.random.default_rng([11, k, view.row, view.col])
+            image = expose(np.clip(rendered.color, 0, 1), np.ones(3), np.zeros(3), 1.0, READ_NOISE_GREY_LEVELS, rng)
+            detection = detect_board(image, spec)
+            model = InformationModel([camera], [str(view)], 0, spec.chessboard_corners(), **detector_visibility(spec))
+            expected = set(model.visible(T_rig_board).get(0, np.zeros(0, int)).tolist())
+            ids = set(detection.ids.tolist())
+            found, predicted, both = found + len(ids), predicted + len(expected), both + len(ids & expected)
+            true, _ = camera.project(T_rig_board.apply(spec.chessboard_corners()))
+            x, y = true[detection.ids].T
+            border = np.minimum.reduce([x, y, 639 - x, 479 - y])
+            near = (border >= EDGE_MARGIN_PX) & (border < 40)
+            edge_errors.append(detection.corners[near] - true[detection.ids][near])
+    errors = np.concatenate(edge_errors)
+    rms = float(np.sqrt(np.mean(np.sum(errors**2, axis=1))))
+    print(f"found {found}, predicted {predicted}, both {both}; {len(errors)} edge corners, RMS {rms:.3f} px")
+    assert len(errors) >= 15, f"only {len(errors)} corners found within 40 px of the border"
+    assert both >= 0.98 * max(found, predicted), f"found {found}, predicted {predicted}, in common {both}"
+    assert rms < 0.2, f"corners 10-40 px from the border: RMS {rms:.3f} px"
 
 
 def test_bgr_and_gray_give_the_same_detection() -> None:

@@ -16,8 +16,8 @@ if TYPE_CHECKING:
 
 
 def open_devices(config: RigConfig, scene: Any = None, subject: int | None = None) -> RigDevices:
-    """The devices of `config`'s backend. `scene` (sim only): person, sphere, torus, chair, board, empty or a mesh
-    path; None for an empty table (probing)."""
+    """The devices of `config`'s backend. `scene` (sim only): person, person-b, sphere, torus, chair, board, empty or
+    a mesh path; None for an empty table (probing)."""
     backend = config.rig.backend
     if backend == "sim":
         from sim.rig import build_sim_rig

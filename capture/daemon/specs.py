@@ -32,7 +32,13 @@ from rig import values
 MAX_SUBJECT = values.MAX_SUBJECT  # subjects/<NNNN>/: four digits
 MAX_SWEEP_FRAMESETS = values.MAX_SWEEP_FRAMESETS  # the same bound as `rig capture --sweep`
 MAX_BOARD_POSES = values.MAX_BOARD_POSES
-SCENES = ("person", "sphere", "torus", "chair")  # sim scenes a subject's capture may show (sim backend only)
+SCENES = (
+    "person",
+    "person-b",
+    "sphere",
+    "torus",
+    "chair",
+)  # sim scenes a subject's capture may show (sim backend only)
 
 
 def _checked(check: Any, name: str) -> AfterValidator:

@@ -32,7 +32,10 @@ def capture(
         str,
         typer.Option(
             "--sim-scene",
-            help="Sim backend only: person, sphere, torus, chair, board, empty, or a mesh file path.",
+            help=(
+                "Sim backend only: person, person-b (the second family of faces, docs/sim.md), sphere, torus, "
+                "chair, board, empty, or a mesh file path."
+            ),
             metavar="NAME|PATH",
         ),
     ] = "person",

@@ -45,7 +45,7 @@ import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 
 from calibrate.detect import EDGE_MARGIN_PX, MARKER_BORDER_PX, SINGLE_MARKER_EDGE_PX
-from calibrate.projection import projection_derivatives, skew
+from calibrate.projection import project, projection_derivatives, skew
 from rig.boards import AprilGridSpec
 from rig.geometry.camera import CameraModel
 from rig.geometry.transforms import Transform, rotation_about_axis
@@ -206,6 +206,12 @@ class InformationModel:
         for c, camera in enumerate(self.cameras):
             coefficients = np.asarray(camera.dist, dtype=np.float64).ravel()[:distortion]
             self.dist[c, : len(coefficients)] = coefficients
+        self.image_sizes = np.array([c.image_size for c in self.cameras], dtype=np.float64)
+        # (M, rows) and (M, columns) one-hot: the board row and column of each corner (visible's 3 x 3 rule)
+        _, row_index = np.unique(np.round(self.board[:, 1], 6), return_inverse=True)
+        _, col_index = np.unique(np.round(self.board[:, 0], 6), return_inverse=True)
+        self._row_of = np.eye(row_index.max() + 1, dtype=np.int64)[row_index]
+        self._col_of = np.eye(col_index.max() + 1, dtype=np.int64)[col_index]
         self.R = np.stack([c.T_cam_rig.R for c in self.cameras])
         self.t = np.stack([c.T_cam_rig.t for c in self.cameras])
         self.H = np.diag(self._prior())
@@ -237,37 +243,41 @@ class InformationModel:
         """Per camera index: the ids of the corners it would detect with the board at this pose: the board's printed
         side facing it, each corner `edge_px` inside the image and (with `markers`) its adjacent markers wholly in
         the image by the detector's MARKER_BORDER_PX (or one of two, the corner then `lone_px` inside); at least
-        `min_corners`, on 3 rows and 3 columns.
-        Measured against the detector on the sim in tests/calibrate/test_planning.py."""
-        seen = {}
-        points = T_rig_board.apply(self.board)
-        marker_points = None if self.markers is None else T_rig_board.apply(self.markers)
-        for c, camera in enumerate(self.cameras):
-            normal = self.R[c] @ T_rig_board.R @ self.front.T[:, 2]  # into the sheet, in the camera
-            if normal[2] < 0.3:  # beyond ~73 deg from face-on a detector no longer reads the markers
-                continue
-            inside = self._inside(camera, points, self.edge_px)
-            if marker_points is not None:
-                whole = self._inside(camera, marker_points, MARKER_BORDER_PX).reshape(-1, 4).all(axis=1)
-                count = whole[self.adjacent].sum(axis=1)
-                # one of two markers: the other is cut by the edge, and the corner must be further in
-                lone = (count == 1) & (self.adjacent.shape[1] > 1)
-                inside &= (count == self.adjacent.shape[1]) | (lone & self._inside(camera, points, self.lone_px))
-            ids = np.nonzero(inside)[0]
-            if len(ids) < self.min_corners:
-                continue
-            rows = len(np.unique(np.round(self.board[ids, 1], 6)))
-            cols = len(np.unique(np.round(self.board[ids, 0], 6)))
-            if min(rows, cols) < 3:
-                continue
-            seen[c] = ids
-        return seen
+        `min_corners`, on 3 rows and 3 columns. Measured against the detector on sim renders in
+        tests/calibrate/test_detect.py. Every camera at once: the planner asks this of ~170 poses a step, and one
+        projection call per camera and point set took 3/4 of a step's time."""
+        # into the sheet, in each camera: beyond ~73 deg from face-on a detector no longer reads the markers
+        facing = np.flatnonzero((self.R @ (T_rig_board.R @ self.front.T[:, 2]))[:, 2] >= 0.3)
+        if not len(facing):
+            return {}
+        corners = len(self.board)
+        points = self.board if self.markers is None else np.concatenate([self.board, self.markers])
+        pixel, z = self._project_all(facing, T_rig_board.apply(points))
+        inside = self._inside_by(facing, pixel, z, self.edge_px)[:, :corners]
+        if self.markers is not None:
+            whole = self._inside_by(facing, pixel, z, MARKER_BORDER_PX)[:, corners:]
+            count = whole.reshape(len(facing), -1, 4).all(axis=2)[:, self.adjacent].sum(axis=2)
+            full = count == self.adjacent.shape[1]
+            # one of two markers: the other is cut by the edge, and the corner must be further in
+            lone = (count == 1) & (self.adjacent.shape[1] > 1)
+            inside &= full | (lone & self._inside_by(facing, pixel[:, :corners], z[:, :corners], self.lone_px))
+        rows = (inside.astype(np.int64) @ self._row_of).astype(bool).sum(axis=1)
+        cols = (inside.astype(np.int64) @ self._col_of).astype(bool).sum(axis=1)
+        ok = (inside.sum(axis=1) >= self.min_corners) & (rows >= 3) & (cols >= 3)
+        return {int(facing[k]): np.flatnonzero(inside[k]) for k in np.flatnonzero(ok)}
 
-    @staticmethod
-    def _inside(camera: CameraModel, points: np.ndarray, margin_px: float) -> np.ndarray:
-        pixel, z = camera.project(points)
-        w, h = camera.image_size
-        x, y = pixel[:, 0], pixel[:, 1]
+    def _project_all(self, cams: np.ndarray, points_rig: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixels (C, N, 2) and depths (C, N) of rig points (N, 3) in cameras `cams` (C,), the model's K and
+        distortion (NaN pixels behind a camera)."""
+        p_cam = np.einsum("cij,nj->cni", self.R[cams], points_rig) + self.t[cams][:, None, :]
+        n = len(points_rig)
+        pixel = project(p_cam.reshape(-1, 3), np.repeat(self.K[cams], n, axis=0), np.repeat(self.dist[cams], n, axis=0))
+        return pixel.reshape(len(cams), n, 2), p_cam[:, :, 2]
+
+    def _inside_by(self, cams: np.ndarray, pixel: np.ndarray, z: np.ndarray, margin_px: float) -> np.ndarray:
+        """(C, N) bool: the pixels in front of cameras `cams` and `margin_px` inside their images."""
+        w, h = self.image_sizes[cams, 0, None], self.image_sizes[cams, 1, None]
+        x, y = pixel[:, :, 0], pixel[:, :, 1]
         with np.errstate(invalid="ignore"):
             return (z > 0) & (x >= margin_px) & (y >= margin_px) & (x <= w - 1 - margin_px) & (y <= h - 1 - margin_px)
 
@@ -556,7 +566,28 @@ def next_pose(
 ) -> tuple[Candidate, FrameInformation, tuple[float, float]] | None:
     """The candidate pose that lowers the planner's score most (see the module docstring), with its information
     and the score after it; None when no candidate is seen by any camera."""
-    reach = reach or Reach()
+    with _one_blas_thread():
+        return _next_pose(model, targets, rng, reach or Reach(), random_count, aimed_count, exact_count)
+
+
+def _one_blas_thread() -> Any:
+    """The planner's linear algebra on one BLAS thread: its matrices are small (15 unknowns a camera), and with the
+    cores busy (a capture rendering beside it) OpenBLAS's threads wait on each other: a 714 x 714 Cholesky took
+    0.475 s on its 2 threads and 0.034 s on one, on this 2-core VM under load."""
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1, user_api="blas")
+
+
+def _next_pose(
+    model: InformationModel,
+    targets: SigmaTargets,
+    rng: np.random.Generator,
+    reach: Reach,
+    random_count: int,
+    aimed_count: int,
+    exact_count: int,
+) -> tuple[Candidate, FrameInformation, tuple[float, float]] | None:
     scorer = _Scorer(model)
     sigmas = model._sigmas_from_diagonal(scorer.diagonal * model.sigma_px**2)
     ratios = [max(s.ratios(targets).values()) for s in sigmas]
@@ -605,7 +636,8 @@ def plan_poses(
             break
         candidate, info, (worst, _) = found
         model.add(info)
-        sigmas = model.sigmas()
+        with _one_blas_thread():
+            sigmas = model.sigmas()
         ratios = [max(s.ratios(targets).values()) for s in sigmas]
         step = PlanStep(candidate, worst, model.views[int(np.argmax(ratios))], len(info.cameras))
         steps.append(step)

@@ -186,3 +186,56 @@ def test_the_sims_plan_is_cached_and_a_broken_cache_is_planned_again(tmp_path) -
     assert np.allclose(planned_board_scene(config, spec, 5, None).metadata["holder_poses"], poses)  # no cache at all
     other = planned_board_scene(config.with_updates(sim={"seed": 9}), spec, 5, tmp_path)
     assert other.metadata["holder_poses"] != poses
+
+
+def test_visible_is_the_detector_rule_camera_by_camera() -> None:
+    """`visible` works on every camera at once; here the same rule one camera at a time through CameraModel.project
+    (a corner: edge_px inside; both its markers wholly inside by MARKER_BORDER_PX, or one and the corner lone_px
+    inside; at least min_corners on 3 rows and 3 columns), on a jittered rig and poses that cut the board."""
+    from calibrate.detect import MARKER_BORDER_PX
+    from calibrate.planning import aimed_candidates, detector_visibility
+
+    config = RigConfig.model_validate({"rig": {"rows": 2, "cols": 3}})
+    array = build_array(config)
+    views, cameras = [str(v) for v in array.cameras], [t.camera for t in array.cameras.values()]
+    spec = BoardSpec(**CALIBRATION_BOARD)
+    model = InformationModel(cameras, views, 0, spec.chessboard_corners(), **detector_visibility(spec))
+    markers, adjacent = spec.corner_markers()
+    rng = np.random.default_rng(5)
+    half_fov = tuple(np.arctan(np.array(cameras[0].image_size) / 2 / cameras[0].K[0, 0]))
+    poses = random_candidates(model, 40, rng, Reach(), half_fov) + aimed_candidates(model, 2, 40, rng, Reach())
+
+    def inside(camera, points, margin):
+        pixel, z = camera.project(points)
+        w, h = camera.image_size
+        with np.errstate(invalid="ignore"):
+            return (
+                (z > 0)
+                & (pixel >= margin).all(axis=1)
+                & (pixel[:, 0] <= w - 1 - margin)
+                & (pixel[:, 1] <= h - 1 - margin)
+            )
+
+    seen_by_some, cut = 0, 0
+    for pose in poses:
+        T = pose.T_rig_board
+        got = model.visible(T)
+        for c, camera in enumerate(cameras):
+            facing = (camera.T_cam_rig.R @ T.R @ np.array([0.0, 0.0, 1.0]))[2] >= 0.3
+            corners = T.apply(spec.chessboard_corners())
+            whole = inside(camera, T.apply(markers.reshape(-1, 3)), MARKER_BORDER_PX).reshape(-1, 4).all(axis=1)
+            count = whole[adjacent].sum(axis=1)
+            rule = inside(camera, corners, model.edge_px) & (
+                (count == 2) | ((count == 1) & inside(camera, corners, model.lone_px))
+            )
+            ids = np.flatnonzero(rule)
+            rows = len(np.unique(np.round(spec.chessboard_corners()[ids, 1], 6)))
+            cols = len(np.unique(np.round(spec.chessboard_corners()[ids, 0], 6)))
+            expected = ids if facing and len(ids) >= model.min_corners and min(rows, cols) >= 3 else None
+            if expected is None:
+                assert c not in got
+            else:
+                np.testing.assert_array_equal(got[c], expected)
+                seen_by_some += 1
+                cut += len(ids) < len(corners)
+    assert seen_by_some > 50 and cut > 10, (seen_by_some, cut)  # the poses exercise both the whole and the cut board

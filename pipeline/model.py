@@ -2,7 +2,7 @@
 (flows from the average to prototype i) and textures T_i (prototype i warped onto the average), built by bootstrapping
 each view through an executor; the model directory that holds it; synthesis of L = (sum b_i T_i) o (sum c_i S_i).
 
-Model directory (format 1; `model.json` is written last, the directory is built under `<out>.partial` and renamed;
+Model directory (format 2; `model.json` is written last, the directory is built under `<out>.partial` and renamed;
 `<out>.partial/resume/` journals the finished views so an interrupted build continues with `resume=True`, see
 docs/pipeline.md, "Resuming a build"):
 
@@ -10,7 +10,9 @@ docs/pipeline.md, "Resuming a build"):
                           PCA summary, calibration and background ids, software version, timings
     average.npy           (V, H, W, 3) float32 BGR [0, 1]: the average light field
     average_mask.npy      (V, H, W) bool
-    shapes.npy            (V, n, H, W, 2) float32 px: S_i per view
+    shapes.npy            (V, n, H, W, 2) float32 px: S_i per view, one object over the camera grid (format 2):
+                          fitted per point to every view's flow by `pipeline.grid_shapes` (model.json's
+                          "shapes" says how, and how far neighbouring views' shapes agree before and after)
     textures.npy          (V, n, H, W, 3) float16 BGR [0, 1]: T_i per view
     coverage.npy          (V, n, H, W) float16: valid-sample weight of T_i before hole filling
     interview.npy         (V, 8, H, W, 2) float32 px: flows of the average from each view to its 8 neighbours
@@ -43,6 +45,7 @@ import numpy as np
 
 from pipeline.bootstrap import DEFAULT_LIMIT, DEFAULT_MAX_ITERATIONS, bootstrap_view, masked
 from pipeline.executor import WorkJournal, differences, run_tasks
+from pipeline.grid_shapes import NEIGHBOURS, GridShapeTask, fit_anchor_task, grid_shape_consistency
 from pipeline.lightfield import (
     DEFAULT_SIZE,
     CaptureViews,
@@ -58,11 +61,10 @@ from rig.errors import ConfigError, ModelError, StorageError
 
 log = logging.getLogger(__name__)
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+SHAPE_MODELS = ("grid", "view")
 MIN_SUBJECTS = 3
 BOX_MARGIN_PX = 4
-# (d_row, d_col) of the 8 neighbours a view keeps flows of the average light field to
-NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
 
 
 def software_version() -> str:
@@ -75,8 +77,10 @@ def software_version() -> str:
 @dataclass(frozen=True)
 class BuildSettings:
     """How to build: working size (w, h), flow method, bootstrap limit and iterations, mask source, PCA share of
-    explained variance to keep (0 = no PCA). resume: continue an interrupted build of the same inputs and settings
-    (not a setting of the model: never recorded nor compared)."""
+    explained variance to keep (0 = no PCA), the shapes' model ("grid": fitted over the camera grid,
+    `pipeline.grid_shapes`, with its grid_sigma; "view": the per-view flows as they are, the format-1 shapes).
+    resume: continue an interrupted build of the same inputs and settings (not a setting of the model: never
+    recorded nor compared)."""
 
     size: tuple[int, int] = DEFAULT_SIZE
     method: str = "dis"
@@ -84,6 +88,8 @@ class BuildSettings:
     max_iterations: int = DEFAULT_MAX_ITERATIONS
     mask_source: str = "segment"
     pca_variance: float = 0.98
+    shape_model: str = "grid"
+    grid_sigma: float = 2.0
     resume: bool = field(default=False, compare=False)
 
 
@@ -246,11 +252,13 @@ def build_model(
     resumed = journal.begin(identity, f"the model build in {partial}")
     average = _model_array(partial / "average.npy", np.float32, (V, h, w, 3), resumed)
     average_mask = _model_array(partial / "average_mask.npy", np.bool_, (V, h, w), resumed)
-    shapes = _model_array(partial / "shapes.npy", np.float32, (V, n, h, w, 2), resumed)
+    if settings.shape_model not in SHAPE_MODELS:
+        raise ConfigError(f"shape_model must be one of {', '.join(SHAPE_MODELS)}, got {settings.shape_model!r}")
+    shapes = _model_array(partial / "view_shapes.npy", np.float32, (V, n, h, w, 2), resumed)
     textures = _model_array(partial / "textures.npy", np.float16, (V, n, h, w, 3), resumed)
     coverage = _model_array(partial / "coverage.npy", np.float16, (V, n, h, w), resumed)
     plates = _model_array(partial / "plates.npy", np.uint8, (V, h, w, 3), resumed) if background is not None else None
-    per_view = {"average": average, "average_mask": average_mask, "shapes": shapes, "textures": textures}
+    per_view = {"average": average, "average_mask": average_mask, "view_shapes": shapes, "textures": textures}
     per_view.update(coverage=coverage, **({"plates": plates} if plates is not None else {}))
     records: dict[int, dict[str, Any]] = {}
     for index, view in enumerate(views):
@@ -339,6 +347,17 @@ def build_model(
             progress("interview flows", done, V)
     for array in (*per_view.values(), interview):
         array.flush()
+    interview_done = time.perf_counter()
+    consistency = None
+    if settings.shape_model == "grid":
+        gram_shape, consistency = _fit_grid_shapes(
+            partial, views, journal, resumed, settings, scheduler, workers, progress
+        )
+        del shapes
+        (partial / "view_shapes.npy").unlink()
+    else:
+        del shapes
+        (partial / "view_shapes.npy").rename(partial / "shapes.npy")
     pca = _pca(gram_shape, gram_texture, settings.pca_variance)
     _save_npz(partial / "pca.npz", {k: v for k, v in pca.items() if isinstance(v, np.ndarray)})
     document = {
@@ -361,6 +380,7 @@ def build_model(
             "all_converged": all(b["converged"] for b in bootstrap_log.values()),
         },
         "pca": {k: v for k, v in pca.items() if not isinstance(v, np.ndarray)},
+        "shapes": {"model": settings.shape_model, "grid_sigma": settings.grid_sigma, "consistency": consistency},
         "calibration_id": calibration_id,
         "color_corrected": bool(color),
         "color": {view: dict(color[view]) for view in views if view in color},
@@ -368,7 +388,8 @@ def build_model(
         "timings_s": {
             "total": round(time.perf_counter() - started, 2),
             "bootstrap_wall": round(built - started, 2),
-            "interview_wall": round(time.perf_counter() - built, 2),
+            "interview_wall": round(interview_done - built, 2),
+            "grid_shapes_wall": round(time.perf_counter() - interview_done, 2),
             "load_cpu": round(sum(records[i]["load_s"] for i in range(V)), 2),
             "bootstrap_cpu": round(sum(records[i]["bootstrap_s"] for i in range(V)), 2),
             # not a time: how many views an interrupted build had finished (0 for a build that ran through)
@@ -383,6 +404,55 @@ def build_model(
 
 
 RESUME_DIR = "resume"
+
+
+def _fit_grid_shapes(
+    partial: Path,
+    views: Sequence[str],
+    journal: WorkJournal,
+    resumed: bool,
+    settings: BuildSettings,
+    scheduler: str | None,
+    workers: int | None,
+    progress: Callable[[str, int, int], None] | None,
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """The build's stage after the inter-view flows: `partial/shapes.npy` fitted over the grid
+    (`pipeline.grid_shapes.fit_anchor`) from the per-view flows in `partial/view_shapes.npy`, one task per anchor
+    view (dask workers must see `partial` at the same path), each anchor journalled under "grid" so an interrupted
+    build resumes here. Returns the (n, n) Gram matrix of the fitted shapes' deviations from their mean (summed in
+    view order) and their consistency against the per-view flows' (`grid_shape_consistency`)."""
+    per_view = np.load(partial / "view_shapes.npy", mmap_mode="r")
+    V, n = per_view.shape[:2]
+    shapes = _model_array(partial / "shapes.npy", np.float32, per_view.shape, resumed)
+    records: dict[int, dict[str, Any]] = {}
+    for index, view in enumerate(views):
+        record = journal.finished("grid", view) if resumed else None
+        if record is not None and _slots_match({"shapes": shapes}, index, record["slots"]):
+            records[index] = record
+    paths = (partial / "view_shapes.npy", partial / "interview.npy", partial / "average_mask.npy")
+    tasks = [
+        GridShapeTask(v, tuple(views), *paths, settings.grid_sigma) for i, v in enumerate(views) if i not in records
+    ]
+    results = run_tasks(fit_anchor_task, tasks, scheduler, workers)
+    for done, (_, (anchor, fitted)) in enumerate(results, start=len(records) + 1):
+        index = list(views).index(anchor)
+        shapes[index] = fitted
+        shapes.flush()
+        deviations = fitted.reshape(n, -1).astype(np.float64)
+        deviations -= deviations.mean(axis=0)
+        records[index] = {"gram_shape": (deviations @ deviations.T).tolist()}
+        records[index]["slots"] = _slot_hashes({"shapes": shapes}, index)
+        journal.record("grid", anchor, records[index])
+        if progress:
+            progress("shapes over the grid", done, V)
+    gram = np.zeros((n, n))
+    for index in range(V):
+        gram += np.array(records[index]["gram_shape"])
+    interview = np.load(partial / "interview.npy", mmap_mode="r")
+    masks = np.load(partial / "average_mask.npy", mmap_mode="r")
+    consistency = grid_shape_consistency(per_view, shapes, interview, masks, views)
+    consistency["sigma"] = settings.grid_sigma
+    return gram, consistency
 
 
 def _build_identity(
@@ -504,8 +574,12 @@ class LightFieldModel:
             raise StorageError(f"{self.directory} is not a model directory: no model.json{hint}")
         self.info = json.loads(path.read_text())
         if self.info.get("format_version") != FORMAT_VERSION:
+            subjects = self.info.get("subjects") or []
+            spec = ",".join(str(s) for s in subjects) if subjects else "<the subjects>"
             raise StorageError(
-                f"{path}: model format {self.info.get('format_version')}, this software reads {FORMAT_VERSION}"
+                f"{path}: model format {self.info.get('format_version')}, this software reads {FORMAT_VERSION} (the "
+                f"shapes are now fitted over the camera grid); rebuild it: rig model build --subjects {spec} --out "
+                f"<new dir>"
             )
 
         def load(name: str) -> np.ndarray:

@@ -79,7 +79,7 @@ def held_out(sim_root: Path):
 
 def test_model_directory(model: LightFieldModel) -> None:
     info = model.info
-    assert info["format_version"] == 1 and info["subjects"] == TRAINING
+    assert info["format_version"] == 2 and info["subjects"] == TRAINING
     assert info["views"] == ["r0c0", "r0c1", "r0c2", "r1c0", "r1c1", "r1c2"] and info["grid"] == [2, 3]
     assert info["size"] == list(SIZE) and info["flow_method"] == "dis" and info["mask_source"] == "segment"
     assert info["software"]["version"]
@@ -91,6 +91,20 @@ def test_model_directory(model: LightFieldModel) -> None:
     for log in bootstrap["views"].values():
         assert log["changes"][-1] < 0.01 <= max(log["changes"]) and len(log["changes"]) == log["iterations"]
     assert 1 <= info["pca"]["shape_components"] <= 4
+    # the shapes are fitted over the grid (pipeline.grid_shapes): the per-view flows are gone, and neighbouring
+    # views' shapes agree better than the per-view flows did
+    assert info["shapes"]["model"] == "grid" and not (model.directory / "view_shapes.npy").exists()
+    consistency = info["shapes"]["consistency"]
+    assert consistency["grid"]["median_px"] < consistency["per_view_flows"]["median_px"]
+
+
+def test_old_format_refused_naming_the_rebuild(model: LightFieldModel, tmp_path: Path) -> None:
+    old = tmp_path / "old-model"
+    old.mkdir()
+    info = dict(model.info, format_version=1)
+    (old / "model.json").write_text(json.dumps(info))
+    with pytest.raises(StorageError, match=r"model format 1.*rig model build --subjects 1,2,3,4,5"):
+        LightFieldModel(old)
 
 
 def test_prototypes_are_reproduced(model: LightFieldModel, training) -> None:
@@ -371,3 +385,80 @@ def test_mixed_resolutions_refused(sim_root: Path, training, tmp_path: Path) -> 
             BuildSettings(size=SIZE),
             background=background,
         )
+
+
+def true_correspondence(capture, target: str, source: str) -> tuple[np.ndarray, np.ndarray]:
+    """The sim's truth: for every pixel of view `target` (capture = working size here), where its surface point
+    lies in view `source` ((H, W, 2) float32) and whether `source` sees it ((H, W) bool), from the ground-truth
+    depth and cameras."""
+    from capture.store import depth_from_png
+
+    truth = Path(capture.capture_dir) / "ground_truth"
+    cameras = json.loads((truth / "cameras.json").read_text())["cameras"]
+
+    def camera(view: str):
+        c = cameras[view]
+        return np.array(c["K"]), np.array(c["dist"]), np.array(c["R_cam_rig"]), np.array(c["t_cam_rig"])
+
+    def depth(view: str) -> np.ndarray:
+        return depth_from_png(cv2.imread(str(truth / "depth" / "000" / f"{view}.png"), cv2.IMREAD_UNCHANGED))
+
+    K, dist, R, t = camera(target)
+    z = depth(target).astype(np.float64)
+    h, w = z.shape
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+    rays = cv2.undistortPoints(np.stack([xs.ravel(), ys.ravel()], 1).reshape(-1, 1, 2), K, dist).reshape(-1, 2)
+    points_rig = (np.concatenate([rays, np.ones((len(rays), 1))], 1) * z.reshape(-1, 1) - t) @ R
+    Ks, ds, Rs, ts = camera(source)
+    projected = cv2.projectPoints(points_rig, cv2.Rodrigues(Rs)[0], ts, Ks, ds)[0].reshape(-1, 2)
+    z_source = points_rig @ Rs.T + ts
+    px = np.clip(np.nan_to_num(np.round(projected[:, 0])), 0, w - 1).astype(int)
+    py = np.clip(np.nan_to_num(np.round(projected[:, 1])), 0, h - 1).astype(int)
+    seen = (z.ravel() > 0) & (np.abs(depth(source)[py, px] - z_source[:, 2]) < 0.01)
+    return projected.reshape(h, w, 2).astype(np.float32), seen.reshape(h, w)
+
+
+def test_fitted_shapes_against_the_truth(model: LightFieldModel, training, tmp_path: Path) -> None:
+    """Against the sim's true geometry: each prototype's correspondence between the views, as its own shapes
+    give it (b = c = e_k, S_novel = its S_k: `person_flows`), is closer to the true correspondence with the shapes
+    fitted over the grid than with the per-view flows (shape_model "view", the format-1 shapes); and the fitted
+    shapes agree between neighbouring views better."""
+    from pipeline.grid_shapes import shape_consistency
+    from pipeline.person_views import person_flows
+    from pipeline.warp import flow_map
+
+    captures, background = training
+    per_view = LightFieldModel(
+        build_model(
+            captures,
+            tmp_path / "per-view",
+            BuildSettings(size=SIZE, shape_model="view"),
+            background=background,
+            workers=1,
+        )
+    )
+    assert per_view.info["shapes"]["consistency"] is None
+    errors: dict[str, list[float]] = {"grid": [], "view": []}
+    for k, capture in enumerate(captures):
+        for source_index, source in enumerate(model.views):
+            for target_index, target in enumerate(model.views):
+                if target == source:
+                    continue
+                truth, seen = true_correspondence(capture, target, source)
+                _, true_mask = load_view(capture, target, SIZE, mask_source="truth")
+                region = seen & true_mask
+                for name, m in (("grid", model), ("view", per_view)):
+                    c = np.zeros(m.prototypes, np.float32)
+                    c[k] = 1
+                    own = np.asarray(m.shapes[source_index, k])
+                    flows = person_flows(m, source_index, c, own, np.asarray(m.average_mask[source_index]))
+                    error = np.linalg.norm(flow_map(flows[target_index]) - truth, axis=-1)[region]
+                    errors[name].append(float(np.median(error)))
+    grid, view = float(np.mean(errors["grid"])), float(np.mean(errors["view"]))
+    # measured: 1.18 px with the fitted shapes, 1.44 with the per-view flows (on the default 6x8 rig 1.50 against
+    # 2.90 between neighbours: with 6 views a point's fit averages far fewer flows than with 48)
+    assert grid < 0.9 * view, (grid, view)
+    consistency = shape_consistency(model.shapes, model.interview, model.average_mask, model.views)
+    raw = shape_consistency(per_view.shapes, per_view.interview, per_view.average_mask, per_view.views)
+    print("consistency", consistency["median_px"], raw["median_px"])
+    assert consistency["median_px"] < 0.8 * raw["median_px"], (consistency, raw)

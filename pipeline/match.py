@@ -58,6 +58,8 @@ SOLVERS = ("linear", "pca", "lm")
 DEFAULT_SOLVER = "lm"
 SYNTHESES = ("input", "model")
 DEFAULT_SYNTHESIS = "input"
+CORRESPONDENCES = ("average", "person")
+DEFAULT_CORRESPONDENCE = "average"
 MIN_SUBJECT_SHARE = 0.2
 MIN_REGION_PX = 100  # of the average's mask area: smaller means no person in the image
 MAX_RESIDUAL_RMS = 0.12  # [0, 1] grey RMS of the synthesised view against the image, inside the subject
@@ -133,6 +135,8 @@ def match_image(
     synthesize: bool = True,
     transfer_detail: bool = True,
     synthesis: str = DEFAULT_SYNTHESIS,
+    correspondence: str = DEFAULT_CORRESPONDENCE,
+    shape_weight: float = 1.0,
 ) -> MatchResult:
     """Match `image` (any size with the model's aspect ratio, BGR) and infer every view. mask: the subject's
     (H, W) bool mask at the image's size (default: segmented against the model's plates). view: a known pose
@@ -144,6 +148,8 @@ def match_image(
         raise ModelError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
     if synthesis not in SYNTHESES:
         raise ModelError(f"synthesis must be one of {', '.join(SYNTHESES)}, got {synthesis!r}")
+    if correspondence not in CORRESPONDENCES:
+        raise ModelError(f"correspondence must be one of {', '.join(CORRESPONDENCES)}, got {correspondence!r}")
     t0 = time.perf_counter()
     novel = prepare_image(model, image)
     full = segmentation_image(model, image) if mask is None else None
@@ -157,10 +163,13 @@ def match_image(
             small_mask if small_mask is not None else segment_against(model, corrected(model, full, index), index)
         )
         errors = {}
-    novel = corrected(model, novel, index)
+    # a photo no plate fits (pipeline.pose.photo_pose) comes in the view's frame and colour, its pose already found
+    photo, position = pose_info.pop("image", None), pose_info.pop("position", None)
+    novel = corrected(model, novel, index) if photo is None else photo
     # a pose the backdrop pinned to a camera of the rig is that camera's view; otherwise refined between the views
-    position = None
-    if errors and pose_info.get("backdrop_views"):
+    if position is not None:
+        pass
+    elif errors and pose_info.get("backdrop_views"):
         from pipeline.lightfield import view_position
 
         row, col = view_position(model.views[index])
@@ -168,7 +177,7 @@ def match_image(
     elif errors:
         position = refine_pose(model, novel, novel_mask, index, errors)
     t_pose = time.perf_counter()
-    reasons: list[str] = []
+    reasons: list[str] = list(pose_info.pop("reasons", []))
     average_mask = np.asarray(model.average_mask[index])
     share = float(novel_mask.sum() / max(average_mask.sum(), 1))
     if share < MIN_SUBJECT_SHARE:
@@ -211,7 +220,12 @@ def match_image(
     if synthesize and synthesis == "input":
         from pipeline.render import views_from_input
 
-        images, masks = views_from_input(model, index, novel, novel_mask, b)
+        flows = None
+        if correspondence == "person":
+            from pipeline.person_views import person_flows
+
+            flows = person_flows(model, index, c, flow, region, shape_weight)
+        images, masks = views_from_input(model, index, novel, novel_mask, b, flows=flows)
     elif synthesize:
         texture_at = shape_at = None
         if transfer_detail:

@@ -213,10 +213,13 @@ def views_from_input(
     mask: np.ndarray,
     b: Sequence[float],
     colour: bool = True,
+    flows: Sequence[np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Every real view of the person in `image`, drawn from the image itself: view k's pixel x shows the image at
     x + path_flow(k, view index)(x), the model's correspondence between the views, in the colour response of
-    view k (`view_colour_gain` of the matched texture weights b; colour=False keeps the image's).
+    view k (`view_colour_gain` of the matched texture weights b; colour=False keeps the image's). flows: per view
+    (index order) the (H, W, 2) flow from its pixels to the image's to use instead of the average's path flows
+    (`pipeline.person_views.person_flows`: the matched person's own correspondence).
 
     image (H, W, 3) float32 [0, 1] BGR at the model's working size, seen from view `index`; mask (H, W) bool, the
     person in it. The samples are weighted by the mask (the backdrop never mixes into the person's edge) and the
@@ -228,8 +231,9 @@ def views_from_input(
     weighted = np.asarray(image, np.float32) * weight[..., None]
     source_texture = model.view_texture(index, b_array) if colour else None
     images, masks = [], []
-    for target, flow in enumerate(model.path_flows_to(model.views[index])):
-        mapping = flow_map(flow)
+    paths = model.path_flows_to(model.views[index])
+    for target, flow in enumerate(paths):
+        mapping = flow_map(flow if flows is None else flows[target])
         samples = cv2.remap(weighted, mapping, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         coverage = cv2.remap(weight, mapping, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         view_mask = coverage > 0.5

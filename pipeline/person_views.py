@@ -6,12 +6,13 @@ model's chained inter-view correspondence). The person shows it at x + P_t(x) in
 x_k + S_novel(x_k) in the image, S_novel the flow measured from the average's view k to the image. The person's
 shape at t is the model's at t plus what the model misses at k carried along A:
 
-    P_t(x) = sum c_i S_i^t(x) + w * 0 + (S_novel - sum c_i S_i^k)(x_k)      (w = 1)
+    P_t(x) = S_novel(x_k) + w * (sum c_i S_i^t(x) - sum c_i S_i^k(x_k))
 
+(w = shape_weight; with w = 1 it is sum c_i S_i^t(x) plus the model's miss at k, S_novel - sum c_i S_i^k, carried),
 so P_t differs from the image's own shape, carried, by the model's change of the person's deviation between the
 views, sum c_i (S_i^t(x) - S_i^k(x_k)): the person's disparity relative to the average's, from the shapes fitted
-over the grid (`pipeline.grid_shapes`). `shape_weight` scales that change (0: the image's shape carried as it is;
-the views then differ from the average's correspondences only where A varies between x and the person's pixel).
+over the grid (`pipeline.grid_shapes`). With w = 0 the image's shape is carried as it is, and the views differ from
+the average's correspondences only where A varies between x and the person's pixel.
 View t's pixel y is the point x with x + P_t(x) = y (P_t inverted), so it shows the image at
 x_k(x) + S_novel(x_k(x)).
 """
@@ -24,7 +25,7 @@ import cv2
 import numpy as np
 
 from pipeline.model import LightFieldModel
-from pipeline.warp import compose, invert_flow, sample
+from pipeline.warp import compose, invert_flow
 
 RESIDUAL_FILL_SIGMA_PX = 8.0
 
@@ -66,7 +67,7 @@ def person_flows(
     flows = []
     for target, to_input in enumerate(model.path_flows_to(model.views[index])):
         if target == index:
-            flows.append(measured)
+            flows.append(np.zeros_like(measured))  # the image is the person's view there
             continue
         # the average's point x of view t -> the image's pixel x_k + S_novel(x_k)
         to_image = compose(to_input, measured)
@@ -86,6 +87,3 @@ def sample_along(field: np.ndarray, flow: np.ndarray) -> np.ndarray:
     from pipeline.warp import flow_map
 
     return sample_border(field, flow_map(flow))
-
-
-__all__ = ["person_flows", "sample", "smooth_fill"]

@@ -44,12 +44,15 @@ MAX_STAGES = 1000
 MAX_POISSON_DEPTH = 14
 MAX_PAIRS = 100_000
 RESUME_DIR = ".resume"
+REGISTER_MODES = ("auto", "always", "none")
 
 
 @dataclass(frozen=True)
 class MorphSettings:
     """stages: M ≥ 2, equally spaced in α from 0 to 1. poisson_depth: the octree depth of screened Poisson (one for
-    all stages). max_pairs: the cap on automatic correspondences. scheduler/workers: see `pipeline.executor`."""
+    all stages). max_pairs: the cap on automatic correspondences. scheduler/workers: see `pipeline.executor`.
+    register: "auto" carries the target into the source's frame when their proxies are not in one frame (two
+    lumigraphs reconstructed independently), "always" does so in any case, "none" never (`pipeline.register`)."""
 
     stages: int = 15
     poisson_depth: int = 8
@@ -57,6 +60,7 @@ class MorphSettings:
     scheduler: str | None = None
     workers: int | None = None
     seed: int = 0
+    register: str = "auto"
     extra: dict[str, Any] = field(default_factory=dict)
 
     def check(self) -> None:
@@ -70,6 +74,8 @@ class MorphSettings:
             )
         if not 3 <= self.max_pairs <= MAX_PAIRS:
             raise ConfigError(f"--max-pairs {self.max_pairs}: a morph uses 3..{MAX_PAIRS} automatic pairs")
+        if self.register not in REGISTER_MODES:
+            raise ConfigError(f"--register {self.register!r}: choose one of {', '.join(REGISTER_MODES)}")
 
     def alphas(self) -> list[float]:
         if not 2 <= self.stages <= MAX_STAGES:
@@ -104,21 +110,56 @@ def open_lumigraph(
     return lumigraph if lumigraph.depths is not None else lumigraph_io.render_depth(lumigraph)
 
 
-def morph_spec(source: Lumigraph, target: Lumigraph, correspondences: Any, settings: MorphSettings) -> Any:
+def morph_spec(
+    source: Lumigraph, target: Lumigraph, correspondences: Any, settings: MorphSettings, moved: Any = None
+) -> Any:
     """The MorphSpec: `auto` proposes pairs from image features; a path is loaded, and a MorphSpec already loaded
-    (`pipeline.morph_spec.load_spec`) taken as it is; either is checked against both proxies."""
+    (`pipeline.morph_spec.load_spec`) taken as it is; either is checked against both proxies. `moved`: the
+    similarity (`pipeline.register.Similarity`) the target was registered by; a file's target points, given in the
+    target's own frame, are moved by it."""
     from pipeline.morph_spec import MorphSpec, check_spec, load_spec
 
-    if isinstance(correspondences, MorphSpec):
-        check_spec(correspondences, source.proxy, target.proxy)
-        return correspondences
-    if str(correspondences) == "auto":
+    if not isinstance(correspondences, MorphSpec) and str(correspondences) == "auto":
         from pipeline.correspondence_auto import auto_correspondences
 
         return auto_correspondences(source, target, max_pairs=settings.max_pairs, seed=settings.seed)
-    spec = load_spec(correspondences)
+    spec = correspondences if isinstance(correspondences, MorphSpec) else load_spec(correspondences)
+    if moved is not None:
+        from pipeline.register import move_spec_target
+
+        spec = move_spec_target(spec, moved)
     check_spec(spec, source.proxy, target.proxy)
     return spec
+
+
+def register_target(
+    source: Lumigraph, target: Lumigraph, correspondences: Any, mode: str, seed: int = 0
+) -> tuple[Lumigraph, Any, dict[str, Any]]:
+    """(target, the similarity it was moved by or None, what morph.json records): with mode "auto" only when the
+    proxies are not in one frame (`pipeline.register.in_one_frame`). A correspondence file's pairs give the start
+    (their least-squares similarity), else the proxies' centres, sizes and the cameras' up."""
+    from pipeline.register import in_one_frame, register, start_from_pairs, transform_lumigraph
+
+    same, figures = in_one_frame(source, target)
+    record: dict[str, Any] = {"mode": mode, "in_one_frame": same, **figures}
+    if mode == "none" or (mode == "auto" and same):
+        return target, None, {**record, "registered": False}
+    from pipeline.morph_spec import MorphSpec, load_spec
+
+    start = None
+    if isinstance(correspondences, MorphSpec) or str(correspondences) != "auto":
+        spec = correspondences if isinstance(correspondences, MorphSpec) else load_spec(correspondences)
+        start = start_from_pairs(spec)
+    found = register(source, target, seed=seed, start=start)
+    return (
+        transform_lumigraph(target, found.similarity),
+        found.similarity,
+        {
+            **record,
+            "registered": True,
+            **found.to_json(),
+        },
+    )
 
 
 @dataclass
@@ -185,7 +226,8 @@ def _reconstruct_stage_task(task: _StageTask) -> dict[str, Any]:
     if sum(int(np.count_nonzero(d)) for d in depths) < 100:
         raise ConfigError(
             f"stage {task.index:02d} (α = {task.alpha:.3f}): almost no surface in the morphed depth of all views; "
-            "the correspondences do not cover the objects (check them, or use --correspondences auto)"
+            "the correspondences do not cover the objects (check that they pair points on both objects' surfaces, "
+            "or use --correspondences auto)"
         )
     # the camera centres go with the points, so walls seen from both sides (an open bottom) are told apart; the
     # morphed depth is 0 wherever the view's mask is, so it is its own mask
@@ -213,6 +255,7 @@ def morph_identity(settings: MorphSettings, correspondences: Any, inputs: dict[s
             "poisson_depth": settings.poisson_depth,
             "max_pairs": settings.max_pairs,
             "seed": settings.seed,
+            "register": settings.register,
             "extra": settings.extra,
         },
         "correspondences": {"source": where, "sha256": digest},
@@ -259,16 +302,22 @@ def run_morph(
     from pipeline.align import align
 
     tick = time.perf_counter()
+    report("registering", 0, 1)
+    target, moved, registration = register_target(source, target, correspondences, settings.register, settings.seed)
+    report("registering", 1, 1)
+    timings["register_s"] = time.perf_counter() - tick
+    tick = time.perf_counter()
     report("aligning", 0, 1)
     source, target = align(source, target)
     report("aligning", 1, 1)
     timings["align_s"] = time.perf_counter() - tick
     if source.depths is None or target.depths is None:
         raise ConfigError("both lumigraphs need depth images after alignment (render them from the proxies)")
+    _check_target_seen(target, registration)
 
     tick = time.perf_counter()
     report("correspondences", 0, 1)
-    spec = morph_spec(source, target, correspondences, settings)
+    spec = morph_spec(source, target, correspondences, settings, moved)
     report("correspondences", 1, 1)
     timings["correspondences_s"] = time.perf_counter() - tick
     if len(spec.source_points) < 3:
@@ -368,7 +417,9 @@ def run_morph(
             "poisson_depth": settings.poisson_depth,
             "max_pairs": settings.max_pairs,
             "scheduler": settings.scheduler,
+            "register": settings.register,
         },
+        "registration": registration,
         "fallback_views": fallbacks,
         "timings": timings,
     }
@@ -377,6 +428,36 @@ def run_morph(
     temporary.write_text(json.dumps(document, indent=1))
     temporary.replace(out / "morph.json")
     return document
+
+
+MIN_TARGET_SHARE = 0.01  # of the source's surface pixels: less target surface in the aligned views is "not seen"
+
+
+def _frame_words(registration: dict[str, Any]) -> str:
+    return (
+        f"their proxies' centres are {registration['centre_offset']:.3g} apart "
+        f"({registration['centre_offset_share']:.2g} of the larger radius) and their sizes differ "
+        f"{registration['size_ratio']:.3g}x"
+    )
+
+
+def _check_target_seen(target: Lumigraph, registration: dict[str, Any]) -> None:
+    """ConfigError naming the cause when the target, resampled at the source's cameras, shows (almost) no surface:
+    the two lumigraphs are in different frames (reconstructed independently) and were not registered."""
+    surface = sum(int(np.count_nonzero(d)) for d in target.depths)
+    pixels = sum(d.size for d in target.depths)
+    if surface >= MIN_TARGET_SHARE * pixels:
+        return
+    cause = (
+        f"the lumigraphs are not in one frame: {_frame_words(registration)}; lumigraphs reconstructed independently "
+        "(e.g. from two photo sets) live in unrelated frames and scales: morph with --register auto"
+        if not registration["in_one_frame"] and not registration["registered"]
+        else "the target's proxy lies outside the source's views"
+    )
+    raise ConfigError(
+        f"the target is almost not seen by the source's cameras ({surface} of {pixels} depth pixels are surface): "
+        + cause
+    )
 
 
 def _spec_source(correspondences: Any) -> str:

@@ -60,6 +60,18 @@ def morph(
     max_pairs: Annotated[
         int, typer.Option("--max-pairs", metavar="N", help="At most this many automatic pairs.")
     ] = 400,
+    register: Annotated[
+        str,
+        typer.Option(
+            "--register",
+            metavar="auto|always|none",
+            help=(
+                "Carry the target into the source's frame first (a similarity from the proxies' centres, sizes and "
+                "the cameras' up, or from the given pairs, refined by ICP): auto when their proxies are not in one "
+                "frame (lumigraphs reconstructed independently), always, or none."
+            ),
+        ),
+    ] = "auto",
     workers: WorkersOption = None,
     scheduler: SchedulerOption = None,
     resume: Annotated[
@@ -77,7 +89,12 @@ def morph(
         from rigctl.display import phase_progress
 
         settings = MorphSettings(
-            stages=stages, poisson_depth=poisson_depth, max_pairs=max_pairs, scheduler=scheduler, workers=workers
+            stages=stages,
+            poisson_depth=poisson_depth,
+            max_pairs=max_pairs,
+            scheduler=scheduler,
+            workers=workers,
+            register=register,
         )
         opening = LumigraphSource(calibration, proxy, scale)
         result = morph_paths(source, target, correspondences, out, settings, opening, phase_progress(), resume)

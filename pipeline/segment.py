@@ -88,6 +88,7 @@ def segment(
     min_area_fraction: float = 0.001,
     fill_holes: bool = True,
     refine_border: bool = True,
+    image_noise: np.ndarray | None = None,
 ) -> np.ndarray:
     """(H, W) bool: where `image` shows something in front of the backdrop that `plate` shows.
 
@@ -102,6 +103,8 @@ def segment(
     keep_fraction: components smaller than this fraction of the largest are dropped; min_area_fraction: so is
         anything smaller than this fraction of the image (an image with nothing bigger gives an empty mask).
     fill_holes: fill background enclosed by the subject; refine_border: decide the silhouette band by coverage.
+    image_noise: (3,) the image's noise sigma per channel in [0, 1] units, when the caller knows it better than
+        `estimate_noise` (e.g. `pipeline.backdrop.unclipped_noise` for a photo whose backdrop is partly clipped).
     """
     image_f, plate_f = to_float(image), to_float(plate)
     if image_f.shape != plate_f.shape:
@@ -110,7 +113,8 @@ def segment(
             "of the same camera at the same resolution"
         )
     h, w = image_f.shape[:2]
-    sigma = np.sqrt(estimate_noise(image_f) ** 2 + estimate_noise(plate_f) ** 2).astype(np.float32)  # of the difference
+    noise = estimate_noise(image_f) if image_noise is None else np.asarray(image_noise, np.float64)
+    sigma = np.sqrt(noise**2 + estimate_noise(plate_f) ** 2).astype(np.float32)  # of the difference
     difference = image_f - plate_f
     threshold = chi2_quantile(false_alarm, 3)
     raw = _normalised_square(difference, sigma)

@@ -19,6 +19,7 @@ import numpy as np
 from pipeline.bootstrap import masked
 from pipeline.lightfield import resize_image, resize_mask
 from pipeline.model import LightFieldModel
+from pipeline.pose_features import pose_features
 from rig.errors import ModelError
 
 
@@ -63,19 +64,6 @@ def segment_against(model: LightFieldModel, image: np.ndarray, index: int) -> np
     return resize_mask(mask, model.size)
 
 
-POSE_BLUR_PX = 1.0
-
-
-def pose_features(image: np.ndarray) -> np.ndarray:
-    """What the pose is judged on: the grey gradient (Sobel after a 1 px Gaussian) of the subject on black, (H, W, 2).
-
-    Measured on the default rig at 320x240 (a model of 8 sim people, 4 others' 192 views as inputs): plain MSE of the
-    colour images found the right view for 61 %, brightness-normalised colour 87 %, the gradients 99.5 % (the
-    subject's skin and hair tone dominates a colour MSE; the gradients carry where the features and the outline are)."""
-    grey = cv2.GaussianBlur(np.asarray(image, np.float32).mean(axis=-1), (0, 0), POSE_BLUR_PX)
-    return np.stack([cv2.Sobel(grey, cv2.CV_32F, 1, 0), cv2.Sobel(grey, cv2.CV_32F, 0, 1)], axis=-1)
-
-
 def pose_error(image: np.ndarray, mask: np.ndarray, reference: np.ndarray) -> float:
     """MSE of the pose features of the subject (image, mask) against those of `reference` (a subject on black)."""
     return float(np.mean((pose_features(masked(image, mask)) - pose_features(reference)) ** 2))
@@ -98,8 +86,10 @@ def estimate_pose(
             raise ModelError("this model has no background plates: give the input's mask (--mask FILE)")
         scores = plate_scores(model, image)
         candidates = camera_candidates(model, image, scores)
-        plate_index = int(np.argmax(scores[0]))
         full = image if full is None else full
+        if candidates is None:
+            return photo_pose(model, image, full)
+        plate_index = int(np.argmax(scores[0]))
         mask = segment_against(model, corrected(model, full, plate_index), plate_index)
     for index, view in enumerate(model.views):
         if index not in cache:
@@ -109,8 +99,34 @@ def estimate_pose(
     by_subject = min(errors, key=errors.get)
     allowed = [model.views[i] for i in candidates] if candidates is not None else list(model.views)
     best = min(allowed, key=errors.get)
-    info = {"view_by_subject": by_subject, "backdrop_views": None if candidates is None else allowed}
+    info: dict[str, Any] = {"view_by_subject": by_subject, "backdrop_views": None if candidates is None else allowed}
+    if candidates is not None:
+        info["segmentation"] = "plate"
+        if errors[best] > SUBJECT_AGREEMENT * errors[by_subject]:
+            # a photo from elsewhere whose backdrop one rig camera happens to see alike: the subject disagrees
+            info["reasons"] = [
+                f"the backdrop fits {best}'s plate, but the subject fits {by_subject} better (pose error "
+                f"{errors[best]:.4g} against {errors[by_subject]:.4g}): the photo may not be from a rig camera"
+            ]
     return model.views.index(best), errors, mask, info
+
+
+def photo_pose(
+    model: LightFieldModel, image: np.ndarray, full: np.ndarray
+) -> tuple[int, dict[str, float], np.ndarray, dict[str, Any]]:
+    """estimate_pose for a photo whose backdrop no plate fits (`pipeline.offrig.locate_photo`): segmented without
+    the plates, a continuous pose (row, col, scale), the photo brought into the nearest view's frame and colour.
+    Pose info as estimate_pose's (backdrop_views None) plus segmentation, backdrop, exposure, colour_gain_bgr, and
+    for `pipeline.match`, to take out before writing: image ((H, W, 3) float32, the photo in that view's frame and
+    colour, used instead of the input), position (row, col, scale, mse, refined, outline_iou, starts) and reasons
+    (why the pose is uncertain, for low_confidence)."""
+    from pipeline.offrig import locate_photo
+
+    fit, info = locate_photo(model, image, full)
+    by_subject = min(fit.view_errors, key=fit.view_errors.get)
+    info = {"view_by_subject": by_subject, "backdrop_views": None, **info}
+    info.update(image=fit.image, position=fit.position(), reasons=list(fit.reasons))
+    return fit.index, fit.view_errors, fit.mask, info
 
 
 PLATE_SCALE = 2  # plates are compared at half the working size (the noise averaged down, 4x fewer pixels)
@@ -123,8 +139,20 @@ PLATE_MATCH_TOLERANCE = 0.01
 # 3.3e-5 for 3.0e-5 expected on the default sim rig; another camera's plate differs by its colour response and
 # view of the backdrop (measured 1.25x to 20x the right one's). The plate fits "to the noise" within
 # PLATE_NOISE_FACTOR of that expectation; its camera's candidates are the views within PLATE_CANDIDATE_RATIO of it.
-PLATE_NOISE_FACTOR = 2.0
+# A camera between the grid positions (sim.offrig, neutral colour response) sees nearly the same backdrop as its
+# neighbours: measured on the default rig (a 45-person model, 5 people), a rig camera's own plate fits at 0.94-1.23x
+# the expectation, the best plate of 20 off-rig photos (between columns, between four cameras, 25 % farther, a 1.3x
+# lens) at 1.59-8.5x; at the former 2.0, 3 of those 20 passed for rig cameras and took a wrong view.
+PLATE_NOISE_FACTOR = 1.45
 PLATE_CANDIDATE_RATIO = 2.0
+# ... and with the same colour response: the per-channel median ratio of the image to that plate is grey. Measured
+# (same photos): a rig camera's own plate 0.0002-0.0016 apart between the channels, off-rig photos' best plates
+# 0.0026-0.019 (the sim's rig cameras differ by 4 % per channel; a real other camera by its own response).
+PLATE_CHROMA_TOLERANCE = 0.002
+# the subject's pose error at the backdrop's view against its best over all views, beyond which the two disagree:
+# measured 1.0 for 5 of 5 rig cameras (default rig, 45-person model), 1.13 for a photo half-way between r0c1 and
+# r0c2 whose backdrop r1c4's plate fits to the noise and in colour (neutral response)
+SUBJECT_AGREEMENT = 1.1
 _CHI2_3_MEDIAN = 2.3660
 
 
@@ -175,6 +203,12 @@ def camera_candidates(
     expected = 2.0 * float(np.mean(estimate_noise(seen) ** 2)) * _CHI2_3_MEDIAN
     if errors[best] > PLATE_NOISE_FACTOR * expected:
         return None
+    plate = cv2.resize(
+        np.asarray(model.plates[best], np.float32) / np.float32(255.0), small, interpolation=cv2.INTER_AREA
+    )
+    ratio = np.median(seen.reshape(-1, 3) / np.maximum(plate.reshape(-1, 3), 1e-3), axis=0)
+    if float(ratio.max() - ratio.min()) > PLATE_CHROMA_TOLERANCE:
+        return None  # another camera's colour response (or light): not this rig camera
     return [int(i) for i in np.flatnonzero(errors <= PLATE_CANDIDATE_RATIO * errors[best])]
 
 

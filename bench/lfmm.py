@@ -2,6 +2,7 @@
 
     python bench/lfmm.py [--data DIR] [--subjects 1-50] [--held-out 20] [--folds 4] [--size 320x240]
                          [--masks segment|truth] [--flow dis] [--workers 2] [--skip-full-build] [--models DIR]
+                         [--only-folds 0,1]
 
 1. Captures every subject that has no capture yet in the data root (the built-in default 6x8 sim rig, 640x480), and
    a background capture of the empty rig when --masks segment.
@@ -20,8 +21,15 @@
    every miss named. Match time per input, by step, in the evaluation pass and in a second pass over the same inputs
    with the model warm.
 4. Diagnostics beside the baselines (not baselines): the paper's synthesis L = (sum b_i T_i) o (sum c_i S_i) with the
-   residuals carried (`synthesis="model"`), and baseline 4 with plain bilinear sampling (`warp_along_average`: the
-   mask and the image warped separately, the black backdrop mixed into the edge), the issue's first reading of it.
+   residuals carried (`synthesis="model"`), the same from b and c alone (`transfer_detail=False`: no input pixels),
+   the views drawn from the input along the matched person's own correspondence (`correspondence="person"`, the
+   shapes fitted over the grid), and baseline 4 with plain bilinear sampling (`warp_along_average`: the mask and
+   the image warped separately, the black backdrop mixed into the edge), the issue's first reading of it.
+5. The fold models' shape consistency (model.json's "shapes"): the median over neighbouring views of S_i at view k
+   carried along the average's correspondence minus S_i at view l, for the per-view flows and the fitted shapes.
+   Margins: the model (and the person's-correspondence variant) over the fair baseline (baseline 4) overall and at
+   grid distance >= 4; the synthesis from b and c alone over the nearest prototype and the average at every
+   distance.
 
 --models DIR keeps the fold models in DIR/fold<k> and reuses one whose training subjects and settings match (for
 reruns of the evaluation alone); without it they are built in DATA/bench-models and deleted.
@@ -111,6 +119,9 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=None)
     parser.add_argument("--skip-full-build", action="store_true")
     parser.add_argument("--models", type=Path, default=None, help="keep and reuse fold models here")
+    parser.add_argument(
+        "--only-folds", default=None, help="evaluate only these folds (e.g. 0,1; reported as held_out.folds_run)"
+    )
     args = parser.parse_args()
 
     from capture.store import CaptureStore
@@ -162,14 +173,21 @@ def main() -> None:
     held = captures[: args.held_out]
     folds = [held[k :: args.folds] for k in range(args.folds)]
     methods = ("model", "average", "nearest_prototype", "input_copied", "input_warped")
-    diagnostics = ("model_paper_synthesis", "input_warped_plain_sampling")
+    diagnostics = (
+        "model_paper_synthesis",
+        "model_synthesis_bc_only",
+        "model_person_correspondence",
+        "input_warped_plain_sampling",
+    )
+    consistency = []
     per_method = {m: {"psnr": [], "ssim": []} for m in methods + diagnostics}
     by_distance: dict[int, dict[str, list[float]]] = {}
     poses, poses_by_subject, pose_misses, match_s, low_confidence, build_s = [], [], [], [], 0, []
     match_parts: dict[str, list[float]] = {}
     match_parts_warm: dict[str, list[float]] = {}
+    only = None if args.only_folds is None else {int(k) for k in args.only_folds.split(",")}
     for fold_index, fold in enumerate(folds):
-        if not fold:
+        if not fold or (only is not None and fold_index not in only):
             continue
         ids = {c.capture_id for c in fold}
         training = [c for c in captures if c.capture_id not in ids]
@@ -180,6 +198,7 @@ def main() -> None:
             build_model(training, directory, settings, background=background, workers=args.workers)
             build_s.append(time.perf_counter() - t0)
         model = LightFieldModel(directory)
+        consistency.append(model.info["shapes"]["consistency"])
         views = model.views
         fold_inputs = []
         for capture in fold:
@@ -203,6 +222,8 @@ def main() -> None:
                 result.timings_s["total"] - result.timings_s["synthesis"]
             )
             paper = match_image(model, raw, given_mask, solver=args.solver, synthesis="model")
+            bc_only = match_image(model, raw, given_mask, solver=args.solver, synthesis="model", transfer_detail=False)
+            person = match_image(model, raw, given_mask, solver=args.solver, correspondence="person")
             poses.append(result.view == source)
             by_subject = result.pose_info.get("view_by_subject", result.view)
             poses_by_subject.append(by_subject == source)
@@ -234,6 +255,8 @@ def main() -> None:
                     "input_copied": (input_image, input_mask),
                     "input_warped": (drawn_images[i], drawn_masks[i]),
                     "model_paper_synthesis": (paper.images[i], paper.masks[i]),
+                    "model_synthesis_bc_only": (bc_only.images[i], bc_only.masks[i]),
+                    "model_person_correspondence": (person.images[i], person.masks[i]),
                     "input_warped_plain_sampling": (warped_images[i], warped_masks[i]),
                 }
                 r, c = view_position(view)
@@ -257,11 +280,46 @@ def main() -> None:
             shutil.rmtree(directory)
 
     summary = {m: {"psnr_db": stats(v["psnr"]), "ssim": stats(v["ssim"])} for m, v in per_method.items()}
+    table = {
+        str(d): {m: round(float(np.nanmean(v)), 3) for m, v in row.items()} for d, row in sorted(by_distance.items())
+    }
+
+    def far(name: str) -> float:
+        values = [x for d, row in by_distance.items() if d >= 4 for x in row[name]]
+        return round(float(np.nanmean(values)), 3)
+
+    def mean(name: str) -> float:
+        return summary[name]["psnr_db"]["mean"]
+
+    targets = {
+        "shape_consistency_median_px": {
+            "per_view_flows": [c["per_view_flows"]["median_px"] if c else None for c in consistency],
+            "fitted": [c["grid"]["median_px"] if c else None for c in consistency],
+            "target": 0.3,
+        },
+        "over_fair_baseline_db": {
+            name: {
+                "all": round(mean(name) - mean("input_warped"), 3),
+                "distance_ge_4": round(far(name) - far("input_warped"), 3),
+            }
+            for name in ("model", "model_person_correspondence")
+        },
+        "over_fair_baseline_target_db": {"all": 1.0, "distance_ge_4": 1.5},
+        "bc_only_synthesis": {
+            "over_nearest_prototype_db": round(mean("model_synthesis_bc_only") - mean("nearest_prototype"), 3),
+            "over_nearest_prototype_target_db": 1.0,
+            "ahead_of_nearest_and_average_at_every_distance": all(
+                row["model_synthesis_bc_only"] > max(row["nearest_prototype"], row["average"]) for row in table.values()
+            ),
+            "input_drawn_over_bc_only_db": round(mean("model") - mean("model_synthesis_bc_only"), 3),
+        },
+    }
     model_psnr = summary["model"]["psnr_db"]["mean"]
     model_ssim = summary["model"]["ssim"]["mean"]
     results["held_out"] = {
-        "subjects": len(held),
+        "subjects": len(held) if only is None else sum(len(folds[k]) for k in sorted(only)),
         "folds": args.folds,
+        "folds_run": sorted(only) if only is not None else list(range(args.folds)),
         "training_subjects_per_model": len(captures) - len(folds[0]),
         "solver": args.solver,
         "masks": args.masks,
@@ -272,10 +330,10 @@ def main() -> None:
             "psnr_db": round(model_psnr - max(summary[m]["psnr_db"]["mean"] for m in methods[1:]), 3),
             "ssim": round(model_ssim - max(summary[m]["ssim"]["mean"] for m in methods[1:]), 4),
         },
-        "psnr_db_by_grid_distance": {
-            str(d): {m: round(float(np.nanmean(v)), 3) for m, v in row.items()}
-            for d, row in sorted(by_distance.items())
-        },
+        "psnr_db_by_grid_distance": table,
+        "psnr_db_at_grid_distance_ge_4": {m: far(m) for m in methods + diagnostics},
+        "targets": targets,
+        "shape_consistency": consistency,
         "pose_correct": round(float(np.mean(poses)), 3),
         "pose_correct_subject_only": round(float(np.mean(poses_by_subject)), 3),
         "pose_misses": pose_misses,

@@ -21,9 +21,10 @@
    the image at its view — texture T_novel - sum b_i T_i where the image sees the subject, and shape S_novel -
    sum c_i S_i (continued smoothly outside) — is carried to every other view along the average light field's
    inter-view correspondences and added to that view's texture and shape. On held-out sim people the first is
-   several dB closer to the truth (docs/pipeline.md): the prototypes' per-view shapes are too noisy (DIS flows,
-   ~1.4 px median disagreement between neighbouring views) to move the person's features between views as well as
-   the average's own correspondences do.
+   several dB closer to the truth (docs/pipeline.md). `correspondence="person"` draws the input's pixels along the
+   matched person's own correspondence instead of the average's (`pipeline.person_views`); measured, it loses to
+   the average's (docs/pipeline.md: the average's correspondence is off every person's true one by a common error
+   that no person's shape carries, and the person-specific part is below what the flows between people resolve).
 
 The result carries a confidence check: an image with (almost) no subject, or whose synthesised view stays far from
 it, is flagged `low_confidence` with the reason, never returned as a silent guess. `pipeline.match_output` writes a

@@ -46,6 +46,11 @@ CHARUCO_MIN_MARKERS = 1  # adjacent markers a ChArUco corner needs (OpenCV's def
 EDGE_MARGIN_PX = 10.0  # ChArUco corners nearer the image's border than this are dropped (see the module docstring)
 MARKER_BORDER_PX = 3.0  # OpenCV's DetectorParameters.minDistanceToBorder: a marker must lie this far inside
 SINGLE_MARKER_EDGE_PX = 30.0  # a corner with one marker decoded is kept this far inside (see the module docstring)
+# The shortest image side an AprilTag 36h11 marker needs to be decoded (what the planner assumes; not a detector
+# setting). Measured on sim renders at 320x240 (16 poses, 432 markers wholly in the image, by the marker's shortest
+# projected side): decoded 0 % under 6 px, 11 % at 6-8, 23 % at 8-10, 40 % at 10-12, 83 % at 12-14, 92 % at
+# 14-16, 100 % from 16 px.
+MIN_MARKER_SIDE_PX = 13.0
 
 
 @dataclass(frozen=True)

@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 
-from calibrate.detect import EDGE_MARGIN_PX, MARKER_BORDER_PX, SINGLE_MARKER_EDGE_PX
+from calibrate.detect import EDGE_MARGIN_PX, MARKER_BORDER_PX, MIN_MARKER_SIDE_PX, SINGLE_MARKER_EDGE_PX
 from calibrate.projection import project, projection_derivatives, skew
 from rig.boards import AprilGridSpec
 from rig.geometry.camera import CameraModel
@@ -180,6 +180,7 @@ class InformationModel:
         markers: tuple[np.ndarray, np.ndarray] | None = None,
         edge_px: float = 2.0,
         lone_px: float = 2.0,
+        min_marker_px: float = 0.0,
     ):
         self.cameras = list(cameras)
         # R_front_board: the board frame in the frame of its printed front (x along it, y down, z into the sheet):
@@ -197,6 +198,7 @@ class InformationModel:
         self.adjacent = None if markers is None else np.asarray(markers[1], dtype=np.int64)
         self.edge_px = edge_px
         self.lone_px = lone_px
+        self.min_marker_px = min_marker_px
         self.n_intrinsic = 4 + distortion
         self.sizes = [self.n_intrinsic + (0 if c == reference else POSE) for c in range(len(self.cameras))]
         self.starts = np.concatenate([[0], np.cumsum(self.sizes)]).astype(int)
@@ -241,11 +243,12 @@ class InformationModel:
 
     def visible(self, T_rig_board: Transform) -> dict[int, np.ndarray]:
         """Per camera index: the ids of the corners it would detect with the board at this pose: the board's printed
-        side facing it, each corner `edge_px` inside the image and (with `markers`) its adjacent markers wholly in
-        the image by the detector's MARKER_BORDER_PX (or one of two, the corner then `lone_px` inside); at least
-        `min_corners`, on 3 rows and 3 columns. Measured against the detector on sim renders in
-        tests/calibrate/test_detect.py. Every camera at once: the planner asks this of ~170 poses a step, and one
-        projection call per camera and point set took 3/4 of a step's time."""
+        side facing it, each corner `edge_px` inside the image and (with `markers`) its adjacent markers readable:
+        wholly in the image by the detector's MARKER_BORDER_PX, their shortest side at least `min_marker_px` (or
+        one of two, the corner then `lone_px` inside); at least `min_corners`, on 3 rows and 3 columns. Measured
+        against the detector on sim renders in tests/calibrate/test_detect.py. Every camera at once: the planner
+        asks this of ~170 poses a step, and one projection call per camera and point set took 3/4 of a step's
+        time."""
         # into the sheet, in each camera: beyond ~73 deg from face-on a detector no longer reads the markers
         facing = np.flatnonzero((self.R @ (T_rig_board.R @ self.front.T[:, 2]))[:, 2] >= 0.3)
         if not len(facing):
@@ -255,8 +258,12 @@ class InformationModel:
         pixel, z = self._project_all(facing, T_rig_board.apply(points))
         inside = self._inside_by(facing, pixel, z, self.edge_px)[:, :corners]
         if self.markers is not None:
-            whole = self._inside_by(facing, pixel, z, MARKER_BORDER_PX)[:, corners:]
-            count = whole.reshape(len(facing), -1, 4).all(axis=2)[:, self.adjacent].sum(axis=2)
+            whole = self._inside_by(facing, pixel, z, MARKER_BORDER_PX)[:, corners:].reshape(len(facing), -1, 4)
+            quads = pixel[:, corners:].reshape(len(facing), -1, 4, 2)
+            with np.errstate(invalid="ignore"):  # NaN behind a camera: not whole anyway
+                sides = np.linalg.norm(quads - np.roll(quads, 1, axis=2), axis=3).min(axis=2)
+                readable = whole.all(axis=2) & (sides >= self.min_marker_px)
+            count = readable[:, self.adjacent].sum(axis=2)
             full = count == self.adjacent.shape[1]
             # one of two markers: the other is cut by the edge, and the corner must be further in
             lone = (count == 1) & (self.adjacent.shape[1] > 1)
@@ -413,6 +420,7 @@ def detector_visibility(spec: Any) -> dict[str, Any]:
         "markers": spec.corner_markers(),
         "edge_px": EDGE_MARGIN_PX if charuco else 0.0,
         "lone_px": SINGLE_MARKER_EDGE_PX if charuco else 0.0,
+        "min_marker_px": MIN_MARKER_SIDE_PX,
     }
 
 
@@ -751,8 +759,10 @@ class LivePlan:
         markers: tuple[np.ndarray, np.ndarray] | None = None,
         edge_px: float = 2.0,
         lone_px: float = 2.0,
+        min_marker_px: float = 0.0,
     ):
-        """front, markers, edge_px, lone_px: as InformationModel's (`detector_visibility(spec)` gives them)."""
+        """front, markers, edge_px, lone_px, min_marker_px: as InformationModel's (`detector_visibility(spec)`
+        gives them)."""
         self.model = InformationModel(
             cameras,
             views,
@@ -763,6 +773,7 @@ class LivePlan:
             markers=markers,
             edge_px=edge_px,
             lone_px=lone_px,
+            min_marker_px=min_marker_px,
         )
         self.targets = targets or SigmaTargets()
         self.reach = reach or Reach()

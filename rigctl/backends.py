@@ -400,6 +400,7 @@ def planned_board_scene(
     import hashlib
     import json
 
+    from calibrate.detect import MIN_MARKER_SIDE_PX
     from calibrate.planning import InformationModel, SigmaTargets, detector_visibility, plan_poses
     from rig.atomic import write_atomic
     from rig.geometry.transforms import Transform
@@ -408,7 +409,7 @@ def planned_board_scene(
     scene = make_board_scene(spec)
     targets = SigmaTargets()
     key = {
-        "version": 3,  # 3: the detector's visibility (calibrate.detect) and the 95 % targets
+        "version": 4,  # 3: the detector's visibility and the 95 % targets; 4: markers too small to read
         "rig": config.rig_info(),
         "sim": config.sim.model_dump(exclude={"seed"}),
         "board": spec.to_json(),
@@ -445,6 +446,13 @@ def planned_board_scene(
         steps = plan_poses(
             model, targets, max_poses=poses - 1, seed=config.sim.seed, on_step=on_step, stop_when_met=stop_when_met
         )
+        if poses > 1 and not steps:
+            w, h = cameras[0].image_size
+            raise ConfigError(
+                f"no reachable board pose shows {spec.describe()} to any camera of {config.source} with markers "
+                f"it can read (at {w}x{h} a marker needs {MIN_MARKER_SIDE_PX:g} px a side): use a larger board or "
+                "a higher resolution"
+            )
         if progress is not None:
             progress("planning the board poses", poses, poses)
         sigmas = model.sigmas()

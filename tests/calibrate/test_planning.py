@@ -20,6 +20,7 @@ from calibrate.planning import (
 from calibrate.solver import calibrate_rig
 from rig.boards import CALIBRATION_BOARD, BoardSpec
 from rig.config import RigConfig
+from rig.errors import ConfigError
 from sim.array import build_array
 from sim.board_views import observe_board
 
@@ -171,11 +172,15 @@ def test_advice_counts_the_views_a_short_camera_needs(monkeypatch):
 def test_the_sims_plan_is_cached_and_a_broken_cache_is_planned_again(tmp_path) -> None:
     """rigctl.backends.planned_board_scene: the same plan twice (deterministic per seed), read back from
     DATA/cache/calibration-plans/ the second time, planned again when that file is broken; pose 0 is the board as
-    placed; the poses are T_table_scene matrices the sim's board holder takes."""
+    placed; the poses are T_table_scene matrices the sim's board holder takes. A rig whose cameras cannot read the
+    board's markers anywhere is refused with the reason."""
     from rigctl.backends import planned_board_scene
 
-    config = RigConfig.model_validate({"rig": {"rows": 2, "cols": 2}, "cameras": {"width": 96, "height": 72}})
     spec = BoardSpec(**CALIBRATION_BOARD)
+    tiny = RigConfig.model_validate({"rig": {"rows": 2, "cols": 2}, "cameras": {"width": 96, "height": 72}})
+    with pytest.raises(ConfigError, match=r"no reachable board pose .* markers it can read .* 96x72"):
+        planned_board_scene(tiny, spec, 5, tmp_path)  # its markers are ~5 px: nothing can be planned
+    config = RigConfig.model_validate({"rig": {"rows": 2, "cols": 2}, "cameras": {"width": 320, "height": 240}})
     first = planned_board_scene(config, spec, 5, tmp_path)
     poses = first.metadata["holder_poses"]
     assert len(poses) == 5 and np.allclose(poses[0], np.eye(4))
@@ -190,8 +195,9 @@ def test_the_sims_plan_is_cached_and_a_broken_cache_is_planned_again(tmp_path) -
 
 def test_visible_is_the_detector_rule_camera_by_camera() -> None:
     """`visible` works on every camera at once; here the same rule one camera at a time through CameraModel.project
-    (a corner: edge_px inside; both its markers wholly inside by MARKER_BORDER_PX, or one and the corner lone_px
-    inside; at least min_corners on 3 rows and 3 columns), on a jittered rig and poses that cut the board."""
+    (a corner: edge_px inside; both its markers wholly inside by MARKER_BORDER_PX with sides of min_marker_px, or
+    one and the corner lone_px inside; at least min_corners on 3 rows and 3 columns), on a jittered rig and poses
+    that cut the board."""
     from calibrate.detect import MARKER_BORDER_PX
     from calibrate.planning import aimed_candidates, detector_visibility
 
@@ -223,7 +229,12 @@ def test_visible_is_the_detector_rule_camera_by_camera() -> None:
         for c, camera in enumerate(cameras):
             facing = (camera.T_cam_rig.R @ T.R @ np.array([0.0, 0.0, 1.0]))[2] >= 0.3
             corners = T.apply(spec.chessboard_corners())
-            whole = inside(camera, T.apply(markers.reshape(-1, 3)), MARKER_BORDER_PX).reshape(-1, 4).all(axis=1)
+            quads, _ = camera.project(T.apply(markers.reshape(-1, 3)))
+            quads = quads.reshape(-1, 4, 2)
+            with np.errstate(invalid="ignore"):
+                sides = np.linalg.norm(quads - np.roll(quads, 1, axis=1), axis=2).min(axis=1)
+                whole = inside(camera, T.apply(markers.reshape(-1, 3)), MARKER_BORDER_PX).reshape(-1, 4).all(axis=1)
+                whole &= sides >= model.min_marker_px
             count = whole[adjacent].sum(axis=1)
             rule = inside(camera, corners, model.edge_px) & (
                 (count == 2) | ((count == 1) & inside(camera, corners, model.lone_px))

@@ -21,12 +21,17 @@ adjacent markers were decoded (default 2), and a marker only when it lies wholly
 on the 48-camera sim's planned calibration capture (19 of its 228 poses, 1,824 images; corners the exact projection
 puts in the image) 0 % of the corners within 10 px of the edge were found, 0.4 % at 10-20 px, 21 % at 20-40 px,
 85 % at 40-80 px, 99.6 % beyond. Those are the corners that separate a camera's principal point from its rotation
-and tangential distortion. With one marker enough (`CHARUCO_MIN_MARKERS = 1`), on 20 of those poses (RMS against
-the exact projection, px): 0-10 px from the edge 0.182 (max 2.5: the refinement window is cut by the border),
-10-20 px 0.132, 20-40 px 0.095, 40-80 px 0.063, beyond 0.058 (the same as with two markers). So corners closer than
-`EDGE_MARGIN_PX` to the border are dropped. Solved end to end on that capture (235 framesets, 11,280 images), the
-worst camera's principal point error fell from 0.54 to 0.32 px, with 334,488 corners instead of 272,811 at the same
-RMS (0.081 px).
+and tangential distortion. So one marker is enough (`CHARUCO_MIN_MARKERS = 1`), and `_edge_corners_kept` decides:
+a corner with both markers is kept `EDGE_MARGIN_PX` inside; a corner with one only where the other marker is cut by
+the image's edge and the corner lies `SINGLE_MARKER_EDGE_PX` inside. Measured on those images (RMS against the
+exact projection): one-marker corners whose other marker was cut off 0.26 px within 10 px of the border, 0.20 px at
+10-15, 0.17 px at 15-20, 0.15 px at 20-30, 0.078 px at 30-40 (two-marker corners 0.086 px overall); one-marker
+corners whose other marker was in the image but not read (too small or steep) 0.23 px at 640x480 and 0.94 px at
+320x240, anywhere. With the rule: 26,194 corners instead of 24,058 on those images, RMS 0.085 px (the same as
+OpenCV's default gives), 1,724 of them within 40 px of the edge. Solved end to end on the whole capture (235
+framesets, 11,280 images), the worst camera's principal point error fell from 0.54 px to 0.41 px with the rule
+(295,541 corners instead of 272,811, RMS 0.081 px). `calibrate.planning.detector_visibility` gives the planner the
+same rule.
 """
 
 from __future__ import annotations
@@ -140,7 +145,7 @@ def _edge_corners_kept(
     EDGE_MARGIN_PX from the border. A corner with one is kept only where the other marker is cut by the image's edge
     (its corners, carried through the decoded marker's homography, fall within MARKER_BORDER_PX of the border or
     outside) and the corner lies SINGLE_MARKER_EDGE_PX inside: a lone marker elsewhere means the other was not read
-    (too small or too steep), and such corners were off by 0.2 px RMS at 640x480 and 0.9 px at 320x240."""
+    (too small or too steep), and such corners were off by 0.23 px RMS at 640x480 and 0.94 px at 320x240."""
     height, width = shape
     x, y = corners[:, 0], corners[:, 1]
     border = np.minimum.reduce([x, y, width - 1 - x, height - 1 - y])
@@ -152,6 +157,7 @@ def _edge_corners_kept(
             int(m): np.asarray(c, np.float64).reshape(4, 2)
             for m, c in zip(np.ravel(marker_ids), marker_corners, strict=True)
         }
+    homographies: dict[int, Any] = {}
     for k, corner_id in enumerate(ids):
         pair = [int(board_ids[m]) for m in adjacent[corner_id]]
         present = [m for m in pair if m in decoded]
@@ -163,7 +169,9 @@ def _edge_corners_kept(
         lone, other = (adjacent[corner_id][0], adjacent[corner_id][1])
         if pair[0] != present[0]:
             lone, other = other, lone
-        H, _ = cv2.findHomography(markers[lone][:, :2], decoded[present[0]])
+        if present[0] not in homographies:  # one per decoded marker, shared by its lone corners
+            homographies[present[0]] = cv2.findHomography(markers[lone][:, :2], decoded[present[0]])[0]
+        H = homographies[present[0]]
         if H is None:
             keep[k] = False
             continue

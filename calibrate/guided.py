@@ -188,7 +188,12 @@ def guided_plan(
             planner.add_frameset(detections)
             suggestion = planner.suggest()
             if suggestion is None:
-                words = "every camera meets the σ targets"
+                words = (
+                    "every camera meets the σ targets"
+                    if planner.met
+                    else "no reachable board pose shows the board's markers readably to the cameras still short of "
+                    "the σ targets: move the board by the coverage view"
+                )
                 state["suggestion"] = None
                 display.message(words)
             else:

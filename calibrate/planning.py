@@ -265,8 +265,10 @@ class InformationModel:
                 readable = whole.all(axis=2) & (sides >= self.min_marker_px)
             count = readable[:, self.adjacent].sum(axis=2)
             full = count == self.adjacent.shape[1]
-            # one of two markers: the other is cut by the edge, and the corner must be further in
-            lone = (count == 1) & (self.adjacent.shape[1] > 1)
+            # one of two markers readable: only where the other is cut by the edge (a whole marker too small to read
+            # takes its corners with it, as in the detector), and the corner must be further in
+            whole_count = whole.all(axis=2)[:, self.adjacent].sum(axis=2)
+            lone = (count == 1) & (whole_count == 1) & (self.adjacent.shape[1] > 1)
             inside &= full | (lone & self._inside_by(facing, pixel[:, :corners], z[:, :corners], self.lone_px))
         rows = (inside.astype(np.int64) @ self._row_of).astype(bool).sum(axis=1)
         cols = (inside.astype(np.int64) @ self._col_of).astype(bool).sum(axis=1)

@@ -201,7 +201,7 @@ def shape_consistency(
     """How far the prototypes' shapes disagree between neighbouring views: for each view k, each of its right,
     lower and diagonal neighbours l and each prototype i, |S_i^k(x) - S_i^l(x + A(k -> l)(x))| (px) over the
     pixels x (every `step`-th of each axis) inside k's silhouette whose point lies inside l's. Returns the median
-    and mean over all, and the median per neighbour direction ("right", "down", "diagonal")."""
+    and mean over all, and the median per neighbour direction ("right", "down", "diagonal", "antidiagonal")."""
     _, n, h, w, _ = shapes.shape
     prototypes = list(range(n)) if prototypes is None else list(prototypes)
     index = {v: i for i, v in enumerate(views)}

@@ -430,7 +430,7 @@ def run_morph(
     return document
 
 
-MIN_TARGET_SHARE = 0.01  # of the source's surface pixels: less target surface in the aligned views is "not seen"
+MIN_TARGET_SHARE = 0.01  # of the aligned views' pixels: less target surface there is "not seen"
 
 
 def _frame_words(registration: dict[str, Any]) -> str:

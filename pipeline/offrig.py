@@ -394,6 +394,4 @@ def locate_photo(
         gain = plate_gain(model, seen, fit.mask, fit.index)
         fit.image = np.clip(seen * gain, 0, 1)
         info["colour_gain_bgr"] = [round(float(g), 4) for g in gain]
-    elif exposure:
-        fit.image = np.clip(fit.image / np.float32(exposure), 0, 1)
     return fit, info

@@ -37,7 +37,6 @@ class GuidedControl:
         self._waiting = False
         self._loop_state: dict[str, Any] = {}
         self._messages: deque[str] = deque(maxlen=KEEP_MESSAGES)
-        self.taken = 0  # takes handed to the loop
 
     # --- the HTTP side ----------------------------------------------------------------------------------------------
     def take(self) -> int:
@@ -92,7 +91,6 @@ class GuidedControl:
                     return STOP
                 if arrived:
                     self._takes -= 1
-                self.taken += 1
                 return TAKE
         finally:
             with self._lock:

@@ -517,9 +517,11 @@ class Daemon:
             summary = {**result.summary(), "backend": opened.devices.backend}
             if opened.summary is not None:
                 summary = {**summary, **opened.summary(result)}
-            job.progress = {**job.progress, "frames_done": summary.get("frames", result.frames), "fraction": 1.0}
-            if running.guided is not None:
-                job.progress["guided"] = running.guided.state()
+            with running.progress_lock:  # a take or stop over HTTP may be writing the guided progress
+                progress = {**job.progress, "frames_done": summary.get("frames", result.frames), "fraction": 1.0}
+                if running.guided is not None:
+                    progress["guided"] = running.guided.state()
+                job.progress = progress
             self._queue.finish(
                 job.id,
                 "succeeded",

@@ -196,8 +196,8 @@ def test_the_sims_plan_is_cached_and_a_broken_cache_is_planned_again(tmp_path) -
 def test_visible_is_the_detector_rule_camera_by_camera() -> None:
     """`visible` works on every camera at once; here the same rule one camera at a time through CameraModel.project
     (a corner: edge_px inside; both its markers wholly inside by MARKER_BORDER_PX with sides of min_marker_px, or
-    one and the corner lone_px inside; at least min_corners on 3 rows and 3 columns), on a jittered rig and poses
-    that cut the board."""
+    one such and the other cut by the edge, the corner lone_px inside; at least min_corners on 3 rows and 3
+    columns), on a jittered rig and poses that cut the board."""
     from calibrate.detect import MARKER_BORDER_PX
     from calibrate.planning import aimed_candidates, detector_visibility
 
@@ -234,10 +234,10 @@ def test_visible_is_the_detector_rule_camera_by_camera() -> None:
             with np.errstate(invalid="ignore"):
                 sides = np.linalg.norm(quads - np.roll(quads, 1, axis=1), axis=2).min(axis=1)
                 whole = inside(camera, T.apply(markers.reshape(-1, 3)), MARKER_BORDER_PX).reshape(-1, 4).all(axis=1)
-                whole &= sides >= model.min_marker_px
-            count = whole[adjacent].sum(axis=1)
+                readable = whole & (sides >= model.min_marker_px)
+            count, cut_off = readable[adjacent].sum(axis=1), (~whole[adjacent]).sum(axis=1)
             rule = inside(camera, corners, model.edge_px) & (
-                (count == 2) | ((count == 1) & inside(camera, corners, model.lone_px))
+                (count == 2) | ((count == 1) & (cut_off == 1) & inside(camera, corners, model.lone_px))
             )
             ids = np.flatnonzero(rule)
             rows = len(np.unique(np.round(spec.chessboard_corners()[ids, 1], 6)))

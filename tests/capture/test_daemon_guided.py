@@ -86,7 +86,8 @@ def test_takes_over_http_until_the_job_meets_the_targets_by_itself(daemon: Daemo
     while job["state"] == "running":
         assert takes < MAX_TAKES, "the targets were never met"
         answer = client.take(job_id)
-        assert answer["takes_pending"] >= 0 and answer["job"]["id"] == job_id
+        # one take queued, or already handed to the loop (it waits for a take, so it may take it at once)
+        assert answer["takes_pending"] in (0, 1) and answer["job"]["id"] == job_id
         takes += 1
         job = ready(client, job_id, takes)
         guided = job["progress"]["guided"]

@@ -101,12 +101,16 @@ def test_every_job_kind_lands_where_the_store_puts_it(daemon: DaemonProcess) -> 
     ]
     ids = [client.submit(request)["id"] for request in requests]
     jobs = [wait_job(client, job_id, ("succeeded", "failed", "cancelled")) for job_id in ids]
-    assert [j["state"] for j in jobs] == ["succeeded"] * 4, [j["error"] for j in jobs]
-    sweep, background, calibration, torus = (Path(j["capture_dir"]) for j in jobs)
+    # at this rig's 64x48 no camera can read the board's markers anywhere, so no pose can be planned: the
+    # calibration job fails with the reason, before any capture (test_daemon_jobs calibrates a 320x240 rig)
+    assert [j["state"] for j in jobs] == ["succeeded", "succeeded", "failed", "succeeded"], [j["error"] for j in jobs]
+    assert "no reachable board pose" in jobs[2]["error"] and "64x48" in jobs[2]["error"]
+    assert not (daemon.data / "calibration-captures").exists() or not any(
+        (daemon.data / "calibration-captures").iterdir()
+    )
+    sweep, background, torus = (Path(jobs[k]["capture_dir"]) for k in (0, 1, 3))
     assert jobs[0]["result"]["framesets"] == 2 and sweep.parent.parent.name == "0003"
     assert background.parent == daemon.data / "background-captures"
-    assert calibration.parent == daemon.data / "calibration-captures" and jobs[2]["result"]["framesets"] == 3
-    assert read_manifest(calibration)["board"]["squares_x"] == 9
     assert read_manifest(torus)["sim"] == {"seed": 5, "scene": "torus"}
     listed = client.request("GET", "/api/jobs")["jobs"]
     assert [j["id"] for j in listed] == sorted(j["id"] for j in listed)

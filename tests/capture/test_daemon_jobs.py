@@ -326,6 +326,9 @@ def test_a_calibration_solve_runs_on_the_daemon_and_its_report_is_served(tmp_pat
         capture = client.submit({"kind": "calibration", "poses": 8})["id"]
         captured = wait_for(lambda: (j := client.job(capture))["state"] in ("succeeded", "failed") and j, 120)
         assert captured["state"] == "succeeded", captured["error"]
+        calibration = Path(captured["capture_dir"])  # where the store puts a calibration capture
+        assert calibration.parent == daemon.data / "calibration-captures" and captured["result"]["framesets"] == 8
+        assert json.loads((calibration / "manifest.json").read_text())["board"]["squares_x"] == 9
         solve_id = client.submit({"kind": "solve", "captures": [captured["capture_id"]]})["id"]
         job = wait_for(lambda: (j := client.job(solve_id))["state"] in ("succeeded", "failed") and j, 300)
         assert job["state"] == "succeeded", job["error"]

@@ -166,8 +166,8 @@ class InformationModel:
         self.distortion = distortion
         self.sigma_px = sigma_px
         self.min_corners = min_corners
-        # what the detector needs to return a corner (the spec's `corner_markers`): one of its adjacent markers
-        # wholly in the image, and the corner itself EDGE_MARGIN_PX from the border (see calibrate.detect)
+        # what the detector needs to return a corner (the spec's `corner_markers` and `detector_visibility`): its
+        # adjacent markers readable, or one of two with the other cut by the edge (see visible, calibrate.detect)
         self.markers = None if markers is None else np.asarray(markers[0], dtype=np.float64).reshape(-1, 3)
         self.adjacent = None if markers is None else np.asarray(markers[1], dtype=np.int64)
         self.edge_px = edge_px

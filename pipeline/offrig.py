@@ -89,10 +89,7 @@ def _shrink(image: np.ndarray, level: int) -> np.ndarray:
 def _pose_features(image: np.ndarray, level: int) -> np.ndarray:
     from pipeline.pose_features import pose_features
 
-    if level == 1:
-        return pose_features(image)
-    grey = cv2.GaussianBlur(np.asarray(image, np.float32).mean(axis=-1), (0, 0), SEARCH_BLUR_PX)
-    return np.stack([cv2.Sobel(grey, cv2.CV_32F, 1, 0), cv2.Sobel(grey, cv2.CV_32F, 0, 1)], axis=-1)
+    return pose_features(image) if level == 1 else pose_features(image, SEARCH_BLUR_PX)
 
 
 def _features(model: LightFieldModel, index: int, level: int = 1) -> np.ndarray:

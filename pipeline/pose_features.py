@@ -9,11 +9,12 @@ import numpy as np
 POSE_BLUR_PX = 1.0
 
 
-def pose_features(image: np.ndarray) -> np.ndarray:
-    """What the pose is judged on: the grey gradient (Sobel after a 1 px Gaussian) of the subject on black, (H, W, 2).
+def pose_features(image: np.ndarray, blur_px: float = POSE_BLUR_PX) -> np.ndarray:
+    """What the pose is judged on: the grey gradient (Sobel after a `blur_px` Gaussian, 1 px by default) of the
+    subject on black, (H, W, 2).
 
     Measured on the default rig at 320x240 (a model of 8 sim people, 4 others' 192 views as inputs): plain MSE of the
     colour images found the right view for 61 %, brightness-normalised colour 87 %, the gradients 99.5 % (the
     subject's skin and hair tone dominates a colour MSE; the gradients carry where the features and the outline are)."""
-    grey = cv2.GaussianBlur(np.asarray(image, np.float32).mean(axis=-1), (0, 0), POSE_BLUR_PX)
+    grey = cv2.GaussianBlur(np.asarray(image, np.float32).mean(axis=-1), (0, 0), blur_px)
     return np.stack([cv2.Sobel(grey, cv2.CV_32F, 1, 0), cv2.Sobel(grey, cv2.CV_32F, 0, 1)], axis=-1)

@@ -186,7 +186,7 @@ class BackendRig:
         before the first frameset)."""
         from calibrate.coverage import CoverageTargets
         from calibrate.guided import DEFAULT_FOV_DEG, GuidedSettings, guided_plan
-        from calibrate.planning import LivePlan, SigmaTargets, detector_visibility
+        from calibrate.planning import SigmaTargets
         from capture.daemon.worker import OpenedRig
         from rig.boards import CALIBRATION_BOARD, BoardSpec
 
@@ -208,15 +208,7 @@ class BackendRig:
             max_framesets=request.max_framesets,
             controls="Take takes a frameset, Stop finishes (the capture complete), Cancel abandons it",
         )
-        views, cameras = nominal_cameras(config, fov_deg)
-        planner = LivePlan(
-            cameras,
-            views,
-            spec.chessboard_corners(),
-            SigmaTargets(**sigma),
-            seed=config.sim.seed,
-            **detector_visibility(spec),
-        )
+        planner = guided_planner(config, spec, fov_deg, SigmaTargets(**sigma))
         scene = None
         suggestions: list[Any] = []
         operator = None
@@ -380,6 +372,17 @@ def nominal_cameras(config: RigConfig, fov_deg: float | None = None) -> tuple[li
     """The views and CameraModels of `nominal_array`."""
     array = nominal_array(config, fov_deg)
     return [str(v) for v in array.cameras], [truth.camera for truth in array.cameras.values()]
+
+
+def guided_planner(config: RigConfig, spec: Any, fov_deg: float, targets: Any) -> Any:
+    """The uncertainty planner a guided capture follows (calibrate.planning.LivePlan): the rig's nominal cameras at
+    `fov_deg`, the board's corners and what the detector needs of them, `targets` (SigmaTargets), the sim's seed."""
+    from calibrate.planning import LivePlan, detector_visibility
+
+    views, cameras = nominal_cameras(config, fov_deg)
+    return LivePlan(
+        cameras, views, spec.chessboard_corners(), targets, seed=config.sim.seed, **detector_visibility(spec)
+    )
 
 
 def planned_board_scene(

@@ -233,13 +233,11 @@ def run_guided_calibration_capture(
             info["scene"] = devices.ground_truth.scene_info()
         planner = None
         if sigma_targets is not None:
-            from calibrate.planning import LivePlan, SigmaTargets, detector_visibility
-            from rigctl.backends import nominal_cameras
+            from calibrate.planning import SigmaTargets
+            from rigctl.backends import guided_planner
 
-            views, cameras = nominal_cameras(config, settings.fov_deg)
             targets = SigmaTargets() if sigma_targets == "default" else sigma_targets
-            board = spec.chessboard_corners()
-            planner = LivePlan(cameras, views, board, targets, seed=config.sim.seed, **detector_visibility(spec))
+            planner = guided_planner(config, spec, settings.fov_deg, targets)
         display = GuidedConsole(console)
         return guided_capture(store, devices, spec, info, display, settings, commands, operator, planner, on_suggestion)
     finally:

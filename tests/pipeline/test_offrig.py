@@ -23,21 +23,8 @@ from rig.config import load_config
 from rigctl.commands.capture import run_capture
 from sim.offrig import GridPose, pattern_backdrop, render_photo, write_photo
 from sim.scenes import make_scene
+from tests.pipeline.test_model import RIG_TOML, SIZE, TRAINING  # the same 2x3 rig at 160x120, five people
 
-SIZE = (160, 120)
-RIG_TOML = """
-[rig]
-name = "offrig-test"
-rows = 2
-cols = 3
-[cameras]
-width = 160
-height = 120
-[sim]
-column_spacing_m = 0.08
-row_spacing_m = 0.08
-"""
-TRAINING = [1, 2, 3, 4, 5]
 PERSON = 6
 OTHER_BACKDROP = (0.55, 0.68, 0.82)  # the issue's example: the same camera gave r1c0, confidently, at 14.5 dB
 

@@ -161,18 +161,28 @@ def plate_scores(model: LightFieldModel, image: np.ndarray) -> tuple[np.ndarray,
     camera would give it, both at 1/PLATE_SCALE of the working size: (matching (V,), the share of pixels within
     PLATE_MATCH_TOLERANCE in every channel; errors (V,), the median over the image of the squared BGR difference).
     Both look past the person, who covers well under half of the frame."""
-    w, h = model.size
-    small = (max(w // PLATE_SCALE, 8), max(h // PLATE_SCALE, 8))
-    cache = model.__dict__.setdefault("_small_plates", {})
+    small = _plate_size(model)
     matching, errors = np.empty(len(model.views)), np.empty(len(model.views))
     for index in range(len(model.views)):
-        if index not in cache:
-            plate = np.asarray(model.plates[index], np.float32) / np.float32(255.0)
-            cache[index] = cv2.resize(plate, small, interpolation=cv2.INTER_AREA)
-        difference = cv2.resize(corrected(model, image, index), small, interpolation=cv2.INTER_AREA) - cache[index]
+        difference = cv2.resize(corrected(model, image, index), small, interpolation=cv2.INTER_AREA)
+        difference -= small_plate(model, index)
         matching[index] = float((np.abs(difference) < PLATE_MATCH_TOLERANCE).all(axis=2).mean())
         errors[index] = float(np.median((difference**2).sum(axis=2)))
     return matching, errors
+
+
+def _plate_size(model: LightFieldModel) -> tuple[int, int]:
+    w, h = model.size
+    return max(w // PLATE_SCALE, 8), max(h // PLATE_SCALE, 8)
+
+
+def small_plate(model: LightFieldModel, index: int) -> np.ndarray:
+    """View `index`'s background plate, float32 [0, 1], at 1/PLATE_SCALE of the working size (cached on the model)."""
+    cache = model.__dict__.setdefault("_small_plates", {})
+    if index not in cache:
+        plate = np.asarray(model.plates[index], np.float32) / np.float32(255.0)
+        cache[index] = cv2.resize(plate, _plate_size(model), interpolation=cv2.INTER_AREA)
+    return cache[index]
 
 
 def nearest_plate(model: LightFieldModel, image: np.ndarray) -> int:
@@ -197,15 +207,11 @@ def camera_candidates(
     best = int(np.argmin(errors))
     if best != int(np.argmax(matching)):
         return None
-    w, h = model.size
-    small = (max(w // PLATE_SCALE, 8), max(h // PLATE_SCALE, 8))
-    seen = cv2.resize(corrected(model, image, best), small, interpolation=cv2.INTER_AREA)
+    seen = cv2.resize(corrected(model, image, best), _plate_size(model), interpolation=cv2.INTER_AREA)
     expected = 2.0 * float(np.mean(estimate_noise(seen) ** 2)) * _CHI2_3_MEDIAN
     if errors[best] > PLATE_NOISE_FACTOR * expected:
         return None
-    plate = cv2.resize(
-        np.asarray(model.plates[best], np.float32) / np.float32(255.0), small, interpolation=cv2.INTER_AREA
-    )
+    plate = small_plate(model, best)
     ratio = np.median(seen.reshape(-1, 3) / np.maximum(plate.reshape(-1, 3), 1e-3), axis=0)
     if float(ratio.max() - ratio.min()) > PLATE_CHROMA_TOLERANCE:
         return None  # another camera's colour response (or light): not this rig camera

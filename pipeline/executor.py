@@ -115,13 +115,16 @@ def _stop_pool(pool: ProcessPoolExecutor) -> None:
     installs its own SIGTERM handler, as pycolmap does with glog's C stack dump, and their work is not wanted) and
     wait for them, so no worker outlives the call and every queue and semaphore of the pool is released."""
     processes = list((getattr(pool, "_processes", None) or {}).values())  # no public way before Python 3.14
-    pool.shutdown(wait=False, cancel_futures=True)
     for process in processes:
         if process.is_alive():
             process.kill()
     for process in processes:
         process.join(timeout=10)
-    pool.shutdown(wait=True)
+    # One shutdown, which waits. A first shutdown(wait=False) forgets the pool's manager thread, so a second
+    # shutdown(wait=True) cannot join it: the thread was measured still closing the pool's pipes after this returned
+    # (2 of 4 runs), and a command that then exits races it in CPython 3.11's exit hook (`_python_exit` writes to
+    # the wakeup pipe the thread is closing: "OSError: [Errno 9] Bad file descriptor" on stderr, gh-125451).
+    pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _scheduler_endpoint(scheduler: str) -> tuple[str, int]:

@@ -223,8 +223,8 @@ def shape_consistency(
             if not inside.any():
                 continue
             for i in prototypes:
-                here = np.asarray(shapes[k, i])[::step, ::step]
-                there = sample_border(np.asarray(shapes[index[other], i]), points)
+                here = np.asarray(shapes[k, i][::step, ::step], np.float32)
+                there = sample_border(np.asarray(shapes[index[other], i], np.float32), points)
                 found[name].append(np.linalg.norm(here - there, axis=-1)[inside])
     every = np.concatenate([np.concatenate(f) for f in found.values() if f])
     return {

@@ -193,7 +193,7 @@ def match_image(
     region = average_mask & (weight > 0.5)
     y0, y1, x0, x1 = model.view_box(index)  # the region lies inside the average's silhouette, so inside its box
     inside = region[y0:y1, x0:x1]
-    shapes = np.asarray(model.shapes[index, :, y0:y1, x0:x1])[:, inside]  # (n, P, 2)
+    shapes = np.asarray(model.shapes[index, :, y0:y1, x0:x1], np.float32)[:, inside]  # (n, P, 2)
     textures = np.asarray(model.textures[index, :, y0:y1, x0:x1], np.float32)[:, inside]  # (n, P, 3)
     n = shapes.shape[0]
     s_basis, s_target = shapes.reshape(n, -1).astype(np.float64), flow[region].ravel().astype(np.float64)

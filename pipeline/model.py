@@ -10,11 +10,15 @@ docs/pipeline.md, "Resuming a build"):
                           PCA summary, calibration and background ids, software version, timings
     average.npy           (V, H, W, 3) float32 BGR [0, 1]: the average light field
     average_mask.npy      (V, H, W) bool
-    shapes.npy            (V, n, H, W, 2) float32 px: S_i per view, one object over the camera grid (format 2):
-                          fitted per point to every view's flow by `pipeline.grid_shapes` (model.json's
-                          "shapes" says how, and how far neighbouring views' shapes agree before and after)
+    shapes.npy            (V, n, H, W, 2) float16 px (float32 in models built before 2026-12-21; both are read,
+                          as float32): S_i per view, one object over the camera grid (format 2): fitted per point to
+                          every view's flow by `pipeline.grid_shapes` (model.json's "shapes" says how, and how far
+                          neighbouring views' shapes agree before and after). float16 holds |S| < 64 px to 0.016 px;
+                          the views `rig match` infers with it differ from float32's by 56 dB PSNR or more (measured).
+                          The per-view shape model (a comparison, not the default) keeps its flows in float32
     textures.npy          (V, n, H, W, 3) float16 BGR [0, 1]: T_i per view
-    coverage.npy          (V, n, H, W) float16: valid-sample weight of T_i before hole filling
+    coverage.npy          (V, n, H, W) uint8: valid-sample weight of T_i before hole filling, times 255 (float16 in
+                          models built before 2026-12-21); kept for inspection, not read by matching or synthesis
     interview.npy         (V, 8, H, W, 2) float32 px: flows of the average from each view to its 8 neighbours
                           (NEIGHBOURS order; zero where there is none); chained, they carry a pixel of one view to
                           its corresponding pixel in any other (rendering between views, texture transfer)
@@ -140,7 +144,7 @@ def build_view(task: ViewTask) -> dict[str, Any]:
         "reference_mask": result.reference_mask,
         "shapes": result.shapes,
         "textures": result.textures.astype(np.float16),
-        "coverage": result.coverage.astype(np.float16),
+        "coverage": coverage_bytes(result.coverage),
         "plate": plate,
         "changes": result.changes,
         "converged": result.converged,
@@ -256,7 +260,7 @@ def build_model(
         raise ConfigError(f"shape_model must be one of {', '.join(SHAPE_MODELS)}, got {settings.shape_model!r}")
     shapes = _model_array(partial / "view_shapes.npy", np.float32, (V, n, h, w, 2), resumed)
     textures = _model_array(partial / "textures.npy", np.float16, (V, n, h, w, 3), resumed)
-    coverage = _model_array(partial / "coverage.npy", np.float16, (V, n, h, w), resumed)
+    coverage = _model_array(partial / "coverage.npy", np.uint8, (V, n, h, w), resumed)
     plates = _model_array(partial / "plates.npy", np.uint8, (V, h, w, 3), resumed) if background is not None else None
     per_view = {"average": average, "average_mask": average_mask, "view_shapes": shapes, "textures": textures}
     per_view.update(coverage=coverage, **({"plates": plates} if plates is not None else {}))
@@ -300,6 +304,7 @@ def build_model(
             array.flush()
         records[index]["slots"] = _slot_hashes(per_view, index)
         journal.record("views", result["view"], records[index])
+        release_pages(*per_view.values())
         log.info("view %s: %d iterations, changes %s", result["view"], len(result["changes"]), result["changes"])
         if progress:
             progress("bootstrap", done, V)
@@ -343,6 +348,7 @@ def build_model(
         interview[index_of[view]] = flows
         interview.flush()
         journal.record("interview", view, {"slots": _slot_hashes({"interview": interview}, index_of[view])})
+        release_pages(interview, average, average_mask)
         if progress:
             progress("interview flows", done, V)
     for array in (*per_view.values(), interview):
@@ -423,7 +429,7 @@ def _fit_grid_shapes(
     view order) and their consistency against the per-view flows' (`grid_shape_consistency`)."""
     per_view = np.load(partial / "view_shapes.npy", mmap_mode="r")
     V, n = per_view.shape[:2]
-    shapes = _model_array(partial / "shapes.npy", np.float32, per_view.shape, resumed)
+    shapes = _model_array(partial / "shapes.npy", SHAPES_DTYPE, per_view.shape, resumed)
     records: dict[int, dict[str, Any]] = {}
     for index, view in enumerate(views):
         record = journal.finished("grid", view) if resumed else None
@@ -438,11 +444,12 @@ def _fit_grid_shapes(
         index = list(views).index(anchor)
         shapes[index] = fitted
         shapes.flush()
-        deviations = fitted.reshape(n, -1).astype(np.float64)
+        deviations = np.asarray(shapes[index], np.float64).reshape(n, -1)  # as stored: the PCA of the model's shapes
         deviations -= deviations.mean(axis=0)
         records[index] = {"gram_shape": (deviations @ deviations.T).tolist()}
         records[index]["slots"] = _slot_hashes({"shapes": shapes}, index)
         journal.record("grid", anchor, records[index])
+        release_pages(shapes)
         if progress:
             progress("shapes over the grid", done, V)
     gram = np.zeros((n, n))
@@ -502,6 +509,29 @@ def _unfinished_build(out: Path, identity: dict[str, Any]) -> Path | None:
     target = max(found)[1]
     log.info("resuming the unfinished build %s.partial", target)
     return target
+
+
+# The fitted shapes on disk: half of float32's bytes (0.74 of 3.0 GB for 50 subjects at 320x240), to 0.016 px
+SHAPES_DTYPE = np.float16
+
+
+def coverage_bytes(coverage: np.ndarray) -> np.ndarray:
+    """A texture's valid-sample weight in [0, 1] as stored: uint8, times 255, rounded."""
+    return np.round(np.clip(coverage, 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
+def release_pages(*arrays: np.ndarray) -> None:
+    """Flush memory-mapped arrays and drop their pages from this process (madvise MADV_DONTNEED; the data stays in
+    the file and the page cache): a build writes each view's part once, and without this every page it wrote stayed
+    in the main process's resident set, which grew with the model (3.47 GB for 50 subjects, measured)."""
+    import mmap
+
+    for array in arrays:
+        handle = getattr(array, "_mmap", None)  # np.memmap's mapping; no public name for it
+        if handle is None or not hasattr(mmap, "MADV_DONTNEED"):
+            continue
+        array.flush()
+        handle.madvise(mmap.MADV_DONTNEED)
 
 
 def _model_array(path: Path, dtype: Any, shape: tuple[int, ...], reuse: bool) -> np.memmap:
@@ -647,7 +677,9 @@ class LightFieldModel:
     def view_shape(self, index: int, c: np.ndarray) -> np.ndarray:
         """sum_i c_i S_i at view `index`: (H, W, 2), computed inside view_box and continued to the edges outside."""
         y0, y1, x0, x1 = self.view_box(index)
-        part = np.tensordot(np.asarray(c, np.float32), self.shapes[index, :, y0:y1, x0:x1], axes=1)
+        part = np.tensordot(
+            np.asarray(c, np.float32), np.asarray(self.shapes[index, :, y0:y1, x0:x1], np.float32), axes=1
+        )
         h, w = self.average_mask.shape[1:]
         return cv2.copyMakeBorder(part, y0, h - y1, x0, w - x1, cv2.BORDER_REPLICATE)
 

@@ -85,6 +85,9 @@ def test_model_directory(model: LightFieldModel) -> None:
     assert info["software"]["version"]
     assert model.shapes.shape == (6, 5, 120, 160, 2) and model.textures.shape == (6, 5, 120, 160, 3)
     assert isinstance(model.shapes, np.memmap)  # loaded lazily
+    # stored where precision allows: shapes to 0.016 px below 64 px, the unused coverage weight in bytes
+    assert model.shapes.dtype == np.float16 and model.coverage.dtype == np.uint8
+    assert 0 < float(np.abs(model.shapes).max()) < 64
     # Algorithm 1: every view converged under the paper's limit, the change logged per iteration
     bootstrap = info["bootstrap"]
     assert bootstrap["all_converged"]
@@ -450,7 +453,7 @@ def test_fitted_shapes_against_the_truth(model: LightFieldModel, training, tmp_p
                 for name, m in (("grid", model), ("view", per_view)):
                     c = np.zeros(m.prototypes, np.float32)
                     c[k] = 1
-                    own = np.asarray(m.shapes[source_index, k])
+                    own = np.asarray(m.shapes[source_index, k], np.float32)
                     flows = person_flows(m, source_index, c, own, np.asarray(m.average_mask[source_index]))
                     error = np.linalg.norm(flow_map(flows[target_index]) - truth, axis=-1)[region]
                     errors[name].append(float(np.median(error)))
@@ -462,3 +465,26 @@ def test_fitted_shapes_against_the_truth(model: LightFieldModel, training, tmp_p
     raw = shape_consistency(per_view.shapes, per_view.interview, per_view.average_mask, per_view.views)
     print("consistency", consistency["median_px"], raw["median_px"])
     assert consistency["median_px"] < 0.8 * raw["median_px"], (consistency, raw)
+
+
+def resident_file_kb() -> int:
+    with open("/proc/self/status") as handle:
+        return next(int(line.split()[1]) for line in handle if line.startswith("RssFile:"))
+
+
+def test_release_pages_drops_what_a_build_wrote_from_the_resident_set(tmp_path: Path) -> None:
+    """pipeline.model.release_pages: the pages a build wrote through a memory map leave this process's resident set
+    (they stayed there, so the build's memory grew with the model), and the data is still in the file."""
+    from pipeline.model import release_pages
+
+    array = np.lib.format.open_memmap(tmp_path / "a.npy", "w+", np.float32, (64, 1024, 1024))  # 256 MiB
+    before = resident_file_kb()
+    for k in range(64):
+        array[k] = k
+    written = resident_file_kb()
+    assert written - before > 200_000  # the written pages are resident (KiB)
+    release_pages(array)
+    assert resident_file_kb() - before < 20_000
+    del array
+    again = np.load(tmp_path / "a.npy", mmap_mode="r")
+    assert [float(again[k, 5, 7]) for k in (0, 31, 63)] == [0.0, 31.0, 63.0]

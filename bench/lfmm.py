@@ -106,6 +106,77 @@ def reusable(directory: Path, training: list, settings) -> bool:
     )
 
 
+METHODS = ("model", "average", "nearest_prototype", "input_copied", "input_warped")
+DIAGNOSTICS = (
+    "model_paper_synthesis",
+    "model_synthesis_bc_only",
+    "model_person_correspondence",
+    "input_warped_plain_sampling",
+)
+
+
+def score_input(model, capture, source: str, training: list, size, solver: str, masks: str) -> dict:
+    """Match `capture`'s view `source` to `model` and score every other view against the capture's truth, for the
+    model, the baselines (METHODS[1:], given the true pose and mask) and the diagnostics (DIAGNOSTICS); the nearest
+    prototype is searched among `training` (the model's captures). Returns the match result, its time, the input
+    (image, given mask) and rows (method, grid distance from the input, masked PSNR, masked SSIM)."""
+    from pipeline.evaluate import masked_psnr, masked_ssim, warp_along_average
+    from pipeline.lightfield import load_view, read_image, view_position
+    from pipeline.match import match_image
+    from pipeline.render import views_from_input
+
+    views = model.views
+    mask_source = "truth"  # the truth to compare against; the input itself is segmented by the matcher
+    truth = [load_view(capture, v, size, mask_source=mask_source) for v in views]
+    raw = read_image(capture.image[source])
+    started = time.perf_counter()
+    given_mask = None
+    if masks == "truth":
+        import cv2
+
+        given_mask = cv2.imread(str(capture.truth_mask[source]), cv2.IMREAD_GRAYSCALE) > 127
+    result = match_image(model, raw, given_mask, solver=solver)
+    match_s = time.perf_counter() - started
+    paper = match_image(model, raw, given_mask, solver=solver, synthesis="model")
+    bc_only = match_image(model, raw, given_mask, solver=solver, synthesis="model", transfer_detail=False)
+    person = match_image(model, raw, given_mask, solver=solver, correspondence="person")
+    s_index = views.index(source)
+    input_image, input_mask = truth[s_index]
+    # nearest prototype by MSE at the input view: its own captured views
+    errors = []
+    for p in training:
+        image_p, mask_p = load_view(p, source, size, mask_source=mask_source)
+        errors.append(np.mean((image_p * mask_p[..., None] - input_image * input_mask[..., None]) ** 2))
+    nearest = training[int(np.argmin(errors))]
+    nearest_views = [load_view(nearest, v, size, mask_source=mask_source) for v in views]
+    warped_images, warped_masks = warp_along_average(model, input_image, input_mask, source)
+    drawn_images, drawn_masks = views_from_input(model, s_index, input_image, input_mask, result.b, False)
+    sr, sc = view_position(source)
+    rows = []
+    for i, view in enumerate(views):
+        if view == source:
+            continue
+        t_image, t_mask = truth[i]
+        candidates = {
+            "model": (result.images[i], result.masks[i]),
+            "average": (np.asarray(model.average[i]), np.asarray(model.average_mask[i])),
+            "nearest_prototype": nearest_views[i],
+            "input_copied": (input_image, input_mask),
+            "input_warped": (drawn_images[i], drawn_masks[i]),
+            "model_paper_synthesis": (paper.images[i], paper.masks[i]),
+            "model_synthesis_bc_only": (bc_only.images[i], bc_only.masks[i]),
+            "model_person_correspondence": (person.images[i], person.masks[i]),
+            "input_warped_plain_sampling": (warped_images[i], warped_masks[i]),
+        }
+        r, c = view_position(view)
+        distance = max(abs(r - sr), abs(c - sc))
+        for name, (image, mask) in candidates.items():
+            rows.append(
+                (name, distance, masked_psnr(t_image, t_mask, image, mask), masked_ssim(t_image, t_mask, image, mask))
+            )
+    return {"result": result, "match_s": match_s, "raw": raw, "given_mask": given_mask, "rows": rows}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", type=Path, default=Path("bench-data/lfmm"))
@@ -125,12 +196,9 @@ def main() -> None:
     args = parser.parse_args()
 
     from capture.store import CaptureStore
-    from pipeline.evaluate import masked_psnr, masked_ssim, warp_along_average
-    from pipeline.lightfield import load_view, read_image, view_position
     from pipeline.match import match_image
     from pipeline.model import BuildSettings, LightFieldModel, build_model
     from pipeline.model_store import latest_background, latest_captures, parse_size
-    from pipeline.render import views_from_input
     from rig.values import parse_subjects
 
     subjects = parse_subjects(args.subjects)
@@ -172,13 +240,7 @@ def main() -> None:
 
     held = captures[: args.held_out]
     folds = [held[k :: args.folds] for k in range(args.folds)]
-    methods = ("model", "average", "nearest_prototype", "input_copied", "input_warped")
-    diagnostics = (
-        "model_paper_synthesis",
-        "model_synthesis_bc_only",
-        "model_person_correspondence",
-        "input_warped_plain_sampling",
-    )
+    methods, diagnostics = METHODS, DIAGNOSTICS
     consistency = []
     per_method = {m: {"psnr": [], "ssim": []} for m in methods + diagnostics}
     by_distance: dict[int, dict[str, list[float]]] = {}
@@ -204,26 +266,15 @@ def main() -> None:
         for capture in fold:
             k = captures.index(capture)
             source = views[(7 * k) % len(views)]
-            mask_source = "truth"  # the truth to compare against; the input itself is segmented by the matcher
-            truth = [load_view(capture, v, size, mask_source=mask_source) for v in views]
-            raw = read_image(capture.image[source])
-            t1 = time.perf_counter()
-            given_mask = None
-            if args.masks == "truth":
-                import cv2
-
-                given_mask = cv2.imread(str(capture.truth_mask[source]), cv2.IMREAD_GRAYSCALE) > 127
-            result = match_image(model, raw, given_mask, solver=args.solver)
-            match_s.append(time.perf_counter() - t1)
-            fold_inputs.append((raw, given_mask))
+            scored = score_input(model, capture, source, training, size, args.solver, args.masks)
+            result = scored["result"]
+            match_s.append(scored["match_s"])
+            fold_inputs.append((scored["raw"], scored["given_mask"]))
             for key, value in result.timings_s.items():
                 match_parts.setdefault(key, []).append(value)
             match_parts.setdefault("pose+flow+solve", []).append(
                 result.timings_s["total"] - result.timings_s["synthesis"]
             )
-            paper = match_image(model, raw, given_mask, solver=args.solver, synthesis="model")
-            bc_only = match_image(model, raw, given_mask, solver=args.solver, synthesis="model", transfer_detail=False)
-            person = match_image(model, raw, given_mask, solver=args.solver, correspondence="person")
             poses.append(result.view == source)
             by_subject = result.pose_info.get("view_by_subject", result.view)
             poses_by_subject.append(by_subject == source)
@@ -232,41 +283,10 @@ def main() -> None:
                     {"subject": capture.subject, "view": source, "estimated": result.view, "by_subject": by_subject}
                 )
             low_confidence += int(result.low_confidence)
-            s_index = views.index(source)
-            input_image, input_mask = truth[s_index]
-            # nearest prototype by MSE at the input view: its own captured views
-            errors = []
-            for p in training:
-                image_p, mask_p = load_view(p, source, size, mask_source=mask_source)
-                errors.append(np.mean((image_p * mask_p[..., None] - input_image * input_mask[..., None]) ** 2))
-            nearest = training[int(np.argmin(errors))]
-            nearest_views = [load_view(nearest, v, size, mask_source=mask_source) for v in views]
-            warped_images, warped_masks = warp_along_average(model, input_image, input_mask, source)
-            drawn_images, drawn_masks = views_from_input(model, s_index, input_image, input_mask, result.b, False)
-            sr, sc = view_position(source)
-            for i, view in enumerate(views):
-                if view == source:
-                    continue
-                t_image, t_mask = truth[i]
-                candidates = {
-                    "model": (result.images[i], result.masks[i]),
-                    "average": (np.asarray(model.average[i]), np.asarray(model.average_mask[i])),
-                    "nearest_prototype": nearest_views[i],
-                    "input_copied": (input_image, input_mask),
-                    "input_warped": (drawn_images[i], drawn_masks[i]),
-                    "model_paper_synthesis": (paper.images[i], paper.masks[i]),
-                    "model_synthesis_bc_only": (bc_only.images[i], bc_only.masks[i]),
-                    "model_person_correspondence": (person.images[i], person.masks[i]),
-                    "input_warped_plain_sampling": (warped_images[i], warped_masks[i]),
-                }
-                r, c = view_position(view)
-                distance = max(abs(r - sr), abs(c - sc))
-                for name, (image, mask) in candidates.items():
-                    psnr = masked_psnr(t_image, t_mask, image, mask)
-                    ssim = masked_ssim(t_image, t_mask, image, mask)
-                    per_method[name]["psnr"].append(psnr)
-                    per_method[name]["ssim"].append(ssim)
-                    by_distance.setdefault(distance, {m: [] for m in methods + diagnostics})[name].append(psnr)
+            for name, distance, psnr, ssim in scored["rows"]:
+                per_method[name]["psnr"].append(psnr)
+                per_method[name]["ssim"].append(ssim)
+                by_distance.setdefault(distance, {m: [] for m in methods + diagnostics})[name].append(psnr)
         # the same matches again, the model now warm (page cache, pose features, plates): what a long-running matcher
         # (the daemon, a batch) sees; the first pass includes reading the model cold
         for raw, given_mask in fold_inputs:

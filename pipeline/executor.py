@@ -177,6 +177,21 @@ def _run_dask(function: Callable[[Any], T], tasks: Sequence[Any], scheduler: str
         client.close()
 
 
+def release_pages(*arrays: Any) -> None:
+    """Flush memory-mapped arrays and drop their pages from this process (madvise MADV_DONTNEED; the data stays in
+    the file and the page cache): a build writes each view's part once, and without this every page it wrote stayed
+    in the main process's resident set, which grew with the model (3.47 GB for 50 subjects, measured). Arrays that
+    are not memory-mapped are left alone."""
+    import mmap
+
+    for array in arrays:
+        handle = getattr(array, "_mmap", None)  # np.memmap's mapping; no public name for it
+        if handle is None or not hasattr(mmap, "MADV_DONTNEED"):
+            continue
+        array.flush()
+        handle.madvise(mmap.MADV_DONTNEED)
+
+
 # --- resumable work -------------------------------------------------------------------------------------------------
 def file_sha256(path: Path) -> str:
     """The sha256 (hex) of a file's bytes."""

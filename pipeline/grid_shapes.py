@@ -35,6 +35,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from pipeline.executor import release_pages
 from pipeline.warp import pixel_grid2, sample
 
 # (d_row, d_col) of the 8 neighbours a view keeps the average's flows to (the model's interview.npy order)
@@ -226,6 +227,7 @@ def shape_consistency(
                 here = np.asarray(shapes[k, i][::step, ::step], np.float32)
                 there = sample_border(np.asarray(shapes[index[other], i], np.float32), points)
                 found[name].append(np.linalg.norm(here - there, axis=-1)[inside])
+        release_pages(shapes, interview, masks)  # a build's main process reads every view once: keep it flat
     every = np.concatenate([np.concatenate(f) for f in found.values() if f])
     return {
         "median_px": round(float(np.median(every)), 4),

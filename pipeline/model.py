@@ -48,7 +48,7 @@ import cv2
 import numpy as np
 
 from pipeline.bootstrap import DEFAULT_LIMIT, DEFAULT_MAX_ITERATIONS, bootstrap_view, masked
-from pipeline.executor import WorkJournal, differences, run_tasks
+from pipeline.executor import WorkJournal, differences, release_pages, run_tasks
 from pipeline.grid_shapes import NEIGHBOURS, GridShapeTask, fit_anchor_task, grid_shape_consistency
 from pipeline.lightfield import (
     DEFAULT_SIZE,
@@ -284,10 +284,6 @@ def build_model(
         coverage[index] = result["coverage"]
         if plates is not None and result["plate"] is not None:
             plates[index] = result["plate"]
-        s = result["shapes"].reshape(n, -1).astype(np.float64)
-        t = result["textures"].reshape(n, -1).astype(np.float64)
-        s -= s.mean(axis=0)
-        t -= t.mean(axis=0)
         records[index] = {
             "log": {
                 "iterations": len(result["changes"]),
@@ -295,8 +291,8 @@ def build_model(
                 "converged": result["converged"],
                 "start_subject": captures[result["start_subject_index"]].subject,
             },
-            "gram_shape": (s @ s.T).tolist(),
-            "gram_texture": (t @ t.T).tolist(),
+            "gram_shape": deviation_gram(result["shapes"]).tolist(),
+            "gram_texture": deviation_gram(result["textures"]).tolist(),
             "load_s": result["load_s"],
             "bootstrap_s": result["bootstrap_s"],
         }
@@ -444,9 +440,7 @@ def _fit_grid_shapes(
         index = list(views).index(anchor)
         shapes[index] = fitted
         shapes.flush()
-        deviations = np.asarray(shapes[index], np.float64).reshape(n, -1)  # as stored: the PCA of the model's shapes
-        deviations -= deviations.mean(axis=0)
-        records[index] = {"gram_shape": (deviations @ deviations.T).tolist()}
+        records[index] = {"gram_shape": deviation_gram(shapes[index]).tolist()}  # as stored: the model's shapes
         records[index]["slots"] = _slot_hashes({"shapes": shapes}, index)
         journal.record("grid", anchor, records[index])
         release_pages(shapes)
@@ -520,18 +514,18 @@ def coverage_bytes(coverage: np.ndarray) -> np.ndarray:
     return np.round(np.clip(coverage, 0.0, 1.0) * 255.0).astype(np.uint8)
 
 
-def release_pages(*arrays: np.ndarray) -> None:
-    """Flush memory-mapped arrays and drop their pages from this process (madvise MADV_DONTNEED; the data stays in
-    the file and the page cache): a build writes each view's part once, and without this every page it wrote stayed
-    in the main process's resident set, which grew with the model (3.47 GB for 50 subjects, measured)."""
-    import mmap
-
-    for array in arrays:
-        handle = getattr(array, "_mmap", None)  # np.memmap's mapping; no public name for it
-        if handle is None or not hasattr(mmap, "MADV_DONTNEED"):
-            continue
-        array.flush()
-        handle.madvise(mmap.MADV_DONTNEED)
+def deviation_gram(stack: np.ndarray, chunk: int = 1 << 16) -> np.ndarray:
+    """The (n, n) Gram matrix, in float64, of n prototypes' deviations from their mean (`stack`: (n, ...)), summed
+    over chunks of `chunk` values: a float64 copy of the whole stack was 4x a float16 texture stack's bytes (0.3 GB
+    a view for 100 subjects at 320x240) in the build's main process."""
+    n = stack.shape[0]
+    flat = stack.reshape(n, -1)
+    gram = np.zeros((n, n))
+    for start in range(0, flat.shape[1], chunk):
+        part = np.asarray(flat[:, start : start + chunk], np.float64)
+        part -= part.mean(axis=0)
+        gram += part @ part.T
+    return gram
 
 
 def _model_array(path: Path, dtype: Any, shape: tuple[int, ...], reuse: bool) -> np.memmap:

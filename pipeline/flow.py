@@ -46,7 +46,6 @@ from typing import Any
 
 import cv2
 import numpy as np
-from scipy import ndimage
 
 from rig.errors import ConfigError
 
@@ -232,6 +231,8 @@ def _fill_lost(flow: np.ndarray, good: np.ndarray) -> np.ndarray:
     support = cv2.GaussianBlur(weight, (0, 0), _FILL_SIGMA_NODES, borderType=cv2.BORDER_REPLICATE)
     near = support > 1e-3
     averaged = total / np.where(near, support, 1.0)[..., None]
+    from scipy import ndimage  # here, not at the module's top: its import was 0.35 s of every `rig match` process
+
     _, (row, col) = ndimage.distance_transform_edt(~good, return_indices=True)
     nearest = flow[row, col]
     filled = np.where(near[..., None], averaged, nearest)

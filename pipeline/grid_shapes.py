@@ -174,6 +174,7 @@ def fit_anchor(
         cx0, cy0 = int(np.clip(px0 - 1, 0, w - 1)), int(np.clip(py0 - 1, 0, h - 1))
         cx1, cy1 = int(np.clip(px1 + 2, cx0 + 1, w)), int(np.clip(py1 + 2, cy0 + 1, h))
         part = np.asarray(field[:, cy0:cy1, cx0:cx1], np.float32)
+        release_pages(field)  # each view's part is read once: the worker's memory stays that of one view's part
         local = np.ascontiguousarray(points - np.array([cx0, cy0], np.float32))
         map1, map2 = cv2.convertMaps(local, None, cv2.CV_16SC2)  # fixed point (1/32 px): twice as fast
         for i in range(n):

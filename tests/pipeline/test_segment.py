@@ -215,3 +215,20 @@ def test_load_plates_reads_a_complete_background_capture_only(captures: dict, tm
     with pytest.raises(StorageError, match="incomplete"):
         load_plates(unfinished.directory)
     store.close()
+
+
+@pytest.mark.parametrize("dof", [1, 2, 3, 4, 5])
+def test_chi2_quantile_equals_scipys(dof: int) -> None:
+    """pipeline.segment's own chi-square quantile (importing scipy.stats cost a `rig match` up to 1.3 s) against
+    scipy.stats.chi2.isf, and the median threshold against scipy's binomial tail solved by brentq."""
+    from scipy.optimize import brentq
+    from scipy.stats import binom, chi2
+
+    from pipeline.segment import _median_chi2_quantile, chi2_quantile
+
+    for p in (1e-12, 1e-6, 1e-3, 0.05, 0.5, 0.99):
+        assert chi2_quantile(p, dof) == pytest.approx(chi2.isf(p, dof), rel=1e-11)
+    q = brentq(lambda x: binom.sf(12, 25, x) - 1e-4, 1e-12, 0.5)
+    assert _median_chi2_quantile(1e-4, dof, 25) == pytest.approx(chi2.isf(q, dof), rel=1e-9)
+    with pytest.raises(ValueError, match="0 < false_alarm < 1"):
+        chi2_quantile(0.0, dof)

@@ -505,7 +505,8 @@ def _unfinished_build(out: Path, identity: dict[str, Any]) -> Path | None:
     return target
 
 
-# The fitted shapes on disk: half of float32's bytes (0.74 of 3.0 GB for 50 subjects at 320x240), to 0.016 px
+# The fitted shapes on disk: half of float32's bytes, to 0.016 px (0.74 GB less for 50 subjects at 320x240; with
+# the coverage in bytes a 50-subject model went from 3.24 to 2.32 GB)
 SHAPES_DTYPE = np.float16
 
 

@@ -82,8 +82,9 @@ def chi2_survival(x: float, dof: int) -> float:
 
 def chi2_quantile(false_alarm: float, dof: int) -> float:
     """The chi-square threshold that noise alone exceeds with probability `false_alarm` (dof degrees of freedom): the
-    survival function inverted by bisection to double precision. Not scipy.stats.chi2.isf (equal to 1e-12 relative,
-    tested): importing scipy.stats took 0.74-1.31 s of a 3.7 s `rig match` process (measured), for five numbers."""
+    survival function inverted by bisection to double precision. Not scipy.stats.chi2.isf (equal to it within 1e-11
+    relative, tested; 1.1e-13 measured): importing scipy.stats took 0.74-1.31 s of a 3.7 s `rig match` process
+    (measured), for five numbers."""
     if not 0.0 < false_alarm < 1.0 or dof < 1:
         raise ValueError(f"chi2_quantile needs 0 < false_alarm < 1 and dof >= 1, got {false_alarm}, {dof}")
     low, high = 0.0, 1.0

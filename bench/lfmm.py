@@ -54,7 +54,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import machine, peak_rss_mb
 
 
-def ensure_captures(root: Path, subjects: list[int], background: bool) -> dict:
+def ensure_captures(root: Path, subjects: list[int], background: bool, scene: str = "person") -> dict:
+    """Capture every subject of `subjects` that has no capture in `root` yet (the sim's `scene`: person, or
+    person-b for the second family of faces), and the empty rig's background when `background` and there is none."""
     from capture.store import CaptureStore
     from pipeline.model_store import latest_background, latest_captures
 
@@ -71,8 +73,9 @@ def ensure_captures(root: Path, subjects: list[int], background: bool) -> dict:
         store.close()
     started = time.perf_counter()
     for subject in made:
+        command = ["capture", "--subject", str(subject), "--sim-scene", scene, "--data", str(root), "--json"]
         subprocess.run(
-            [sys.executable, "-m", "rigctl", "capture", "--subject", str(subject), "--data", str(root), "--json"],
+            [sys.executable, "-m", "rigctl", *command],
             check=True,
             capture_output=True,
         )

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -31,31 +30,6 @@ sys.path.insert(0, str(HERE))
 
 from lfmm import DIAGNOSTICS, METHODS, ensure_captures, score_input, stats  # noqa: E402
 from machine import machine  # noqa: E402
-
-
-def ensure_family_b(root: Path, subjects: list[int]) -> list[int]:
-    """Capture every family-B subject that has none yet in `root` (and the empty rig's background): the ones made."""
-    from capture.store import CaptureStore
-    from pipeline.model_store import latest_background, latest_captures
-
-    store = CaptureStore(root)
-    made = []
-    try:
-        for subject in subjects:
-            try:
-                latest_captures(store, [subject])
-            except Exception:
-                made.append(subject)
-        background = latest_background(store) is None
-    finally:
-        store.close()
-    for subject in made:
-        command = ["capture", "--subject", str(subject), "--sim-scene", "person-b", "--data", str(root), "--json"]
-        subprocess.run([sys.executable, "-m", "rigctl", *command], check=True, capture_output=True)
-    if background:
-        command = ["capture", "--background", "--data", str(root), "--json"]
-        subprocess.run([sys.executable, "-m", "rigctl", *command], check=True, capture_output=True)
-    return made
 
 
 def evaluate(model, captures: list, training: list, size, solver: str) -> dict:
@@ -138,7 +112,7 @@ def main() -> None:
     started = time.perf_counter()
     results["captured_now"] = {
         "a": ensure_captures(root, a_subjects, True)["captured_now"],
-        "b": ensure_family_b(b_root, b_subjects),
+        "b": ensure_captures(b_root, b_subjects, True, scene="person-b")["captured_now"],
     }
     store = CaptureStore(root)
     try:

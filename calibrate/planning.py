@@ -236,12 +236,13 @@ class InformationModel:
             quads = pixel[:, corners:].reshape(len(facing), -1, 4, 2)
             with np.errstate(invalid="ignore"):  # NaN behind a camera: not whole anyway
                 sides = np.linalg.norm(quads - np.roll(quads, 1, axis=2), axis=3).min(axis=2)
-                readable = whole.all(axis=2) & (sides >= self.min_marker_px)
+                whole_marker = whole.all(axis=2)
+                readable = whole_marker & (sides >= self.min_marker_px)
             count = readable[:, self.adjacent].sum(axis=2)
             full = count == self.adjacent.shape[1]
             # one of two markers readable: only where the other is cut by the edge (a whole marker too small to read
             # takes its corners with it, as in the detector), and the corner must be further in
-            whole_count = whole.all(axis=2)[:, self.adjacent].sum(axis=2)
+            whole_count = whole_marker[:, self.adjacent].sum(axis=2)
             lone = (count == 1) & (whole_count == 1) & (self.adjacent.shape[1] > 1)
             inside &= full | (lone & self._inside_by(facing, pixel[:, :corners], z[:, :corners], self.lone_px))
         rows = (inside.astype(np.int64) @ self._row_of).astype(bool).sum(axis=1)

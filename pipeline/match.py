@@ -168,14 +168,12 @@ def match_image(
     photo, position = pose_info.pop("image", None), pose_info.pop("position", None)
     novel = corrected(model, novel, index) if photo is None else photo
     # a pose the backdrop pinned to a camera of the rig is that camera's view; otherwise refined between the views
-    if position is not None:
-        pass
-    elif errors and pose_info.get("backdrop_views"):
+    if position is None and errors and pose_info.get("backdrop_views"):
         from pipeline.lightfield import view_position
 
         row, col = view_position(model.views[index])
         position = {"row": float(row), "col": float(col), "mse": errors[model.views[index]], "refined": False}
-    elif errors:
+    elif position is None and errors:
         position = refine_pose(model, novel, novel_mask, index, errors)
     t_pose = time.perf_counter()
     reasons: list[str] = list(pose_info.pop("reasons", []))

@@ -291,7 +291,8 @@ def build_model(
                 "converged": result["converged"],
                 "start_subject": captures[result["start_subject_index"]].subject,
             },
-            "gram_shape": deviation_gram(result["shapes"]).tolist(),
+            # the shapes' Gram of the per-view flows: the "grid" model's comes from its fitted shapes instead
+            "gram_shape": deviation_gram(result["shapes"]).tolist() if settings.shape_model == "view" else None,
             "gram_texture": deviation_gram(result["textures"]).tolist(),
             "load_s": result["load_s"],
             "bootstrap_s": result["bootstrap_s"],
@@ -309,7 +310,8 @@ def build_model(
     gram_shape = np.zeros((n, n))
     gram_texture = np.zeros((n, n))
     for index in range(V):
-        gram_shape += np.array(records[index]["gram_shape"])
+        if settings.shape_model == "view":
+            gram_shape += np.array(records[index]["gram_shape"])
         gram_texture += np.array(records[index]["gram_texture"])
     bootstrap_log = {views[i]: records[i]["log"] for i in range(V)}
     interview = _model_array(partial / "interview.npy", np.float32, (V, len(NEIGHBOURS), h, w, 2), resumed)

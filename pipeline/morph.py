@@ -136,20 +136,18 @@ def register_target(
     source: Lumigraph, target: Lumigraph, correspondences: Any, mode: str, seed: int = 0
 ) -> tuple[Lumigraph, Any, dict[str, Any]]:
     """(target, the similarity it was moved by or None, what morph.json records): with mode "auto" only when the
-    proxies are not in one frame (`pipeline.register.in_one_frame`). A correspondence file's pairs give the start
-    (their least-squares similarity), else the proxies' centres, sizes and the cameras' up."""
+    proxies are not in one frame (`pipeline.register.in_one_frame`). correspondences: "auto" or a loaded
+    MorphSpec, whose pairs give the start (their least-squares similarity); else the proxies' centres, sizes and
+    the cameras' up."""
     from pipeline.register import in_one_frame, register, start_from_pairs, transform_lumigraph
 
     same, figures = in_one_frame(source, target)
     record: dict[str, Any] = {"mode": mode, "in_one_frame": same, **figures}
     if mode == "none" or (mode == "auto" and same):
         return target, None, {**record, "registered": False}
-    from pipeline.morph_spec import MorphSpec, load_spec
+    from pipeline.morph_spec import MorphSpec
 
-    start = None
-    if isinstance(correspondences, MorphSpec) or str(correspondences) != "auto":
-        spec = correspondences if isinstance(correspondences, MorphSpec) else load_spec(correspondences)
-        start = start_from_pairs(spec)
+    start = start_from_pairs(correspondences) if isinstance(correspondences, MorphSpec) else None
     found = register(source, target, seed=seed, start=start)
     return (
         transform_lumigraph(target, found.similarity),
@@ -300,10 +298,14 @@ def run_morph(
     started = time.perf_counter()
 
     from pipeline.align import align
+    from pipeline.morph_spec import MorphSpec, load_spec
 
+    given = correspondences  # a correspondence file is read once, here: registering and the spec both use it
+    if str(correspondences) != "auto" and not isinstance(correspondences, MorphSpec):
+        given = load_spec(correspondences)
     tick = time.perf_counter()
     report("registering", 0, 1)
-    target, moved, registration = register_target(source, target, correspondences, settings.register, settings.seed)
+    target, moved, registration = register_target(source, target, given, settings.register, settings.seed)
     report("registering", 1, 1)
     timings["register_s"] = time.perf_counter() - tick
     tick = time.perf_counter()
@@ -317,7 +319,7 @@ def run_morph(
 
     tick = time.perf_counter()
     report("correspondences", 0, 1)
-    spec = morph_spec(source, target, correspondences, settings, moved)
+    spec = morph_spec(source, target, given, settings, moved)
     report("correspondences", 1, 1)
     timings["correspondences_s"] = time.perf_counter() - tick
     if len(spec.source_points) < 3:

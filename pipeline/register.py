@@ -110,19 +110,6 @@ def in_one_frame(source: Lumigraph, target: Lumigraph) -> tuple[bool, dict[str, 
     return bool(same_cameras or overlap), figures
 
 
-def umeyama(source: np.ndarray, target: np.ndarray) -> Similarity:
-    """The least-squares similarity carrying points `source` (N, 3) onto `target` (N, 3) (Umeyama 1991)."""
-    mu_s, mu_t = source.mean(axis=0), target.mean(axis=0)
-    a, b = source - mu_s, target - mu_t
-    U, D, Vt = np.linalg.svd(b.T @ a / len(source))
-    S = np.eye(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        S[2, 2] = -1.0
-    R = U @ S @ Vt
-    scale = float(np.trace(np.diag(D) @ S) / np.mean(np.sum(a**2, axis=1)))
-    return Similarity(scale, R, mu_t - scale * R @ mu_s)
-
-
 def start_from_pairs(spec: Any) -> Similarity:
     """The similarity carrying a correspondence spec's target points onto its source points (least squares): the
     user's pairs say how the two frames relate. ConfigError when they cannot (fewer than 3, or all on a line)."""
@@ -133,7 +120,10 @@ def start_from_pairs(spec: Any) -> Similarity:
             f"{spec.where}: registering the lumigraphs from the given pairs needs at least 3 pairs not on one line "
             f"(got {len(target)}); add pairs, or morph with --register none if the lumigraphs share a frame"
         )
-    return umeyama(target, source)
+    from pipeline.photogrammetry import register as least_squares_similarity  # Umeyama's
+
+    scale, moved, _ = least_squares_similarity(target, source)
+    return Similarity(scale, moved.R, moved.t)
 
 
 def move_spec_target(spec: Any, similarity: Similarity) -> Any:

@@ -231,9 +231,8 @@ def views_from_input(
     weighted = np.asarray(image, np.float32) * weight[..., None]
     source_texture = model.view_texture(index, b_array) if colour else None
     images, masks = [], []
-    paths = model.path_flows_to(model.views[index])
-    for target, flow in enumerate(paths):
-        mapping = flow_map(flow if flows is None else flows[target])
+    for target, flow in enumerate(model.path_flows_to(model.views[index]) if flows is None else flows):
+        mapping = flow_map(flow)
         samples = cv2.remap(weighted, mapping, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         coverage = cv2.remap(weight, mapping, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         view_mask = coverage > 0.5

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -87,14 +88,19 @@ def chi2_quantile(false_alarm: float, dof: int) -> float:
     (measured), for five numbers."""
     if not 0.0 < false_alarm < 1.0 or dof < 1:
         raise ValueError(f"chi2_quantile needs 0 < false_alarm < 1 and dof >= 1, got {false_alarm}, {dof}")
-    low, high = 0.0, 1.0
+    high = 1.0
     while chi2_survival(high, dof) > false_alarm:
         high *= 2.0
+    return _bisect(lambda x: chi2_survival(x, dof) > false_alarm, 0.0, high)
+
+
+def _bisect(below: Any, low: float, high: float) -> float:
+    """The point in [low, high] where `below(x)` (True left of it, False right of it) turns, to double precision."""
     for _ in range(200):
         middle = 0.5 * (low + high)
         if middle in (low, high):
             break
-        if chi2_survival(middle, dof) > false_alarm:
+        if below(middle):
             low = middle
         else:
             high = middle
@@ -261,16 +267,8 @@ def _median_chi2_quantile(false_alarm: float, dof: int, samples: int) -> float:
     def exceeds(q: float) -> float:  # P(more than `half` of the samples exceed t) when each does with probability q
         return sum(math.comb(samples, j) * q**j * (1.0 - q) ** (samples - j) for j in range(half + 1, samples + 1))
 
-    low, high = 1e-12, 0.5  # exceeds() rises with q: bisection (scipy's brentq and binom cost the import above)
-    for _ in range(200):
-        middle = 0.5 * (low + high)
-        if middle in (low, high):
-            break
-        if exceeds(middle) < false_alarm:
-            low = middle
-        else:
-            high = middle
-    return chi2_quantile(0.5 * (low + high), dof)
+    # exceeds() rises with q (scipy's brentq and binom cost the import chi2_quantile avoids)
+    return chi2_quantile(_bisect(lambda q: exceeds(q) < false_alarm, 1e-12, 0.5), dof)
 
 
 def _blur(image: np.ndarray) -> np.ndarray:

@@ -94,10 +94,9 @@ def _pose_features(image: np.ndarray, level: int) -> np.ndarray:
 
 def _features(model: LightFieldModel, index: int, level: int = 1) -> np.ndarray:
     """The pose features of the average's view `index` at 1/level of the working size (cached on the model)."""
-    cache = model.__dict__.setdefault("_pose_features" if level == 1 else f"_pose_features_{level}", {})
-    if index not in cache:
-        cache[index] = _pose_features(_shrink(np.asarray(model.average[index]), level), level)
-    return cache[index]
+    from pipeline.pose_features import POSE_BLUR_PX, average_features
+
+    return average_features(model, index, level, POSE_BLUR_PX if level == 1 else SEARCH_BLUR_PX)
 
 
 class _Anchor:

@@ -19,7 +19,7 @@ import numpy as np
 from pipeline.bootstrap import masked
 from pipeline.lightfield import resize_image, resize_mask
 from pipeline.model import LightFieldModel
-from pipeline.pose_features import pose_features
+from pipeline.pose_features import average_features, pose_features
 from rig.errors import ModelError
 
 
@@ -79,7 +79,6 @@ def estimate_pose(
     (`camera_candidates`), only its candidate views compete. Pose info: view_by_subject (the least-MSE view over
     all views), backdrop_views (the candidates, or None)."""
     errors: dict[str, float] = {}
-    cache = model.__dict__.setdefault("_pose_features", {})
     candidates = None
     if mask is None:
         if model.plates is None:
@@ -92,10 +91,8 @@ def estimate_pose(
         plate_index = int(np.argmax(scores[0]))
         mask = segment_against(model, corrected(model, full, plate_index), plate_index)
     for index, view in enumerate(model.views):
-        if index not in cache:
-            cache[index] = pose_features(np.asarray(model.average[index]))
         features = pose_features(masked(corrected(model, image, index), mask))
-        errors[view] = float(np.mean((features - cache[index]) ** 2))
+        errors[view] = float(np.mean((features - average_features(model, index)) ** 2))
     by_subject = min(errors, key=errors.get)
     allowed = [model.views[i] for i in candidates] if candidates is not None else list(model.views)
     best = min(allowed, key=errors.get)

@@ -3,6 +3,8 @@ on black."""
 
 from __future__ import annotations
 
+from typing import Any
+
 import cv2
 import numpy as np
 
@@ -18,3 +20,17 @@ def pose_features(image: np.ndarray, blur_px: float = POSE_BLUR_PX) -> np.ndarra
     subject's skin and hair tone dominates a colour MSE; the gradients carry where the features and the outline are)."""
     grey = cv2.GaussianBlur(np.asarray(image, np.float32).mean(axis=-1), (0, 0), blur_px)
     return np.stack([cv2.Sobel(grey, cv2.CV_32F, 1, 0), cv2.Sobel(grey, cv2.CV_32F, 0, 1)], axis=-1)
+
+
+def average_features(model: Any, index: int, level: int = 1, blur_px: float = POSE_BLUR_PX) -> np.ndarray:
+    """The pose features of the average light field's view `index` (a `LightFieldModel`'s) at 1/level of the
+    working size, cached on the model, one cache per level (`pipeline.pose` at level 1, `pipeline.offrig`'s search
+    at its own level and blur)."""
+    cache = model.__dict__.setdefault("_pose_features" if level == 1 else f"_pose_features_{level}", {})
+    if index not in cache:
+        average = np.asarray(model.average[index])
+        if level != 1:
+            h, w = average.shape[:2]
+            average = cv2.resize(average, (w // level, h // level), interpolation=cv2.INTER_AREA)
+        cache[index] = pose_features(average, blur_px)
+    return cache[index]

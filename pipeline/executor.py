@@ -177,18 +177,24 @@ def _run_dask(function: Callable[[Any], T], tasks: Sequence[Any], scheduler: str
         client.close()
 
 
-def release_pages(*arrays: Any) -> None:
+def release_pages(*arrays: Any, flush: bool = True) -> None:
     """Flush memory-mapped arrays and drop their pages from this process (madvise MADV_DONTNEED; the data stays in
     the file and the page cache): a build writes each view's part once, and without this every page it wrote stayed
     in the main process's resident set, which grew with the model (3.47 GB for 50 subjects, measured). Arrays that
-    are not memory-mapped are left alone."""
+    are not memory-mapped are left alone.
+
+    flush=False skips the msync (MS_SYNC: a synchronous write to the disk) for arrays dropped many times over, such
+    as a worker's scratch stack: dropping a shared file mapping's pages keeps what was written, since Linux marks
+    the page cache's page dirty as it unmaps it (madvise(2): later reads see "the up-to-date contents of the
+    underlying mapped file")."""
     import mmap
 
     for array in arrays:
         handle = getattr(array, "_mmap", None)  # np.memmap's mapping; no public name for it
         if handle is None or not hasattr(mmap, "MADV_DONTNEED"):
             continue
-        array.flush()
+        if flush:
+            array.flush()
         handle.madvise(mmap.MADV_DONTNEED)
 
 

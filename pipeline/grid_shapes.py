@@ -36,6 +36,7 @@ import cv2
 import numpy as np
 
 from pipeline.executor import release_pages
+from pipeline.stacks import deviation_gram, slot_hashes
 from pipeline.warp import pixel_grid2, sample
 
 # (d_row, d_col) of the 8 neighbours a view keeps the average's flows to (the model's interview.npy order)
@@ -105,6 +106,7 @@ class GridShapeTask:
     shapes_path: Path
     interview_path: Path
     mask_path: Path
+    out_path: Path
     sigma: float = DEFAULT_SIGMA
     ridge: float = RIDGE
 
@@ -117,17 +119,25 @@ def fit_anchor(
     anchor: str,
     sigma: float = DEFAULT_SIGMA,
     ridge: float = RIDGE,
+    out: np.ndarray | None = None,
 ) -> np.ndarray:
-    """s_i at view `anchor` for every prototype: (n, H, W, 2) float32. shapes (V, n, H, W, 2) the per-view flows
-    S_i^v; interview (V, 8, H, W, 2); masks (V, H, W) bool, the average's silhouettes (see the module docstring)."""
+    """s_i at view `anchor` for every prototype: (n, H, W, 2). shapes (V, n, H, W, 2) the per-view flows S_i^v;
+    interview (V, 8, H, W, 2); masks (V, H, W) bool, the average's silhouettes (see the module docstring). out: the
+    (n, H, W, 2) array to write (e.g. the model file's slot), else a new float32 one. The prototypes are fitted
+    PROTOTYPE_CHUNK at a time, and memory-mapped inputs and `out` have their pages dropped after each chunk: the
+    worker's memory is that of one chunk, not of the model (a worker holding the whole anchor grew ~1.5 MiB per
+    subject)."""
     _, n, h, w, _ = shapes.shape
     views = list(views)
     a = views.index(anchor)
     ar, ac = _position(anchor)
-    out = np.array(shapes[a], np.float32)  # outside the anchor's silhouette (its box) only its own flow counts
+    out = np.zeros((n, h, w, 2), np.float32) if out is None else out
     anchor_mask = np.asarray(masks[a])
     ys, xs = np.nonzero(anchor_mask)
     if len(ys) == 0:
+        for p0 in range(0, n, PROTOTYPE_CHUNK):
+            out[p0 : p0 + PROTOTYPE_CHUNK] = shapes[a, p0 : p0 + PROTOTYPE_CHUNK]
+            release_pages(shapes, out, flush=False)
         return out
     y0, y1 = max(0, int(ys.min()) - BOX_MARGIN_PX), min(h, int(ys.max()) + BOX_MARGIN_PX + 1)
     x0, x1 = max(0, int(xs.min()) - BOX_MARGIN_PX), min(w, int(xs.max()) + BOX_MARGIN_PX + 1)
@@ -160,36 +170,58 @@ def fit_anchor(
     normal[..., 1, 1] += max(ridge, 1e-6)
     normal[..., 2, 2] += max(ridge, 1e-6)
     first = np.linalg.inv(normal)[..., 0, :].astype(np.float32)  # (box_h, box_w, 3): row 0 of the inverse gives s
-    fitted = np.zeros((n, box_h, box_w, 2), np.float32)
+    terms = []  # per view: (its index, coefficient (box_h, box_w), None for the anchor's own box or its region+maps)
     for v, (weight, design, points) in weights.items():
-        coefficient = weight * (first @ design)  # (box_h, box_w)
+        coefficient = weight * (first @ design)
         if not coefficient.any():
             continue
-        field = shapes[views.index(v)]
         if points is None:
-            fitted += np.asarray(field[:, y0:y1, x0:x1], np.float32) * coefficient[None, ..., None]
+            terms.append((views.index(v), coefficient, None))
             continue
         # only the part of view v the points reach is read; one remap per prototype (contiguous 2-channel fields)
         (px0, py0), (px1, py1) = np.floor(points.min(axis=(0, 1))), np.ceil(points.max(axis=(0, 1)))
         cx0, cy0 = int(np.clip(px0 - 1, 0, w - 1)), int(np.clip(py0 - 1, 0, h - 1))
         cx1, cy1 = int(np.clip(px1 + 2, cx0 + 1, w)), int(np.clip(py1 + 2, cy0 + 1, h))
-        part = np.asarray(field[:, cy0:cy1, cx0:cx1], np.float32)
-        release_pages(field)  # each view's part is read once: the worker's memory stays that of one view's part
         local = np.ascontiguousarray(points - np.array([cx0, cy0], np.float32))
-        map1, map2 = cv2.convertMaps(local, None, cv2.CV_16SC2)  # fixed point (1/32 px): twice as fast
-        for i in range(n):
-            sampled = cv2.remap(part[i], map1, map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-            fitted[i] += sampled * coefficient[..., None]
-    out[:, y0:y1, x0:x1] = fitted
+        maps = cv2.convertMaps(local, None, cv2.CV_16SC2)  # fixed point (1/32 px): twice as fast
+        terms.append((views.index(v), coefficient, ((cy0, cy1, cx0, cx1), maps)))
+    for p0 in range(0, n, PROTOTYPE_CHUNK):
+        p1 = min(n, p0 + PROTOTYPE_CHUNK)
+        # outside the anchor's silhouette (its box) only its own flow counts
+        chunk = np.array(shapes[a, p0:p1], np.float32)
+        fitted = np.zeros((p1 - p0, box_h, box_w, 2), np.float32)
+        for k, coefficient, region in terms:
+            if region is None:
+                fitted += np.asarray(shapes[k, p0:p1, y0:y1, x0:x1], np.float32) * coefficient[None, ..., None]
+                continue
+            (cy0, cy1, cx0, cx1), (map1, map2) = region
+            part = np.asarray(shapes[k, p0:p1, cy0:cy1, cx0:cx1], np.float32)
+            for i in range(p1 - p0):
+                sampled = cv2.remap(part[i], map1, map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+                fitted[i] += sampled * coefficient[..., None]
+        chunk[:, y0:y1, x0:x1] = fitted
+        out[p0:p1] = chunk
+        release_pages(shapes, out, flush=False)  # fit_anchor_task flushes the slot once
     return out
 
 
-def fit_anchor_task(task: GridShapeTask) -> tuple[str, np.ndarray]:
-    """Worker side of `fit_anchor`: (anchor, (n, H, W, 2) float32)."""
+PROTOTYPE_CHUNK = 16
+
+
+def fit_anchor_task(task: GridShapeTask) -> tuple[str, dict[str, Any]]:
+    """Worker side of `fit_anchor`: writes the anchor's fitted shapes into its slot of `task.out_path` (the model's
+    shapes file, made by the build) and returns (anchor, {"gram_shape": the (n, n) Gram of the stored shapes'
+    deviations (list), "slots": {"shapes": the slot's sha256}}) - the resume journal's record."""
     shapes = np.load(task.shapes_path, mmap_mode="r")
     interview = np.load(task.interview_path, mmap_mode="r")
     masks = np.load(task.mask_path, mmap_mode="r")
-    return task.anchor, fit_anchor(shapes, interview, masks, task.views, task.anchor, task.sigma, task.ridge)
+    stored = np.load(task.out_path, mmap_mode="r+")
+    index = task.views.index(task.anchor)
+    fit_anchor(shapes, interview, masks, task.views, task.anchor, task.sigma, task.ridge, out=stored[index])
+    stored.flush()
+    record = {"gram_shape": deviation_gram(stored[index]).tolist(), "slots": slot_hashes({"shapes": stored}, index)}
+    release_pages(stored)
+    return task.anchor, record
 
 
 def shape_consistency(

@@ -59,6 +59,7 @@ from pipeline.lightfield import (
     resize_image,
     view_position,
 )
+from pipeline.stacks import deviation_gram, slot_hashes, slots_match
 from pipeline.warp import forward_warp
 from rig.atomic import write_atomic
 from rig.errors import ConfigError, ModelError, StorageError
@@ -99,18 +100,22 @@ class BuildSettings:
 
 @dataclass(frozen=True)
 class ViewTask:
-    """Everything one worker needs for one view (picklable; files by path)."""
+    """Everything one worker needs for one view (picklable; files by path). The worker writes the view's part
+    (`index`) of the model arrays in `partial` itself, so a dask worker must see `partial` at the same path."""
 
     view: str
+    index: int
     captures: tuple[CaptureViews, ...]
     settings: BuildSettings
     color: Mapping[str, Any] | None
     background: CaptureViews | None
+    partial: Path
 
 
-def load_view_stack(task: ViewTask) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """The view of every subject at the working size: images (n, H, W, 3), masks (n, H, W), the plate (H, W, 3)
-    uint8 at the working size or None."""
+def load_view_stack(task: ViewTask, images: np.ndarray, masks: np.ndarray) -> np.ndarray | None:
+    """The view of every subject at the working size into `images` (n, H, W, 3) float32 and `masks` (n, H, W)
+    bool (memory maps: written subject by subject, pages dropped as it goes). Returns the plate (H, W, 3) uint8 at
+    the working size or None. ModelError naming the captures whose mask is empty."""
     from calibrate.color import apply_color_correction
 
     plate = None
@@ -118,40 +123,78 @@ def load_view_stack(task: ViewTask) -> tuple[np.ndarray, np.ndarray, np.ndarray 
         plate = read_image(task.background.image[task.view])
         if task.color is not None:
             plate = apply_color_correction(plate, task.color)
-    images, masks = [], []
-    for capture in task.captures:
+    empty = []
+    for k, capture in enumerate(task.captures):
         image, mask = load_view(
             capture, task.view, task.settings.size, task.color, plate, None, task.settings.mask_source
         )
-        images.append(image)
-        masks.append(mask)
-    small_plate = None if plate is None else resize_image(plate, task.settings.size)
-    return np.stack(images), np.stack(masks), small_plate
+        images[k] = image
+        masks[k] = mask
+        if mask.mean() < 0.002:
+            empty.append(capture.capture_dir.name)
+        release_pages(images, masks, flush=False)  # scratch: never needs to reach the disk
+    if empty:
+        raise ModelError(f"{task.view}: no subject found (empty mask) in {', '.join(empty)}")
+    return None if plate is None else resize_image(plate, task.settings.size)
+
+
+def view_arrays(partial: Path, plates: bool) -> dict[str, np.memmap]:
+    """The model arrays a view's bootstrap writes (memory-mapped for writing; made by `build_model`)."""
+    names = PER_VIEW_ARRAYS + (("plates",) if plates else ())
+    return {name: np.load(partial / f"{name}.npy", mmap_mode="r+") for name in names}
+
+
+PER_VIEW_ARRAYS = ("average", "average_mask", "view_shapes", "textures", "coverage")
 
 
 def build_view(task: ViewTask) -> dict[str, Any]:
-    """Bootstrap one view (worker side). Returns the arrays and the bootstrap log."""
+    """Bootstrap one view (worker side) into its part of the model arrays in `task.partial`, through a scratch
+    stack of the view's images beside them (removed after). Returns the bootstrap log, the view's Gram matrices and
+    its parts' sha256 (the resume journal's record): nothing that grows with the subjects but the (n, n) Grams."""
     started = time.perf_counter()
-    images, masks, plate = load_view_stack(task)
-    loaded = time.perf_counter()
-    empty = [c.capture_dir.name for c, m in zip(task.captures, masks, strict=True) if m.mean() < 0.002]
-    if empty:
-        raise ModelError(f"{task.view}: no subject found (empty mask) in {', '.join(empty)}")
-    result = bootstrap_view(images, masks, task.settings.method, task.settings.limit, task.settings.max_iterations)
+    arrays = view_arrays(task.partial, task.background is not None)
+    n, (w, h), index = len(task.captures), task.settings.size, task.index
+    scratch = task.partial / f"{SCRATCH_PREFIX}{task.view}"
+    shutil.rmtree(scratch, ignore_errors=True)
+    scratch.mkdir()
+    try:
+        images = np.lib.format.open_memmap(scratch / "images.npy", "w+", np.float32, (n, h, w, 3))
+        masks = np.lib.format.open_memmap(scratch / "masks.npy", "w+", np.bool_, (n, h, w))
+        plate = load_view_stack(task, images, masks)
+        loaded = time.perf_counter()
+        out = {"shapes": arrays["view_shapes"][index], "textures": arrays["textures"][index]}
+        out["coverage"] = arrays["coverage"][index]
+        result = bootstrap_view(
+            images, masks, task.settings.method, task.settings.limit, task.settings.max_iterations, out=out
+        )
+        del images, masks
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    arrays["average"][index] = result.reference
+    arrays["average_mask"][index] = result.reference_mask
+    if plate is not None:
+        arrays["plates"][index] = plate
+    gram_shape = deviation_gram(out["shapes"]) if task.settings.shape_model == "view" else None
+    gram_texture = deviation_gram(out["textures"])
+    for array in arrays.values():
+        array.flush()
+    slots = slot_hashes(arrays, index)
+    release_pages(*arrays.values())
     return {
         "view": task.view,
-        "reference": result.reference,
-        "reference_mask": result.reference_mask,
-        "shapes": result.shapes,
-        "textures": result.textures.astype(np.float16),
-        "coverage": coverage_bytes(result.coverage),
-        "plate": plate,
         "changes": result.changes,
         "converged": result.converged,
         "start_subject_index": result.start,
+        # the shapes' Gram of the per-view flows: the "grid" model's comes from its fitted shapes instead
+        "gram_shape": None if gram_shape is None else gram_shape.tolist(),
+        "gram_texture": gram_texture.tolist(),
+        "slots": slots,
         "load_s": loaded - started,
         "bootstrap_s": time.perf_counter() - loaded,
     }
+
+
+SCRATCH_PREFIX = "scratch-"
 
 
 @dataclass(frozen=True)
@@ -236,7 +279,6 @@ def build_model(
         if missing:
             raise ModelError(f"the background capture {background.capture_dir} lacks {', '.join(missing)}")
     color = ((calibration or {}).get("color") or {}).get("cameras", {})
-    tasks = [ViewTask(v, tuple(captures), settings, color.get(v), background) for v in views]
     n, (w, h), V = len(captures), settings.size, len(views)
     out = Path(out).absolute()  # "." has no name to make the .partial sibling from
     identity = _build_identity(captures, views, settings, calibration_id, color, background)
@@ -254,6 +296,8 @@ def build_model(
         shutil.rmtree(partial)
     partial.mkdir(parents=True, exist_ok=True)
     resumed = journal.begin(identity, f"the model build in {partial}")
+    for leftover in partial.glob(f"{SCRATCH_PREFIX}*"):  # an interrupted view's scratch stack
+        shutil.rmtree(leftover, ignore_errors=True)
     average = _model_array(partial / "average.npy", np.float32, (V, h, w, 3), resumed)
     average_mask = _model_array(partial / "average_mask.npy", np.bool_, (V, h, w), resumed)
     if settings.shape_model not in SHAPE_MODELS:
@@ -267,23 +311,19 @@ def build_model(
     records: dict[int, dict[str, Any]] = {}
     for index, view in enumerate(views):
         record = journal.finished("views", view) if resumed else None
-        if record is not None and _slots_match(per_view, index, record["slots"]):
+        if record is not None and slots_match(per_view, index, record["slots"]):
             records[index] = record
     if records:
         log.info("resuming %s: %d of %d views already bootstrapped", partial, len(records), V)
     todo = [i for i in range(V) if i not in records]
     if progress:
         progress("bootstrap", len(records), V)
-    results = run_tasks(build_view, [tasks[i] for i in todo], scheduler, workers)
+    for array in per_view.values():
+        array.flush()  # the workers write through their own maps of these files
+    tasks = [ViewTask(views[i], i, tuple(captures), settings, color.get(views[i]), background, partial) for i in todo]
+    results = run_tasks(build_view, tasks, scheduler, workers)
     for done, (k, result) in enumerate(results, start=len(records) + 1):
         index = todo[k]
-        average[index] = result["reference"]
-        average_mask[index] = result["reference_mask"]
-        shapes[index] = result["shapes"]
-        textures[index] = result["textures"]
-        coverage[index] = result["coverage"]
-        if plates is not None and result["plate"] is not None:
-            plates[index] = result["plate"]
         records[index] = {
             "log": {
                 "iterations": len(result["changes"]),
@@ -291,17 +331,13 @@ def build_model(
                 "converged": result["converged"],
                 "start_subject": captures[result["start_subject_index"]].subject,
             },
-            # the shapes' Gram of the per-view flows: the "grid" model's comes from its fitted shapes instead
-            "gram_shape": deviation_gram(result["shapes"]).tolist() if settings.shape_model == "view" else None,
-            "gram_texture": deviation_gram(result["textures"]).tolist(),
+            "gram_shape": result["gram_shape"],
+            "gram_texture": result["gram_texture"],
             "load_s": result["load_s"],
             "bootstrap_s": result["bootstrap_s"],
+            "slots": result["slots"],
         }
-        for array in per_view.values():
-            array.flush()
-        records[index]["slots"] = _slot_hashes(per_view, index)
         journal.record("views", result["view"], records[index])
-        release_pages(*per_view.values())
         log.info("view %s: %d iterations, changes %s", result["view"], len(result["changes"]), result["changes"])
         if progress:
             progress("bootstrap", done, V)
@@ -321,7 +357,7 @@ def build_model(
         for i, v in enumerate(views)
         if resumed
         and (record := journal.finished("interview", v)) is not None
-        and _slots_match({"interview": interview}, i, record["slots"])
+        and slots_match({"interview": interview}, i, record["slots"])
     }
     inter_tasks = []
     for v in views:
@@ -345,7 +381,7 @@ def build_model(
     for done, (_, (view, flows)) in enumerate(results, start=len(interviewed) + 1):
         interview[index_of[view]] = flows
         interview.flush()
-        journal.record("interview", view, {"slots": _slot_hashes({"interview": interview}, index_of[view])})
+        journal.record("interview", view, {"slots": slot_hashes({"interview": interview}, index_of[view])})
         release_pages(interview, average, average_mask)
         if progress:
             progress("interview flows", done, V)
@@ -431,21 +467,18 @@ def _fit_grid_shapes(
     records: dict[int, dict[str, Any]] = {}
     for index, view in enumerate(views):
         record = journal.finished("grid", view) if resumed else None
-        if record is not None and _slots_match({"shapes": shapes}, index, record["slots"]):
+        if record is not None and slots_match({"shapes": shapes}, index, record["slots"]):
             records[index] = record
+    shapes.flush()  # the workers write their anchors' slots through their own maps of the file
     paths = (partial / "view_shapes.npy", partial / "interview.npy", partial / "average_mask.npy")
+    paths += (partial / "shapes.npy",)
     tasks = [
         GridShapeTask(v, tuple(views), *paths, settings.grid_sigma) for i, v in enumerate(views) if i not in records
     ]
     results = run_tasks(fit_anchor_task, tasks, scheduler, workers)
-    for done, (_, (anchor, fitted)) in enumerate(results, start=len(records) + 1):
-        index = list(views).index(anchor)
-        shapes[index] = fitted
-        shapes.flush()
-        records[index] = {"gram_shape": deviation_gram(shapes[index]).tolist()}  # as stored: the model's shapes
-        records[index]["slots"] = _slot_hashes({"shapes": shapes}, index)
-        journal.record("grid", anchor, records[index])
-        release_pages(shapes)
+    for done, (_, (anchor, record)) in enumerate(results, start=len(records) + 1):
+        records[list(views).index(anchor)] = record  # its Gram as stored: of the model's (float16) shapes
+        journal.record("grid", anchor, record)
         if progress:
             progress("shapes over the grid", done, V)
     gram = np.zeros((n, n))
@@ -512,25 +545,6 @@ def _unfinished_build(out: Path, identity: dict[str, Any]) -> Path | None:
 SHAPES_DTYPE = np.float16
 
 
-def coverage_bytes(coverage: np.ndarray) -> np.ndarray:
-    """A texture's valid-sample weight in [0, 1] as stored: uint8, times 255, rounded."""
-    return np.round(np.clip(coverage, 0.0, 1.0) * 255.0).astype(np.uint8)
-
-
-def deviation_gram(stack: np.ndarray, chunk: int = 1 << 16) -> np.ndarray:
-    """The (n, n) Gram matrix, in float64, of n prototypes' deviations from their mean (`stack`: (n, ...)), summed
-    over chunks of `chunk` values: a float64 copy of the whole stack was 4x a float16 texture stack's bytes (0.3 GB
-    a view for 100 subjects at 320x240) in the build's main process."""
-    n = stack.shape[0]
-    flat = stack.reshape(n, -1)
-    gram = np.zeros((n, n))
-    for start in range(0, flat.shape[1], chunk):
-        part = np.asarray(flat[:, start : start + chunk], np.float64)
-        part -= part.mean(axis=0)
-        gram += part @ part.T
-    return gram
-
-
 def _model_array(path: Path, dtype: Any, shape: tuple[int, ...], reuse: bool) -> np.memmap:
     """A model array file memory-mapped for writing: the one already there when `reuse` and it has this dtype and
     shape (an unfinished build's), else a new one of zeros."""
@@ -543,15 +557,6 @@ def _model_array(path: Path, dtype: Any, shape: tuple[int, ...], reuse: bool) ->
         except (OSError, ValueError):
             pass
     return fmt.open_memmap(path, "w+", dtype, shape)
-
-
-def _slot_hashes(arrays: Mapping[str, np.ndarray], index: int) -> dict[str, str]:
-    """sha256 of view `index`'s part of every array."""
-    return {name: hashlib.sha256(np.ascontiguousarray(a[index]).data).hexdigest() for name, a in arrays.items()}
-
-
-def _slots_match(arrays: Mapping[str, np.ndarray], index: int, recorded: Mapping[str, str]) -> bool:
-    return set(recorded) == set(arrays) and _slot_hashes(arrays, index) == dict(recorded)
 
 
 def _save_npz(path: Path, arrays: Mapping[str, np.ndarray]) -> None:

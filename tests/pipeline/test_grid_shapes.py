@@ -80,3 +80,25 @@ def test_fit_recovers_the_affine_deviation_from_noisy_flows() -> None:
     clean_consistency = shape_consistency(clean, interview, masks, VIEWS)["median_px"]
     assert raw > 0.9 * noise
     assert fitted_consistency < clean_consistency + 0.25 * noise
+
+
+def test_fit_in_chunks_into_a_memory_mapped_slot_gives_the_same_shapes(tmp_path) -> None:
+    """What a build's worker does: the anchor's fit written PROTOTYPE_CHUNK prototypes at a time into the model's
+    float16 shapes file, from memory-mapped inputs; the same values as the fit of the whole stack in memory."""
+    from pipeline.grid_shapes import PROTOTYPE_CHUNK
+
+    rng = np.random.default_rng(11)
+    n = 2 * PROTOTYPE_CHUNK + 5
+    shapes = np.concatenate([affine_shapes(rng, 0.5) for _ in range(-(-n // 2))], axis=1)[:, :n]
+    masks = np.zeros((len(VIEWS), H, W), bool)
+    masks[:, 3:-3, 4:-4] = True  # a silhouette: the fit covers its box, the anchor's own flow the rest
+    interview = interview_of_shift()
+    fmt = np.lib.format
+    mapped = fmt.open_memmap(tmp_path / "view_shapes.npy", "w+", np.float32, shapes.shape)
+    mapped[:] = shapes
+    out = fmt.open_memmap(tmp_path / "shapes.npy", "w+", np.float16, shapes.shape)
+    in_memory = fit_anchor(shapes, interview, masks, VIEWS, "r1c2")
+    fit_anchor(mapped, interview, masks, VIEWS, "r1c2", out=out[VIEWS.index("r1c2")])
+    assert np.array_equal(np.asarray(out[VIEWS.index("r1c2")]), in_memory.astype(np.float16))
+    assert not np.asarray(out[0]).any()  # other anchors' slots untouched
+    assert np.array_equal(in_memory[:, 0], shapes[VIEWS.index("r1c2"), :, 0])  # outside the box: the anchor's flow

@@ -97,6 +97,8 @@ def test_model_directory(model: LightFieldModel) -> None:
     # the shapes are fitted over the grid (pipeline.grid_shapes): the per-view flows are gone, and neighbouring
     # views' shapes agree better than the per-view flows did
     assert info["shapes"]["model"] == "grid" and not (model.directory / "view_shapes.npy").exists()
+    # the workers' scratch stacks of each view's images are gone with the build
+    assert not list(model.directory.glob("scratch-*"))
     consistency = info["shapes"]["consistency"]
     assert consistency["grid"]["median_px"] < consistency["per_view_flows"]["median_px"]
 

@@ -196,6 +196,9 @@ def fit_anchor(
                 continue
             (cy0, cy1, cx0, cx1), (map1, map2) = region
             part = np.asarray(shapes[k, p0:p1, cy0:cy1, cx0:cx1], np.float32)
+            # each view's part is read once a chunk: the worker holds one view's part of one chunk (reading all
+            # 48 views' parts before dropping them held 390 MiB of the file at 10 subjects, measured)
+            release_pages(shapes, flush=False)
             for i in range(p1 - p0):
                 sampled = cv2.remap(part[i], map1, map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
                 fitted[i] += sampled * coefficient[..., None]

@@ -205,6 +205,7 @@ class _StageTask:
     names: list[str]
     cameras: list[CameraModel]
     poisson_depth: int
+    automatic: bool = False  # the correspondences were found automatically (what an empty stage's error says)
 
 
 def _reconstruct_stage_task(task: _StageTask) -> dict[str, Any]:
@@ -224,8 +225,13 @@ def _reconstruct_stage_task(task: _StageTask) -> dict[str, Any]:
     if sum(int(np.count_nonzero(d)) for d in depths) < 100:
         raise ConfigError(
             f"stage {task.index:02d} (α = {task.alpha:.3f}): almost no surface in the morphed depth of all views; "
-            "the correspondences do not cover the objects (check that they pair points on both objects' surfaces, "
-            "or use --correspondences auto)"
+            + (
+                "the automatic correspondences do not pair the two objects' surfaces (check both lumigraphs' proxies "
+                "and depth: `rig lumigraph render` of each, or give a few pairs with --correspondences FILE)"
+                if task.automatic
+                else "the correspondences do not cover the objects (check that they pair points on both objects' "
+                "surfaces, or use --correspondences auto)"
+            )
         )
     # the camera centres go with the points, so walls seen from both sides (an open bottom) are told apart; the
     # morphed depth is 0 wherever the view's mask is, so it is its own mask
@@ -376,7 +382,9 @@ def run_morph(
     fallbacks = {v["view"]: v["info"].get("fallback") for v in views if v["info"].get("fallback")}
 
     stage_tasks = [
-        _StageTask(k, alpha, str(stage_dirs[k]), source.names, source.cameras, settings.poisson_depth)
+        _StageTask(
+            k, alpha, str(stage_dirs[k]), source.names, source.cameras, settings.poisson_depth, str(given) == "auto"
+        )
         for k, alpha in enumerate(alphas)
     ]
     tick = time.perf_counter()

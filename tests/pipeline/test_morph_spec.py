@@ -266,3 +266,29 @@ def test_the_documented_example_loads(tmp_path: Path) -> None:
     spec = load_spec(write(tmp_path / "example.json", example))
     assert spec.kinds == ["pair", "pair"] + ["curve:upper lip"] * 10
     assert spec.meta["origin"][:2] == ["file", "feature"] and spec.meta["frames"]["target"] == "person 2 proxy"
+
+
+@pytest.mark.parametrize("automatic", [True, False], ids=["auto", "file"])
+def test_a_stage_without_surface_names_what_to_check(tmp_path, automatic: bool) -> None:
+    """A stage whose morphed depth is empty in every view stops with the cause for the correspondences used:
+    automatic ones are not told to use --correspondences auto (what the issue found a new user was told)."""
+    import cv2
+
+    from pipeline.morph import _reconstruct_stage_task, _StageTask
+
+    stage = tmp_path / "stage_01"
+    (stage / "views").mkdir(parents=True)
+    (stage / "depth").mkdir()
+    (stage / "cameras.json").write_text('{"depth_scale_m": 0.0001}')
+    for name in ("a", "b"):
+        cv2.imwrite(str(stage / "views" / f"{name}.png"), np.zeros((16, 16, 3), np.uint8))
+        cv2.imwrite(str(stage / "depth" / f"{name}.png"), np.zeros((16, 16), np.uint16))
+    task = _StageTask(1, 0.25, str(stage), ["a", "b"], [], 6, automatic)
+    with pytest.raises(ConfigError, match=r"stage 01 \(α = 0.250\): almost no surface") as raised:
+        _reconstruct_stage_task(task)
+    message = str(raised.value)
+    if automatic:
+        assert "automatic correspondences" in message and "--correspondences auto" not in message
+        assert "--correspondences FILE" in message
+    else:
+        assert "--correspondences auto" in message

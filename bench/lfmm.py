@@ -1,7 +1,8 @@
 """Benchmark: the light field morphable model on sim subjects. Prints one JSON object.
 
     python bench/lfmm.py [--data DIR] [--subjects 1-50] [--held-out 20] [--folds 4] [--size 320x240]
-                         [--masks segment|truth] [--flow dis] [--workers 2] [--skip-full-build] [--models DIR]
+                         [--masks segment|truth] [--flow dis] [--interview average|prototypes] [--workers 2]
+                         [--skip-full-build] [--models DIR]
                          [--only-folds 0,1]
 
 1. Captures every subject that has no capture yet in the data root (the built-in default 6x8 sim rig, 640x480), and
@@ -106,6 +107,7 @@ def reusable(directory: Path, training: list, settings) -> bool:
         and info.get("size") == list(settings.size)
         and info.get("flow_method") == settings.method
         and info.get("mask_source") == settings.mask_source
+        and info.get("interview", "average") == settings.interview
     )
 
 
@@ -189,6 +191,7 @@ def main() -> None:
     parser.add_argument("--size", default="320x240")
     parser.add_argument("--masks", default="segment", choices=["segment", "truth"])
     parser.add_argument("--flow", default="dis")
+    parser.add_argument("--interview", default="prototypes", choices=["average", "prototypes"])
     parser.add_argument("--solver", default="lm")
     parser.add_argument("--workers", type=int, default=None)
     parser.add_argument("--skip-full-build", action="store_true")
@@ -213,7 +216,7 @@ def main() -> None:
     captures = latest_captures(store, subjects)
     background = latest_background(store) if args.masks == "segment" else None
     store.close()
-    settings = BuildSettings(size=size, method=args.flow, mask_source=args.masks)
+    settings = BuildSettings(size=size, method=args.flow, mask_source=args.masks, interview=args.interview)
     keep_models = args.models is not None
     models_dir = args.models.resolve() if keep_models else root / "bench-models"
     if not keep_models:

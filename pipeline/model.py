@@ -83,7 +83,9 @@ def software_version() -> str:
 class BuildSettings:
     """How to build: working size (w, h), flow method, bootstrap limit and iterations, mask source, PCA share of
     explained variance to keep (0 = no PCA), the shapes' model ("grid": fitted over the camera grid,
-    `pipeline.grid_shapes`, with its grid_sigma; "view": the per-view flows as they are, the format-1 shapes).
+    `pipeline.grid_shapes`, with its grid_sigma; "view": the per-view flows as they are, the format-1 shapes), the
+    inter-view correspondence A (`INTERVIEW_SOURCES`: "average", flows between the average's views; "prototypes",
+    the mean over the prototypes of their own flows between the views carried by their shapes, `prototype_interview`).
     resume: continue an interrupted build of the same inputs and settings (not a setting of the model: never
     recorded nor compared)."""
 
@@ -95,6 +97,7 @@ class BuildSettings:
     pca_variance: float = 0.98
     shape_model: str = "grid"
     grid_sigma: float = 2.0
+    interview: str = "prototypes"
     resume: bool = field(default=False, compare=False)
 
 
@@ -112,7 +115,9 @@ class ViewTask:
     partial: Path
 
 
-def load_view_stack(task: ViewTask, images: np.ndarray, masks: np.ndarray) -> np.ndarray | None:
+def load_view_stack(
+    task: ViewTask, images: np.ndarray, masks: np.ndarray, greys: np.ndarray | None = None
+) -> np.ndarray | None:
     """The view of every subject at the working size into `images` (n, H, W, 3) float32 and `masks` (n, H, W)
     bool (memory maps: written subject by subject, pages dropped as it goes). Returns the plate (H, W, 3) uint8 at
     the working size or None. ModelError naming the captures whose mask is empty."""
@@ -130,17 +135,23 @@ def load_view_stack(task: ViewTask, images: np.ndarray, masks: np.ndarray) -> np
         )
         images[k] = image
         masks[k] = mask
+        if greys is not None:  # what a flow sees of the subject on black (`prototype_interview` reads it)
+            from pipeline.flow import to_grey_uint8
+
+            greys[k] = to_grey_uint8(masked(image, mask))
         if mask.mean() < 0.002:
             empty.append(capture.capture_dir.name)
         release_pages(images, masks, flush=False)  # scratch: never needs to reach the disk
+        if greys is not None:
+            release_pages(greys, flush=False)  # flushed with the view's other parts
     if empty:
         raise ModelError(f"{task.view}: no subject found (empty mask) in {', '.join(empty)}")
     return None if plate is None else resize_image(plate, task.settings.size)
 
 
-def view_arrays(partial: Path, plates: bool) -> dict[str, np.memmap]:
+def view_arrays(partial: Path, plates: bool, greys: bool = False) -> dict[str, np.memmap]:
     """The model arrays a view's bootstrap writes (memory-mapped for writing; made by `build_model`)."""
-    names = PER_VIEW_ARRAYS + (("plates",) if plates else ())
+    names = PER_VIEW_ARRAYS + (("plates",) if plates else ()) + (("greys",) if greys else ())
     return {name: np.load(partial / f"{name}.npy", mmap_mode="r+") for name in names}
 
 
@@ -152,7 +163,7 @@ def build_view(task: ViewTask) -> dict[str, Any]:
     stack of the view's images beside them (removed after). Returns the bootstrap log, the view's Gram matrices and
     its parts' sha256 (the resume journal's record): nothing that grows with the subjects but the (n, n) Grams."""
     started = time.perf_counter()
-    arrays = view_arrays(task.partial, task.background is not None)
+    arrays = view_arrays(task.partial, task.background is not None, task.settings.interview == "prototypes")
     n, (w, h), index = len(task.captures), task.settings.size, task.index
     scratch = task.partial / f"{SCRATCH_PREFIX}{task.view}"
     shutil.rmtree(scratch, ignore_errors=True)
@@ -160,7 +171,7 @@ def build_view(task: ViewTask) -> dict[str, Any]:
     try:
         images = np.lib.format.open_memmap(scratch / "images.npy", "w+", np.float32, (n, h, w, 3))
         masks = np.lib.format.open_memmap(scratch / "masks.npy", "w+", np.bool_, (n, h, w))
-        plate = load_view_stack(task, images, masks)
+        plate = load_view_stack(task, images, masks, arrays["greys"][index] if "greys" in arrays else None)
         loaded = time.perf_counter()
         out = {"shapes": arrays["view_shapes"][index], "textures": arrays["textures"][index]}
         out["coverage"] = arrays["coverage"][index]
@@ -217,6 +228,54 @@ def interview_flows(task: InterviewTask) -> tuple[str, np.ndarray]:
         if neighbour is not None:
             flows[k] = compute_flow(source, masked(*neighbour), task.method)
     return task.view, flows
+
+
+INTERVIEW_SOURCES = ("average", "prototypes")
+
+
+@dataclass(frozen=True)
+class PrototypeInterviewTask:
+    """One view's A to its NEIGHBOURS from the prototypes (`prototype_interview`): the arrays by path."""
+
+    view: str
+    index: int
+    neighbours: tuple[int | None, ...]  # each NEIGHBOURS entry's view index, None where the grid has none
+    partial: Path
+    method: str
+
+
+def prototype_interview(task: PrototypeInterviewTask) -> tuple[str, np.ndarray]:
+    """The average's correspondence from one view k to its NEIGHBOURS l, from the prototypes' own views: the
+    average's pixel x is prototype i's x + S_i^k(x) in view k, which i's own flow F_i (view k to view l, the
+    subjects on black, `greys.npy`) carries to x + S_i^k(x) + F_i(x + S_i^k(x)) in view l; with the shapes'
+    mean zero (the bootstrap's average is the mean shape), the average's point in l is the mean of those over the
+    prototypes, so A(k -> l)(x) = mean_i [S_i^k(x) + F_i(x + S_i^k(x))] (S: the per-view bootstrap flows).
+
+    Why: the flows between the average's own views (the "average" source) are ~1 px (median, 320x240, 50 subjects)
+    off the prototypes' mean true motion on the sim, with a bias of up to 0.6 px along the baseline: each view's
+    average is a blend bootstrapped on its own, blurred where the prototypes disagree. A person's own views are
+    sharp, and a DeepFlow between them is within 0.11-0.15 px of the truth at 320x240 (docs/pipeline.md)."""
+    from pipeline.flow import compute_flow
+    from pipeline.warp import pixel_grid2
+
+    greys = np.load(task.partial / "greys.npy", mmap_mode="r")
+    shapes = np.load(task.partial / "view_shapes.npy", mmap_mode="r")
+    n, h, w = greys.shape[1:4]
+    grid = pixel_grid2(h, w)
+    sums = np.zeros((len(NEIGHBOURS), h, w, 2), np.float32)
+    for i in range(n):
+        shape = np.asarray(shapes[task.index, i], np.float32)
+        points = grid + shape
+        here = np.asarray(greys[task.index, i])
+        for j, other in enumerate(task.neighbours):
+            if other is None:
+                continue
+            flow = compute_flow(here, np.asarray(greys[other, i]), task.method)
+            sums[j] += shape + cv2.remap(flow, points, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        if (i + 1) % 8 == 0:
+            release_pages(greys, shapes, flush=False)  # read only
+    release_pages(greys, shapes, flush=False)
+    return task.view, sums / np.float32(n)
 
 
 def _check_captures(captures: Sequence[CaptureViews]) -> tuple[str, ...]:
@@ -308,11 +367,15 @@ def build_model(
     plates = _model_array(partial / "plates.npy", np.uint8, (V, h, w, 3), resumed) if background is not None else None
     per_view = {"average": average, "average_mask": average_mask, "view_shapes": shapes, "textures": textures}
     per_view.update(coverage=coverage, **({"plates": plates} if plates is not None else {}))
+    if settings.interview not in INTERVIEW_SOURCES:
+        raise ConfigError(f"interview must be one of {', '.join(INTERVIEW_SOURCES)}, got {settings.interview!r}")
+    if settings.interview == "prototypes":  # the subjects' grey views for A; removed once A is made
+        per_view["greys"] = _model_array(partial / "greys.npy", np.uint8, (V, n, h, w), resumed)
     records: dict[int, dict[str, Any]] = {}
     for index, view in enumerate(views):
         record = journal.finished("views", view) if resumed else None
         if record is not None and slots_match(per_view, index, record["slots"]):
-            records[index] = record
+            records[index] = _grams_as_arrays(record)
     if records:
         log.info("resuming %s: %d of %d views already bootstrapped", partial, len(records), V)
     todo = [i for i in range(V) if i not in records]
@@ -338,6 +401,7 @@ def build_model(
             "slots": result["slots"],
         }
         journal.record("views", result["view"], records[index])
+        records[index] = _grams_as_arrays(records[index])
         log.info("view %s: %d iterations, changes %s", result["view"], len(result["changes"]), result["changes"])
         if progress:
             progress("bootstrap", done, V)
@@ -347,8 +411,8 @@ def build_model(
     gram_texture = np.zeros((n, n))
     for index in range(V):
         if settings.shape_model == "view":
-            gram_shape += np.array(records[index]["gram_shape"])
-        gram_texture += np.array(records[index]["gram_texture"])
+            gram_shape += records[index]["gram_shape"]
+        gram_texture += records[index]["gram_texture"]
     bootstrap_log = {views[i]: records[i]["log"] for i in range(V)}
     interview = _model_array(partial / "interview.npy", np.float32, (V, len(NEIGHBOURS), h, w, 2), resumed)
     index_of = {v: i for i, v in enumerate(views)}
@@ -359,11 +423,15 @@ def build_model(
         and (record := journal.finished("interview", v)) is not None
         and slots_match({"interview": interview}, i, record["slots"])
     }
-    inter_tasks = []
+    inter_tasks: list[Any] = []
     for v in views:
         if index_of[v] in interviewed:
             continue
         r, c = view_position(v)
+        if settings.interview == "prototypes":
+            around = tuple(index_of.get(f"r{r + dr}c{c + dc}") for dr, dc in NEIGHBOURS)
+            inter_tasks.append(PrototypeInterviewTask(v, index_of[v], around, partial, settings.method))
+            continue
         neighbours = []
         for dr, dc in NEIGHBOURS:
             name = f"r{r + dr}c{c + dc}"
@@ -377,7 +445,8 @@ def build_model(
                 settings.method,
             )
         )
-    results = run_tasks(interview_flows, inter_tasks, scheduler, workers)
+    interview_function = prototype_interview if settings.interview == "prototypes" else interview_flows
+    results = run_tasks(interview_function, inter_tasks, scheduler, workers)
     for done, (_, (view, flows)) in enumerate(results, start=len(interviewed) + 1):
         interview[index_of[view]] = flows
         interview.flush()
@@ -398,6 +467,9 @@ def build_model(
     else:
         del shapes
         (partial / "view_shapes.npy").rename(partial / "shapes.npy")
+    if "greys" in per_view:  # kept to here: an interrupted build's finished views are checked with them
+        del per_view["greys"]
+        (partial / "greys.npy").unlink()
     pca = _pca(gram_shape, gram_texture, settings.pca_variance)
     _save_npz(partial / "pca.npz", {k: v for k, v in pca.items() if isinstance(v, np.ndarray)})
     document = {
@@ -411,6 +483,7 @@ def build_model(
         "grid": [rows, cols],
         "size": [w, h],
         "flow_method": settings.method,
+        "interview": settings.interview,
         "mask_source": settings.mask_source,
         "bootstrap": {
             "limit": settings.limit,
@@ -468,7 +541,7 @@ def _fit_grid_shapes(
     for index, view in enumerate(views):
         record = journal.finished("grid", view) if resumed else None
         if record is not None and slots_match({"shapes": shapes}, index, record["slots"]):
-            records[index] = record
+            records[index] = _grams_as_arrays(record)
     shapes.flush()  # the workers write their anchors' slots through their own maps of the file
     paths = (partial / "view_shapes.npy", partial / "interview.npy", partial / "average_mask.npy")
     paths += (partial / "shapes.npy",)
@@ -477,13 +550,13 @@ def _fit_grid_shapes(
     ]
     results = run_tasks(fit_anchor_task, tasks, scheduler, workers)
     for done, (_, (anchor, record)) in enumerate(results, start=len(records) + 1):
-        records[list(views).index(anchor)] = record  # its Gram as stored: of the model's (float16) shapes
         journal.record("grid", anchor, record)
+        records[list(views).index(anchor)] = _grams_as_arrays(record)  # its Gram as stored: of the float16 shapes
         if progress:
             progress("shapes over the grid", done, V)
     gram = np.zeros((n, n))
     for index in range(V):
-        gram += np.array(records[index]["gram_shape"])
+        gram += records[index]["gram_shape"]
     interview = np.load(partial / "interview.npy", mmap_mode="r")
     masks = np.load(partial / "average_mask.npy", mmap_mode="r")
     consistency = grid_shape_consistency(per_view, shapes, interview, masks, views)
@@ -543,6 +616,12 @@ def _unfinished_build(out: Path, identity: dict[str, Any]) -> Path | None:
 # The fitted shapes on disk: half of float32's bytes, to 0.016 px (0.74 GB less for 50 subjects at 320x240; with
 # the coverage in bytes a 50-subject model went from 3.24 to 2.32 GB)
 SHAPES_DTYPE = np.float16
+
+
+def _grams_as_arrays(record: dict[str, Any]) -> dict[str, Any]:
+    """A view's journal record with its (n, n) Gram matrices as float64 arrays instead of the JSON lists: 48 views'
+    lists of Python floats were ~40 MB of the main process's memory at 100 subjects (growing as n squared)."""
+    return {k: np.asarray(v, np.float64) if k.startswith("gram_") and v is not None else v for k, v in record.items()}
 
 
 def _model_array(path: Path, dtype: Any, shape: tuple[int, ...], reuse: bool) -> np.memmap:

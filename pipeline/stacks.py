@@ -17,11 +17,16 @@ from pipeline.executor import release_pages
 HASH_BLOCK_BYTES = 1 << 24  # read (and released) between two drops of a map's pages while hashing
 
 
-def deviation_gram(stack: np.ndarray, chunk: int = 1 << 16) -> np.ndarray:
+GRAM_CHUNK_BYTES = 1 << 23  # float64 bytes of one chunk of the n prototypes' values
+
+
+def deviation_gram(stack: np.ndarray, chunk: int | None = None) -> np.ndarray:
     """The (n, n) Gram matrix, in float64, of n prototypes' deviations from their mean (`stack`: (n, ...)), summed
-    over chunks of `chunk` values: a float64 copy of the whole stack was 4x a float16 texture stack's bytes (0.3 GB
-    a view for 100 subjects at 320x240) in the build's main process."""
+    over chunks of `chunk` values a prototype (default: GRAM_CHUNK_BYTES for all n together): a float64 copy of the
+    whole stack was 4x a float16 texture stack's bytes (0.3 GB a view for 100 subjects at 320x240), and a fixed
+    65536 values a prototype still grew with n (50 MB for 100)."""
     n = stack.shape[0]
+    chunk = chunk or max(256, GRAM_CHUNK_BYTES // (8 * n))
     flat = stack.reshape(n, -1)
     gram = np.zeros((n, n))
     for start in range(0, flat.shape[1], chunk):

@@ -65,6 +65,15 @@ def model_build(
     pca: Annotated[
         float, typer.Option("--pca", metavar="SHARE", help="Share of variance the principal components keep.")
     ] = 0.98,
+    interview: Annotated[
+        str,
+        typer.Option(
+            "--interview",
+            metavar="average|prototypes",
+            help="The correspondence between views: flows between the average's views (average), or the mean of the "
+            "subjects' own flows between their views, carried by their shapes (prototypes; docs/pipeline.md).",
+        ),
+    ] = "prototypes",
     workers: WorkersOption = None,
     scheduler: SchedulerOption = None,
     resume: Annotated[
@@ -93,7 +102,7 @@ def model_build(
         working = parse_size(size)
         if max(working) > MAX_WORKING_SIDE:
             raise ConfigError(f"--size {size}: at most {MAX_WORKING_SIDE} px a side (the model is kept in memory)")
-        settings = BuildSettings(size=working, method=flow, mask_source=masks, pca_variance=pca)
+        settings = BuildSettings(size=working, method=flow, mask_source=masks, pca_variance=pca, interview=interview)
         build = StoreBuild(
             tuple(parse_subjects(subjects)), settings, out, calibration, background, workers, scheduler, resume
         )

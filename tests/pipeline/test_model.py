@@ -490,3 +490,46 @@ def test_release_pages_drops_what_a_build_wrote_from_the_resident_set(tmp_path: 
     del array
     again = np.load(tmp_path / "a.npy", mmap_mode="r")
     assert [float(again[k, 5, 7]) for k in (0, 31, 63)] == [0.0, 31.0, 63.0]
+
+
+def test_interview_from_the_prototypes_is_nearer_the_truth(model: LightFieldModel, training, tmp_path: Path) -> None:
+    """The default BuildSettings(interview="prototypes"): the average's correspondence between neighbouring views as
+    the mean of the prototypes' own flows carried by their shapes is nearer the prototypes' mean true motion (the
+    sim's depth) than the flow between the average's views (interview="average"), which the average's blend blurs."""
+    from pipeline.grid_shapes import NEIGHBOURS
+    from pipeline.warp import pixel_grid2
+
+    captures, background = training
+    settings = BuildSettings(size=SIZE, interview="average")
+    other = LightFieldModel(build_model(captures, tmp_path / "a", settings, background=background, workers=2))
+    assert other.info["interview"] == "average" and model.info["interview"] == "prototypes"
+    assert not (model.directory / "greys.npy").exists()  # the subjects' grey views A was made from are gone
+    # the bootstrap is the same; only A (and the shapes fitted along it) differ
+    assert np.array_equal(np.asarray(other.average), np.asarray(model.average))
+    grid = pixel_grid2(SIZE[1], SIZE[0])
+    index = {v: i for i, v in enumerate(model.views)}
+    errors: dict[str, list[float]] = {"average": [], "prototypes": []}
+    for k, view in enumerate(model.views):
+        r, c = int(view[1]), int(view[3])
+        for step, (dr, dc) in enumerate(NEIGHBOURS):
+            target = f"r{r + dr}c{c + dc}"
+            if target not in index:
+                continue
+            motions = []
+            for i, capture in enumerate(captures):
+                points = grid + np.asarray(other.shapes[k, i], np.float32)  # i in view k (the average-A shapes)
+                # for every pixel of `view`: where its surface point is in `target`, and whether `target` sees it
+                forward, seen_forward = true_correspondence(capture, view, target)
+                there = cv2.remap(forward, points, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+                ok = cv2.remap(seen_forward.astype(np.float32), points, None, cv2.INTER_NEAREST) > 0.5
+                motions.append(np.where(ok[..., None], there - points, np.nan))
+            stacked = np.stack(motions)
+            valid = ~np.isnan(stacked[..., 0]).any(axis=0) & np.asarray(model.average_mask[k])
+            mean = stacked.mean(axis=0)
+            for name, m in (("average", other), ("prototypes", model)):
+                a = np.asarray(m.interview[k, step])
+                errors[name].append(float(np.median(np.linalg.norm(a[valid] - mean[valid], axis=-1))))
+    average, prototypes = float(np.mean(errors["average"])), float(np.mean(errors["prototypes"]))
+    # measured: 0.72 px from the average's views, 0.48 from the prototypes' (the default 6x8 rig at 320x240 with 50
+    # subjects: 0.76-1.35 against 0.30-0.50 on five neighbour pairs, docs/pipeline.md)
+    assert prototypes < 0.7 * average, (prototypes, average)

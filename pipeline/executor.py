@@ -94,6 +94,7 @@ def run_tasks(
     # forkserver: a worker forked from a process that already runs OpenCV / BLAS threads can deadlock on a lock one
     # of those threads held (seen with fork in the benchmark); the fork server is a clean single-threaded process
     context = multiprocessing.get_context("forkserver")
+    _start_fork_server_ignoring_interrupts()
     pool = ProcessPoolExecutor(max_workers=min(count, len(tasks)), initializer=_single_threaded, mp_context=context)
     try:
         pending = {pool.submit(_in_worker, function, task): index for index, task in enumerate(tasks)}
@@ -108,6 +109,27 @@ def run_tasks(
         _stop_pool(pool)
         raise
     pool.shutdown(wait=True)
+
+
+def _start_fork_server_ignoring_interrupts() -> None:
+    """Start multiprocessing's fork server (once a process) with SIGINT ignored, so every worker forked from it is
+    born ignoring Ctrl-C. A forked worker gets the fork server's own start-up SIGINT disposition back, and a Python
+    that starts with SIGINT ignored keeps it so; started normally, a worker has Python's KeyboardInterrupt handler
+    until `_single_threaded` runs, and a Ctrl-C in that window (while the worker imports its modules) printed a
+    KeyboardInterrupt traceback from the worker: `tests/pipeline/test_interrupt.py` failed so in a suite run on the
+    loaded 2-core machine. Ctrl-C stays the parent's: its own handler is put back at once."""
+    import signal
+    import threading
+    from multiprocessing import forkserver
+
+    if threading.current_thread() is not threading.main_thread():  # only the main thread may set handlers
+        forkserver.ensure_running()
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        forkserver.ensure_running()
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def _stop_pool(pool: ProcessPoolExecutor) -> None:

@@ -80,3 +80,53 @@ def test_the_process_check_sees_running_workers() -> None:
         assert len(descendants() - before) == 2
     finally:
         results.close()
+
+
+_BORN_WITH = """
+import multiprocessing, signal, sys
+from multiprocessing import forkserver
+
+def report(queue):
+    queue.put(repr(signal.getsignal(signal.SIGINT)))
+
+if __name__ == "__main__":
+    if sys.argv[1] == "run_tasks":
+        from pipeline.executor import run_tasks
+        assert sorted(r for _, r in run_tasks(abs, [-1, -2, -3], workers=2)) == [1, 2, 3]
+    else:
+        forkserver.ensure_running()
+    context = multiprocessing.get_context("forkserver")
+    queue = context.Queue()
+    child = context.Process(target=report, args=(queue,))  # forked as a pool's worker is, without its initializer
+    child.start()
+    print(queue.get(timeout=30))
+    child.join()
+"""
+
+
+def test_workers_are_born_ignoring_ctrl_c(tmp_path) -> None:
+    """A process forked by the fork server `run_tasks` starts ignores SIGINT before any of its own code runs (a
+    Ctrl-C while a worker still imported printed its KeyboardInterrupt traceback); one forked by a fork server
+    started the usual way has Python's KeyboardInterrupt handler, which is what the check tells apart."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = tmp_path / "born.py"
+    script.write_text(_BORN_WITH)
+    root = Path(__file__).resolve().parents[2]
+
+    def born(how: str) -> str:
+        done = subprocess.run(
+            [sys.executable, str(script), how],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            cwd=root,
+            env={**os.environ, "PYTHONPATH": str(root)},
+        )
+        assert done.returncode == 0, done.stderr
+        return done.stdout.strip()
+
+    assert born("run_tasks") == "<Handlers.SIG_IGN: 1>"
+    assert "default_int_handler" in born("plain")

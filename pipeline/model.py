@@ -19,9 +19,11 @@ docs/pipeline.md, "Resuming a build"):
     textures.npy          (V, n, H, W, 3) float16 BGR [0, 1]: T_i per view
     coverage.npy          (V, n, H, W) uint8: valid-sample weight of T_i before hole filling, times 255 (float16 in
                           models built before 2026-12-21); kept for inspection, not read by matching or synthesis
-    interview.npy         (V, 8, H, W, 2) float32 px: flows of the average from each view to its 8 neighbours
-                          (NEIGHBOURS order; zero where there is none); chained, they carry a pixel of one view to
-                          its corresponding pixel in any other (rendering between views, texture transfer)
+    interview.npy         (V, 8, H, W, 2) float32 px: the average's correspondence from each view to its 8
+                          neighbours (NEIGHBOURS order; zero where there is none), by default the mean of the
+                          prototypes' own flows between the views carried by their shapes (`prototype_interview`;
+                          model.json's "interview" says which); chained, they carry a pixel of one view to its
+                          corresponding pixel in any other (rendering between views, texture transfer)
     plates.npy            (V, H, W, 3) uint8: the background plate per view at the working size (when segmented)
     pca.npz               per kind (shape, texture): eigenvalues and the (n, k) mixing matrix of the principal
                           components (components are combinations of the prototypes' deviations from the mean)
@@ -251,10 +253,10 @@ def prototype_interview(task: PrototypeInterviewTask) -> tuple[str, np.ndarray]:
     mean zero (the bootstrap's average is the mean shape), the average's point in l is the mean of those over the
     prototypes, so A(k -> l)(x) = mean_i [S_i^k(x) + F_i(x + S_i^k(x))] (S: the per-view bootstrap flows).
 
-    Why: the flows between the average's own views (the "average" source) are ~1 px (median, 320x240, 50 subjects)
-    off the prototypes' mean true motion on the sim, with a bias of up to 0.6 px along the baseline: each view's
-    average is a blend bootstrapped on its own, blurred where the prototypes disagree. A person's own views are
-    sharp, and a DeepFlow between them is within 0.11-0.15 px of the truth at 320x240 (docs/pipeline.md)."""
+    Why: the flows between the average's own views (the "average" source) are 0.56-0.93 px (median, 320x240, 50
+    subjects, five neighbour pairs, `bench/lfmm_interview.py`) off the prototypes' mean true motion on the sim, this
+    0.21-0.41 px: each view's average is a blend bootstrapped on its own, soft where the prototypes disagree, while
+    a person's own views are sharp (docs/pipeline.md)."""
     from pipeline.flow import compute_flow
     from pipeline.warp import pixel_grid2
 

@@ -531,5 +531,5 @@ def test_interview_from_the_prototypes_is_nearer_the_truth(model: LightFieldMode
                 errors[name].append(float(np.median(np.linalg.norm(a[valid] - mean[valid], axis=-1))))
     average, prototypes = float(np.mean(errors["average"])), float(np.mean(errors["prototypes"]))
     # measured: 0.72 px from the average's views, 0.48 from the prototypes' (the default 6x8 rig at 320x240 with 50
-    # subjects: 0.76-1.35 against 0.30-0.50 on five neighbour pairs, docs/pipeline.md)
+    # subjects: 0.56-0.93 against 0.21-0.41 on five neighbour pairs, bench/lfmm_interview.py)
     assert prototypes < 0.7 * average, (prototypes, average)

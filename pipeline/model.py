@@ -331,6 +331,10 @@ def build_model(
     out = Path(out_dir)
     if out.exists():
         raise StorageError(f"{out} already exists; models are never overwritten")
+    if settings.shape_model not in SHAPE_MODELS:
+        raise ConfigError(f"shape_model must be one of {', '.join(SHAPE_MODELS)}, got {settings.shape_model!r}")
+    if settings.interview not in INTERVIEW_SOURCES:
+        raise ConfigError(f"interview must be one of {', '.join(INTERVIEW_SOURCES)}, got {settings.interview!r}")
     views = _check_captures(captures)
     rows, cols = grid_shape(views)
     if settings.mask_source == "segment":
@@ -361,16 +365,12 @@ def build_model(
         shutil.rmtree(leftover, ignore_errors=True)
     average = _model_array(partial / "average.npy", np.float32, (V, h, w, 3), resumed)
     average_mask = _model_array(partial / "average_mask.npy", np.bool_, (V, h, w), resumed)
-    if settings.shape_model not in SHAPE_MODELS:
-        raise ConfigError(f"shape_model must be one of {', '.join(SHAPE_MODELS)}, got {settings.shape_model!r}")
     shapes = _model_array(partial / "view_shapes.npy", np.float32, (V, n, h, w, 2), resumed)
     textures = _model_array(partial / "textures.npy", np.float16, (V, n, h, w, 3), resumed)
     coverage = _model_array(partial / "coverage.npy", np.uint8, (V, n, h, w), resumed)
     plates = _model_array(partial / "plates.npy", np.uint8, (V, h, w, 3), resumed) if background is not None else None
     per_view = {"average": average, "average_mask": average_mask, "view_shapes": shapes, "textures": textures}
     per_view.update(coverage=coverage, **({"plates": plates} if plates is not None else {}))
-    if settings.interview not in INTERVIEW_SOURCES:
-        raise ConfigError(f"interview must be one of {', '.join(INTERVIEW_SOURCES)}, got {settings.interview!r}")
     if settings.interview == "prototypes":  # the subjects' grey views for A; removed once A is made
         per_view["greys"] = _model_array(partial / "greys.npy", np.uint8, (V, n, h, w), resumed)
     records: dict[int, dict[str, Any]] = {}

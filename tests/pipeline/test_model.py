@@ -255,6 +255,11 @@ def test_bad_inputs(model: LightFieldModel, sim_root: Path, training, tmp_path: 
         build_model(captures, tmp_path / "m", BuildSettings(size=SIZE), background=None)
     with pytest.raises(StorageError, match="never overwritten"):
         build_model(captures, model.directory, BuildSettings(size=SIZE), background=background)
+    # unknown settings are refused before anything is written (a partial build left behind blocked the next one)
+    for bad in (BuildSettings(size=SIZE, interview="proto"), BuildSettings(size=SIZE, shape_model="mesh")):
+        with pytest.raises(ConfigError, match="must be one of"):
+            build_model(captures, tmp_path / "unknown", bad, background=background)
+        assert not list(tmp_path.glob("unknown*"))
     # a capture with a view missing from its frameset: named
     broken = tmp_path / "broken"
     shutil.copytree(captures[0].capture_dir, broken)

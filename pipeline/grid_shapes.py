@@ -125,8 +125,7 @@ def fit_anchor(
     interview (V, 8, H, W, 2); masks (V, H, W) bool, the average's silhouettes (see the module docstring). out: the
     (n, H, W, 2) array to write (e.g. the model file's slot), else a new float32 one. The prototypes are fitted
     PROTOTYPE_CHUNK at a time, and memory-mapped inputs and `out` have their pages dropped after each chunk: the
-    worker's memory is that of one chunk, not of the model (a worker holding the whole anchor grew ~1.5 MiB per
-    subject)."""
+    worker's memory is that of one chunk, not of the model."""
     _, n, h, w, _ = shapes.shape
     views = list(views)
     a = views.index(anchor)

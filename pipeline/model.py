@@ -371,7 +371,7 @@ def build_model(
     plates = _model_array(partial / "plates.npy", np.uint8, (V, h, w, 3), resumed) if background is not None else None
     per_view = {"average": average, "average_mask": average_mask, "view_shapes": shapes, "textures": textures}
     per_view.update(coverage=coverage, **({"plates": plates} if plates is not None else {}))
-    if settings.interview == "prototypes":  # the subjects' grey views for A; removed once A is made
+    if settings.interview == "prototypes":  # the subjects' grey views for A; removed when the model is finished
         per_view["greys"] = _model_array(partial / "greys.npy", np.uint8, (V, n, h, w), resumed)
     records: dict[int, dict[str, Any]] = {}
     for index, view in enumerate(views):

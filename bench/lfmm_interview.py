@@ -25,36 +25,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 DEFAULT_PAIRS = "r2c3:r2c4,r2c3:r3c3,r2c3:r3c4,r0c0:r0c1,r5c7:r4c6"
 
 
-def true_motion(capture, source: str, target: str) -> tuple[np.ndarray, np.ndarray]:
-    """For every pixel of view `source` at capture size: where its surface point is in `target`, and whether
-    `target` sees it (the sim's ground-truth depth and cameras)."""
-    from capture.store import depth_from_png
-
-    truth = Path(capture.capture_dir) / "ground_truth"
-    cameras = json.loads((truth / "cameras.json").read_text())["cameras"]
-
-    def camera(view: str):
-        c = cameras[view]
-        return np.array(c["K"]), np.array(c["dist"]), np.array(c["R_cam_rig"]), np.array(c["t_cam_rig"])
-
-    def depth(view: str) -> np.ndarray:
-        return depth_from_png(cv2.imread(str(truth / "depth" / "000" / f"{view}.png"), cv2.IMREAD_UNCHANGED))
-
-    z = depth(source).astype(np.float64)
-    h, w = z.shape
-    K, dist, R, t = camera(source)
-    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
-    rays = cv2.undistortPoints(np.stack([xs.ravel(), ys.ravel()], 1).reshape(-1, 1, 2), K, dist).reshape(-1, 2)
-    points = (np.concatenate([rays, np.ones((len(rays), 1))], 1) * z.reshape(-1, 1) - t) @ R
-    Kt, dt, Rt, tt = camera(target)
-    projected = cv2.projectPoints(points, cv2.Rodrigues(Rt)[0], tt, Kt, dt)[0].reshape(-1, 2)
-    z_target = (points @ Rt.T + tt)[:, 2]
-    px = np.clip(np.nan_to_num(np.round(projected[:, 0])), 0, w - 1).astype(int)
-    py = np.clip(np.nan_to_num(np.round(projected[:, 1])), 0, h - 1).astype(int)
-    seen = (z.ravel() > 0) & (np.abs(depth(target)[py, px] - z_target) < 0.01)
-    return projected.reshape(h, w, 2).astype(np.float32), seen.reshape(h, w)
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--model", type=Path, required=True)
@@ -63,6 +33,7 @@ def main() -> None:
     args = parser.parse_args()
 
     from capture.store import CaptureStore
+    from pipeline.evaluate import true_correspondence
     from pipeline.grid_shapes import NEIGHBOURS
     from pipeline.model import LightFieldModel
     from pipeline.model_store import latest_captures
@@ -89,7 +60,7 @@ def main() -> None:
         motions = []
         for i, capture in enumerate(captures):
             points = grid + np.asarray(model.shapes[k, i], np.float32)
-            forward, seen = true_motion(capture, source, target)
+            forward, seen = true_correspondence(capture, source, target)
             big_h, big_w = seen.shape
             sx, sy = big_w / w, big_h / h  # pixel centres: x_big = (x + 0.5) * s - 0.5
             big = np.stack([(points[..., 0] + 0.5) * sx - 0.5, (points[..., 1] + 0.5) * sy - 0.5], -1)

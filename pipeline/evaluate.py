@@ -1,9 +1,15 @@
 """Image comparison inside the subject: masked PSNR and SSIM, and the baselines an inferred light field is judged
 against (the average light field, the nearest prototype, the input copied, the input warped along the average's
-inter-view correspondences)."""
+inter-view correspondences); and, for sim captures, the true correspondence between two views from the ground
+truth depth and cameras."""
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+from typing import Any
+
+import cv2
 import numpy as np
 
 from pipeline.model import LightFieldModel
@@ -62,3 +68,35 @@ def region_psnr(image: np.ndarray, truth: np.ndarray, region: np.ndarray) -> flo
     error = (image.astype(np.float64) - truth.astype(np.float64))[region]
     mse = float(np.mean(error**2))
     return float("inf") if mse == 0 else float(10 * np.log10(255.0**2 / mse))
+
+
+def true_correspondence(capture: Any, view: str, other: str) -> tuple[np.ndarray, np.ndarray]:
+    """The sim's truth (a capture with `ground_truth/`, `CaptureViews`): for every pixel of `view`, at the capture's
+    size, where its surface point lies in `other` ((H, W, 2) float32 pixels) and whether `other` sees it ((H, W)
+    bool: its depth there agrees within 1 cm), from the ground-truth depth and cameras."""
+    from capture.store import depth_from_png
+
+    truth = Path(capture.capture_dir) / "ground_truth"
+    cameras = json.loads((truth / "cameras.json").read_text())["cameras"]
+
+    def camera(name: str) -> tuple[np.ndarray, ...]:
+        c = cameras[name]
+        return np.array(c["K"]), np.array(c["dist"]), np.array(c["R_cam_rig"]), np.array(c["t_cam_rig"])
+
+    def depth(name: str) -> np.ndarray:
+        return depth_from_png(cv2.imread(str(truth / "depth" / "000" / f"{name}.png"), cv2.IMREAD_UNCHANGED))
+
+    K, dist, R, t = camera(view)
+    z = depth(view).astype(np.float64)
+    h, w = z.shape
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+    rays = cv2.undistortPoints(np.stack([xs.ravel(), ys.ravel()], 1).reshape(-1, 1, 2), K, dist).reshape(-1, 2)
+    points_rig = (np.concatenate([rays, np.ones((len(rays), 1))], 1) * z.reshape(-1, 1) - t) @ R
+    K_other, dist_other, R_other, t_other = camera(other)
+    projected = cv2.projectPoints(points_rig, cv2.Rodrigues(R_other)[0], t_other, K_other, dist_other)[0]
+    projected = projected.reshape(-1, 2)
+    z_other = (points_rig @ R_other.T + t_other)[:, 2]
+    px = np.clip(np.nan_to_num(np.round(projected[:, 0])), 0, w - 1).astype(int)
+    py = np.clip(np.nan_to_num(np.round(projected[:, 1])), 0, h - 1).astype(int)
+    seen = (z.ravel() > 0) & (np.abs(depth(other)[py, px] - z_other) < 0.01)
+    return projected.reshape(h, w, 2).astype(np.float32), seen.reshape(h, w)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from capture.store import CaptureStore
-from pipeline.evaluate import masked_psnr, warp_along_average
+from pipeline.evaluate import masked_psnr, true_correspondence, warp_along_average
 from pipeline.lightfield import capture_views, load_view
 from pipeline.match import match_image, prepare_image
 from pipeline.model import BuildSettings, LightFieldModel, build_model
@@ -395,37 +395,6 @@ def test_mixed_resolutions_refused(sim_root: Path, training, tmp_path: Path) -> 
             BuildSettings(size=SIZE),
             background=background,
         )
-
-
-def true_correspondence(capture, target: str, source: str) -> tuple[np.ndarray, np.ndarray]:
-    """The sim's truth: for every pixel of view `target` (capture = working size here), where its surface point
-    lies in view `source` ((H, W, 2) float32) and whether `source` sees it ((H, W) bool), from the ground-truth
-    depth and cameras."""
-    from capture.store import depth_from_png
-
-    truth = Path(capture.capture_dir) / "ground_truth"
-    cameras = json.loads((truth / "cameras.json").read_text())["cameras"]
-
-    def camera(view: str):
-        c = cameras[view]
-        return np.array(c["K"]), np.array(c["dist"]), np.array(c["R_cam_rig"]), np.array(c["t_cam_rig"])
-
-    def depth(view: str) -> np.ndarray:
-        return depth_from_png(cv2.imread(str(truth / "depth" / "000" / f"{view}.png"), cv2.IMREAD_UNCHANGED))
-
-    K, dist, R, t = camera(target)
-    z = depth(target).astype(np.float64)
-    h, w = z.shape
-    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
-    rays = cv2.undistortPoints(np.stack([xs.ravel(), ys.ravel()], 1).reshape(-1, 1, 2), K, dist).reshape(-1, 2)
-    points_rig = (np.concatenate([rays, np.ones((len(rays), 1))], 1) * z.reshape(-1, 1) - t) @ R
-    Ks, ds, Rs, ts = camera(source)
-    projected = cv2.projectPoints(points_rig, cv2.Rodrigues(Rs)[0], ts, Ks, ds)[0].reshape(-1, 2)
-    z_source = points_rig @ Rs.T + ts
-    px = np.clip(np.nan_to_num(np.round(projected[:, 0])), 0, w - 1).astype(int)
-    py = np.clip(np.nan_to_num(np.round(projected[:, 1])), 0, h - 1).astype(int)
-    seen = (z.ravel() > 0) & (np.abs(depth(source)[py, px] - z_source[:, 2]) < 0.01)
-    return projected.reshape(h, w, 2).astype(np.float32), seen.reshape(h, w)
 
 
 def test_fitted_shapes_against_the_truth(model: LightFieldModel, training, tmp_path: Path) -> None:

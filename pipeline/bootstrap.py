@@ -125,10 +125,10 @@ class _PassSums:
         return image * mask[..., None], mask
 
 
-def _release_every(index: int, *arrays: np.ndarray) -> None:
+def release_every(index: int, total: int, *arrays: np.ndarray) -> None:
     """Drop memory-mapped stacks' pages from this process after every PROTOTYPES_RESIDENT-th prototype (and the
-    last), so a worker's resident set is that of a few prototypes however many the model has."""
-    if (index + 1) % PROTOTYPES_RESIDENT == 0 or index + 1 == len(arrays[0]):
+    last of `total`), so a worker's resident set is that of a few prototypes however many the model has."""
+    if (index + 1) % PROTOTYPES_RESIDENT == 0 or index + 1 == total:
         release_pages(*arrays, flush=False)  # the caller flushes what must reach the disk
 
 
@@ -138,12 +138,12 @@ def start_index(images: np.ndarray, masks: np.ndarray) -> int:
     total = np.zeros(images.shape[1:], np.float32)
     for i in range(n):
         total += masked(np.asarray(images[i], np.float32), np.asarray(masks[i]))
-        _release_every(i, images, masks)
+        release_every(i, n, images, masks)
     mean = total / n
     errors = []
     for i in range(n):
         errors.append(((masked(np.asarray(images[i], np.float32), np.asarray(masks[i])) - mean) ** 2).mean())
-        _release_every(i, images, masks)
+        release_every(i, n, images, masks)
     return int(np.argmin(errors))
 
 
@@ -190,7 +190,7 @@ def bootstrap_view(
             shape, texture, weight = correspond_one(source, image, mask, method, initial)
             shapes[i] = shape
             sums.add(shape, texture, weight)
-            _release_every(i, images, masks, shapes)
+            release_every(i, n, images, masks, shapes)
         new_reference, new_mask = sums.average_view()
         region = reference_mask | new_mask
         change = float(np.abs(grey(new_reference) - grey(reference))[region].mean()) if region.any() else 0.0
@@ -209,7 +209,7 @@ def bootstrap_view(
         texture, weight = backward_warp(np.asarray(images[i], np.float32), shapes[i], np.asarray(masks[i], bool))
         textures[i] = texture * weight[..., None] + mean_texture * (1.0 - weight[..., None])
         coverage[i] = coverage_bytes(weight) if coverage.dtype == np.uint8 else weight
-        _release_every(i, images, masks, shapes, textures, coverage)
+        release_every(i, n, images, masks, shapes, textures, coverage)
     return ViewCorrespondence(
         reference=reference.astype(np.float32),
         reference_mask=reference_mask,

@@ -49,7 +49,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from pipeline.bootstrap import DEFAULT_LIMIT, DEFAULT_MAX_ITERATIONS, bootstrap_view, masked
+from pipeline.bootstrap import DEFAULT_LIMIT, DEFAULT_MAX_ITERATIONS, bootstrap_view, masked, release_every
 from pipeline.executor import WorkJournal, differences, release_pages, run_tasks
 from pipeline.grid_shapes import NEIGHBOURS, GridShapeTask, fit_anchor_task, grid_shape_consistency
 from pipeline.lightfield import (
@@ -115,6 +115,7 @@ class ViewTask:
     color: Mapping[str, Any] | None
     background: CaptureViews | None
     partial: Path
+    arrays: tuple[str, ...]  # the model arrays in `partial` the view's slots are written to (`build_model` made them)
 
 
 def load_view_stack(
@@ -143,21 +144,11 @@ def load_view_stack(
             greys[k] = to_grey_uint8(masked(image, mask))
         if mask.mean() < 0.002:
             empty.append(capture.capture_dir.name)
-        release_pages(images, masks, flush=False)  # scratch: never needs to reach the disk
-        if greys is not None:
-            release_pages(greys, flush=False)  # flushed with the view's other parts
+        # the scratch never needs to reach the disk; the greys are flushed with the view's other parts
+        release_pages(images, masks, greys, flush=False)
     if empty:
         raise ModelError(f"{task.view}: no subject found (empty mask) in {', '.join(empty)}")
     return None if plate is None else resize_image(plate, task.settings.size)
-
-
-def view_arrays(partial: Path, plates: bool, greys: bool = False) -> dict[str, np.memmap]:
-    """The model arrays a view's bootstrap writes (memory-mapped for writing; made by `build_model`)."""
-    names = PER_VIEW_ARRAYS + (("plates",) if plates else ()) + (("greys",) if greys else ())
-    return {name: np.load(partial / f"{name}.npy", mmap_mode="r+") for name in names}
-
-
-PER_VIEW_ARRAYS = ("average", "average_mask", "view_shapes", "textures", "coverage")
 
 
 def build_view(task: ViewTask) -> dict[str, Any]:
@@ -165,7 +156,8 @@ def build_view(task: ViewTask) -> dict[str, Any]:
     stack of the view's images beside them (removed after). Returns the bootstrap log, the view's Gram matrices and
     its parts' sha256 (the resume journal's record): nothing that grows with the subjects but the (n, n) Grams."""
     started = time.perf_counter()
-    arrays = view_arrays(task.partial, task.background is not None, task.settings.interview == "prototypes")
+    # the arrays the main process made and checks on resume, memory-mapped for writing
+    arrays = {name: np.load(task.partial / f"{name}.npy", mmap_mode="r+") for name in task.arrays}
     n, (w, h), index = len(task.captures), task.settings.size, task.index
     scratch = task.partial / f"{SCRATCH_PREFIX}{task.view}"
     shutil.rmtree(scratch, ignore_errors=True)
@@ -274,9 +266,7 @@ def prototype_interview(task: PrototypeInterviewTask) -> tuple[str, np.ndarray]:
                 continue
             flow = compute_flow(here, np.asarray(greys[other, i]), task.method)
             sums[j] += shape + cv2.remap(flow, points, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        if (i + 1) % 8 == 0:
-            release_pages(greys, shapes, flush=False)  # read only
-    release_pages(greys, shapes, flush=False)
+        release_every(i, n, greys, shapes)  # read only
     return task.view, sums / np.float32(n)
 
 
@@ -383,9 +373,10 @@ def build_model(
     todo = [i for i in range(V) if i not in records]
     if progress:
         progress("bootstrap", len(records), V)
-    for array in per_view.values():
-        array.flush()  # the workers write through their own maps of these files
-    tasks = [ViewTask(views[i], i, tuple(captures), settings, color.get(views[i]), background, partial) for i in todo]
+    names = tuple(per_view)
+    tasks = [
+        ViewTask(views[i], i, tuple(captures), settings, color.get(views[i]), background, partial, names) for i in todo
+    ]
     results = run_tasks(build_view, tasks, scheduler, workers)
     for done, (k, result) in enumerate(results, start=len(records) + 1):
         index = todo[k]
@@ -456,8 +447,6 @@ def build_model(
         release_pages(interview, average, average_mask)
         if progress:
             progress("interview flows", done, V)
-    for array in (*per_view.values(), interview):
-        array.flush()
     interview_done = time.perf_counter()
     consistency = None
     if settings.shape_model == "grid":
@@ -544,7 +533,6 @@ def _fit_grid_shapes(
         record = journal.finished("grid", view) if resumed else None
         if record is not None and slots_match({"shapes": shapes}, index, record["slots"]):
             records[index] = _grams_as_arrays(record)
-    shapes.flush()  # the workers write their anchors' slots through their own maps of the file
     paths = (partial / "view_shapes.npy", partial / "interview.npy", partial / "average_mask.npy")
     paths += (partial / "shapes.npy",)
     tasks = [

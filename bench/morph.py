@@ -15,7 +15,9 @@ morphed with `pipeline.morph.run_morph`, correspondences `auto`):
   vertex-wise average of their meshes is the known intermediate shape), captured as mesh scenes (their combined meshes
   with vertex colours, so the intermediate is rendered the same way). Chamfer of the α = 0.5 mesh to the intermediate
   (target ≤ 2 %), and held-out PSNR at α = 0, 0.5, 1 of the ULR rendering against true captures, beside a plain
-  cross-dissolve of the two end lumigraphs' renderings at the same camera.
+  cross-dissolve of the two end lumigraphs' renderings at the same camera; and the measure's ceiling
+  (alpha_mid_perfect_morph): the intermediate's own lumigraph (its capture, its true proxy) against the dissolve of
+  the two ends' own lumigraphs. PSNR is taken inside the held-out view's true silhouette (its true depth > 0).
 - speed: a gnome-sized morph (the paper: 110 views, 1170×1762, ~390 pairs, 15 stages): the 2D morph per view-stage
   (colour + depth, before saving), saving, point clouds and screened Poisson per stage, the whole morph's wall time.
   Targets: ≤ 50 ms per view-stage, ≤ 15 min in all on 2 cores.
@@ -135,14 +137,22 @@ def stage_figures(document: dict) -> dict:
 
 def held_out_psnr(stage, truth_lumigraph, other=None, alpha: float | None = None) -> dict:
     """Mean PSNR over the held-out views: ULR of `stage`, and (with `other` and `alpha`) the cross-dissolve
-    (1 − α) ULR(stage) + α ULR(other), both inside the pixels both renderings and the true silhouette cover."""
+    (1 − α) ULR(other[0]) + α ULR(other[1]), both inside the pixels every rendering and the true silhouette
+    cover."""
     from pipeline.evaluate import region_psnr
+    from pipeline.lumigraph import render_depth
     from pipeline.ulr import render
 
+    # The true silhouette: where the held-out view's true depth (its capture's ground truth, else ray-cast from the
+    # true proxy) has a surface. The sim's backdrop is a lit grey wall, so a brightness rule would count it all.
+    if truth_lumigraph.depths is None:
+        truth_lumigraph = render_depth(truth_lumigraph)
     ours, dissolve = [], []
-    for camera, image in zip(truth_lumigraph.cameras, truth_lumigraph.images, strict=True):
+    for camera, image, depth in zip(
+        truth_lumigraph.cameras, truth_lumigraph.images, truth_lumigraph.depths, strict=True
+    ):
         rendered, mask = render(stage, camera)
-        truth_mask = image.max(axis=2) > 12  # the sim backdrop is dark; the object is lit
+        truth_mask = depth > 0
         if other is None:
             value = region_psnr(rendered, image, mask & truth_mask)
             if value is not None:
@@ -201,6 +211,15 @@ def morph_case(name: str, source_dir: Path, target_dir: Path, out: Path, args, t
             from_capture(truths["held_out"]["middle"], proxy="ground-truth"),
             (stages[0], stages[last]),
             alpha,
+        )
+    if "middle_capture" in truths:
+        # The measure's ceiling: a perfect morph (the true intermediate's own lumigraph, its true proxy) against the
+        # cross-dissolve of the two ends' own lumigraphs, at the same held-out cameras.
+        held["alpha_mid_perfect_morph"] = held_out_psnr(
+            from_capture(truths["middle_capture"], proxy="ground-truth"),
+            from_capture(truths["held_out"]["middle"], proxy="ground-truth"),
+            (from_capture(source_dir, proxy="ground-truth"), from_capture(target_dir, proxy="ground-truth")),
+            0.5,
         )
     result["held_out"] = held
     return result
@@ -274,6 +293,7 @@ def subjects_case(args, root: Path) -> dict:
         "source": true_mesh(captures["source"]),
         "target": true_mesh(captures["target"]),
         "middle": true_mesh(middle_capture),
+        "middle_capture": middle_capture,
         "held_out": {"alpha0": held_out["source"], "alpha1": held_out["target"], "middle": held_out["middle"]},
     }
     if args.stages % 2 == 0:

@@ -14,6 +14,7 @@ import numpy as np
 
 from pipeline.model import LightFieldModel
 from pipeline.warp import flow_map, sample
+from rig.geometry.camera import CameraModel
 
 
 def _on_black(
@@ -77,25 +78,17 @@ def true_correspondence(capture: Any, view: str, other: str) -> tuple[np.ndarray
     from capture.store import depth_from_png
 
     truth = Path(capture.capture_dir) / "ground_truth"
-    cameras = json.loads((truth / "cameras.json").read_text())["cameras"]
-
-    def camera(name: str) -> tuple[np.ndarray, ...]:
-        c = cameras[name]
-        return np.array(c["K"]), np.array(c["dist"]), np.array(c["R_cam_rig"]), np.array(c["t_cam_rig"])
+    entries = json.loads((truth / "cameras.json").read_text())["cameras"]
 
     def depth(name: str) -> np.ndarray:
         return depth_from_png(cv2.imread(str(truth / "depth" / "000" / f"{name}.png"), cv2.IMREAD_UNCHANGED))
 
-    K, dist, R, t = camera(view)
+    here, there = CameraModel.from_json(entries[view]), CameraModel.from_json(entries[other])
     z = depth(view).astype(np.float64)
     h, w = z.shape
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
-    rays = cv2.undistortPoints(np.stack([xs.ravel(), ys.ravel()], 1).reshape(-1, 1, 2), K, dist).reshape(-1, 2)
-    points_rig = (np.concatenate([rays, np.ones((len(rays), 1))], 1) * z.reshape(-1, 1) - t) @ R
-    K_other, dist_other, R_other, t_other = camera(other)
-    projected = cv2.projectPoints(points_rig, cv2.Rodrigues(R_other)[0], t_other, K_other, dist_other)[0]
-    projected = projected.reshape(-1, 2)
-    z_other = (points_rig @ R_other.T + t_other)[:, 2]
+    points_cam = here.unproject(np.stack([xs.ravel(), ys.ravel()], 1), z.ravel())
+    projected, z_other = there.project(here.T_cam_rig.inverse().apply(points_cam))
     px = np.clip(np.nan_to_num(np.round(projected[:, 0])), 0, w - 1).astype(int)
     py = np.clip(np.nan_to_num(np.round(projected[:, 1])), 0, h - 1).astype(int)
     seen = (z.ravel() > 0) & (np.abs(depth(other)[py, px] - z_other) < 0.01)

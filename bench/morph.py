@@ -205,22 +205,14 @@ def morph_case(name: str, source_dir: Path, target_dir: Path, out: Path, args, t
         if key in truths.get("held_out", {}):
             held[key] = held_out_psnr(stages[index], from_capture(truths["held_out"][key], proxy="ground-truth"))
     if "middle" in truths.get("held_out", {}):
+        held_middle = from_capture(truths["held_out"]["middle"], proxy="ground-truth")
         alpha = document["alphas"][last // 2]
-        held["alpha_mid"] = held_out_psnr(
-            stages[last // 2],
-            from_capture(truths["held_out"]["middle"], proxy="ground-truth"),
-            (stages[0], stages[last]),
-            alpha,
-        )
-    if "middle_capture" in truths:
-        # The measure's ceiling: a perfect morph (the true intermediate's own lumigraph, its true proxy) against the
-        # cross-dissolve of the two ends' own lumigraphs, at the same held-out cameras.
-        held["alpha_mid_perfect_morph"] = held_out_psnr(
-            from_capture(truths["middle_capture"], proxy="ground-truth"),
-            from_capture(truths["held_out"]["middle"], proxy="ground-truth"),
-            (from_capture(source_dir, proxy="ground-truth"), from_capture(target_dir, proxy="ground-truth")),
-            0.5,
-        )
+        held["alpha_mid"] = held_out_psnr(stages[last // 2], held_middle, (stages[0], stages[last]), alpha)
+        if "middle_capture" in truths:
+            # The measure's ceiling: a perfect morph (the true intermediate's own lumigraph, its true proxy) against
+            # the cross-dissolve of the two ends' own lumigraphs, at the same held-out cameras.
+            perfect = from_capture(truths["middle_capture"], proxy="ground-truth")
+            held["alpha_mid_perfect_morph"] = held_out_psnr(perfect, held_middle, (source, target), 0.5)
     result["held_out"] = held
     return result
 

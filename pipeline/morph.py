@@ -462,6 +462,13 @@ def _check_target_seen(target: Lumigraph, registration: dict[str, Any]) -> None:
         f"the lumigraphs are not in one frame: {_frame_words(registration)}; lumigraphs reconstructed independently "
         "(e.g. from two photo sets) live in unrelated frames and scales: morph with --register auto"
         if not registration["in_one_frame"] and not registration["registered"]
+        else (
+            f"registered (scale {registration['scale']:.3g}, residual {registration['rms_share_of_radius']:.2g} of "
+            "the source's radius), the target's proxy still lies outside the source's views: check that both proxies "
+            "are the objects alone (a lumigraph from photos of a tabletop keeps the table and what stands around it: "
+            "its whole scene is then fitted to the other object), or give a few pairs with --correspondences FILE"
+        )
+        if registration["registered"]
         else "the target's proxy lies outside the source's views"
     )
     raise ConfigError(

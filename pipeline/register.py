@@ -8,13 +8,21 @@ the larger radius, sizes within a factor of 2).
 source's frame:
 
 1. the start: given correspondence pairs, their least-squares similarity; else the proxies' area-weighted centres
-   and RMS radii give t and s, each lumigraph's up is the mean of its cameras' image-up directions (a photo set and
-   a turntable sweep are both taken upright), R turns the target's up onto the source's, and as the turn about the
-   up is unknown, `TURNS` starts are tried;
-2. each start is refined by scaled point-to-plane ICP: points sampled uniformly over the target proxy, their
-   nearest samples of the source proxy, the small turn, scale and shift that best moves them onto those samples'
-   tangent planes (the pairs within the trimmed share of distances), until it settles;
-3. the start with the least RMS plane distance wins, and that RMS (a share of the source's radius) is reported.
+   and RMS radii give t and s, each lumigraph's up is the direction perpendicular to its cameras' image-right axes
+   (`camera_up`; a photo set and a turntable sweep are both taken upright), R turns the target's up onto the
+   source's, and as the turn about the up is unknown, `TURNS` starts are tried;
+2. each start is refined by symmetric scaled point-to-plane ICP: points sampled uniformly over the target proxy
+   and their nearest samples of the source proxy, and points over the source proxy and their nearest samples of
+   the moved target; the small turn, scale and shift that best moves the target's points onto the source's tangent
+   planes and the target's tangent planes onto the source's points (in each direction the pairs within the trimmed
+   share of distances), until it settles. One direction alone has a trivial optimum: shrunk towards a point, the
+   whole target lies on one tangent plane of the source (a lumigraph of a bunny registered onto a real cube's
+   came out at scale -9e-17 with an RMS of 8e-17, and the morph then saw no target at all). ICP runs first with
+   the turn about the up only, then with every turn free; the free result is kept only where it makes the two
+   proxies one shape (RMS within `SAME_SHAPE_RMS`), since two different objects fit a little better tipped over
+   (the bunny lay on its side on the cube) and an upright morph is what registering them means;
+3. the start with the least RMS plane distance (both directions) wins, and that RMS (a share of the source's
+   radius) is reported.
 
 `transform_lumigraph(lumigraph, similarity)` moves a lumigraph: the proxy's vertices, the cameras (a camera sees
 the same image of the moved scene: R' = R_c R^T, t' = s t_c - R' t) and its depths (times s).
@@ -70,12 +78,27 @@ def proxy_frame(mesh: TriangleMesh) -> tuple[np.ndarray, float]:
 
 
 def camera_up(lumigraph: Lumigraph) -> np.ndarray:
-    """The unit mean of the cameras' image-up directions (-y of each camera) in the lumigraph's frame."""
+    """The unit up direction of upright photos in the lumigraph's frame: the direction most nearly perpendicular to
+    every camera's image-right axis (+x), which is level in an upright photo however far the camera looks down,
+    signed by the mean image-up (-y). The mean image-up alone leans towards the cameras by their elevation unless
+    they surround the object: the 13 hand-held photos of the real cube, taken from one side looking down, lean it
+    ~40 degrees, and a bunny registered onto the cube by it lay on its side. Where the image-right axes do not span
+    a plane (the cameras all face one way, within UP_SPREAD_DEG), the mean image-up is used."""
+    rights = np.array([camera.T_cam_rig.R[0] for camera in lumigraph.cameras])
     up = -np.sum([camera.T_cam_rig.R[1] for camera in lumigraph.cameras], axis=0)
     norm = np.linalg.norm(up)
     if norm < 1e-9:
         raise ValueError("the cameras' up directions cancel out")
-    return up / norm
+    up /= norm
+    values, vectors = np.linalg.eigh(rights.T @ rights / len(rights))
+    if values[1] >= np.sin(np.radians(UP_SPREAD_DEG)) ** 2:  # the right axes turn about some axis by this much
+        level = vectors[:, 0] * np.sign(vectors[:, 0] @ up)
+        if level @ up > 0:
+            return level
+    return up
+
+
+UP_SPREAD_DEG = 10.0
 
 
 def camera_spread(lumigraph: Lumigraph) -> tuple[np.ndarray, float]:
@@ -152,7 +175,7 @@ def _turn_onto(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 @dataclass(frozen=True)
 class Registration:
     similarity: Similarity
-    rms: float  # RMS distance of the trimmed pairs, a share of the source proxy's radius
+    rms: float  # RMS plane distance of the trimmed pairs of both directions, a share of the source proxy's radius
     start_deg: float  # the turn about the up the winning start had
 
     def to_json(self) -> dict[str, Any]:
@@ -173,13 +196,21 @@ def surface_samples(mesh: TriangleMesh, count: int, rng: np.random.Generator) ->
     return points, cross[faces] / np.maximum(area[faces], 1e-300)[:, None]
 
 
-def _plane_step(moved: np.ndarray, nearest: np.ndarray, normals: np.ndarray, centre: np.ndarray) -> Similarity:
+def _plane_step(
+    moved: np.ndarray, nearest: np.ndarray, normals: np.ndarray, centre: np.ndarray, axis: np.ndarray | None = None
+) -> Similarity:
     """The small similarity (turn w, scale 1 + d about `centre`, shift u) that best moves `moved` onto the planes
-    through `nearest` with `normals`, linearised (point-to-plane ICP with a scale)."""
+    through `nearest` with `normals`, linearised (point-to-plane ICP with a scale); with `axis` the turn is about
+    that axis only."""
     arm = moved - centre
-    A = np.concatenate([np.cross(arm, normals), np.sum(arm * normals, axis=1)[:, None], normals], axis=1)
+    turn = np.cross(arm, normals)
+    if axis is not None:
+        turn = (turn @ axis)[:, None]
+    A = np.concatenate([turn, np.sum(arm * normals, axis=1)[:, None], normals], axis=1)
     b = np.sum((nearest - moved) * normals, axis=1)
     x, *_ = np.linalg.lstsq(A, b, rcond=None)
+    if axis is not None:
+        x = np.concatenate([x[0] * axis, x[1:]])
     w, d, u = x[:3], float(x[3]), x[4:]
     angle = float(np.linalg.norm(w))
     R = rotation_about_axis(w / angle, angle) if angle > 1e-15 else np.eye(3)
@@ -199,10 +230,40 @@ def register(source: Lumigraph, target: Lumigraph, seed: int = 0, start: Similar
     centre_s, radius_s = proxy_frame(source.proxy)
     centre_t, radius_t = proxy_frame(target.proxy)
     up_s, up_t = camera_up(source), camera_up(target)
-    samples, _ = surface_samples(target.proxy, SAMPLES, rng)
+    samples, sample_normals = surface_samples(target.proxy, SOURCE_SAMPLES, rng)
     reference, normals = surface_samples(source.proxy, SOURCE_SAMPLES, rng)
     tree = cKDTree(reference)
+    # the points each direction moves: SAMPLES of each side's; the other side's nearest among its SOURCE_SAMPLES
+    probes_t, probes_s = samples[:SAMPLES], reference[:SAMPLES]
+    tree_t = cKDTree(samples)  # a similarity keeps which point is nearest: the moved target's nearest are found
+    # by carrying the source's points back into the target's frame
     level = _turn_onto(up_t, up_s)
+
+    def refine(current: Similarity, axis: np.ndarray | None) -> tuple[Similarity, float]:
+        rms = np.inf
+        for _ in range(ITERATIONS):
+            # target -> source: the target's points onto the source's tangent planes
+            moved = current.apply(probes_t)
+            distance, index = tree.query(moved)
+            keep = distance <= np.quantile(distance, TRIM)
+            forward = (moved[keep], reference[index[keep]], normals[index[keep]])
+            # source -> target: the moved target's tangent planes onto the source's points (moving the target's
+            # point p by the same small similarity moves its plane; the rows have the same form)
+            back = (probes_s - current.t) @ current.R / current.scale
+            distance_back, index_back = tree_t.query(back)
+            keep_back = distance_back <= np.quantile(distance_back, TRIM)
+            nearest_t = index_back[keep_back]
+            turned = (np.sign(current.scale) * sample_normals[nearest_t]) @ current.R.T
+            backward = (current.apply(samples[nearest_t]), probes_s[keep_back], turned)
+            plane = np.concatenate([np.sum((near - at) * n, axis=1) for at, near, n in (forward, backward)])
+            previous, rms = rms, float(np.sqrt(np.mean(plane**2))) / radius_s
+            parts = (np.concatenate(pair) for pair in zip(forward, backward, strict=True))
+            step = _plane_step(*parts, centre_s, axis)
+            current = Similarity(step.scale * current.scale, step.R @ current.R, step.apply(current.t[None])[0])
+            if previous - rms < 1e-6:
+                break
+        return current, rms
+
     best: Registration | None = None
     for k in range(TURNS if start is None else 1):
         angle = 2 * np.pi * k / TURNS
@@ -212,21 +273,20 @@ def register(source: Lumigraph, target: Lumigraph, seed: int = 0, start: Similar
             current = Similarity(scale, R, centre_s - scale * R @ centre_t)
         else:
             current = start
-        rms = np.inf
-        for _ in range(ITERATIONS):
-            moved = current.apply(samples)
-            distance, index = tree.query(moved)
-            plane = np.abs(np.sum((moved - reference[index]) * normals[index], axis=1))
-            keep = distance <= np.quantile(distance, TRIM)
-            previous, rms = rms, float(np.sqrt(np.mean(plane[keep] ** 2))) / radius_s
-            step = _plane_step(moved[keep], reference[index[keep]], normals[index[keep]], centre_s)
-            current = Similarity(step.scale * current.scale, step.R @ current.R, step.apply(current.t[None])[0])
-            if previous - rms < 1e-6:
-                break
+        # upright first (both lumigraphs' ups kept together, the turn about the up free), then every turn free,
+        # which is kept only where it makes the proxies one shape: two different objects (a bunny onto a cube)
+        # fit a little better tipped over, and an upright morph is what a user means by registering them
+        upright, rms = refine(current, up_s if start is None else None)
+        free, rms_free = refine(upright, None)
+        if rms_free <= SAME_SHAPE_RMS or start is not None:
+            upright, rms = free, rms_free
         if best is None or rms < best.rms:
-            best = Registration(current, rms, float(np.degrees(angle)))
+            best = Registration(upright, rms, float(np.degrees(angle)))
     assert best is not None
     return best
+
+
+SAME_SHAPE_RMS = 0.02  # of the source's radius: proxies this close are one shape (the moved sim chair: 0.00x)
 
 
 def transform_lumigraph(lumigraph: Lumigraph, similarity: Similarity) -> Lumigraph:

@@ -98,3 +98,96 @@ def test_pairs_that_cannot_give_a_frame_are_refused() -> None:
     points = np.random.default_rng(0).normal(size=(5, 3))
     found = start_from_pairs(MorphSpec(MOVE.apply(points), points, ["pair"] * 5))
     np.testing.assert_allclose(found.apply(points), MOVE.apply(points), atol=1e-9)
+
+
+def _box_lumigraph(chair, half: float = 0.06):
+    """A lumigraph whose proxy is a closed box standing on the table (a real cube's proxy, flat faces), seen by the
+    chair's cameras (images are not used by the registration)."""
+    import trimesh
+
+    from pipeline.lumigraph import Lumigraph
+
+    box = trimesh.creation.box(extents=(2 * half, 2 * half, 2 * half))
+    box.apply_translation((0.0, 0.0, half))
+    from rig.geometry.mesh import TriangleMesh
+
+    return Lumigraph(TriangleMesh(box.vertices, box.faces), chair.names, chair.cameras, chair.images, None)
+
+
+def test_another_object_is_registered_upright_at_its_size(chair) -> None:
+    """A chair in an unrelated frame registered onto a box (two different objects, as a bunny onto the real cube):
+    it keeps the box's size and stays upright. Before, the free turn tipped it 12.4 degrees to fit the box a little
+    better (the bunny lay on its side on the cube). The other failure of two different objects, ICP on the
+    target's distances alone shrinking the bunny onto one face of the real cube's proxy (scale -9e-17, "RMS"
+    8e-17), needs those two proxies: `bench/real_morph.py` reproduces it; a chair onto a box did not shrink."""
+    from pipeline.register import SAME_SHAPE_RMS, camera_up
+
+    box = _box_lumigraph(chair)
+    moved = transform_lumigraph(chair, MOVE)
+    found = register(box, moved)
+    _, radius_box = proxy_frame(box.proxy)
+    _, radius_chair = proxy_frame(chair.proxy)
+    expected = radius_box / radius_chair / MOVE.scale  # the scale that gives the chair the box's RMS radius
+    ratio = found.similarity.scale / expected
+    registered = transform_lumigraph(moved, found.similarity)
+    tilt = np.degrees(np.arccos(np.clip(camera_up(registered) @ camera_up(box), -1, 1)))
+    print(
+        f"box <- chair: scale {ratio:.3f} of the radii's ratio, RMS {found.rms:.3f} of the radius, tilt {tilt:.2f} deg"
+    )
+    assert 0.7 < ratio < 1.4, ratio
+    assert found.rms > SAME_SHAPE_RMS  # two shapes: the fit says so
+    assert tilt < 1.0, tilt
+    centre_box, _ = proxy_frame(box.proxy)
+    centre, _ = proxy_frame(registered.proxy)
+    # two shapes' centres need not meet (the chair's back): 0.43 of the box's radius measured; at the box, not beside it
+    assert np.linalg.norm(centre - centre_box) < radius_box
+
+
+def test_the_up_of_photos_taken_from_one_side_looking_down_is_level() -> None:
+    """Cameras on a 60-degree arc on one side, looking down at 45 degrees: their mean image-up leans 45 degrees
+    towards them; the direction perpendicular to their image-right axes is the true up."""
+    from pipeline.lumigraph import Lumigraph
+    from pipeline.register import camera_up
+    from rig.geometry.camera import CameraModel
+    from rig.geometry.transforms import Transform
+
+    cameras = []
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    for azimuth in np.radians(np.linspace(-30, 30, 7)):
+        centre = 2.0 * np.array([np.sin(azimuth), -np.cos(azimuth), 1.0]) / np.sqrt(2)  # 45 deg above the object
+        forward = -centre / np.linalg.norm(centre)
+        right = np.cross(forward, [0.0, 0.0, 1.0])
+        right /= np.linalg.norm(right)
+        down = np.cross(forward, right)
+        R = np.stack([right, down, forward])  # rows: the camera's x, y, z in the world
+        cameras.append(CameraModel((640, 480), K, np.zeros(5), Transform(R, -R @ centre)))
+    box = trimesh_box()
+    lumigraph = Lumigraph(box, [f"v{k}" for k in range(7)], cameras, [np.zeros((480, 640, 3), np.uint8)] * 7, None)
+    mean_up = -np.mean([c.T_cam_rig.R[1] for c in cameras], axis=0)
+    mean_up /= np.linalg.norm(mean_up)
+    assert np.degrees(np.arccos(mean_up[2])) > 40  # what the mean alone gives
+    up = camera_up(lumigraph)
+    assert np.degrees(np.arccos(np.clip(up[2], -1, 1))) < 0.01, up
+
+
+def trimesh_box():
+    import trimesh
+
+    from rig.geometry.mesh import TriangleMesh
+
+    box = trimesh.creation.box(extents=(0.1, 0.1, 0.1))
+    return TriangleMesh(box.vertices, box.faces)
+
+
+def test_a_registered_target_still_unseen_names_what_to_check(chair) -> None:
+    """When the target is registered and still (almost) unseen by the source's cameras, the error gives the
+    registration's figures and what to check (proxies that hold a whole tabletop scene), not only "outside"."""
+    from pipeline.lumigraph import Lumigraph
+    from pipeline.morph import _check_target_seen
+    from rig.errors import ConfigError
+
+    empty = Lumigraph(chair.proxy, chair.names, chair.cameras, chair.images, [np.zeros_like(d) for d in chair.depths])
+    registration = {"in_one_frame": False, "registered": True, "scale": 0.0211, "rms_share_of_radius": 0.30}
+    with pytest.raises(ConfigError, match=r"registered \(scale 0\.0211, residual 0\.3 .*objects alone.*FILE"):
+        _check_target_seen(empty, registration)
+    _check_target_seen(chair, registration)  # seen: no error

@@ -135,7 +135,8 @@ def _outward(mesh: TriangleMesh) -> TriangleMesh:
 
 def load_mesh_scene(path: str | Path) -> Scene:
     """A mesh file (PLY, OBJ, STL, GLB, ... via trimesh) as a scene, in its own coordinates taken as the table frame
-    in metres; vertex colours are kept when the file has them."""
+    in metres; vertex colours are kept when the file has them, and so is a texture image with its uv coordinates
+    (an OBJ's `map_Kd`), else a smooth colour pattern is painted on."""
     import trimesh
 
     path = Path(path)
@@ -154,7 +155,30 @@ def load_mesh_scene(path: str | Path) -> Scene:
     extent = float(np.ptp(loaded.vertices, axis=0).max())
     if not 1e-3 < extent < 10:
         raise ConfigError(f"--sim-scene {path}: the mesh spans {extent:g} units; it must be in metres (1 mm to 10 m)")
+    texture, uv = _texture(visual, path) if colors is None else (None, None)
+    if texture is not None:
+        mesh = TriangleMesh(loaded.vertices, loaded.faces, uv=uv)
+        return Scene(
+            path.stem, (Surface(path.stem, mesh, Material(texture=texture, specular=0.1)),), f"mesh file {path}"
+        )
     mesh = TriangleMesh(loaded.vertices, loaded.faces, colors)
     if colors is None:
         mesh = TriangleMesh(mesh.vertices, mesh.faces, _pattern_colors(mesh.vertices, (0.6, 0.6, 0.6), 40.0))
     return Scene(path.stem, (Surface(path.stem, mesh, Material(specular=0.1)),), f"mesh file {path}")
+
+
+def _texture(visual, path: Path) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(texture (H, W, 3) float32 BGR in [0, 1], uv (V, 2) float32 with v down the image as the renderer samples
+    it) of a trimesh TextureVisuals with an image, else (None, None). ConfigError for uv outside [0, 1] (tiled
+    textures are not rendered)."""
+    if getattr(visual, "kind", None) != "texture" or getattr(visual, "uv", None) is None:
+        return None, None
+    image = getattr(getattr(visual, "material", None), "image", None)
+    if image is None:
+        return None, None
+    rgb = np.asarray(image.convert("RGB"), dtype=np.float32) / 255.0
+    uv = np.asarray(visual.uv, dtype=np.float64)
+    if not np.isfinite(uv).all() or uv.min() < -1e-6 or uv.max() > 1 + 1e-6:
+        raise ConfigError(f"--sim-scene {path}: texture coordinates outside [0, 1] (a tiled texture) are not supported")
+    uv = np.column_stack([uv[:, 0], 1.0 - uv[:, 1]]).astype(np.float32)  # OBJ's v runs up the image
+    return np.ascontiguousarray(rgb[:, :, ::-1]), uv

@@ -86,3 +86,45 @@ def test_scene_names() -> None:
     with pytest.raises(ConfigError, match="subject"):
         make_scene("person", None)
     assert make_scene("person", 12).name == "person-0012"
+
+
+def test_a_textured_obj_keeps_its_texture_the_right_way_up(tmp_path: Path) -> None:
+    """An OBJ with a texture (map_Kd) renders with it: a 0.2 m square facing the array whose image is red in its
+    top half and blue in its bottom half is photographed red above the centre and blue below (OBJ's v runs up the
+    image, the renderer's down)."""
+    import cv2
+
+    from sim.offrig import render_photo
+    from tests.conftest import small_config
+
+    image = np.zeros((64, 64, 3), np.uint8)
+    image[:32] = (0, 0, 255)  # BGR red on top
+    image[32:] = (255, 0, 0)  # blue below
+    cv2.imwrite(str(tmp_path / "halves.png"), image)
+    (tmp_path / "square.mtl").write_text("newmtl halves\nKd 1 1 1\nmap_Kd halves.png\n")
+    corners = "v -0.1 0 -0.1\nv 0.1 0 -0.1\nv 0.1 0 0.1\nv -0.1 0 0.1\n"
+    uv = "vt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\n"
+    faces = "f 1/1 2/2 3/3\nf 1/1 3/3 4/4\nf 3/3 2/2 1/1\nf 4/4 3/3 1/1\n"  # both sides
+    (tmp_path / "square.obj").write_text(f"mtllib square.mtl\n{corners}{uv}usemtl halves\n{faces}")
+    scene = load_mesh_scene(tmp_path / "square.obj")
+    surface = scene.surfaces[0]
+    assert surface.material.texture is not None and surface.mesh.uv is not None
+    photo = render_photo(small_config(width=160, height=120), scene, "r0c0", noise=False)
+    rows, cols = np.nonzero(photo.mask)
+    top = photo.image[rows.min() + 3 : (rows.min() + rows.max()) // 2 - 3, cols.min() + 3 : cols.max() - 3]
+    bottom = photo.image[(rows.min() + rows.max()) // 2 + 3 : rows.max() - 3, cols.min() + 3 : cols.max() - 3]
+    assert top.size and bottom.size
+    assert (top[..., 2].astype(int) - top[..., 0] > 40).all(), "the top half is not red"
+    assert (bottom[..., 0].astype(int) - bottom[..., 2] > 40).all(), "the bottom half is not blue"
+
+
+def test_a_tiled_texture_is_refused_by_name(tmp_path: Path) -> None:
+    import cv2
+
+    cv2.imwrite(str(tmp_path / "tile.png"), np.full((8, 8, 3), 128, np.uint8))
+    (tmp_path / "tiled.mtl").write_text("newmtl tile\nmap_Kd tile.png\n")
+    (tmp_path / "tiled.obj").write_text(
+        "mtllib tiled.mtl\nv 0 0 0\nv 0.1 0 0\nv 0 0 0.1\nvt 0 0\nvt 3 0\nvt 0 3\nusemtl tile\nf 1/1 2/2 3/3\n"
+    )
+    with pytest.raises(ConfigError, match=r"tiled\.obj.*outside \[0, 1\]"):
+        load_mesh_scene(tmp_path / "tiled.obj")

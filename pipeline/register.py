@@ -17,12 +17,12 @@ source's frame:
    planes and the target's tangent planes onto the source's points (in each direction the pairs within the trimmed
    share of distances), until it settles. One direction alone has a trivial optimum: shrunk towards a point, the
    whole target lies on one tangent plane of the source (a lumigraph of a bunny registered onto a real cube's
-   came out at scale -9e-17 with an RMS of 8e-17, and the morph then saw no target at all). ICP runs first with
-   the turn about the up only, then with every turn free; the free result is kept only where it makes the two
-   proxies one shape (RMS within `SAME_SHAPE_RMS`), since two different objects fit a little better tipped over
-   (the bunny lay on its side on the cube) and an upright morph is what registering them means;
-3. the start with the least RMS plane distance (both directions) wins, and that RMS (a share of the source's
-   radius) is reported.
+   came out at scale -9e-17 with an RMS of 8e-17, and the morph then saw no target at all). ICP turns the target
+   about the up only from every start; the start with the least RMS plane distance (both directions) is then
+   refined with every turn free, which is kept only where it makes the two proxies one shape (RMS within
+   `SAME_SHAPE_RMS`), since two different objects fit a little better tipped over (the bunny lay on its side on
+   the cube) and an upright morph is what registering them means; from the user's pairs, one free refinement;
+3. that RMS (a share of the source's radius) is reported.
 
 `transform_lumigraph(lumigraph, similarity)` moves a lumigraph: the proxy's vertices, the cameras (a camera sees
 the same image of the moved scene: R' = R_c R^T, t' = s t_c - R' t) and its depths (times s).
@@ -264,25 +264,24 @@ def register(source: Lumigraph, target: Lumigraph, seed: int = 0, start: Similar
                 break
         return current, rms
 
+    if start is not None:  # the user's pairs give the start: every turn free
+        found, rms = refine(start, None)
+        return Registration(found, rms, 0.0)
+    # upright first (both lumigraphs' ups kept together, the turn about the up free) from every start; then the
+    # best of them with every turn free, which is kept only where it makes the proxies one shape: two different
+    # objects (a bunny onto a cube) fit a little better tipped over, and an upright morph is what a user means
     best: Registration | None = None
-    for k in range(TURNS if start is None else 1):
+    for k in range(TURNS):
         angle = 2 * np.pi * k / TURNS
-        if start is None:
-            R = rotation_about_axis(up_s, angle) @ level
-            scale = radius_s / radius_t
-            current = Similarity(scale, R, centre_s - scale * R @ centre_t)
-        else:
-            current = start
-        # upright first (both lumigraphs' ups kept together, the turn about the up free), then every turn free,
-        # which is kept only where it makes the proxies one shape: two different objects (a bunny onto a cube)
-        # fit a little better tipped over, and an upright morph is what a user means by registering them
-        upright, rms = refine(current, up_s if start is None else None)
-        free, rms_free = refine(upright, None)
-        if rms_free <= SAME_SHAPE_RMS or start is not None:
-            upright, rms = free, rms_free
+        R = rotation_about_axis(up_s, angle) @ level
+        scale = radius_s / radius_t
+        found, rms = refine(Similarity(scale, R, centre_s - scale * R @ centre_t), up_s)
         if best is None or rms < best.rms:
-            best = Registration(upright, rms, float(np.degrees(angle)))
+            best = Registration(found, rms, float(np.degrees(angle)))
     assert best is not None
+    free, rms_free = refine(best.similarity, None)
+    if rms_free <= SAME_SHAPE_RMS:
+        best = Registration(free, rms_free, best.start_deg)
     return best
 
 

@@ -82,7 +82,7 @@ def camera_up(lumigraph: Lumigraph) -> np.ndarray:
     every camera's image-right axis (+x), which is level in an upright photo however far the camera looks down,
     signed by the mean image-up (-y). The mean image-up alone leans towards the cameras by their elevation unless
     they surround the object: the 13 hand-held photos of the real cube, taken from one side looking down, lean it
-    ~40 degrees, and a bunny registered onto the cube by it lay on its side. Where the image-right axes do not span
+    45 degrees, and a bunny registered onto the cube by it lay on its side. Where the image-right axes do not span
     a plane (the cameras all face one way, within UP_SPREAD_DEG), the mean image-up is used."""
     rights = np.array([camera.T_cam_rig.R[0] for camera in lumigraph.cameras])
     up = -np.sum([camera.T_cam_rig.R[1] for camera in lumigraph.cameras], axis=0)
@@ -285,7 +285,7 @@ def register(source: Lumigraph, target: Lumigraph, seed: int = 0, start: Similar
     return best
 
 
-SAME_SHAPE_RMS = 0.02  # of the source's radius: proxies this close are one shape (the moved sim chair: 0.00x)
+SAME_SHAPE_RMS = 0.02  # of the source's radius: proxies this close are one shape (the moved sim chair: 0.0008)
 
 
 def transform_lumigraph(lumigraph: Lumigraph, similarity: Similarity) -> Lumigraph:

@@ -90,6 +90,8 @@ def test_a_processing_job_waits_for_earlier_captures_and_never_blocks_a_later_on
     later = submit(daemon, {"kind": "capture", "subject": 2})
     daemon.resume()
     wait_state(daemon, processing, ("running",))
+    # the job is "running" a moment before its processor's first line runs (on a slow VM the check came first)
+    wait_for(lambda: "states_at_start" in seen, 30.0, "the model job's processor to start")
     assert seen["states_at_start"][0] == "succeeded"  # the capture queued before it had ended
     assert wait_state(daemon, later, ("succeeded", "failed")).state == "succeeded"  # ran beside it
     assert daemon.job(processing).state == "running" and daemon.status()["processing"]["id"] == processing

@@ -103,15 +103,9 @@ def test_pairs_that_cannot_give_a_frame_are_refused() -> None:
 def _box_lumigraph(chair, half: float = 0.06):
     """A lumigraph whose proxy is a closed box standing on the table (a real cube's proxy, flat faces), seen by the
     chair's cameras (images are not used by the registration)."""
-    import trimesh
-
     from pipeline.lumigraph import Lumigraph
 
-    box = trimesh.creation.box(extents=(2 * half, 2 * half, 2 * half))
-    box.apply_translation((0.0, 0.0, half))
-    from rig.geometry.mesh import TriangleMesh
-
-    return Lumigraph(TriangleMesh(box.vertices, box.faces), chair.names, chair.cameras, chair.images, None)
+    return Lumigraph(trimesh_box(2 * half, lift=half), chair.names, chair.cameras, chair.images, None)
 
 
 def test_another_object_is_registered_upright_at_its_size(chair) -> None:
@@ -170,12 +164,14 @@ def test_the_up_of_photos_taken_from_one_side_looking_down_is_level() -> None:
     assert np.degrees(np.arccos(np.clip(up[2], -1, 1))) < 0.01, up
 
 
-def trimesh_box():
+def trimesh_box(size: float = 0.1, lift: float = 0.0):
+    """A closed cube `size` across as a TriangleMesh, centred `lift` above the origin."""
     import trimesh
 
     from rig.geometry.mesh import TriangleMesh
 
-    box = trimesh.creation.box(extents=(0.1, 0.1, 0.1))
+    box = trimesh.creation.box(extents=(size, size, size))
+    box.apply_translation((0.0, 0.0, lift))
     return TriangleMesh(box.vertices, box.faces)
 
 

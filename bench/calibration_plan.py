@@ -1,6 +1,7 @@
 """Benchmark: board poses planned by uncertainty against the present fixed plan, on the 48-camera sim. Prints JSON.
 
     python bench/calibration_plan.py [--noise 0.054] [--max-poses 400] [--sweep -45:60:15] [--skip-solves]
+                                     [--board FILE]
 
 1. The plan `rig calibrate capture` uses (rigctl.backends.planned_board_scene: the rig's nominal cameras, the
    default sigma targets, until every camera meets them) and the present fixed plan (sim.rig.calibration_poses:
@@ -161,6 +162,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--skip-solves", action="store_true", help="only the predicted sigmas")
     parser.add_argument("--data", type=Path, help="a data root whose plan cache to use (as rig calibrate capture)")
+    parser.add_argument("--board", type=Path, help="a board spec file (default: the default ChArUco board)")
     args = parser.parse_args()
 
     from capture.plans import parse_sweep, sweep_plan
@@ -173,7 +175,7 @@ def main() -> None:
     from sim.rig import calibration_poses
 
     config = RigConfig()
-    spec = BoardSpec(**CALIBRATION_BOARD)
+    spec = BoardSpec.load(args.board) if args.board else BoardSpec(**CALIBRATION_BOARD)
     board = spec.chessboard_corners()
     array = build_array(config)
     T0, T_table_board = array.T_rig_table(0.0), T_table_board_default(spec)
@@ -202,6 +204,7 @@ def main() -> None:
         "bench": "calibration_plan",
         "machine": machine(),
         "corner_noise_px": args.noise,
+        "board": spec.to_json(),
         "sigma_targets": {
             "focal_pct": 0.05 / 3,
             "principal_point_px": 0.1,

@@ -11,9 +11,8 @@
    bunny's 72 (`--cameras size`, one shared camera, as for turntable sets) and of the real cube's 13 hand-held
    photos (`tests/data/lumigraph-cube/images`, the defaults).
 3. The cube's lumigraph is the whole desk scene (its proxy spans the desk, the laptop and the screen). The object
-   is cut out of it here, as a user would in their photogrammetry tool: the faces of the proxy above the desk
-   plane (the proxy's most common height in its upright frame, + 0.08) within 0.75 of the look-at point, the
-   depth rendered again from that proxy. (No `rig` command does this yet.)
+   is cut out of it with `rig lumigraph crop` and its defaults: the desk plane and what is below it go, and the
+   piece nearest the point the photos look at is kept, its depth rendered again.
 4. `rig morph cube bunny --correspondences auto --stages N` (registered automatically: the two are in unrelated
    frames), then `rig lumigraph render` of the morph as an H.264 MP4, decoded again to check it.
 Reports the photos registered, the registration (scale, RMS as a share of the cube's radius, the turn), each
@@ -81,30 +80,6 @@ def bunny_mesh(out: Path) -> Path:
     return out / "bunny.obj"
 
 
-def cut_out_object(lumigraph_dir: Path, out: Path, height: float = 0.08, radius: float = 0.75) -> dict:
-    """Step 3 of the module doc: the proxy's faces above its desk plane near the look-at point, depth again."""
-    from pipeline import lumigraph as lumigraph_io
-    from pipeline import mesh_metrics
-    from rig.geometry.mesh import TriangleMesh
-
-    scene = lumigraph_io.load(lumigraph_dir)
-    vertices, faces = scene.proxy.vertices, scene.proxy.faces
-    counts, edges = np.histogram(vertices[:, 2], 200)
-    plane = float((edges[counts.argmax()] + edges[counts.argmax() + 1]) / 2)
-    near = np.linalg.norm(vertices[:, :2], axis=1) < radius
-    keep = (vertices[:, 2] > plane + height)[faces].all(axis=1) & near[faces].all(axis=1)
-    labels = mesh_metrics.face_components(faces, len(vertices))
-    largest = np.bincount(labels[keep]).argmax()
-    keep &= labels == largest
-    used = np.unique(faces[keep])
-    remap = np.full(len(vertices), -1)
-    remap[used] = np.arange(len(used))
-    proxy = TriangleMesh(vertices[used], remap[faces[keep]])
-    cut = lumigraph_io.render_depth(lumigraph_io.Lumigraph(proxy, scene.names, scene.cameras, scene.images, None))
-    lumigraph_io.save(cut, out)
-    return {"desk_plane_z": plane, "faces": int(keep.sum()), "of_faces": len(faces)}
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", type=Path, default=Path("/tmp/bench-real-morph"))
@@ -136,9 +111,15 @@ def main() -> None:
         "lumigraph", "build", "--photos", str(photos), "--cameras", "size", "--out", str(out / "bunny_lg")
     )
     times["cube_build_s"] = rig_cli("lumigraph", "build", "--photos", str(CUBE_PHOTOS), "--out", str(out / "cube_lg"))
-    tick = time.perf_counter()
-    report["cube_cut_out"] = cut_out_object(out / "cube_lg", out / "cube")
-    times["cube_cut_out_s"] = time.perf_counter() - tick
+    times["cube_crop_s"] = rig_cli("lumigraph", "crop", str(out / "cube_lg"), "--out", str(out / "cube"))
+    crop = json.loads((out / "cube" / "lumigraph_crop.json").read_text())
+    report["cube_crop"] = {
+        "faces": crop["faces_out"],
+        "of_faces": crop["faces_in"],
+        "pieces": [{k: piece[k] for k in ("faces", "distance", "kept")} for piece in crop["pieces"]],
+        "plane_share": crop["plane"].get("share"),
+        "height": crop["plane"].get("height"),
+    }
     for name in ("bunny_lg", "cube_lg"):
         info = json.loads((out / name / "photo_lumigraph.json").read_text())
         report[name] = {key: info[key] for key in ("photos", "registered", "left_out")}
@@ -176,8 +157,8 @@ def main() -> None:
 
         picks = [frames[round(k * (len(frames) - 1) / 4)] for k in range(5)]
         height, width = picks[0].shape[:2]
-        crop = [p[height // 5 : 4 * height // 5, width // 4 : 3 * width // 4] for p in picks]
-        strip = np.hstack([cv2.resize(c, (300, round(300 * c.shape[0] / c.shape[1]))) for c in crop])
+        middles = [p[height // 5 : 4 * height // 5, width // 4 : 3 * width // 4] for p in picks]
+        strip = np.hstack([cv2.resize(c, (300, round(300 * c.shape[0] / c.shape[1]))) for c in middles])
         args.figure.parent.mkdir(parents=True, exist_ok=True)
         cv2.imwrite(str(args.figure), strip)
         report["figure"] = str(args.figure)

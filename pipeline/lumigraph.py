@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -426,6 +427,30 @@ def save(lumigraph: Lumigraph, directory: str | Path) -> Path:
         write_view(directory, name, image, depth, scale)
     write_cameras(directory, lumigraph.names, lumigraph.cameras, scale)
     return directory
+
+
+def save_new(lumigraph: Lumigraph, target: str | Path, extra_json: dict[str, Any] | None = None) -> Path:
+    """`save` into the new or empty folder `target`, with `extra_json` (file name: content) beside it, written
+    through a temporary sibling folder renamed onto `target`, so a failure leaves no partial lumigraph. StorageError
+    naming the folder when it cannot be written."""
+    target = Path(target)
+    try:
+        scratch = Path(tempfile.mkdtemp(prefix=f".{target.name}.partial-", dir=target.parent))
+    except OSError as exc:
+        raise StorageError(f"cannot write the lumigraph next to {target}: {exc}") from None
+    try:
+        save(lumigraph, scratch)
+        for name, content in (extra_json or {}).items():
+            (scratch / name).write_text(json.dumps(content, indent=1))
+        if target.exists():
+            target.rmdir()  # the caller checked it is empty
+        scratch.rename(target)
+    except OSError as exc:
+        raise StorageError(f"cannot write the lumigraph to {target}: {exc}") from None
+    finally:
+        if scratch.exists():
+            shutil.rmtree(scratch, ignore_errors=True)
+    return target
 
 
 def write_mesh(directory: str | Path, mesh: TriangleMesh) -> None:

@@ -1,8 +1,9 @@
 """The lumigraph work a command or a daemon job asks for by paths: a morph between two lumigraphs (or captures, or
-COLMAP models) into a morph directory, a lumigraph built from a capture, one imported from a COLMAP model. Each
-checks its inputs before any work, refuses an occupied output directory, and returns its JSON summary. A morph and a
-lumigraph build keep a resume journal in `out/.resume/` until they are finished: `resume=True` continues the
-interrupted work (finished views, stages and the proxy kept), to the same bytes as an uninterrupted run."""
+COLMAP models) into a morph directory, a lumigraph built from a capture, one imported from a COLMAP model, one cut
+to its object. Each checks its inputs before any work, refuses an occupied output directory, and returns its JSON
+summary. A morph and a lumigraph build keep a resume journal in `out/.resume/` until they are finished: `resume=True`
+continues the interrupted work (finished views, stages and the proxy kept), to the same bytes as an uninterrupted
+run."""
 
 from __future__ import annotations
 
@@ -270,6 +271,58 @@ def import_lumigraph(
     save(lumigraph, out)
     report("saving", 1, 1)
     return _summary(lumigraph, out, started)
+
+
+CROP_FILE = "lumigraph_crop.json"
+
+
+def crop_lumigraph_dir(
+    directory: Path,
+    out: Path,
+    settings: Any,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> dict[str, Any]:
+    """The lumigraph in `directory` with its proxy cut to the object (`pipeline.lumigraph_crop`, `settings` a
+    CropSettings) and its depth rendered again, written into the new directory `out` with `lumigraph_crop.json`
+    (what was found and kept) and, from a photo lumigraph, its `photo_lumigraph.json` (the frame is unchanged).
+    Returns the JSON summary, with the crop's plane, pieces and faces kept."""
+    import json
+
+    from pipeline.lumigraph import load, save_new
+    from pipeline.lumigraph_crop import crop_lumigraph
+    from pipeline.photo_lumigraph import INFO_FILE
+
+    report = progress or _silent
+    settings.check()
+    _check_new_output(out, "lumigraph")
+    if not out.parent.is_dir():
+        raise StorageError(f"the parent of --out {out} does not exist; create it first")
+    started = time.perf_counter()
+    report("reading the lumigraph", 0, 1)
+    lumigraph = load(directory)
+    report("reading the lumigraph", 1, 1)
+    report("cutting the proxy", 0, 1)
+    cropped, info = crop_lumigraph(lumigraph, settings, report)
+    info["source"] = str(directory)
+    report("saving", 0, 1)
+    extra = {CROP_FILE: json.loads(json.dumps(info, default=float))}
+    if (directory / INFO_FILE).is_file():
+        try:
+            extra[INFO_FILE] = json.loads((directory / INFO_FILE).read_text())
+        except (OSError, ValueError) as exc:
+            raise ConfigError(f"cannot read {directory / INFO_FILE}: {exc}") from None
+    save_new(cropped, out, extra)
+    report("saving", 1, 1)
+    summary = _summary(cropped, out, started)
+    summary["crop"] = {
+        "faces_in": info["faces_in"],
+        "faces_out": info["faces_out"],
+        "plane": info["plane"],
+        "pieces": len(info["pieces"]),
+        "views_seeing_the_object": info["views_seeing_the_object"],
+        "depth_pixel_share": info["depth_pixel_share"],
+    }
+    return summary
 
 
 def _summary(lumigraph: Any, out: Path, started: float) -> dict[str, Any]:

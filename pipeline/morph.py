@@ -466,7 +466,8 @@ def _check_target_seen(target: Lumigraph, registration: dict[str, Any]) -> None:
             f"registered (scale {registration['scale']:.3g}, residual {registration['rms_share_of_radius']:.2g} of "
             "the source's radius), the target's proxy still lies outside the source's views: check that both proxies "
             "are the objects alone (a lumigraph from photos of a tabletop keeps the table and what stands around it: "
-            "its whole scene is then fitted to the other object), or give a few pairs with --correspondences FILE"
+            "its whole scene is then fitted to the other object; `rig lumigraph crop` cuts the object out), or give "
+            "a few pairs with --correspondences FILE"
         )
         if registration["registered"]
         else "the target's proxy lies outside the source's views"

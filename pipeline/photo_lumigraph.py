@@ -13,17 +13,16 @@ to OpenCV's with pixel centres at integer coordinates (COLMAP's at 0.5). Feature
 The output frame (`rig` in `CameraModel.T_cam_rig`, the proxy's frame): origin at the point nearest to every
 camera's optical axis (what the photos look at), z up, x along the cameras' mean x axis made horizontal. Up is the
 normal of the dominant plane of the points (a table top or floor: RANSAC, at least `plane_min_share` of the points
-within `plane_tolerance` of the points' spread of it, and within 45 degrees of the cameras' mean up, -y), else the
-cameras' mean up. Unit: the cameras' RMS distance from their mean is `camera_spread` (1 by default; give it in metres
-when that distance is known, to get metres).
+within `plane_tolerance` of the points' spread of it, and within 45 degrees of the cameras' level up), else the
+cameras' level up (`scene_geometry.level_up`: the direction perpendicular to their image-right axes, signed by their
+mean image-up -y, which alone leans towards the cameras by their elevation: 44.9 degrees on the real cube's photos,
+at the edge of that 45-degree test). Unit: the cameras' RMS distance from their mean is `camera_spread` (1 by
+default; give it in metres when that distance is known, to get metres).
 """
 
 from __future__ import annotations
 
-import json
 import logging
-import shutil
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -32,9 +31,10 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.lumigraph import Lumigraph, resize, save
+from pipeline.lumigraph import Lumigraph, resize, save_new
 from pipeline.photogrammetry import SfMSettings, structure_from_motion
 from pipeline.point_proxy import proxy_from_points
+from pipeline.scene_geometry import dominant_plane, level_up, look_at_point
 from rig.errors import ConfigError, StorageError
 from rig.geometry.camera import CameraModel
 from rig.geometry.mesh import TriangleMesh
@@ -208,7 +208,7 @@ def build_lumigraph_from_photos(
     }
     if target is not None:
         report("writing", 0, 1)
-        _write(lumigraph, info, target)
+        save_new(lumigraph, target, {INFO_FILE: info})
         report("writing", 1, 1)
     info["timings"]["total_s"] = round(time.perf_counter() - started, 3)
     points = scale * T_out_colmap.apply(result.points)
@@ -245,9 +245,8 @@ def upright_frame(
     points = np.asarray(points, np.float64).reshape(-1, 3)
     rotations = np.array([camera.T_cam_rig.R for camera in cameras])
     centres = np.array([camera.center_rig for camera in cameras])
-    camera_up = -rotations[:, 1, :].mean(axis=0)  # the cameras' -y axes in the SfM frame
-    camera_up /= max(np.linalg.norm(camera_up), 1e-300)
-    normal, share = _dominant_plane(points, settings.plane_tolerance)
+    camera_up = level_up(cameras)  # level however far the photos look down (their mean -y leans towards them)
+    normal, _, share, _ = dominant_plane(points, settings.plane_tolerance)
     if normal is not None and share >= settings.plane_min_share and abs(normal @ camera_up) >= np.cos(np.pi / 4):
         up, up_from = normal * np.sign(normal @ camera_up), "plane"
     else:
@@ -258,7 +257,7 @@ def upright_frame(
         x_axis = np.cross(up, np.eye(3)[np.argmin(np.abs(up))])
     x_axis /= np.linalg.norm(x_axis)
     R = np.stack([x_axis, np.cross(up, x_axis), up])  # rows: the output axes in the SfM frame
-    origin = _look_at_point(cameras, points)
+    origin = look_at_point(cameras, points)
     spread = float(np.sqrt(np.mean(np.sum((centres - centres.mean(axis=0)) ** 2, axis=1))))
     if not spread > 0:
         raise ConfigError("the registered photos were all taken from one point; move between photos")
@@ -285,48 +284,6 @@ def move_camera(camera: CameraModel, scale: float, T_out_colmap: Transform) -> C
     return camera.with_pose(Transform(R_cam, t_cam))
 
 
-def _dominant_plane(points: np.ndarray, tolerance: float, iterations: int = 500) -> tuple[np.ndarray | None, float]:
-    """The unit normal of the plane through most points (RANSAC with a fixed seed, refined by a least-squares fit
-    of its inliers) and the share of points within `tolerance` x (median distance from the median) of it."""
-    if len(points) < 3:
-        return None, 0.0
-    rng = np.random.default_rng(0)
-    centre = np.median(points, axis=0)
-    threshold = tolerance * float(np.median(np.linalg.norm(points - centre, axis=1)))
-    best, best_count = None, 0
-    for _ in range(iterations):
-        a, b, c = points[rng.choice(len(points), 3, replace=False)]
-        normal = np.cross(b - a, c - a)
-        length = np.linalg.norm(normal)
-        if length < 1e-12:
-            continue
-        normal /= length
-        count = int(np.count_nonzero(np.abs((points - a) @ normal) < threshold))
-        if count > best_count:
-            best, best_count = (normal, a), count
-    if best is None:
-        return None, 0.0
-    inliers = points[np.abs((points - best[1]) @ best[0]) < threshold]
-    normal = np.linalg.svd(inliers - inliers.mean(axis=0))[2][2]
-    share = float(np.count_nonzero(np.abs((points - inliers.mean(axis=0)) @ normal) < threshold)) / len(points)
-    return normal, share
-
-
-def _look_at_point(cameras: Sequence[CameraModel], points: np.ndarray) -> np.ndarray:
-    """The point nearest to every camera's optical axis (least squares); the points' median when the axes are
-    (nearly) parallel, as for photos all taken facing one way."""
-    normal, right = np.zeros((3, 3)), np.zeros(3)
-    for camera in cameras:
-        axis = camera.T_cam_rig.R[2]
-        projector = np.eye(3) - np.outer(axis, axis)
-        normal += projector
-        right += projector @ camera.center_rig
-    eigenvalues = np.linalg.eigvalsh(normal)
-    if eigenvalues[0] < 0.01 * len(cameras) or len(points) == 0:
-        return np.median(points, axis=0) if len(points) else np.mean([c.center_rig for c in cameras], axis=0)
-    return np.linalg.solve(normal, right)
-
-
 def _check_new_output(out_dir: str | Path) -> Path:
     target = Path(out_dir)
     if target.exists() and (not target.is_dir() or any(target.iterdir())):
@@ -334,25 +291,6 @@ def _check_new_output(out_dir: str | Path) -> Path:
     if not target.parent.is_dir():
         raise StorageError(f"the parent of the output folder {target} does not exist; create it first")
     return target
-
-
-def _write(lumigraph: Lumigraph, info: dict, target: Path) -> None:
-    """Write through a temporary sibling folder renamed onto `target`, so a failure leaves no partial lumigraph."""
-    try:
-        scratch = Path(tempfile.mkdtemp(prefix=f".{target.name}.partial-", dir=target.parent))
-    except OSError as exc:
-        raise StorageError(f"cannot write the lumigraph next to {target}: {exc}") from None
-    try:
-        save(lumigraph, scratch)
-        (scratch / INFO_FILE).write_text(json.dumps(info, indent=1))
-        if target.exists():
-            target.rmdir()  # checked empty above
-        scratch.rename(target)
-    except OSError as exc:
-        raise StorageError(f"cannot write the lumigraph to {target}: {exc}") from None
-    finally:
-        if scratch.exists():
-            shutil.rmtree(scratch, ignore_errors=True)
 
 
 def _file_names(photos: Sequence[Path], names: Sequence[str]) -> list[str]:

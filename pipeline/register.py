@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.lumigraph import Lumigraph
+from pipeline.scene_geometry import level_up
 from rig.errors import ConfigError
 from rig.geometry.mesh import TriangleMesh
 from rig.geometry.transforms import Transform, rotation_about_axis
@@ -78,27 +79,9 @@ def proxy_frame(mesh: TriangleMesh) -> tuple[np.ndarray, float]:
 
 
 def camera_up(lumigraph: Lumigraph) -> np.ndarray:
-    """The unit up direction of upright photos in the lumigraph's frame: the direction most nearly perpendicular to
-    every camera's image-right axis (+x), which is level in an upright photo however far the camera looks down,
-    signed by the mean image-up (-y). The mean image-up alone leans towards the cameras by their elevation unless
-    they surround the object: the 13 hand-held photos of the real cube, taken from one side looking down, lean it
-    45 degrees, and a bunny registered onto the cube by it lay on its side. Where the image-right axes do not span
-    a plane (the cameras all face one way, within UP_SPREAD_DEG), the mean image-up is used."""
-    rights = np.array([camera.T_cam_rig.R[0] for camera in lumigraph.cameras])
-    up = -np.sum([camera.T_cam_rig.R[1] for camera in lumigraph.cameras], axis=0)
-    norm = np.linalg.norm(up)
-    if norm < 1e-9:
-        raise ValueError("the cameras' up directions cancel out")
-    up /= norm
-    values, vectors = np.linalg.eigh(rights.T @ rights / len(rights))
-    if values[1] >= np.sin(np.radians(UP_SPREAD_DEG)) ** 2:  # the right axes turn about some axis by this much
-        level = vectors[:, 0] * np.sign(vectors[:, 0] @ up)
-        if level @ up > 0:
-            return level
-    return up
-
-
-UP_SPREAD_DEG = 10.0
+    """The unit up direction of upright photos in the lumigraph's frame (`scene_geometry.level_up` of its
+    cameras)."""
+    return level_up(lumigraph.cameras)
 
 
 def camera_spread(lumigraph: Lumigraph) -> tuple[np.ndarray, float]:

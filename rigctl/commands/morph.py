@@ -1,4 +1,4 @@
-"""`rig morph` and `rig lumigraph build|import|render`: 3D morphs of lumigraphs (seed 001) and the lumigraphs
+"""`rig morph` and `rig lumigraph build|import|crop|render`: 3D morphs of lumigraphs (seed 001) and the lumigraphs
 themselves (built from captures, imported from COLMAP, rendered by unstructured lumigraph rendering)."""
 
 from __future__ import annotations
@@ -103,7 +103,7 @@ def morph(
     run(as_json, body)
 
 
-lumigraph_app = command_group("Lumigraphs (proxy mesh, cameras, colour and depth images): build, import, render.")
+lumigraph_app = command_group("Lumigraphs (proxy mesh, cameras, colour and depth images): build, import, crop, render.")
 
 
 @lumigraph_app.command("build")
@@ -221,6 +221,62 @@ def lumigraph_import(
 
         result = import_lumigraph(directory, out, images, scale, phase_progress())
         emit(result, as_json, f"lumigraph: {out} ({result['views']} views)")
+
+    run(as_json, body)
+
+
+@lumigraph_app.command("crop")
+def lumigraph_crop(
+    directory: Annotated[Path, typer.Argument(metavar="DIR", help="A lumigraph directory (e.g. built from photos).")],
+    out: Annotated[Path, typer.Option("--out", metavar="DIR", help="Lumigraph directory (new).")],
+    height: Annotated[
+        float | None,
+        typer.Option(
+            "--height",
+            metavar="LENGTH",
+            help="Cut what lies less than this above the floor plane (default: twice the plane's noise band).",
+            show_default=False,
+        ),
+    ] = None,
+    radius: Annotated[
+        float | None,
+        typer.Option(
+            "--radius",
+            metavar="LENGTH",
+            help="Keep only what lies within this of the point the cameras look at (default: no limit).",
+            show_default=False,
+        ),
+    ] = None,
+    plane: Annotated[
+        str,
+        typer.Option(
+            "--plane", metavar="auto|none", help="auto: cut at the floor or table top when there is one; none."
+        ),
+    ] = "auto",
+    keep: Annotated[
+        str,
+        typer.Option(
+            "--keep",
+            metavar="nearest|largest|all",
+            help="Of the pieces left: the one nearest the look-at point, the largest, or all.",
+        ),
+    ] = "nearest",
+    as_json: JsonOption = False,
+) -> None:
+    """Cut the object out of a lumigraph's scene (a photo set's proxy holds the table and what stands around): the
+    floor plane and what is below it go, and the piece the cameras look at is kept; depth is rendered again. Units
+    are the lumigraph's (a photo lumigraph's cameras spread 1 unit unless --camera-spread was given)."""
+
+    def body() -> None:
+        from pipeline.lumigraph_crop import CropSettings
+        from pipeline.lumigraph_jobs import crop_lumigraph_dir
+        from rigctl.display import phase_progress
+
+        settings = CropSettings(plane=plane, height=height, radius=radius, keep=keep)
+        result = crop_lumigraph_dir(directory, out, settings, phase_progress())
+        crop = result["crop"]
+        text = f"lumigraph: {out} ({crop['faces_out']} of {crop['faces_in']} proxy faces kept)"
+        emit(result, as_json, text)
 
     run(as_json, body)
 

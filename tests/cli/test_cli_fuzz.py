@@ -108,6 +108,7 @@ BASELINES: dict[str, tuple[list[str], list[str]]] = {
     "render traversal": ([], ["--model", "{model}", "--out", "{new}", "--frames", "2"]),
     "lumigraph build": (["{sweep}"], ["--out", "{full_dir}"]),
     "lumigraph import": (["{missing}"], ["--out", "{new}"]),
+    "lumigraph crop": (["{lumigraph}"], ["--out", "{full_dir}"]),
     "lumigraph render": (["{lumigraph}"], ["--out", "{new}.png", "--view", "{view}"]),
     "turntable home": ([], []),
     "turntable move": (["10"], []),

@@ -184,6 +184,8 @@ def test_a_registered_target_still_unseen_names_what_to_check(chair) -> None:
 
     empty = Lumigraph(chair.proxy, chair.names, chair.cameras, chair.images, [np.zeros_like(d) for d in chair.depths])
     registration = {"in_one_frame": False, "registered": True, "scale": 0.0211, "rms_share_of_radius": 0.30}
-    with pytest.raises(ConfigError, match=r"registered \(scale 0\.0211, residual 0\.3 .*objects alone.*FILE"):
+    with pytest.raises(
+        ConfigError, match=r"registered \(scale 0\.0211, residual 0\.3 .*objects alone.*rig lumigraph crop.*FILE"
+    ):
         _check_target_seen(empty, registration)
     _check_target_seen(chair, registration)  # seen: no error

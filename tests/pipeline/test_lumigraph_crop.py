@@ -1,0 +1,159 @@
+"""`rig lumigraph crop`: an object cut out of its scene, on a scene whose parts are known (a floor, the object the
+cameras look at, and a larger object beside it), and on a proxy with no floor."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+from pipeline.lumigraph import Lumigraph, load, save
+from pipeline.lumigraph_crop import CropSettings, crop_lumigraph
+from rig.errors import ConfigError
+from rig.geometry.camera import CameraModel, intrinsics_from_fov
+from rig.geometry.mesh import TriangleMesh
+from rig.geometry.transforms import look_at
+from tests.rig_command import rig_json, run_rig
+
+SIZE = (160, 120)
+OBJECT = 0.2  # the box the cameras look at, at the origin
+BESIDE = (0.6, 0.35, 0.3)  # a larger box beside it: centre x, y and size
+
+
+def _box(size: float, x: float = 0.0, y: float = 0.0) -> trimesh.Trimesh:
+    """A closed box standing on z = 0, subdivided so that its sides have rows of vertices above the floor."""
+    box = trimesh.creation.box(extents=(size, size, size))
+    box.apply_translation((x, y, size / 2))
+    for _ in range(3):
+        box = box.subdivide()
+    return box
+
+
+def _floor(half: float = 1.0, steps: int = 40) -> trimesh.Trimesh:
+    """A grid of triangles at z = 0, `2 half` across."""
+    grid = np.linspace(-half, half, steps + 1)
+    xs, ys = np.meshgrid(grid, grid)
+    vertices = np.column_stack([xs.ravel(), ys.ravel(), np.zeros(xs.size)])
+    index = np.arange(vertices.shape[0]).reshape(steps + 1, steps + 1)
+    a, b, c, d = index[:-1, :-1].ravel(), index[:-1, 1:].ravel(), index[1:, 1:].ravel(), index[1:, :-1].ravel()
+    return trimesh.Trimesh(vertices, np.concatenate([np.column_stack([a, b, c]), np.column_stack([a, c, d])]))
+
+
+def _cameras(count: int = 7) -> list[CameraModel]:
+    """Cameras on a 90-degree arc 1.2 from the origin, 40 degrees up, all looking at the object."""
+    cameras = []
+    for azimuth in np.radians(np.linspace(-45, 45, count)):
+        eye = 1.2 * np.array([np.sin(azimuth) * np.cos(0.7), -np.cos(azimuth) * np.cos(0.7), np.sin(0.7)])
+        pose = look_at(eye, np.array([0.0, 0.0, OBJECT / 2]), up=np.array([0.0, 0.0, 1.0]))
+        cameras.append(CameraModel(SIZE, intrinsics_from_fov(SIZE, 50.0), np.zeros(5), pose))
+    return cameras
+
+
+def _lumigraph(parts: list[trimesh.Trimesh], cameras: list[CameraModel] | None = None) -> Lumigraph:
+    cameras = cameras or _cameras()
+    scene = trimesh.util.concatenate(parts)
+    images = [np.full((SIZE[1], SIZE[0], 3), 128, np.uint8)] * len(cameras)
+    return Lumigraph(
+        TriangleMesh(scene.vertices, scene.faces), [f"v{k}" for k in range(len(cameras))], cameras, images, None
+    )
+
+
+@pytest.fixture(scope="module")
+def tabletop() -> Lumigraph:
+    return _lumigraph([_floor(), _box(OBJECT), _box(BESIDE[2], BESIDE[0], BESIDE[1])])
+
+
+def _inside(vertices: np.ndarray, size: float, x: float = 0.0, y: float = 0.0) -> np.ndarray:
+    return (np.abs(vertices[:, 0] - x) <= size / 2 + 1e-6) & (np.abs(vertices[:, 1] - y) <= size / 2 + 1e-6)
+
+
+def test_the_object_looked_at_is_cut_from_its_floor_and_neighbour(tabletop) -> None:
+    cropped, info = crop_lumigraph(tabletop, CropSettings())
+    plane = info["plane"]
+    assert plane["found"] and plane["normal"][2] > 0.9999, plane  # the floor, its normal towards the cameras
+    assert abs(plane["offset"]) < 1e-9
+    assert plane["height"] == pytest.approx(2 * plane["band"])
+    kept = cropped.proxy.vertices
+    assert _inside(kept, OBJECT).all()  # nothing of the floor beyond the box, nothing of the other box
+    assert kept[:, 2].min() > plane["height"] - 1e-9
+    # every face of the object wholly above that height is kept, and nothing else
+    box = _box(OBJECT)
+    expected = int(np.count_nonzero((box.vertices[:, 2] > plane["height"])[box.faces].all(axis=1)))
+    assert len(cropped.proxy.faces) == info["faces_out"] == expected
+    assert [piece["kept"] for piece in info["pieces"]].count(True) == 1
+    assert len(info["pieces"]) == 2  # the object and its neighbour: the floor went with the plane
+    # depth is the cut proxy's: the box's top still seen, the floor in front of it not
+    camera = cropped.cameras[3]
+    (top, floor), z = camera.project(np.array([[0.0, 0.0, OBJECT], [0.0, -0.2, 0.0]]))
+    depth = cropped.depths[3]
+    assert depth[round(top[1]), round(top[0])] == pytest.approx(z[0], rel=0.01)
+    assert depth[round(floor[1]), round(floor[0])] == 0
+    assert tabletop.caster.render(camera, camera.T_cam_rig).depth[round(floor[1]), round(floor[0])] > 0
+    assert info["views_seeing_the_object"] == len(cropped)
+
+
+def test_keep_largest_and_all_and_a_radius(tabletop) -> None:
+    largest, info = crop_lumigraph(tabletop, CropSettings(keep="largest"))
+    assert _inside(largest.proxy.vertices, BESIDE[2], BESIDE[0], BESIDE[1]).all()
+    both, _ = crop_lumigraph(tabletop, CropSettings(keep="all"))
+    assert _inside(both.proxy.vertices, OBJECT).any() and _inside(both.proxy.vertices, *BESIDE[2:], *BESIDE[:2]).any()
+    # a radius reaching only the object leaves the neighbour out before the pieces are chosen
+    near, info = crop_lumigraph(tabletop, CropSettings(keep="largest", radius=0.3))
+    assert _inside(near.proxy.vertices, OBJECT).all() and len(info["pieces"]) == 1
+
+
+def test_without_a_floor_nothing_is_cut_but_the_pieces() -> None:
+    """A turntable capture's proxy is the object alone: no plane holds 20 % of it, and it is kept whole."""
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.1)
+    sphere.apply_translation((0.0, 0.0, 0.1))
+    lumigraph = _lumigraph([sphere])
+    cropped, info = crop_lumigraph(lumigraph, CropSettings())
+    assert not info["plane"]["found"] and "no plane holds" in info["plane"]["why"]
+    assert len(cropped.proxy.faces) == len(sphere.faces)
+
+
+def test_cameras_on_both_sides_of_the_plane_do_not_make_it_a_floor() -> None:
+    """A wall seen from both sides is not a floor: nothing of it is cut."""
+    cameras = _cameras() + [
+        CameraModel(SIZE, intrinsics_from_fov(SIZE, 50.0), np.zeros(5), look_at(eye, np.zeros(3), up=np.eye(3)[1]))
+        for eye in ([0.1, 0.0, -1.0], [-0.1, 0.05, -1.0], [0.0, -0.1, -1.2])
+    ]
+    cropped, info = crop_lumigraph(_lumigraph([_floor(0.5, 20)], cameras), CropSettings())
+    assert not info["plane"]["found"] and "both sides" in info["plane"]["why"], info["plane"]
+    assert len(cropped.proxy.faces) == 2 * 20 * 20
+
+
+@pytest.mark.parametrize(
+    ("settings", "words"),
+    [
+        (CropSettings(height=5.0), "give a smaller --height"),
+        (CropSettings(radius=0.01), "give a larger radius"),
+        (CropSettings(keep="most"), "--keep 'most'"),
+        (CropSettings(height=-1.0), "--height -1.0"),
+        (CropSettings(radius=float("nan")), "--radius nan"),
+        (CropSettings(plane="wall"), "--plane 'wall'"),
+    ],
+)
+def test_what_leaves_nothing_or_is_malformed_is_named(tabletop, settings, words) -> None:
+    with pytest.raises(ConfigError, match=words.replace("(", r"\(").replace(".", r"\.")):
+        crop_lumigraph(tabletop, settings)
+
+
+def test_rig_lumigraph_crop(tabletop, tmp_path) -> None:
+    """Through the real CLI: the new lumigraph holds the object, its crop description, and an occupied --out is
+    refused."""
+    save(tabletop.with_depths([np.zeros((SIZE[1], SIZE[0]), np.float32)] * len(tabletop)), tmp_path / "scene")
+    result = rig_json("lumigraph", "crop", str(tmp_path / "scene"), "--out", str(tmp_path / "object"), cwd=tmp_path)
+    assert result["ok"] and result["crop"]["faces_out"] == result["proxy_faces"] < result["crop"]["faces_in"]
+    cropped = load(tmp_path / "object")
+    assert _inside(cropped.proxy.vertices, OBJECT).all()
+    assert cropped.depths is not None and max(float(d.max()) for d in cropped.depths) > 0
+    described = json.loads((tmp_path / "object" / "lumigraph_crop.json").read_text())
+    assert described["faces_out"] == len(cropped.proxy.faces) and described["source"] == str(tmp_path / "scene")
+    again = run_rig(
+        "lumigraph", "crop", str(tmp_path / "scene"), "--out", str(tmp_path / "object"), cwd=tmp_path, check=False
+    )
+    assert again.returncode != 0 and "already exists and is not empty" in again.stderr
+    assert "Traceback" not in again.stderr

@@ -439,6 +439,9 @@ def save_new(lumigraph: Lumigraph, target: str | Path, extra_json: dict[str, Any
     except OSError as exc:
         raise StorageError(f"cannot write the lumigraph next to {target}: {exc}") from None
     try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(scratch, 0o777 & ~umask)  # mkdtemp's folder is the owner's alone; a lumigraph is as any folder
         save(lumigraph, scratch)
         for name, content in (extra_json or {}).items():
             (scratch / name).write_text(json.dumps(content, indent=1))

@@ -6,14 +6,18 @@ proxy of the desk, the laptop and the screen around the cube (11,315 faces). A m
 
 1. **the floor**: the dominant plane of the proxy's vertices (`scene_geometry.dominant_plane`: RANSAC within
    `plane_tolerance` x their median distance from their median), taken as the floor or table top when it holds at
-   least `plane_min_share` of the vertices and at least 90 % of the cameras stand on one side of it (the side that is
-   "up"); every face with a vertex less than `height` above it is cut (default: twice the plane's inlier band, so
-   the band's noise and the surface bending into the plane go too). No such plane (a turntable capture, whose
-   proxy is the object alone): nothing is cut here, and the JSON says why;
+   least `plane_min_share` of the vertices, at least 90 % of the cameras stand on one side of it (the side that is
+   "up") and it lies within 45 degrees of level (its normal against the cameras' level up,
+   `scene_geometry.level_up`: a wall or a screen behind the object is not the floor; where the dominant plane is
+   such a wall, the dominant plane of the vertices off it is tried, up to 3 planes); every face with a vertex
+   less than `height` above it is cut (default: twice the plane's inlier band, so the band's noise and the surface
+   bending into the plane go too). No such plane (a turntable capture, whose proxy is the object alone): nothing
+   is cut here, and the JSON says why;
 2. **near what the photos look at**: with `radius`, only faces within it of the look-at point (the point nearest
    every camera's optical axis, `scene_geometry.look_at_point`);
 3. **one object**: of the connected pieces left, `keep="nearest"` keeps the one nearest the look-at point (the
-   object the photos are aimed at), `largest` the one with the most area, `all` every piece.
+   object the photos are aimed at) among those of at least 1 % of all the pieces' area (specks left just above the
+   height are not objects), `largest` the one with the most area, `all` every piece.
 
 `crop_lumigraph` returns the lumigraph with that proxy and its depth rendered again; the views, cameras and frame
 are unchanged. On the real cube (`--height` and `--radius` left out) the floor is the desk (53 % of the vertices),
@@ -29,15 +33,21 @@ from typing import Any
 import numpy as np
 
 from pipeline.lumigraph import Lumigraph
-from pipeline.mesh_metrics import face_components
-from pipeline.scene_geometry import dominant_plane, look_at_point
+from pipeline.mesh_metrics import face_areas, face_components
+from pipeline.scene_geometry import dominant_plane, level_up, look_at_point
 from rig.errors import ConfigError
 from rig.geometry.mesh import TriangleMesh
 
 KEEP = ("nearest", "largest", "all")
 PLANE = ("auto", "none")
-# Share of the cameras that must stand on one side of the dominant plane for it to be the floor.
+# Share of the cameras that must stand on one side of the dominant plane for it to be the floor, and the most it may
+# lean from the cameras' level up (as the upright frame of photo lumigraphs allows).
 CAMERAS_ABOVE = 0.9
+MAX_FLOOR_TILT_DEG = 45.0
+FLOOR_TRIES = 3  # planes looked at for the floor (a wall or a screen can hold more of the scene than the floor)
+# keep="nearest" chooses among pieces of at least this share of all the pieces' area (specks of floor or noise left
+# just above the height are not objects).
+SPECK_SHARE = 0.01
 
 
 @dataclass(frozen=True)
@@ -64,17 +74,22 @@ class CropSettings:
 
 
 def crop_faces(
-    proxy: TriangleMesh, centres: np.ndarray, look_at: np.ndarray, settings: CropSettings
+    proxy: TriangleMesh, centres: np.ndarray, up: np.ndarray, look_at: np.ndarray, settings: CropSettings
 ) -> tuple[np.ndarray, dict[str, Any]]:
-    """The (F,) bool mask of the proxy faces to keep, given the cameras' centres (N, 3) and the look-at point (3,)
-    in the proxy's frame, and a JSON description of what was found and kept. ConfigError when nothing is left,
-    saying which step removed the last faces and what to change."""
+    """The (F,) bool mask of the proxy faces to keep, given the cameras' centres (N, 3), their level up (3,) and
+    the look-at point (3,) in the proxy's frame, and a JSON description of what was found and kept. ConfigError
+    when the proxy has no faces or nothing is left, saying which step removed the last faces and what to change."""
     settings.check()
     vertices = np.asarray(proxy.vertices, np.float64)
-    faces = np.asarray(proxy.faces, np.int64)
+    faces = np.asarray(proxy.faces, np.int64).reshape(-1, 3)
+    if len(faces) == 0:
+        raise ConfigError("the lumigraph's proxy has no faces: there is nothing to cut")
     keep = np.ones(len(faces), bool)
     info: dict[str, Any] = {"settings": asdict(settings), "faces_in": len(faces), "look_at": look_at.tolist()}
-    plane = _floor(vertices, centres, settings) if settings.plane == "auto" else {"found": False, "why": "--plane none"}
+    if settings.plane == "auto":
+        plane = _floor(vertices, centres, up, settings)
+    else:
+        plane = {"found": False, "why": "--plane none"}
     info["plane"] = plane
     if plane["found"]:
         height = settings.height if settings.height is not None else 2.0 * plane["band"]
@@ -98,31 +113,36 @@ def crop_faces(
             )
     labels = np.full(len(faces), -1)
     labels[keep] = face_components(faces[keep], len(vertices))
-    pieces = []
-    area = _face_areas(vertices, faces)
-    for label in np.unique(labels[keep]):
-        members = labels == label
-        used = np.unique(faces[members])
-        pieces.append(
-            {
-                "label": int(label),
-                "faces": int(np.count_nonzero(members)),
-                "area": float(area[members].sum()),
-                "distance": float(np.min(np.linalg.norm(vertices[used] - look_at, axis=1))),
-                "extent": np.ptp(vertices[used], axis=0).tolist(),
-            }
-        )
+    names, labels[keep] = np.unique(labels[keep], return_inverse=True)  # pieces 0..P-1
+    count = len(names)
+    areas = np.bincount(labels[keep], weights=face_areas(vertices, faces)[keep], minlength=count)
+    faces_of = np.bincount(labels[keep], minlength=count)
+    # each piece's nearest vertex to the look-at point and its extent, over the corners of its faces
+    corner_piece = np.repeat(labels[keep], 3)
+    corners = vertices[faces[keep].ravel()]
+    distance = np.full(count, np.inf)
+    np.minimum.at(distance, corner_piece, np.linalg.norm(corners - look_at, axis=1))
+    low, high = np.full((count, 3), np.inf), np.full((count, 3), -np.inf)
+    np.minimum.at(low, corner_piece, corners)
+    np.maximum.at(high, corner_piece, corners)
     if settings.keep == "nearest":
-        chosen = [min(pieces, key=lambda piece: piece["distance"])]
+        candidates = np.flatnonzero(areas >= SPECK_SHARE * areas.sum())  # specks left above the height: not objects
+        chosen = {int(candidates[np.argmin(distance[candidates])])}
     elif settings.keep == "largest":
-        chosen = [max(pieces, key=lambda piece: piece["area"])]
+        chosen = {int(np.argmax(areas))}
     else:
-        chosen = pieces
-    keep &= np.isin(labels, [piece["label"] for piece in chosen])
-    info["pieces"] = sorted(
-        [{k: v for k, v in piece.items() if k != "label"} | {"kept": piece in chosen} for piece in pieces],
-        key=lambda piece: -piece["area"],
-    )
+        chosen = set(range(count))
+    keep &= np.isin(labels, sorted(chosen))
+    info["pieces"] = [
+        {
+            "faces": int(faces_of[k]),
+            "area": float(areas[k]),
+            "distance": float(distance[k]),
+            "extent": (high[k] - low[k]).tolist(),
+            "kept": k in chosen,
+        }
+        for k in np.argsort(-areas)
+    ]
     info["faces_out"] = int(np.count_nonzero(keep))
     return keep, info
 
@@ -130,17 +150,30 @@ def crop_faces(
 def crop_lumigraph(
     lumigraph: Lumigraph, settings: CropSettings, progress: Callable[[str, int, int], None] | None = None
 ) -> tuple[Lumigraph, dict[str, Any]]:
-    """The lumigraph with its proxy cut to the object (`crop_faces`) and every view's depth rendered again from it;
-    `progress(phase, done, total)` hears each view's depth. Returns it and the JSON description."""
+    """The lumigraph with its proxy cut to the object (`crop_faces`; the proxy's vertex colours and uv kept) and
+    every view's depth rendered again from it; `progress(phase, done, total)` hears the cut and each view's depth.
+    Returns it and the JSON description."""
     report = progress or (lambda phase, done, total: None)
+    report("cutting the proxy", 0, 1)
     centres = np.array([camera.center_rig for camera in lumigraph.cameras])
+    try:
+        up = level_up(lumigraph.cameras)
+    except ValueError:
+        raise ConfigError("the lumigraph's cameras' up directions cancel out: give --plane none") from None
     look_at = look_at_point(lumigraph.cameras, lumigraph.proxy.vertices)
-    keep, info = crop_faces(lumigraph.proxy, centres, look_at, settings)
-    faces = np.asarray(lumigraph.proxy.faces)[keep]
+    source = lumigraph.proxy
+    keep, info = crop_faces(source, centres, up, look_at, settings)
+    faces = np.asarray(source.faces)[keep]
     used = np.unique(faces)
-    remap = np.full(len(lumigraph.proxy.vertices), -1)
+    remap = np.full(len(source.vertices), -1)
     remap[used] = np.arange(len(used))
-    proxy = TriangleMesh(np.asarray(lumigraph.proxy.vertices)[used], remap[faces])
+    proxy = TriangleMesh(
+        np.asarray(source.vertices)[used],
+        remap[faces],
+        None if source.vertex_colors is None else source.vertex_colors[used],
+        None if source.uv is None else source.uv[used],
+    )
+    report("cutting the proxy", 1, 1)
     cropped = Lumigraph(proxy, lumigraph.names, lumigraph.cameras, lumigraph.images, None)
     depths = []
     for done, camera in enumerate(cropped.cameras):
@@ -153,26 +186,47 @@ def crop_lumigraph(
     return cropped.with_depths(depths), info
 
 
-def _floor(vertices: np.ndarray, centres: np.ndarray, settings: CropSettings) -> dict[str, Any]:
-    """The dominant plane as the floor (step 1 of the module docstring): found, normal (towards the cameras),
-    offset (normal . x on the plane), share, band (the inlier threshold); or found False and why."""
-    normal, point, share, band = dominant_plane(vertices, settings.plane_tolerance)
-    if normal is None or share < settings.plane_min_share:
-        return {"found": False, "why": f"no plane holds {settings.plane_min_share:.0%} of the vertices", "share": share}
-    offset = float(normal @ point)
-    sides = centres @ normal - offset
-    above = float(np.mean(sides > 0))
-    if max(above, 1 - above) < CAMERAS_ABOVE:
-        return {
-            "found": False,
-            "why": f"the cameras stand on both sides of the dominant plane ({above:.0%} on one side)",
-            "share": share,
-        }
-    if above < 0.5:
-        normal, offset = -normal, -offset
-    return {"found": True, "normal": normal.tolist(), "offset": offset, "share": share, "band": band}
-
-
-def _face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    a, b, c = (vertices[faces[:, k]] for k in range(3))
-    return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+def _floor(vertices: np.ndarray, centres: np.ndarray, up: np.ndarray, settings: CropSettings) -> dict[str, Any]:
+    """The floor (step 1 of the module docstring): the dominant plane, or where that is a wall (not level, or seen
+    from both sides) the dominant plane of the vertices off it, up to FLOOR_TRIES planes. Returns found, normal
+    (towards the cameras), offset (normal . x on the plane), share (of all the vertices), band (the inlier
+    threshold), tilt_deg (from the cameras' level up) and passed_over (the planes that were not the floor, and
+    why); or found False and why."""
+    rest, passed_over = vertices, []
+    for _ in range(FLOOR_TRIES):
+        normal, point, share, band = dominant_plane(rest, settings.plane_tolerance)
+        if normal is None:
+            break
+        inliers = np.abs((rest - point) @ normal) < band
+        share = float(np.count_nonzero(inliers)) / len(vertices)
+        if share < settings.plane_min_share:
+            break
+        offset = float(normal @ point)
+        above = float(np.mean(centres @ normal - offset > 0))
+        if above < 0.5:
+            normal, offset, above = -normal, -offset, 1.0 - above
+        tilt = float(np.degrees(np.arccos(np.clip(normal @ up, -1.0, 1.0))))
+        if above >= CAMERAS_ABOVE and tilt <= MAX_FLOOR_TILT_DEG:
+            return {
+                "found": True,
+                "normal": normal.tolist(),
+                "offset": offset,
+                "share": share,
+                "band": band,
+                "tilt_deg": tilt,
+                "passed_over": passed_over,
+            }
+        why = (
+            f"the cameras stand on both sides of it ({above:.0%} on one side)"
+            if above < CAMERAS_ABOVE
+            else f"{tilt:.0f} degrees from level (a wall or a screen)"
+        )
+        passed_over.append({"normal": normal.tolist(), "share": share, "why": why})
+        rest = rest[~inliers]
+        if len(rest) < 3:
+            break
+    why = f"no plane holds {settings.plane_min_share:.0%} of the vertices"
+    if passed_over:
+        reasons = "; ".join(f"one of {p['share']:.0%}: {p['why']}" for p in passed_over)
+        why = f"no plane that holds {settings.plane_min_share:.0%} of the vertices is a floor ({reasons})"
+    return {"found": False, "why": why, "passed_over": passed_over}

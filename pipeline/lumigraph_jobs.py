@@ -298,19 +298,21 @@ def crop_lumigraph_dir(
     if not out.parent.is_dir():
         raise StorageError(f"the parent of --out {out} does not exist; create it first")
     started = time.perf_counter()
+    photo_info = None
+    if (directory / INFO_FILE).is_file():
+        try:
+            photo_info = json.loads((directory / INFO_FILE).read_text())
+        except (OSError, ValueError) as exc:
+            raise ConfigError(f"cannot read {directory / INFO_FILE}: {exc}") from None
     report("reading the lumigraph", 0, 1)
     lumigraph = load(directory)
     report("reading the lumigraph", 1, 1)
-    report("cutting the proxy", 0, 1)
     cropped, info = crop_lumigraph(lumigraph, settings, report)
     info["source"] = str(directory)
     report("saving", 0, 1)
     extra = {CROP_FILE: json.loads(json.dumps(info, default=float))}
-    if (directory / INFO_FILE).is_file():
-        try:
-            extra[INFO_FILE] = json.loads((directory / INFO_FILE).read_text())
-        except (OSError, ValueError) as exc:
-            raise ConfigError(f"cannot read {directory / INFO_FILE}: {exc}") from None
+    if isinstance(photo_info, dict):  # the frame still holds; its proxy figures are the uncut proxy's
+        extra[INFO_FILE] = photo_info | {"cropped": f"the proxy was cut afterwards: see {CROP_FILE}"}
     save_new(cropped, out, extra)
     report("saving", 1, 1)
     summary = _summary(cropped, out, started)

@@ -12,11 +12,17 @@ from scipy.spatial import cKDTree
 from rig.geometry.mesh import TriangleMesh
 
 
+def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(F,) float64 area of each face of `faces` (F, 3) over `vertices` (V, 3)."""
+    triangles = np.asarray(vertices, dtype=np.float64)[np.asarray(faces)]
+    return 0.5 * np.linalg.norm(np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0]), axis=1)
+
+
 def sample_surface(mesh: TriangleMesh, count: int, seed: int | np.random.Generator = 0) -> np.ndarray:
     """`count` points (count, 3) float64 uniformly distributed over the mesh's area (`seed`: a seed or a Generator,
     which is advanced)."""
     triangles = np.asarray(mesh.vertices, dtype=np.float64)[np.asarray(mesh.faces)]
-    areas = 0.5 * np.linalg.norm(np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0]), axis=1)
+    areas = face_areas(mesh.vertices, mesh.faces)
     if len(areas) == 0 or areas.sum() <= 0:
         raise ValueError("the mesh has no area to sample")
     rng = np.random.default_rng(seed)

@@ -245,7 +245,10 @@ def upright_frame(
     points = np.asarray(points, np.float64).reshape(-1, 3)
     rotations = np.array([camera.T_cam_rig.R for camera in cameras])
     centres = np.array([camera.center_rig for camera in cameras])
-    camera_up = level_up(cameras)  # level however far the photos look down (their mean -y leans towards them)
+    try:
+        camera_up = level_up(cameras)  # level however far the photos look down (their mean -y leans towards them)
+    except ValueError:
+        raise ConfigError("the registered photos' up directions cancel out (half of them upside down?)") from None
     normal, _, share, _ = dominant_plane(points, settings.plane_tolerance)
     if normal is not None and share >= settings.plane_min_share and abs(normal @ camera_up) >= np.cos(np.pi / 4):
         up, up_from = normal * np.sign(normal @ camera_up), "plane"

@@ -4,6 +4,7 @@ cameras look at, and a larger object beside it), and on a proxy with no floor.""
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -11,10 +12,10 @@ import trimesh
 
 from pipeline.lumigraph import Lumigraph, load, save
 from pipeline.lumigraph_crop import CropSettings, crop_lumigraph
-from rig.errors import ConfigError
+from rig.errors import ConfigError, StorageError
 from rig.geometry.camera import CameraModel, intrinsics_from_fov
 from rig.geometry.mesh import TriangleMesh
-from rig.geometry.transforms import look_at
+from rig.geometry.transforms import Transform, look_at
 from tests.rig_command import rig_json, run_rig
 
 SIZE = (160, 120)
@@ -98,10 +99,42 @@ def test_keep_largest_and_all_and_a_radius(tabletop) -> None:
     largest, info = crop_lumigraph(tabletop, CropSettings(keep="largest"))
     assert _inside(largest.proxy.vertices, BESIDE[2], BESIDE[0], BESIDE[1]).all()
     both, _ = crop_lumigraph(tabletop, CropSettings(keep="all"))
-    assert _inside(both.proxy.vertices, OBJECT).any() and _inside(both.proxy.vertices, *BESIDE[2:], *BESIDE[:2]).any()
+    in_object, beside = _inside(both.proxy.vertices, OBJECT), _inside(both.proxy.vertices, *BESIDE[2:], *BESIDE[:2])
+    assert (in_object | beside).all() and in_object.any() and beside.any()  # both boxes, nothing of the floor
+    whole, _ = crop_lumigraph(tabletop, CropSettings(plane="none", keep="all"))
+    assert len(whole.proxy.faces) == len(tabletop.proxy.faces)
     # a radius reaching only the object leaves the neighbour out before the pieces are chosen
     near, info = crop_lumigraph(tabletop, CropSettings(keep="largest", radius=0.3))
     assert _inside(near.proxy.vertices, OBJECT).all() and len(info["pieces"]) == 1
+
+
+def test_upside_down_the_floor_normal_points_to_the_cameras() -> None:
+    """The tabletop turned 180 degrees about x (cameras and all): the floor's normal is -z, towards the cameras,
+    and the same faces are kept."""
+    turn = np.diag([1.0, -1.0, -1.0])
+    parts = [_floor(), _box(OBJECT), _box(BESIDE[2], BESIDE[0], BESIDE[1])]
+    for part in parts:
+        part.vertices = part.vertices @ turn.T
+    cameras = [c.with_pose(Transform(c.T_cam_rig.R @ turn.T, c.T_cam_rig.t)) for c in _cameras()]
+    cropped, info = crop_lumigraph(_lumigraph(parts, cameras), CropSettings())
+    assert info["plane"]["found"] and info["plane"]["normal"][2] < -0.9999, info["plane"]
+    assert _inside(cropped.proxy.vertices, OBJECT).all()
+    box = _box(OBJECT)
+    expected = int(np.count_nonzero((box.vertices[:, 2] > info["plane"]["height"])[box.faces].all(axis=1)))
+    assert info["faces_out"] == expected
+
+
+def test_a_wall_behind_the_object_is_passed_over_for_the_floor() -> None:
+    """A wall that holds more of the proxy than the floor does is not level: the floor is the next plane."""
+    wall = _floor(1.0, 40)
+    wall.vertices = wall.vertices[:, [0, 2, 1]] + [0.0, 0.5, 1.0]  # the plane y = 0.5, 2 across, behind the box
+    floor = _floor(0.45, 30)
+    cropped, info = crop_lumigraph(_lumigraph([wall, floor, _box(OBJECT)]), CropSettings())
+    plane = info["plane"]
+    assert plane["found"] and plane["normal"][2] > 0.9999 and abs(plane["offset"]) < 1e-9, plane
+    assert len(plane["passed_over"]) == 1 and "from level" in plane["passed_over"][0]["why"]
+    assert plane["passed_over"][0]["share"] > plane["share"]  # the wall was the dominant plane
+    assert _inside(cropped.proxy.vertices, OBJECT).all() and cropped.proxy.vertices[:, 1].max() < 0.5
 
 
 def test_without_a_floor_nothing_is_cut_but_the_pieces() -> None:
@@ -141,10 +174,31 @@ def test_what_leaves_nothing_or_is_malformed_is_named(tabletop, settings, words)
         crop_lumigraph(tabletop, settings)
 
 
+def test_an_empty_proxy_is_named() -> None:
+    from pipeline.lumigraph_crop import crop_faces
+
+    empty = TriangleMesh(np.zeros((3, 3)), np.zeros((0, 3), np.int64))
+    with pytest.raises(ConfigError, match="has no faces"):
+        crop_faces(empty, np.ones((2, 3)), np.array([0.0, 0.0, 1.0]), np.zeros(3), CropSettings())
+
+
+def test_a_failed_write_leaves_nothing(tabletop, tmp_path, monkeypatch) -> None:
+    import pipeline.lumigraph as lumigraph_io
+
+    def broken(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(lumigraph_io, "write_cameras", broken)
+    with pytest.raises(StorageError, match="No space left"):
+        lumigraph_io.save_new(tabletop, tmp_path / "out")
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_rig_lumigraph_crop(tabletop, tmp_path) -> None:
-    """Through the real CLI: the new lumigraph holds the object, its crop description, and an occupied --out is
-    refused."""
+    """Through the real CLI: the new lumigraph holds the object, its crop description and the source's photo
+    description (marked as cut), is readable as any folder, and an occupied --out is refused."""
     save(tabletop.with_depths([np.zeros((SIZE[1], SIZE[0]), np.float32)] * len(tabletop)), tmp_path / "scene")
+    (tmp_path / "scene" / "photo_lumigraph.json").write_text(json.dumps({"photos": 7, "frame": {"scale": 1.0}}))
     result = rig_json("lumigraph", "crop", str(tmp_path / "scene"), "--out", str(tmp_path / "object"), cwd=tmp_path)
     assert result["ok"] and result["crop"]["faces_out"] == result["proxy_faces"] < result["crop"]["faces_in"]
     cropped = load(tmp_path / "object")
@@ -152,6 +206,12 @@ def test_rig_lumigraph_crop(tabletop, tmp_path) -> None:
     assert cropped.depths is not None and max(float(d.max()) for d in cropped.depths) > 0
     described = json.loads((tmp_path / "object" / "lumigraph_crop.json").read_text())
     assert described["faces_out"] == len(cropped.proxy.faces) and described["source"] == str(tmp_path / "scene")
+    photos = json.loads((tmp_path / "object" / "photo_lumigraph.json").read_text())
+    assert photos["photos"] == 7 and "lumigraph_crop.json" in photos["cropped"]
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (tmp_path / "object").stat().st_mode & 0o777 == 0o777 & ~umask  # not mkdtemp's owner-only 0700
+    assert not list(tmp_path.glob(".object.partial-*"))
     again = run_rig(
         "lumigraph", "crop", str(tmp_path / "scene"), "--out", str(tmp_path / "object"), cwd=tmp_path, check=False
     )

@@ -22,6 +22,7 @@ from typing import Any
 
 import pytest
 import typer.main
+import typer.testing
 from typer._click.core import Context
 from typer.testing import CliRunner
 
@@ -265,6 +266,10 @@ def test_every_command_and_option_fails_cleanly(world: dict[str, str], monkeypat
     import uvicorn
 
     monkeypatch.setattr(uvicorn.Server, "run", lambda self, sockets=None: None)
+    # typer's CliRunner builds the click command tree from the app on every invoke: 62 of the 73 ms a call took
+    # (cProfile, typer.main.get_command). Built once here; each call still parses and runs as `rig` does.
+    command_tree = typer.main.get_command(app)
+    monkeypatch.setattr(typer.testing, "_get_command", lambda _app: command_tree)
     runner = CliRunner()
     commands = dict(walk_commands())
     assert not set(BASELINES) - set(commands), "a baseline of a command that is gone"

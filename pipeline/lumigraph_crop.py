@@ -156,10 +156,15 @@ def crop_lumigraph(
     report = progress or (lambda phase, done, total: None)
     report("cutting the proxy", 0, 1)
     centres = np.array([camera.center_rig for camera in lumigraph.cameras])
-    try:
-        up = level_up(lumigraph.cameras)
-    except ValueError:
-        raise ConfigError("the lumigraph's cameras' up directions cancel out: give --plane none") from None
+    up = np.zeros(3)  # only the floor needs it
+    if settings.plane == "auto":
+        try:
+            up = level_up(lumigraph.cameras)
+        except ValueError:
+            raise ConfigError(
+                "the lumigraph's cameras' up directions cancel out, so no floor can be told from a wall: give "
+                "--plane none"
+            ) from None
     look_at = look_at_point(lumigraph.cameras, lumigraph.proxy.vertices)
     source = lumigraph.proxy
     keep, info = crop_faces(source, centres, up, look_at, settings)

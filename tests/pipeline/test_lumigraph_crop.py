@@ -174,6 +174,19 @@ def test_what_leaves_nothing_or_is_malformed_is_named(tabletop, settings, words)
         crop_lumigraph(tabletop, settings)
 
 
+def test_cameras_whose_up_cancels_out_need_plane_none(tabletop) -> None:
+    """Half the cameras upside down: no level up, so no floor can be told from a wall; --plane none still cuts."""
+    flipped = [
+        c.with_pose(Transform(np.diag([-1.0, -1.0, 1.0]) @ c.T_cam_rig.R, np.diag([-1.0, -1.0, 1.0]) @ c.T_cam_rig.t))
+        for c in tabletop.cameras[:2]
+    ]
+    both = Lumigraph(tabletop.proxy, ["a", "b", "c", "d"], [*tabletop.cameras[:2], *flipped], tabletop.images[:4])
+    with pytest.raises(ConfigError, match=r"cancel out.*--plane none"):
+        crop_lumigraph(both, CropSettings())
+    cropped, info = crop_lumigraph(both, CropSettings(plane="none", keep="all"))
+    assert not info["plane"]["found"] and len(cropped.proxy.faces) == len(tabletop.proxy.faces)
+
+
 def test_an_empty_proxy_is_named() -> None:
     from pipeline.lumigraph_crop import crop_faces
 

@@ -21,7 +21,8 @@ proxy of the desk, the laptop and the screen around the cube (11,315 faces). A m
 
 `crop_lumigraph` returns the lumigraph with that proxy and its depth rendered again; the views, cameras and frame
 are unchanged. On the real cube (`--height` and `--radius` left out) the floor is the desk (53 % of the vertices),
-and the piece nearest the look-at point is the cube; the laptop and the screen are the two largest pieces.
+and the piece nearest the look-at point is the cube; the laptop with its keyboard and the screen's stand are the
+two larger pieces left.
 """
 
 from __future__ import annotations

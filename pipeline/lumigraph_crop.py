@@ -15,7 +15,9 @@ proxy of the desk, the laptop and the screen around the cube (11,315 faces). A m
    is cut here, and the JSON says why;
 2. **near what the photos look at**: with `radius`, only faces within it of the look-at point (the point nearest
    every camera's optical axis, `scene_geometry.look_at_point`);
-3. **one object**: of the connected pieces left, `keep="nearest"` keeps the one nearest the look-at point (the
+3. **one object**: of the pieces left (faces connected through their vertices, merged where they coincide, and
+   pieces joined where their surfaces touch or pass into each other: a proxy made of parts, as the sim's chair's
+   seat and legs are, is one object), `keep="nearest"` keeps the one nearest the look-at point (the
    object the photos are aimed at) among those of at least 1 % of all the pieces' area (specks left just above the
    height are not objects), `largest` the one with the most area, `all` every piece.
 
@@ -113,7 +115,8 @@ def crop_faces(
                 f"{settings.radius:.4g} of the look-at point {np.round(look_at, 3).tolist()}; give a larger radius"
             )
     labels = np.full(len(faces), -1)
-    labels[keep] = face_components(faces[keep], len(vertices))
+    welded, count = _welded(vertices, faces)  # faces that meet at a point are one piece, shared vertex or not
+    labels[keep] = _touching(vertices, faces[keep], face_components(welded[keep], count))
     names, labels[keep] = np.unique(labels[keep], return_inverse=True)  # pieces 0..P-1
     count = len(names)
     areas = np.bincount(labels[keep], weights=face_areas(vertices, faces)[keep], minlength=count)
@@ -128,6 +131,8 @@ def crop_faces(
     np.maximum.at(high, corner_piece, corners)
     if settings.keep == "nearest":
         candidates = np.flatnonzero(areas >= SPECK_SHARE * areas.sum())  # specks left above the height: not objects
+        if not len(candidates):  # every piece is that small: none is a speck more than another
+            candidates = np.arange(count)
         chosen = {int(candidates[np.argmin(distance[candidates])])}
     elif settings.keep == "largest":
         chosen = {int(np.argmax(areas))}
@@ -190,6 +195,53 @@ def crop_lumigraph(
     info["views_seeing_the_object"] = int(np.count_nonzero(np.array(seen) > 0))
     info["depth_pixel_share"] = float(np.mean(seen))
     return cropped.with_depths(depths), info
+
+
+def _welded(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, int]:
+    """The faces over vertices merged where they coincide (to 1e-9 of the proxy's size), and how many merged
+    vertices there are. A mesh written with its vertices repeated per part or per face (the sim's chair: 15,360
+    faces in 3,840 pieces of 4 before this) is then one piece where its parts touch."""
+    size = max(float(np.ptp(vertices, axis=0).max()) if len(vertices) else 0.0, 1e-300)
+    keys = np.round((vertices - vertices.min(axis=0)) / (size * 1e-9)).astype(np.int64)
+    _, ids = np.unique(keys, axis=0, return_inverse=True)
+    ids = np.asarray(ids).reshape(-1)
+    return ids[faces], int(ids.max()) + 1 if len(ids) else 0
+
+
+def _touching(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, samples: int = 20_000) -> np.ndarray:
+    """Labels (F,) of connected pieces joined where their surfaces touch or cross without sharing a vertex (the
+    sim's chair: a seat and four legs, boxes that pass into each other): `samples` points spread over the faces by
+    area, and two pieces are one where points of each lie within twice the samples' mean spacing."""
+    from scipy.spatial import cKDTree
+
+    if len(np.unique(labels)) < 2:
+        return labels
+    areas = face_areas(vertices, faces)
+    if not areas.sum() > 0:
+        return labels
+    rng = np.random.default_rng(0)
+    chosen = rng.choice(len(faces), size=samples, p=areas / areas.sum())
+    u, v = rng.random(samples), rng.random(samples)
+    flip = u + v > 1
+    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+    a, b, c = (vertices[faces[chosen, k]] for k in range(3))
+    points = a + u[:, None] * (b - a) + v[:, None] * (c - a)
+    reach = 2.0 * np.sqrt(areas.sum() / samples)
+    parent = {int(label): int(label) for label in np.unique(labels)}
+
+    def root(label: int) -> int:
+        while parent[label] != label:
+            parent[label] = parent[parent[label]]
+            label = parent[label]
+        return label
+
+    pairs = cKDTree(points).query_pairs(reach, output_type="ndarray")
+    pairs = pairs[labels[chosen[pairs[:, 0]]] != labels[chosen[pairs[:, 1]]]]  # only pairs across pieces
+    for i, j in pairs:
+        first, second = root(int(labels[chosen[i]])), root(int(labels[chosen[j]]))
+        if first != second:
+            parent[max(first, second)] = min(first, second)
+    return np.array([root(int(label)) for label in labels])
 
 
 def _floor(vertices: np.ndarray, centres: np.ndarray, up: np.ndarray, settings: CropSettings) -> dict[str, Any]:

@@ -137,6 +137,23 @@ def test_a_wall_behind_the_object_is_passed_over_for_the_floor() -> None:
     assert _inside(cropped.proxy.vertices, OBJECT).all() and cropped.proxy.vertices[:, 1].max() < 0.5
 
 
+def test_parts_that_touch_without_sharing_vertices_are_one_piece() -> None:
+    """A seat and a leg that passes into it (two boxes, no vertex shared), written as a triangle soup (every face
+    its own vertices, as some mesh writers do), with a box apart: the seat and leg are one piece, kept whole."""
+    seat = _box(0.2)
+    seat.apply_translation((0.0, 0.0, 0.15))
+    leg = trimesh.creation.box(extents=(0.04, 0.04, 0.3))
+    leg.apply_translation((0.05, 0.05, 0.15))
+    apart = _box(0.1, 0.6, 0.4)
+    scene = trimesh.util.concatenate([seat, leg, apart])
+    soup = TriangleMesh(scene.vertices[scene.faces].reshape(-1, 3), np.arange(3 * len(scene.faces)).reshape(-1, 3))
+    images = [np.full((SIZE[1], SIZE[0], 3), 128, np.uint8)] * 7
+    lumigraph = Lumigraph(soup, [f"v{k}" for k in range(7)], _cameras(), images, None)
+    cropped, info = crop_lumigraph(lumigraph, CropSettings(plane="none"))
+    assert len(info["pieces"]) == 2, info["pieces"]
+    assert len(cropped.proxy.faces) == len(seat.faces) + len(leg.faces)
+
+
 def test_without_a_floor_nothing_is_cut_but_the_pieces() -> None:
     """A turntable capture's proxy is the object alone: no plane holds 20 % of it, and it is kept whole."""
     sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.1)

@@ -14,7 +14,7 @@ import json
 import os
 import shutil
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any
@@ -122,11 +122,20 @@ class Lumigraph:
 
 
 # --- depth ----------------------------------------------------------------------------------------------------------
-def render_depth(lumigraph: Lumigraph) -> Lumigraph:
+def render_depth(
+    lumigraph: Lumigraph, progress: Callable[[str, int, int], None] | None = None, phase: str = "depth"
+) -> Lumigraph:
     """The lumigraph with D_i rendered from the proxy through every camera (Embree ray casting, distortion
-    included): (H, W) float32 depth along the optical axis, 0 where the pixel misses the proxy."""
+    included): (H, W) float32 depth along the optical axis, 0 where the pixel misses the proxy.
+    `progress(phase, done, total)` hears each view (the slow part of an import, a photo build or a crop)."""
     caster = lumigraph.caster
-    depths = [caster.render(camera, camera.T_cam_rig).depth for camera in lumigraph.cameras]
+    depths = []
+    for done, camera in enumerate(lumigraph.cameras):
+        if progress is not None:
+            progress(phase, done, len(lumigraph))
+        depths.append(caster.render(camera, camera.T_cam_rig).depth)
+    if progress is not None:
+        progress(phase, len(lumigraph), len(lumigraph))
     return lumigraph.with_depths(depths)
 
 

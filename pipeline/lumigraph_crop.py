@@ -35,8 +35,8 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.lumigraph import Lumigraph
-from pipeline.mesh_metrics import face_areas, face_components
+from pipeline.lumigraph import Lumigraph, render_depth
+from pipeline.mesh_metrics import face_areas, face_components, sample_surface_faces
 from pipeline.scene_geometry import dominant_plane, level_up, look_at_point
 from rig.errors import ConfigError
 from rig.geometry.mesh import TriangleMesh
@@ -186,15 +186,11 @@ def crop_lumigraph(
     )
     report("cutting the proxy", 1, 1)
     cropped = Lumigraph(proxy, lumigraph.names, lumigraph.cameras, lumigraph.images, None)
-    depths = []
-    for done, camera in enumerate(cropped.cameras):
-        report("rendering depth from the cut proxy", done, len(cropped))
-        depths.append(cropped.caster.render(camera, camera.T_cam_rig).depth)
-    report("rendering depth from the cut proxy", len(cropped), len(cropped))
-    seen = [float(np.count_nonzero(depth > 0)) / depth.size for depth in depths]
+    cropped = render_depth(cropped, report, "rendering depth from the cut proxy")
+    seen = [float(np.count_nonzero(depth > 0)) / depth.size for depth in cropped.depths]
     info["views_seeing_the_object"] = int(np.count_nonzero(np.array(seen) > 0))
     info["depth_pixel_share"] = float(np.mean(seen))
-    return cropped.with_depths(depths), info
+    return cropped, info
 
 
 def _welded(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, int]:
@@ -212,6 +208,8 @@ def _touching(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, sampl
     """Labels (F,) of connected pieces joined where their surfaces touch or cross without sharing a vertex (the
     sim's chair: a seat and four legs, boxes that pass into each other): `samples` points spread over the faces by
     area, and two pieces are one where points of each lie within twice the samples' mean spacing."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
 
     if len(np.unique(labels)) < 2:
@@ -219,29 +217,13 @@ def _touching(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, sampl
     areas = face_areas(vertices, faces)
     if not areas.sum() > 0:
         return labels
-    rng = np.random.default_rng(0)
-    chosen = rng.choice(len(faces), size=samples, p=areas / areas.sum())
-    u, v = rng.random(samples), rng.random(samples)
-    flip = u + v > 1
-    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
-    a, b, c = (vertices[faces[chosen, k]] for k in range(3))
-    points = a + u[:, None] * (b - a) + v[:, None] * (c - a)
+    points, chosen = sample_surface_faces(vertices, faces, samples, seed=0)
     reach = 2.0 * np.sqrt(areas.sum() / samples)
-    parent = {int(label): int(label) for label in np.unique(labels)}
-
-    def root(label: int) -> int:
-        while parent[label] != label:
-            parent[label] = parent[parent[label]]
-            label = parent[label]
-        return label
-
+    names, piece = np.unique(labels, return_inverse=True)
     pairs = cKDTree(points).query_pairs(reach, output_type="ndarray")
-    pairs = pairs[labels[chosen[pairs[:, 0]]] != labels[chosen[pairs[:, 1]]]]  # only pairs across pieces
-    for i, j in pairs:
-        first, second = root(int(labels[chosen[i]])), root(int(labels[chosen[j]]))
-        if first != second:
-            parent[max(first, second)] = min(first, second)
-    return np.array([root(int(label)) for label in labels])
+    first, second = piece[chosen[pairs[:, 0]]], piece[chosen[pairs[:, 1]]]
+    touching = coo_matrix((np.ones(len(first)), (first, second)), shape=(len(names), len(names)))
+    return connected_components(touching, directed=False)[1][piece]
 
 
 def _floor(vertices: np.ndarray, centres: np.ndarray, up: np.ndarray, settings: CropSettings) -> dict[str, Any]:

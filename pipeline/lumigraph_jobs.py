@@ -247,7 +247,7 @@ def import_lumigraph(
     """The COLMAP text model in `directory` (photos under `images`) imported as a lumigraph into the new directory
     `out`, resampled by `scale`, with depth rendered from its proxy; `progress(phase, done, total)` hears each view
     of the depth rendering (the slow part). Returns the JSON summary."""
-    from pipeline.lumigraph import import_colmap, resize, save
+    from pipeline.lumigraph import import_colmap, render_depth, resize, save
 
     report = progress or _silent
     if not (0 < scale <= 1):
@@ -259,14 +259,7 @@ def import_lumigraph(
     if scale != 1.0:
         lumigraph = resize(lumigraph, scale)
     report("reading the COLMAP model", 1, 1)
-    # pipeline.lumigraph.render_depth, one view at a time so each can be reported
-    caster = lumigraph.caster
-    depths = []
-    for done, camera in enumerate(lumigraph.cameras):
-        report("rendering depth from the proxy", done, len(lumigraph))
-        depths.append(caster.render(camera, camera.T_cam_rig).depth)
-    report("rendering depth from the proxy", len(lumigraph), len(lumigraph))
-    lumigraph = lumigraph.with_depths(depths)
+    lumigraph = render_depth(lumigraph, report, "rendering depth from the proxy")
     report("saving", 0, 1)
     save(lumigraph, out)
     report("saving", 1, 1)

@@ -21,8 +21,16 @@ def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 def sample_surface(mesh: TriangleMesh, count: int, seed: int | np.random.Generator = 0) -> np.ndarray:
     """`count` points (count, 3) float64 uniformly distributed over the mesh's area (`seed`: a seed or a Generator,
     which is advanced)."""
-    triangles = np.asarray(mesh.vertices, dtype=np.float64)[np.asarray(mesh.faces)]
-    areas = face_areas(mesh.vertices, mesh.faces)
+    return sample_surface_faces(mesh.vertices, mesh.faces, count, seed)[0]
+
+
+def sample_surface_faces(
+    vertices: np.ndarray, faces: np.ndarray, count: int, seed: int | np.random.Generator = 0
+) -> tuple[np.ndarray, np.ndarray]:
+    """`sample_surface` over `faces` (F, 3) of `vertices`, with the (count,) index of the face each point lies on.
+    ValueError when the faces have no area."""
+    triangles = np.asarray(vertices, dtype=np.float64)[np.asarray(faces)]
+    areas = face_areas(vertices, faces)
     if len(areas) == 0 or areas.sum() <= 0:
         raise ValueError("the mesh has no area to sample")
     rng = np.random.default_rng(seed)
@@ -31,7 +39,7 @@ def sample_surface(mesh: TriangleMesh, count: int, seed: int | np.random.Generat
     flip = r1 + r2 > 1
     r1[flip], r2[flip] = 1 - r1[flip], 1 - r2[flip]
     t = triangles[chosen]
-    return t[:, 0] + r1[:, None] * (t[:, 1] - t[:, 0]) + r2[:, None] * (t[:, 2] - t[:, 0])
+    return t[:, 0] + r1[:, None] * (t[:, 1] - t[:, 0]) + r2[:, None] * (t[:, 2] - t[:, 0]), chosen
 
 
 def chamfer(a: TriangleMesh, b: TriangleMesh, count: int = 50_000, seed: int = 0) -> dict[str, float]:

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.lumigraph import Lumigraph, resize, save_new
+from pipeline.lumigraph import Lumigraph, render_depth, resize, save_new
 from pipeline.photogrammetry import SfMSettings, structure_from_motion
 from pipeline.point_proxy import proxy_from_points
 from pipeline.scene_geometry import dominant_plane, level_up, look_at_point
@@ -177,12 +177,7 @@ def build_lumigraph_from_photos(
     if settings.scale != 1:
         lumigraph = resize(lumigraph, settings.scale)
     began = time.perf_counter()
-    depths = []
-    for index, camera in enumerate(lumigraph.cameras):
-        report("depth", index, len(lumigraph))
-        depths.append(lumigraph.caster.render(camera, camera.T_cam_rig).depth)
-    report("depth", len(lumigraph), len(lumigraph))
-    lumigraph = lumigraph.with_depths(depths)
+    lumigraph = render_depth(lumigraph, report, "depth")
     depth_s = time.perf_counter() - began
 
     sizes: dict[str, int] = {}

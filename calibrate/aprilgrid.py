@@ -9,8 +9,12 @@ exact projection, mean (x, y) and RMS, at 320x240 / 640x480 / 1280x960):
 - OpenCV's marker corners, no refinement: (-0.03, -0.02) 2.07 / (0.03, 0.00) 2.16 / (0.00, 0.00) 2.19 px;
 - OpenCV's CORNER_REFINE_CONTOUR: (-0.02, -0.01) 1.32 / (0.02, 0.01) 1.33 / (0.01, 0.00) 1.35 px;
 - OpenCV's CORNER_REFINE_APRILTAG (apriltag's quad fit): (0.44, 0.44) 0.73 / (0.48, 0.46) 0.75 / (0.45, 0.46) 0.72 px;
-- ours, contour then cv2.cornerSubPix as a saddle: (0.00, 0.00) 0.13 / (0.00, 0.00) 0.09 / (0.00, 0.00) 0.07 px
-  (max 0.28 / 0.19 / 0.14 px); 4 / 5 / 14 ms an image.
+- contour then cv2.cornerSubPix as a saddle: (0.00, 0.00) 0.13 / (0.00, 0.00) 0.09 / (0.00, 0.00) 0.07 px
+  (max 0.28 / 0.19 / 0.14 px); 4 / 5 / 14 ms an image;
+- ours, that and then the quadric saddle fit (`calibrate.saddle`, window half-size SADDLE_FIT_OF_SIDE of the tag's
+  side), on other renders (6 poses x 3 cameras, the renderer's adaptive anti-aliasing, read noise 3):
+  0.044 / 0.022 / 0.016 px (max 0.11 / 0.07 / 0.05 px) against 0.103 / 0.072 / 0.061 px for cornerSubPix alone on
+  the same images; 5 / 14 / 41 ms an image.
 
 The marker corners are cut ~2 px inwards where the tag's border touches the corner squares (the thresholded outline
 rounds there), at every scale. apriltag's quad fit carries the known +0.5 px offset in x and y (as if its pixel centres
@@ -30,11 +34,15 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from calibrate.saddle import refine_saddles
 from rig.boards import DICTIONARIES, AprilGridSpec
 
 REFINEMENTS = ("saddle", "contour", "apriltag", "none")
 SADDLE_WINDOW_OF_SIDE = 0.15  # cornerSubPix half-window, as a fraction of the tag's shortest side in the image
 MIN_SADDLE_WINDOW_PX = 2
+# the quadric saddle fit's window half-size, as a fraction of the tag's shortest side: half the distance to the
+# 2-bit border's inner edge (0.2 of a side), as the ChArUco corners' window is half their clear area
+SADDLE_FIT_OF_SIDE = 0.1
 MAX_SHIFT_OF_SIDE = 0.2  # a refined corner further than this from its start is dropped (the border's inner edge)
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 0.001)
 _OPENCV_REFINEMENT = {
@@ -116,7 +124,13 @@ def _refine_saddles(gray: np.ndarray, quads: np.ndarray) -> np.ndarray:
         shift = np.linalg.norm(moved - quads[tags], axis=2)
         good = inside.reshape(-1, 4) & (shift <= MAX_SHIFT_OF_SIDE * sides[tags, None])
         refined[tags] = np.where(good[..., None], moved, np.nan)
-    return refined
+    # then the quadric saddle fit (calibrate.saddle) from cornerSubPix's corners, a window of SADDLE_FIT_OF_SIDE of
+    # the tag's side; a corner it cannot refine keeps cornerSubPix's position
+    flat = refined.reshape(-1, 2)
+    found = ~np.isnan(flat[:, 0])
+    halves = np.repeat(np.rint(SADDLE_FIT_OF_SIDE * sides), 4)[found]
+    flat[found] = refine_saddles(gray, flat[found], halves)[0]
+    return flat.reshape(refined.shape)
 
 
 def aprilgrid_corners(tags: TagCorners, spec: AprilGridSpec) -> tuple[np.ndarray, np.ndarray]:

@@ -4,16 +4,18 @@ boards here, Kalibr's AprilGrid through `calibrate.aprilgrid` (`detect_board` ta
 OpenCV's ChArUco corners already use integer pixel centres; the sim's ground truth confirms it (tests measure the
 residual against the exact projection and find no 0.5 px offset), so no shift is applied here.
 
-Refinement, measured on sim renders (BoardSpec(), 4 board poses x 2 cameras, 3x3 supersampled, sensor read noise 3
-grey levels; corner RMS against the exact projection): OpenCV's defaults (the ChArUco detector's own cornerSubPix on
-the interpolated saddle corners) give 0.117 px at 640x480 and 0.087 px at 1280x960; noise-free renders give 0.115 px
-at 640x480, so the floor is the render, not the noise. Options tried on the same images:
-- a second cv2.cornerSubPix pass: window 2 -> 0.119, 3 -> 0.109, 4 -> 0.105, 6 -> 0.152 px at 640x480, and window
-  3 -> 0.089 px (worse) at 1280x960: the window that helps depends on the scale, the gain is <= 10 %;
-- `CharucoParameters.tryRefineMarkers`: identical corners (all markers are already found);
-- `DetectorParameters.cornerRefinementMethod = CORNER_REFINE_SUBPIX` (marker corners): 0.108 px at 640x480 (not
-  measured at 1280x960).
-None is a consistent, material gain, so the defaults are kept.
+Refinement. OpenCV's ChArUco corners (its cornerSubPix on the interpolated saddle corners) are refined again by a
+quadric saddle fit (`calibrate.saddle`), each with a window of SADDLE_HALF_OF_CLEARANCE of its distance to the nearest
+decoded marker corner, so that the markers' edges stay out of it. Measured on sim renders of the default board (8
+poses tilted up to 55 deg x 4 cameras, the renderer's adaptive anti-aliasing, sensor read noise 3 grey levels; corner
+RMS against the exact projection): OpenCV's corners 0.289 / 0.089 / 0.100 px at 320x240 / 640x480 / 1280x960, the
+saddle fit 0.053 / 0.029 / 0.017 px, with no mean offset (< 0.003 px). On a 48-camera 640x480 sim calibration capture
+(20 planned poses and the table sweep) the joint solve's RMS fell from 0.077-0.082 px to 0.0296 px. On the real
+caliscope recording (bench/calibration_real.py --quick) each camera alone fits 0.128-0.211 px instead of 0.194-0.277,
+and the moving-board joint solve 0.261 px instead of 0.323. Tried before the fit, each a gain of 10 % at most: a second
+cv2.cornerSubPix pass (window 2 -> 0.119, 3 -> 0.109, 4 -> 0.105, 6 -> 0.152 px at 640x480 with 3x3 supersampling,
+where OpenCV's corners gave 0.117), `CharucoParameters.tryRefineMarkers` (identical corners) and
+`DetectorParameters.cornerRefinementMethod = CORNER_REFINE_SUBPIX` (0.108 px).
 
 Corners near the image's edge. OpenCV returns a ChArUco corner only when `CharucoParameters.minMarkers` of its two
 adjacent markers were decoded (default 2), and a marker only when it lies wholly in the image, 3 px from the border
@@ -43,6 +45,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from calibrate.saddle import refine_saddles
 from rig.boards import AnyBoard, AprilGridSpec, BoardSpec
 from rig.errors import ConfigError
 
@@ -56,6 +59,10 @@ SINGLE_MARKER_EDGE_PX = 30.0  # a corner with one marker decoded is kept this fa
 # projected side): decoded 0 % under 6 px, 11 % at 6-8, 23 % at 8-10, 40 % at 10-12, 83 % at 12-14, 92 % at
 # 14-16, 100 % from 16 px.
 MIN_MARKER_SIDE_PX = 13.0
+# The saddle fit's window half-size as a share of a corner's distance to its nearest decoded marker corner (the clear
+# area around the junction; see calibrate.saddle): 0.35 gives h 1 at 320x240, 2-3 at 640x480 and 5 at 1280x960 for
+# the default board, the sizes measured best there.
+SADDLE_HALF_OF_CLEARANCE = 0.35
 
 
 @dataclass(frozen=True)
@@ -116,6 +123,7 @@ def _detect_gray(gray: np.ndarray, spec: BoardSpec) -> tuple[np.ndarray, np.ndar
     corners = np.asarray(corners, dtype=np.float64).reshape(-1, 2)
     keep = _edge_corners_kept(spec, ids, corners, marker_corners, marker_ids, gray.shape)
     ids, corners = ids[keep], corners[keep]
+    corners = _refined(gray, corners, marker_corners)
     order = np.argsort(ids, kind="stable")
     return ids[order], corners[order], marker_count
 
@@ -131,6 +139,18 @@ def _marker_layout(spec: BoardSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]
         layout = (markers, adjacent, np.asarray(spec.opencv_board().getIds(), dtype=np.int64).ravel())
         _LAYOUTS[spec] = layout
     return layout
+
+
+def _refined(gray: np.ndarray, corners: np.ndarray, marker_corners: Any) -> np.ndarray:
+    """OpenCV's ChArUco corners refined by the saddle fit (`calibrate.saddle`), each with a window from its distance
+    to the nearest decoded marker corner; a corner the fit cannot refine keeps OpenCV's position."""
+    if len(corners) == 0 or marker_corners is None or len(marker_corners) == 0:
+        return corners
+    marker_points = np.concatenate([np.asarray(c, np.float64).reshape(-1, 2) for c in marker_corners])
+    clearance = np.linalg.norm(corners[:, None, :] - marker_points[None, :, :], axis=2).min(axis=1)
+    halves = np.rint(SADDLE_HALF_OF_CLEARANCE * clearance).astype(int)
+    refined, _ok = refine_saddles(gray, corners, halves)
+    return refined
 
 
 def _edge_corners_kept(

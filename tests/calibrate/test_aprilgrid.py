@@ -311,10 +311,11 @@ def test_cli_board_writes_the_sheet_at_its_size_and_the_spec_files(tmp_path: Pat
 
 
 def test_sim_renders_detect_within_a_tenth_of_a_pixel_of_the_exact_projection() -> None:
-    """Measured (seeded) on these 4 views (2 poses x 2 cameras at 640x480, read noise 3): RMS 0.086 px, max 0.19 px,
-    mean offset below 0.002 px; OpenCV's own marker corners are ~2 px off (RMS 2.2) and its apriltag refinement
-    0.47 px in x and y (calibrate/aprilgrid.py). 0.12 px leaves room for seeds and poses; a pixel-convention error
-    would show as a mean offset of 0.5."""
+    """Measured (seeded) on these 4 views (2 poses x 2 cameras at 640x480, read noise 3): RMS 0.039 px, max 0.091 px,
+    mean offset below 0.003 px, with cornerSubPix then the quadric fit (cornerSubPix alone: RMS 0.086, max 0.19);
+    OpenCV's own marker corners are ~2 px off (RMS 2.2) and its apriltag refinement 0.47 px in x and y
+    (calibrate/aprilgrid.py). 0.07 px leaves room for seeds and poses; a pixel-convention error would show as a mean
+    offset of 0.5."""
     spec = AprilGridSpec()
     errors, raw = [], []
     for pose in range(len(POSES[(640, 480)])):
@@ -328,9 +329,9 @@ def test_sim_renders_detect_within_a_tenth_of_a_pixel_of_the_exact_projection() 
             raw.append(corners - expected[ids])
     errors, raw = np.concatenate(errors), np.concatenate(raw)
     rms = float(np.sqrt(np.mean(np.sum(errors**2, axis=1))))
-    assert rms < 0.12, f"corner RMS {rms:.3f} px"
+    assert rms < 0.07, f"corner RMS {rms:.3f} px"
     assert np.abs(errors.mean(axis=0)).max() < 0.03
-    assert np.linalg.norm(errors, axis=1).max() < 0.3
+    assert np.linalg.norm(errors, axis=1).max() < 0.2
     assert float(np.sqrt(np.mean(np.sum(raw**2, axis=1)))) > 5 * rms  # the refinement is what gets it there
 
 

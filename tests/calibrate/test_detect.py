@@ -74,16 +74,17 @@ def corner_errors(spec: BoardSpec, size: tuple[int, int]) -> tuple[np.ndarray, i
 
 @pytest.mark.parametrize("size", list(POSES))
 def test_corners_match_the_exact_projection_in_our_pixel_convention(size: tuple[int, int]) -> None:
-    """Measured (seeded) on these views: RMS 0.114 px at 640x480 (2 poses x 2 views) and 0.079 px at 1280x960 (1 pose
-    x 2 views); over 4 poses x 2 views 0.117 and 0.087 px. Noise-free renders give 0.115 px at 640x480, so the floor
-    is the render (texture sampling, 3x3 AA) and read noise of 3 grey levels on ~38 px squares adds little; 0.15 px
-    leaves room for seeds and poses. A 0.5 px convention error would show as a mean offset of 0.5: it is < 0.02."""
+    """Measured (seeded) on these views, with the saddle fit (calibrate.saddle): RMS 0.048 px at 640x480 (2 poses x 2
+    views, max 0.090) and 0.013 px at 1280x960 (1 pose x 2 views, max 0.031); OpenCV's own corners gave 0.114 and
+    0.079 px. At 640x480 the floor is the 3x3 supersampling's steps (with the renderer's adaptive anti-aliasing the
+    fit gives 0.029 px over 8 poses x 4 cameras); 0.08 px leaves room for seeds and poses and fails OpenCV's corners.
+    A 0.5 px convention error would show as a mean offset of 0.5: it is < 0.01."""
     spec = BoardSpec()
     errors, found, total = corner_errors(spec, size)
     rms = float(np.sqrt(np.mean(np.sum(errors**2, axis=1))))
     mean = errors.mean(axis=0)
     assert found == total, f"{found} of {total} corners found"
-    assert rms < 0.15, f"corner RMS {rms:.3f} px at {size}"
+    assert rms < 0.08, f"corner RMS {rms:.3f} px at {size}"
     assert np.abs(mean).max() < 0.05, f"mean offset {mean} px at {size}: a pixel-convention shift?"
     worst = np.linalg.norm(errors, axis=1).max()
     print(f"{size}: corner RMS {rms:.3f} px, mean offset {mean.round(3)} px, max {worst:.3f} px")
@@ -107,7 +108,8 @@ def test_corners_near_the_edge_are_found_and_the_planner_predicts_which() -> Non
     """A corner whose second marker is cut by the image's edge is found (CHARUCO_MIN_MARKERS = 1; OpenCV's default
     of two finds none of these views' corners within 40 px of the border), and the planner's visibility model
     (`detector_visibility`) names the corners the detector returns. Measured on these 16 views: 491 corners found,
-    493 predicted, 491 in common; 21 corners 10-40 px from the border, RMS 0.122 px."""
+    493 predicted, 491 in common; 21 corners 10-40 px from the border, RMS 0.037 px with the saddle fit (0.122 px
+    with OpenCV's corners)."""
     from calibrate.detect import EDGE_MARGIN_PX
     from calibrate.planning import InformationModel, detector_visibility
 
@@ -140,7 +142,7 @@ def test_corners_near_the_edge_are_found_and_the_planner_predicts_which() -> Non
     print(f"found {found}, predicted {predicted}, both {both}; {len(errors)} edge corners, RMS {rms:.3f} px")
     assert len(errors) >= 15, f"only {len(errors)} corners found within 40 px of the border"
     assert both >= 0.98 * max(found, predicted), f"found {found}, predicted {predicted}, in common {both}"
-    assert rms < 0.2, f"corners 10-40 px from the border: RMS {rms:.3f} px"
+    assert rms < 0.1, f"corners 10-40 px from the border: RMS {rms:.3f} px"
 
 
 def test_bgr_and_gray_give_the_same_detection() -> None:

@@ -32,8 +32,11 @@ corners whose other marker was in the image but not read (too small or steep) 0.
 320x240, anywhere. With the rule: 26,194 corners instead of 24,058 on those images, RMS 0.085 px (the same as
 OpenCV's default gives), 1,724 of them within 40 px of the edge. Solved end to end on the whole capture (235
 framesets, 11,280 images), the worst camera's principal point error fell from 0.54 px to 0.41 px with the rule
-(295,541 corners instead of 272,811, RMS 0.081 px). `calibrate.planning.detector_visibility` gives the planner the
-same rule.
+(295,541 corners instead of 272,811, RMS 0.081 px). Those figures are OpenCV's corners, when the lone corners had to
+lie 30 px inside. With the saddle fit they are as good as any: on 744 images of a 48-camera sim calibration capture
+(93 framesets, every 6th image) the lone corners 10-15 / 15-20 / 20-30 px inside have RMS 0.036 / 0.034 / 0.036 px
+(all corners 0.033), so SINGLE_MARKER_EDGE_PX is 10 px, as for any corner: 25,188 corners instead of 23,438, all
+the 1,750 more within 30 px of the edge. `calibrate.planning.detector_visibility` gives the planner the same rule.
 """
 
 from __future__ import annotations
@@ -53,7 +56,7 @@ MIN_CORNERS_FOR_A_BOARD = 4  # below this a detection counts as "almost nothing"
 CHARUCO_MIN_MARKERS = 1  # adjacent markers a ChArUco corner needs (OpenCV's default is 2; see the module docstring)
 EDGE_MARGIN_PX = 10.0  # ChArUco corners nearer the image's border than this are dropped (see the module docstring)
 MARKER_BORDER_PX = 3.0  # OpenCV's DetectorParameters.minDistanceToBorder: a marker must lie this far inside
-SINGLE_MARKER_EDGE_PX = 30.0  # a corner with one marker decoded is kept this far inside (see the module docstring)
+SINGLE_MARKER_EDGE_PX = 10.0  # a corner with one marker decoded is kept this far inside (see the module docstring)
 # The shortest image side an AprilTag 36h11 marker needs to be decoded (what the planner assumes; not a detector
 # setting). Measured on sim renders at 320x240 (16 poses, 432 markers wholly in the image, by the marker's shortest
 # projected side): decoded 0 % under 6 px, 11 % at 6-8, 23 % at 8-10, 40 % at 10-12, 83 % at 12-14, 92 % at
@@ -123,7 +126,8 @@ def _detect_gray(gray: np.ndarray, spec: BoardSpec) -> tuple[np.ndarray, np.ndar
     corners = np.asarray(corners, dtype=np.float64).reshape(-1, 2)
     keep = _edge_corners_kept(spec, ids, corners, marker_corners, marker_ids, gray.shape)
     ids, corners = ids[keep], corners[keep]
-    corners = _refined(gray, corners, marker_corners)
+    corners, refined = _refined(gray, corners, marker_corners)
+    ids, corners = ids[refined], corners[refined]
     order = np.argsort(ids, kind="stable")
     return ids[order], corners[order], marker_count
 
@@ -141,16 +145,17 @@ def _marker_layout(spec: BoardSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     return layout
 
 
-def _refined(gray: np.ndarray, corners: np.ndarray, marker_corners: Any) -> np.ndarray:
-    """OpenCV's ChArUco corners refined by the saddle fit (`calibrate.saddle`), each with a window from its distance
-    to the nearest decoded marker corner; a corner the fit cannot refine keeps OpenCV's position."""
+def _refined(gray: np.ndarray, corners: np.ndarray, marker_corners: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(corners, kept (N,) bool): OpenCV's ChArUco corners refined by the saddle fit (`calibrate.saddle`), each with
+    a window from its distance to the nearest decoded marker corner. A corner the fit cannot refine (no saddle there,
+    or one more than 1.5 px away) is dropped: on 744 images of a 48-camera sim calibration capture the fit failed
+    for 7 of 25,188 corners, and those 7 were exactly the corners more than 1 px from the truth (1.6-2.7 px)."""
     if len(corners) == 0 or marker_corners is None or len(marker_corners) == 0:
-        return corners
+        return corners, np.zeros(len(corners), dtype=bool)
     marker_points = np.concatenate([np.asarray(c, np.float64).reshape(-1, 2) for c in marker_corners])
     clearance = np.linalg.norm(corners[:, None, :] - marker_points[None, :, :], axis=2).min(axis=1)
     halves = np.rint(SADDLE_HALF_OF_CLEARANCE * clearance).astype(int)
-    refined, _ok = refine_saddles(gray, corners, halves)
-    return refined
+    return refine_saddles(gray, corners, halves)
 
 
 def _edge_corners_kept(

@@ -1,6 +1,6 @@
 """Benchmark: board poses planned by uncertainty against the present fixed plan, on the 48-camera sim. Prints JSON.
 
-    python bench/calibration_plan.py [--noise 0.054] [--max-poses 400] [--sweep -45:60:15] [--skip-solves]
+    python bench/calibration_plan.py [--noise 0.021] [--max-poses 400] [--sweep -45:60:15] [--skip-solves]
                                      [--board FILE]
 
 1. The plan `rig calibrate capture` uses (rigctl.backends.planned_board_scene: the rig's nominal cameras, the
@@ -10,10 +10,11 @@
    poses reach what 40 and 64 present poses reach; the present plan's count for the targets extrapolated (its
    sigmas fall as 1 / sqrt(n), measured between 40 and 64).
 2. Synthetic corners (sim.board_views.observe_board through the sim's TRUE cameras, `--noise` px per coordinate:
-   the sim's detector at 640x480 solves to 0.054 px a coordinate) for both plans, plus the turntable sweep with the
-   board as placed, solved by calibrate.solver.calibrate_rig: errors per camera against the truth (worst and
-   median: focal, principal point, rotation, translation of T_cam_ref), the turntable axis error, the largest error
-   in the solver's own sigmas, the solve time and the number of poses.
+   default: the noise the sim's plan assumes, rigctl.backends.PLAN_CORNER_NOISE_PX, 0.021 px: the sim's detector at
+   640x480 solves to that with the saddle fit, 0.054 px with OpenCV's corners) for both plans, plus the turntable
+   sweep with the board as placed, solved by calibrate.solver.calibrate_rig: errors per camera against the truth
+   (worst and median: focal, principal point, rotation, translation of T_cam_ref), the turntable axis error, the
+   largest error in the solver's own sigmas, the solve time and the number of poses.
 
 Targets (issue 18): worst focal <= 0.05 %, principal point <= 0.3 px, rotation <= 0.05 deg, position <= 0.5 mm,
 turntable axis <= 0.02 deg; solve <= 60 s on 2 cores.
@@ -156,7 +157,11 @@ def solve(array, board, poses_rig, sweep_deg, T_table_board, noise, seed):
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--noise", type=float, default=0.054, help="corner noise, px per coordinate")
+    from rigctl.backends import PLAN_CORNER_NOISE_PX
+
+    parser.add_argument(
+        "--noise", type=float, default=PLAN_CORNER_NOISE_PX, help="corner noise, px a coordinate (default %(default)s)"
+    )
     parser.add_argument("--max-poses", type=int, default=400)
     parser.add_argument("--sweep", default="-45:60:15", help="turntable angles START:STOP:STEP, or none")
     parser.add_argument("--seed", type=int, default=0)
@@ -165,6 +170,7 @@ def main() -> None:
     parser.add_argument("--board", type=Path, help="a board spec file (default: the default ChArUco board)")
     args = parser.parse_args()
 
+    from calibrate.planning import SigmaTargets
     from capture.plans import parse_sweep, sweep_plan
     from rig.boards import CALIBRATION_BOARD, BoardSpec
     from rig.config import RigConfig
@@ -197,7 +203,8 @@ def main() -> None:
     }
     pp40, pp64 = present_sigmas[40]["principal_point_px"], present_sigmas[64]["principal_point_px"]
     # the present design's sigmas fall as 1/sqrt(n): its count for the principal point target, extrapolated
-    target_pp_sigma = 0.3 / 3
+    targets = SigmaTargets()
+    target_pp_sigma = targets.principal_point_px
     exponent = np.log(pp40 / pp64) / np.log(64 / 40)
     present_needed = int(np.ceil(64 * (pp64 / target_pp_sigma) ** (1 / exponent)))
     report = {
@@ -205,12 +212,7 @@ def main() -> None:
         "machine": machine(),
         "corner_noise_px": args.noise,
         "board": spec.to_json(),
-        "sigma_targets": {
-            "focal_pct": 0.05 / 3,
-            "principal_point_px": 0.1,
-            "rotation_deg": 0.05 / 3,
-            "position_mm": 0.5 / 3,
-        },
+        "sigma_targets": targets.to_json(),
         "planning_s": round(plan_s, 1),
         "planned_poses": len(planned),
         "planned_targets_met": scene.metadata["pose_plan"]["targets_met"],

@@ -17,8 +17,9 @@ sqrt(trace / 2)), of the rotation (sqrt(trace / 3), in degrees) and of the posit
 — the figures `calibrate.truth` compares with the sim's truth — each as a ratio to its target (`SigmaTargets`), and
 the projection uncertainty over the image (as mrcal defines it: the spread of a pixel's projection through the lens
 parameters, here the intrinsic block, at a grid of image points) reported beside. A camera is done when every ratio
-is <= 1. The defaults are the issue's error targets divided by 3: over 48 cameras the largest of 48 independent
-errors is about 3 of their standard deviations.
+is <= 1. The defaults are the issue's error targets over the 95 % quantile of the largest of 48 cameras' errors in
+units of their standard deviations (`SigmaTargets`), so that the worst camera meets its error target with 95 %
+confidence.
 
 The planner (`plan_poses`) is greedy: at each step it scores candidate poses — 60 random reachable poses, and 110
 aimed at the three worst cameras' image corners and edges at several distances and tilts — by the largest ratio over
@@ -60,16 +61,18 @@ DISTORTION_POWERS = (3, 5, 2, 2, 7, 3, 5, 7, 2, 4, 2, 4)
 
 @dataclass(frozen=True)
 class SigmaTargets:
-    """Per-camera standard deviations a calibration must reach (the issue's error targets / 3). Tried and not kept:
-    each target over the 95 % quantile of the largest of 48 cameras' errors (3.27 for a focal length, 3.70 for a
-    principal point, 4.02 for a rotation or a position; 0.081 px for the principal point): the 48-camera plan then
-    ran into the 400-pose cap, and the 10-pose plan of tests/cli/test_cli.py (scored by the changed weights) put the
-    turntable axis 7 mm off, over that test's 5 mm (within 4 of the solver's sigma)."""
+    """Per-camera standard deviations a calibration must reach: each of the issue's error targets over the 95 %
+    quantile of the largest of 48 cameras' errors in units of their sigma (a camera's error within its target with
+    probability 0.95^(1/48) = 0.99893): 3.27 for a focal length (normal), 3.70 for a principal point (2 coordinates,
+    chi 2), 4.02 for a rotation or a position (chi 3). With OpenCV's corners (0.055 px a coordinate) these targets
+    ran the 48-camera plan into the 400-pose cap, and the targets were the error targets / 3 (a 58 % chance for the
+    principal point); with the saddle fit's corners (0.023 px) the 48-camera plan meets them in 75 poses
+    (docs/calibration.md)."""
 
-    focal_rel: float = 0.05e-2 / 3  # fx, relative
-    principal_point_px: float = 0.3 / 3  # per axis
-    rotation_deg: float = 0.05 / 3  # per axis
-    position_mm: float = 0.5 / 3  # per axis, of t_cam_rig
+    focal_rel: float = 0.05e-2 / 3.27  # fx, relative
+    principal_point_px: float = 0.3 / 3.70  # per axis
+    rotation_deg: float = 0.05 / 4.02  # per axis
+    position_mm: float = 0.5 / 4.02  # per axis, of t_cam_rig
 
     def to_json(self) -> dict[str, float]:
         return _figures_json(self)

@@ -412,8 +412,9 @@ def planned_board_scene(
     scene = make_board_scene(spec)
     targets = SigmaTargets()
     key = {
-        "version": 4,  # 3: the detector's visibility and the 95 % targets; 4: markers too small to read
+        "version": 6,  # 3: the detector's visibility; 4: markers too small to read; 5, 6: the saddle fit's noise
         "rig": config.rig_info(),
+        "corner_noise_px": PLAN_CORNER_NOISE_PX,
         "sim": config.sim.model_dump(exclude={"seed"}),
         "board": spec.to_json(),
         "poses": poses,
@@ -482,6 +483,9 @@ def planned_board_scene(
     return dataclasses.replace(scene, metadata=metadata)
 
 
-# The corner noise the sim's plan assumes, per coordinate: a 48-camera 640x480 sim capture solved to an inlier RMS
-# of 0.077 px (2D), 0.054 px a coordinate (docs/calibration.md).
-PLAN_CORNER_NOISE_PX = 0.055
+# The corner noise the sim's plan assumes, per coordinate, with the saddle fit (`calibrate.saddle`): the default
+# 48-camera 640x480 sim capture planned at 0.021 px (what 20 planned poses and the table sweep solved to: 0.0296 px
+# RMS, 2D) solved to 0.0323 px RMS over its 93 framesets (140,748 corners), 0.0228 px a coordinate: its planned
+# poses put more corners near the image's edges and at steep tilts. OpenCV's corners gave 0.077-0.082 px RMS, 0.055
+# a coordinate (docs/calibration.md).
+PLAN_CORNER_NOISE_PX = 0.023

@@ -27,7 +27,7 @@ def calibrate_capture(
             metavar="N",
             help="Sim: at most N board poses (framesets): the board as placed, then poses planned by uncertainty "
             "until every camera meets the σ targets (docs/calibration.md). Default: until they are met (at most "
-            "400; the 48-camera sim plans 228). The plan is cached per rig in DATA/cache.",
+            "400; the 48-camera sim plans 75). The plan is cached per rig in DATA/cache.",
             show_default=False,
         ),
     ] = None,

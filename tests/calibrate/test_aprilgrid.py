@@ -359,9 +359,10 @@ def test_stray_tags_are_ignored_and_a_wrong_spec_is_named() -> None:
 
 def test_an_aprilgrid_sim_capture_solves_within_its_own_sigmas(tmp_path: Path) -> None:
     """`rig calibrate capture --board target.yaml` on the sim (2x3 cameras at 320x240, 8 poses), then the solve's own
-    path (gather_observations, calibrate_rig) and the truth. Measured: RMS 0.104 px over 1840 corners, focal 0.14 %,
-    principal point 3.0 px (the 28 deg lens: see docs/calibration.md), rotation 0.24 deg, 0.68 mm, worst error
-    1.99 sigma."""
+    path (gather_observations, calibrate_rig) and the truth. Measured with the saddle fit: RMS 0.047 px over 4,585
+    corners, focal 0.052 %, principal point 0.95 px (the 28 deg lens: see docs/calibration.md), rotation 0.070 deg,
+    0.18 mm, worst error 2.41 sigma (with cornerSubPix alone, and the plan of the time: RMS 0.104 px over 1,840
+    corners, principal point 3.0 px)."""
     from calibrate.solver import calibrate_rig
     from calibrate.truth import compare_with_truth
     from calibrate.workflow import CalibrationInputs, gather_observations
@@ -385,7 +386,7 @@ def test_an_aprilgrid_sim_capture_solves_within_its_own_sigmas(tmp_path: Path) -
     assert gathered.observations.count > 0.8 * corners_in_view, (gathered.observations.count, corners_in_view)
     result = calibrate_rig(gathered.observations)
     truth = compare_with_truth(capture_dir, result)
-    assert result.rms_px < 0.2
+    assert result.rms_px < 0.1
     assert truth["worst_error_in_sigmas"] < 4.0
     assert truth["max_focal_error_percent"] < 0.5 and truth["max_rotation_error_deg"] < 0.5
     assert truth["max_translation_error_mm"] < 2.0

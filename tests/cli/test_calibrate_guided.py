@@ -252,9 +252,10 @@ def test_an_operator_who_follows_the_planner_meets_the_sigma_targets_sooner(rig_
     assert plan["targets_met"] and len(plan["suggested"]) == len(suggestions) == followed - 1
 
     # The same targets with the fixed poses 1, 2, 3, ... of the operator above, through the same loop (measured:
-    # 13 framesets followed against 16 fixed).
+    # 9 framesets followed against 11 fixed with the saddle fit's corners; 13 against 16 with OpenCV's).
     def fixed_operator(devices, attempt: int) -> None:
         devices.extras["board"].set(1 + attempt % 63).wait(5)
 
     fixed = guided(tmp_path / "fixed", fixed_operator, 60, Console(file=io.StringIO()))
     assert fixed["ended"] == "targets met" and followed < fixed["framesets"], (followed, fixed["framesets"])
+    print(f"followed: {followed} framesets; fixed poses: {fixed['framesets']}")

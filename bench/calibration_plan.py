@@ -1,6 +1,6 @@
 """Benchmark: board poses planned by uncertainty against the present fixed plan, on the 48-camera sim. Prints JSON.
 
-    python bench/calibration_plan.py [--noise 0.021] [--max-poses 400] [--sweep -45:60:15] [--skip-solves]
+    python bench/calibration_plan.py [--noise 0.023] [--max-poses 400] [--sweep -45:60:15] [--skip-solves]
                                      [--board FILE]
 
 1. The plan `rig calibrate capture` uses (rigctl.backends.planned_board_scene: the rig's nominal cameras, the
@@ -10,7 +10,7 @@
    poses reach what 40 and 64 present poses reach; the present plan's count for the targets extrapolated (its
    sigmas fall as 1 / sqrt(n), measured between 40 and 64).
 2. Synthetic corners (sim.board_views.observe_board through the sim's TRUE cameras, `--noise` px per coordinate:
-   default: the noise the sim's plan assumes, rigctl.backends.PLAN_CORNER_NOISE_PX, 0.021 px: the sim's detector at
+   default: the noise the sim's plan assumes, rigctl.backends.PLAN_CORNER_NOISE_PX, 0.023 px: the sim's detector at
    640x480 solves to that with the saddle fit, 0.054 px with OpenCV's corners) for both plans, plus the turntable
    sweep with the board as placed, solved by calibrate.solver.calibrate_rig: errors per camera against the truth
    (worst and median: focal, principal point, rotation, translation of T_cam_ref), the turntable axis error, the

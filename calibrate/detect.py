@@ -9,10 +9,10 @@ quadric saddle fit (`calibrate.saddle`), each with a window of SADDLE_HALF_OF_CL
 decoded marker corner, so that the markers' edges stay out of it. Measured on sim renders of the default board (8
 poses tilted up to 55 deg x 4 cameras, the renderer's adaptive anti-aliasing, sensor read noise 3 grey levels; corner
 RMS against the exact projection): OpenCV's corners 0.289 / 0.089 / 0.100 px at 320x240 / 640x480 / 1280x960, the
-saddle fit 0.053 / 0.029 / 0.017 px, with no mean offset (< 0.003 px). On a 48-camera 640x480 sim calibration capture
-(20 planned poses and the table sweep) the joint solve's RMS fell from 0.077-0.082 px to 0.0296 px. On the real
-caliscope recording (bench/calibration_real.py --quick) each camera alone fits 0.128-0.211 px instead of 0.194-0.277,
-and the moving-board joint solve 0.261 px instead of 0.323. Tried before the fit, each a gain of 10 % at most: a second
+saddle fit 0.053 / 0.029 / 0.017 px, with no mean offset (< 0.003 px). The default 48-camera 640x480 sim calibration
+capture solves to 0.0308 px RMS (OpenCV's corners: 0.077-0.082 px). On the real caliscope recording
+(bench/calibration_real.py --quick) each camera alone fits 0.092-0.160 px instead of 0.194-0.277, and the
+moving-board joint solve 0.256 px instead of 0.323. Tried before the fit, each a gain of 10 % at most: a second
 cv2.cornerSubPix pass (window 2 -> 0.119, 3 -> 0.109, 4 -> 0.105, 6 -> 0.152 px at 640x480 with 3x3 supersampling,
 where OpenCV's corners gave 0.117), `CharucoParameters.tryRefineMarkers` (identical corners) and
 `DetectorParameters.cornerRefinementMethod = CORNER_REFINE_SUBPIX` (0.108 px).

@@ -1,12 +1,13 @@
 """Sub-pixel refinement of X-junctions (a chessboard's saddle corners) by a quadratic fit to the blurred image.
 
-Around a saddle the blurred intensity is, to second order, I(x, y) = a x^2 + b xy + c y^2 + d x + e y + f with 4ac - b^2
-< 0; its saddle point, where the gradient vanishes, is the corner. `refine_saddles` blurs the image by
+Around a saddle the blurred intensity is, to second order, I(x, y) = a x^2 + b xy + c y^2 + d x + e y + f with
+4ac - b^2 < 0; its saddle point, where the gradient vanishes, is the corner. `refine_saddles` blurs the image by
 SADDLE_BLUR_SIGMA_PX and fits the quadric by weighted least squares to a (2h+1)^2 window centred on each corner's
-current estimate (Gaussian weights of sigma 0.7 h), moves to its saddle point and repeats until the step is under 0.002
-px (at most 8 times). The window is sampled bilinearly at the estimate, so it stays centred on it: fitting the pixels as
-they are, with the weights centred on the estimate instead, was measured worse (640x480 0.032 px against 0.029, 1280x960
-0.026 against 0.017, on the renders below). All corners are fitted at once (one gather and one solve per step).
+current estimate (Gaussian weights of sigma 0.7 h), moves to its saddle point and repeats until the step is under
+0.002 px (at most 8 times). The window is sampled bilinearly at the estimate, so it stays centred on it: fitting the
+pixels as they are, with the weights centred on the estimate instead, was measured worse (640x480 0.032 px against
+0.029, 1280x960 0.026 against 0.017, on the renders below). All corners are fitted at once (one gather and one solve
+per step).
 
 The window must stay inside the clear area around the junction: on a ChArUco board the markers' black borders lie
 (square - marker) / 2 from it, about 5 px for the default board at 640x480, and a window that reaches them pulls the
@@ -15,11 +16,11 @@ estimate. `calibrate.detect` takes h from each corner's distance to its nearest 
 
 Measured on sim renders of the default board (8 poses tilted up to 55 deg x 4 cameras, adaptive anti-aliasing, read
 noise 3 grey levels; RMS against the exact projection; OpenCV's ChArUco corners -> this fit, h and sigma swept over
-1-5 px and 0.6-1.6 px with a first version that sampled bilinearly): 640x480 0.089 -> 0.027 px (h 3, sigma 1.0-1.6;
-754 corners), 320x240 0.289 -> 0.053 px (h 1-2; 235 corners), 1280x960 0.100 -> 0.016 px (h 5; 768 corners); no fit
-failed. OpenCV's cornerSubPix run again on the same corners with windows 2-4 gave 0.083-0.102 px at 640x480: its
-gradient criterion takes in the marker edges and the anti-aliasing steps along the square edges, which the fitted
-quadric averages out.
+1-5 px and 0.6-1.6 px with a first version that sampled through cv2.remap, which gives the same figures): 640x480
+0.089 -> 0.027 px (h 3, sigma 1.0-1.6; 754 corners), 320x240 0.289 -> 0.053 px (h 1-2; 235 corners), 1280x960
+0.100 -> 0.016 px (h 5; 768 corners); no fit failed. OpenCV's cornerSubPix run again on the same corners with
+windows 2-4 gave 0.083-0.102 px at 640x480: its gradient criterion takes in the marker edges and the anti-aliasing
+steps along the square edges, which the fitted quadric averages out.
 """
 
 from __future__ import annotations

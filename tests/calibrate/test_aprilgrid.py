@@ -390,6 +390,14 @@ def test_an_aprilgrid_sim_capture_solves_within_its_own_sigmas(tmp_path: Path) -
     assert truth["worst_error_in_sigmas"] < 4.0
     assert truth["max_focal_error_percent"] < 0.5 and truth["max_rotation_error_deg"] < 0.5
     assert truth["max_translation_error_mm"] < 2.0
+    # `rig calibrate solve` itself: the colour correction (a ChArUco board's squares) is skipped with a warning, and
+    # the solve agrees with the steps above (measured RMS 0.04676 against 0.04672 px)
+    from rigctl.commands.calibrate import run_calibration_solve
+
+    summary = run_calibration_solve([capture_dir], None, 5, None, tmp_path / "data")
+    document = json.loads((Path(summary["calibration_dir"]) / "calibration.json").read_text())
+    assert any(w.startswith("no colour correction") and "AprilGrid" in w for w in document["warnings"]), document
+    assert "color" not in document and document["rms_px"] == pytest.approx(result.rms_px, rel=0.01)
 
 
 def _truly_in_view(capture_dir: Path, spec: AprilGridSpec, min_corners: int = 8) -> tuple[int, int]:

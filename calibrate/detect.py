@@ -19,25 +19,24 @@ where OpenCV's corners gave 0.117), `CharucoParameters.tryRefineMarkers` (identi
 
 Corners near the image's edge. OpenCV returns a ChArUco corner only when `CharucoParameters.minMarkers` of its two
 adjacent markers were decoded (default 2), and a marker only when it lies wholly in the image, 3 px from the border
-(`DetectorParameters.minDistanceToBorder`). With the default, no corner within about a square of the edge is found:
-on the 48-camera sim's planned calibration capture (19 of its 228 poses, 1,824 images; corners the exact projection
-puts in the image) 0 % of the corners within 10 px of the edge were found, 0.4 % at 10-20 px, 21 % at 20-40 px,
-85 % at 40-80 px, 99.6 % beyond. Those are the corners that separate a camera's principal point from its rotation
-and tangential distortion. So one marker is enough (`CHARUCO_MIN_MARKERS = 1`), and `_edge_corners_kept` decides:
-a corner with both markers is kept `EDGE_MARGIN_PX` inside; a corner with one only where the other marker is cut by
-the image's edge and the corner lies `SINGLE_MARKER_EDGE_PX` inside. Measured on those images (RMS against the
+(`DetectorParameters.minDistanceToBorder`). With the default, no corner within about a square of the edge is found: on
+the 48-camera sim's calibration capture planned before the saddle fit (19 of its 228 poses, 1,824 images; corners the
+exact projection puts in the image) 0 % of the corners within 10 px of the edge were found, 0.4 % at 10-20 px, 21 % at
+20-40 px, 85 % at 40-80 px, 99.6 % beyond. Those are the corners that separate a camera's principal point from its
+rotation and tangential distortion. So one marker is enough (`CHARUCO_MIN_MARKERS = 1`), and `_edge_corners_kept`
+decides: a corner with both markers is kept `EDGE_MARGIN_PX` inside; a corner with one only where the other marker is
+cut by the image's edge and the corner lies `SINGLE_MARKER_EDGE_PX` inside. Measured on those images (RMS against the
 exact projection): one-marker corners whose other marker was cut off 0.26 px within 10 px of the border, 0.20 px at
-10-15, 0.17 px at 15-20, 0.15 px at 20-30, 0.078 px at 30-40 (two-marker corners 0.086 px overall); one-marker
-corners whose other marker was in the image but not read (too small or steep) 0.23 px at 640x480 and 0.94 px at
-320x240, anywhere. With the rule: 26,194 corners instead of 24,058 on those images, RMS 0.085 px (the same as
-OpenCV's default gives), 1,724 of them within 40 px of the edge. Solved end to end on the whole capture (235
-framesets, 11,280 images), the worst camera's principal point error fell from 0.54 px to 0.41 px with the rule
-(295,541 corners instead of 272,811, RMS 0.081 px). Those figures are OpenCV's corners, when the lone corners had to
-lie 30 px inside. With the saddle fit they are as good as any: on 744 images of a 48-camera sim calibration capture
-(93 framesets, every 6th image) the lone corners 10-15 / 15-20 / 20-30 px inside have RMS 0.036 / 0.034 / 0.036 px
-(all corners 0.033), so SINGLE_MARKER_EDGE_PX is 10 px, as for any corner: 25,188 corners instead of 23,438, all
-the 1,750 more within 30 px of the edge. `calibrate.planning.detector_visibility` gives the planner the same rule.
-"""
+10-15, 0.17 px at 15-20, 0.15 px at 20-30, 0.078 px at 30-40 (two-marker corners 0.086 px overall); one-marker corners
+whose other marker was in the image but not read (too small or steep) 0.23 px at 640x480 and 0.94 px at 320x240,
+anywhere. With the rule: 26,194 corners instead of 24,058 on those images, RMS 0.085 px (the same as OpenCV's default
+gives), 1,724 of them within 40 px of the edge. Solved end to end on the whole capture (235 framesets, 11,280 images),
+the worst camera's principal point error fell from 0.54 px to 0.41 px with the rule (295,541 corners instead of 272,811,
+RMS 0.081 px). Those figures are OpenCV's corners, when the lone corners had to lie 30 px inside. With the saddle fit
+they are as good as any: on 744 images of a 48-camera sim calibration capture (93 framesets, every 6th image) the lone
+corners 10-15 / 15-20 / 20-30 px inside have RMS 0.036 / 0.034 / 0.036 px (all corners 0.033), so SINGLE_MARKER_EDGE_PX
+is 10 px, as for any corner: 25,188 corners instead of 23,438, all the 1,750 more within 30 px of the edge.
+`calibrate.planning.detector_visibility` gives the planner the same rule."""
 
 from __future__ import annotations
 

@@ -66,7 +66,7 @@ def calibrate_each_camera(
         size = tuple(observations.image_sizes[view])
         # The start needs a good K, not every view in it: past START_VIEWS views (evenly chosen) the rest get their
         # poses by PnP with that K. calibrateCamera's time grows with the views (5.5 of the 21.7 s of a 48-camera,
-        # 40-pose solve here; a planned 228-pose capture has ~235 views a camera).
+        # 40-pose solve here; a 228-pose capture, as the plan took before the saddle fit, has ~235 views a camera).
         chosen = np.unique(np.linspace(0, len(frames) - 1, min(len(frames), START_VIEWS)).round().astype(int))
         error, K_c, dist_c, rvecs, tvecs = cv2.calibrateCamera(
             [object_points[i] for i in chosen],

@@ -74,15 +74,19 @@ def refine_saddles(
     gray: np.ndarray, corners: np.ndarray, halves: np.ndarray, max_shift_px: float = 1.5
 ) -> tuple[np.ndarray, np.ndarray]:
     """(refined (N, 2) float64 px, ok (N,) bool) for `corners` (N, 2) px in `gray` (H, W) uint8, fitted over windows
-    of half-size `halves` (N,) int px (clipped to 1..MAX_SADDLE_HALF_PX). Where the fit is not a saddle, or moves
-    a corner more than `max_shift_px` from where it started, the corner is returned unchanged with ok False."""
+    of half-size `halves` (N,) px (rounded, clipped to 1..MAX_SADDLE_HALF_PX). A corner comes back unchanged with ok
+    False where a step's quadric is not a saddle, a step is longer than h in x or y, the corner moves more than
+    `max_shift_px` from where it started, or its window (h + 1 px round it) leaves the image. A corner still
+    moving after SADDLE_ITERATIONS steps keeps its last estimate (ok True): on noisy junctions 8 and 100 steps gave
+    the same corners."""
     corners = np.asarray(corners, dtype=np.float64).reshape(-1, 2)
     refined = corners.copy()
     ok = np.zeros(len(corners), dtype=bool)
     if len(corners) == 0:
         return refined, ok
     blurred = cv2.GaussianBlur(gray.astype(np.float64), (0, 0), SADDLE_BLUR_SIGMA_PX)
-    halves = np.clip(np.asarray(halves, dtype=int).ravel(), 1, MAX_SADDLE_HALF_PX)
+    halves = np.clip(np.rint(np.asarray(halves, dtype=np.float64).ravel()).astype(int), 1, MAX_SADDLE_HALF_PX)
+    height, width = gray.shape
     for half in np.unique(halves):
         members = np.flatnonzero(halves == half)
         estimate = corners[members].copy()
@@ -92,8 +96,11 @@ def refine_saddles(
             rows = np.flatnonzero(active)
             if len(rows) == 0:
                 break
+            base = np.floor(estimate[rows])
+            inside = (base.min(axis=1) >= half + 1) & (base[:, 0] + half + 2 <= width - 1)
+            inside &= base[:, 1] + half + 2 <= height - 1  # the window and its bilinear taps, unclipped
             step, saddle = _fit_step(blurred, estimate[rows], int(half))
-            sane = saddle & (np.abs(step).max(axis=1) <= half)
+            sane = inside & saddle & (np.abs(step).max(axis=1) <= half)
             estimate[rows[sane]] += step[sane]
             moved = np.linalg.norm(estimate[rows] - corners[members[rows]], axis=1)
             failed = ~sane | (moved > max_shift_px)

@@ -415,6 +415,9 @@ def planned_board_scene(
         "version": 6,  # 3: the detector's visibility; 4: markers too small to read; 5, 6: the saddle fit's noise
         "rig": config.rig_info(),
         "corner_noise_px": PLAN_CORNER_NOISE_PX,
+        "visibility": {
+            k: v for k, v in detector_visibility(spec).items() if k in ("edge_px", "lone_px", "min_marker_px")
+        },
         "sim": config.sim.model_dump(exclude={"seed"}),
         "board": spec.to_json(),
         "poses": poses,
@@ -467,6 +470,9 @@ def planned_board_scene(
         plan = {
             "key": key,
             "corner_noise_px": PLAN_CORNER_NOISE_PX,
+            "visibility": {
+                k: v for k, v in detector_visibility(spec).items() if k in ("edge_px", "lone_px", "min_marker_px")
+            },
             "predicted_worst_sigma": worst,
             "targets_met": bool(steps) and steps[-1].worst_ratio <= 1.0,
             "poses": [Transform.identity().as_matrix().tolist()]

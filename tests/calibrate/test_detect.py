@@ -107,9 +107,9 @@ EDGE_SHIFTS = [
 def test_corners_near_the_edge_are_found_and_the_planner_predicts_which() -> None:
     """A corner whose second marker is cut by the image's edge is found (CHARUCO_MIN_MARKERS = 1; OpenCV's default
     of two finds none of these views' corners within 40 px of the border), and the planner's visibility model
-    (`detector_visibility`) names the corners the detector returns. Measured on these 16 views: 491 corners found,
-    493 predicted, 491 in common; 21 corners 10-40 px from the border, RMS 0.037 px with the saddle fit (0.122 px
-    with OpenCV's corners)."""
+    (`detector_visibility`) names the corners the detector returns. Measured on these 16 views: 548 corners found,
+    550 predicted, 548 in common; 78 corners 10-40 px from the border, RMS 0.036 px (with OpenCV's corners, lone
+    corners kept 30 px inside: 491 / 493 / 491, 21 corners 10-40 px inside, RMS 0.122 px)."""
     from calibrate.detect import EDGE_MARGIN_PX
     from calibrate.planning import InformationModel, detector_visibility
 
@@ -252,3 +252,27 @@ def test_real_frames_match_caliscopes_detections() -> None:
     assert shared >= 0.95 * theirs and shared >= 0.9 * ours, summary
     assert np.median(distance) < 0.4, summary  # same convention (no 0.5 px shift), different video decode/refinement
     assert np.abs(offsets.mean(axis=0)).max() < 0.25, summary
+
+
+def test_a_corner_the_saddle_fit_cannot_refine_is_dropped_and_the_rest_keep_their_ids(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """calibrate.detect drops the corners the fit refuses (ok False) and keeps every other id with its own corner."""
+    import calibrate.detect as detect
+
+    spec = BoardSpec()
+    image, expected = sim_view(spec, (640, 480), 0, VIEWS[0])
+    whole = detect_board(image, spec)
+    refuse = int(whole.ids[len(whole.ids) // 2])
+    real = detect.refine_saddles
+
+    def refusing(gray, corners, halves, *args, **kwargs):  # the fit, with the corner nearest `refuse`'s refused
+        refined, ok = real(gray, corners, halves, *args, **kwargs)
+        ok[np.argmin(np.linalg.norm(corners - expected[refuse], axis=1))] = False
+        return refined, ok
+
+    monkeypatch.setattr(detect, "refine_saddles", refusing)
+    dropped = detect_board(image, spec)
+    assert dropped.ids.tolist() == [i for i in whole.ids.tolist() if i != refuse]
+    np.testing.assert_array_equal(dropped.corners, whole.corners[whole.ids != refuse])
+    assert np.abs(dropped.corners - expected[dropped.ids]).max() < 0.2

@@ -87,8 +87,35 @@ def test_an_edge_a_flat_patch_or_a_far_start_is_refused_and_left_where_it_was() 
 
 
 def test_no_corners_and_window_sizes_are_clipped() -> None:
+    """Half-sizes 0 and 50 are fitted as 1 and MAX_SADDLE_HALF_PX (6): a window of 50 would leave this 48 px image
+    and be refused."""
     gray = as_uint8(junction((23.0, 23.0), (0.0, 90.0)), 0.0, 0)
     refined, ok = refine_saddles(gray, np.zeros((0, 2)), np.zeros(0, int))
     assert refined.shape == (0, 2) and ok.shape == (0,)
     refined, ok = refine_saddles(gray, np.array([[23.4, 23.4], [22.6, 23.4]]), np.array([0, 50]))
     assert ok.all() and np.abs(refined - 23.0).max() < 0.01
+
+
+def test_a_window_that_leaves_the_image_is_refused() -> None:
+    """A junction 2.3 px from the border: with h = 3 the window and its taps reach outside, where clamped samples
+    bias the fit (this one came back 0.04 px off when they were clamped), so it is refused; 6 px in, with h = 1, the
+    same junction is refined."""
+    near = as_uint8(junction((2.3, 23.0), (0.0, 90.0)), 0.0, 0)
+    refined, ok = refine_saddles(near, np.array([[2.0, 23.0]]), np.array([3]))
+    assert not ok[0] and refined[0].tolist() == [2.0, 23.0]
+    inside = as_uint8(junction((6.3, 23.0), (0.0, 90.0)), 0.0, 0)
+    refined, ok = refine_saddles(inside, np.array([[6.0, 23.0]]), np.array([1]))
+    assert ok[0] and np.linalg.norm(refined[0] - (6.3, 23.0)) < 0.03
+
+
+def test_the_last_step_is_kept_when_the_iterations_run_out(monkeypatch: pytest.MonkeyPatch) -> None:
+    """With one iteration a corner started 1 px off has not settled (its step is over the 0.002 px tolerance), yet
+    the step is a saddle's and within the shift: it is kept, nearer the junction than the start."""
+    import calibrate.saddle as saddle
+
+    monkeypatch.setattr(saddle, "SADDLE_ITERATIONS", 1)
+    gray = as_uint8(junction((23.3, 22.8), (20.0, 95.0)), 0.0, 0)
+    start = np.array([[24.0, 22.1]])
+    refined, ok = saddle.refine_saddles(gray, start, np.array([3]))
+    assert ok[0]
+    assert np.linalg.norm(refined[0] - (23.3, 22.8)) < 0.5 * np.linalg.norm(start[0] - (23.3, 22.8))

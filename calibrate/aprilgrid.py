@@ -80,7 +80,8 @@ def _detector(spec: AprilGridSpec, refinement: str) -> cv2.aruco.ArucoDetector:
 
 def find_tags(gray: np.ndarray, spec: AprilGridSpec, refinement: str = "saddle") -> TagCorners:
     """The grid's tags in `gray` ((H, W) uint8), their corners refined by `refinement`: "saddle" (ours: OpenCV's
-    contour refinement, then each corner as a saddle with cv2.cornerSubPix; corners that fail are NaN), or OpenCV's
+    contour refinement, then each corner as a saddle with cv2.cornerSubPix and the quadric fit of calibrate.saddle;
+    corners cornerSubPix fails are NaN), or OpenCV's
     own "contour", "apriltag" or "none" (for comparison)."""
     if refinement not in REFINEMENTS:
         raise ValueError(f"refinement {refinement!r}: choose one of {', '.join(REFINEMENTS)}")
@@ -102,7 +103,8 @@ def find_tags(gray: np.ndarray, spec: AprilGridSpec, refinement: str = "saddle")
 
 
 def _refine_saddles(gray: np.ndarray, quads: np.ndarray) -> np.ndarray:
-    """(T, 4, 2) corners refined with cv2.cornerSubPix, a window per tag from its size; NaN where refinement failed."""
+    """(T, 4, 2) corners refined with cv2.cornerSubPix, a window per tag from its size (NaN where that failed), then
+    by the quadric saddle fit (`calibrate.saddle`)."""
     height, width = gray.shape
     refined = np.full_like(quads, np.nan)
     sides = np.linalg.norm(np.roll(quads, -1, axis=1) - quads, axis=2).min(axis=1)

@@ -25,6 +25,8 @@ steps along the square edges, which the fitted quadric averages out.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import cv2
 import numpy as np
 
@@ -49,14 +51,18 @@ def _patches(image: np.ndarray, centres: np.ndarray, half: int) -> np.ndarray:
     return rows[:, :, :-1] * (1.0 - fx[:, None, None]) + rows[:, :, 1:] * fx[:, None, None]
 
 
+@lru_cache(maxsize=MAX_SADDLE_HALF_PX)
 def _fit_matrix(half: int) -> np.ndarray:
-    """(6, m*m): the weighted least-squares solve of the quadric's coefficients from a (2h+1)^2 window."""
+    """(6, m*m): the weighted least-squares solve of the quadric's coefficients from a (2h+1)^2 window (the same for
+    every corner and step of that h: computed once)."""
     yy, xx = np.mgrid[-half : half + 1, -half : half + 1].astype(np.float64)
     x, y = xx.ravel(), yy.ravel()
     design = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], axis=1)
     weights = np.exp(-(x * x + y * y) / (2.0 * (0.7 * half) ** 2))
     weighted = design * weights[:, None]
-    return np.linalg.solve(design.T @ weighted, weighted.T)
+    solve = np.linalg.solve(design.T @ weighted, weighted.T)
+    solve.flags.writeable = False  # shared by every caller
+    return solve
 
 
 def _fit_step(image: np.ndarray, centres: np.ndarray, half: int) -> tuple[np.ndarray, np.ndarray]:

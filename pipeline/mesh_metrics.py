@@ -14,7 +14,10 @@ from rig.geometry.mesh import TriangleMesh
 
 def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(F,) float64 area of each face of `faces` (F, 3) over `vertices` (V, 3)."""
-    triangles = np.asarray(vertices, dtype=np.float64)[np.asarray(faces)]
+    return _areas(np.asarray(vertices, dtype=np.float64)[np.asarray(faces)])
+
+
+def _areas(triangles: np.ndarray) -> np.ndarray:
     return 0.5 * np.linalg.norm(np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0]), axis=1)
 
 
@@ -30,7 +33,7 @@ def sample_surface_faces(
     """`sample_surface` over `faces` (F, 3) of `vertices`, with the (count,) index of the face each point lies on.
     ValueError when the faces have no area."""
     triangles = np.asarray(vertices, dtype=np.float64)[np.asarray(faces)]
-    areas = face_areas(vertices, faces)
+    areas = _areas(triangles)
     if len(areas) == 0 or areas.sum() <= 0:
         raise ValueError("the mesh has no area to sample")
     rng = np.random.default_rng(seed)

@@ -131,6 +131,7 @@ def stage_figures(document: dict) -> dict:
         "read_s": "read_s",
         "genus": "genus",
         "watertight": "watertight",
+        "surface_s": "surface_s",
     }
     return {f"stage_{name}": [stage.get(key) for stage in document["stages"]] for name, key in fields.items()}
 
@@ -182,7 +183,13 @@ def morph_case(name: str, source_dir: Path, target_dir: Path, out: Path, args, t
     source = from_capture(source_dir, proxy="ground-truth")
     target = from_capture(target_dir, proxy="ground-truth")
     build_s = time.perf_counter() - started
-    settings = MorphSettings(stages=args.stages, poisson_depth=args.poisson_depth, workers=args.workers)
+    settings = MorphSettings(
+        stages=args.stages,
+        poisson_depth=args.poisson_depth,
+        workers=args.workers,
+        geometry=args.geometry,
+        volume_cells=args.volume_cells,
+    )
     document = run_morph(source, target, "auto", out / name, settings)
     stages = [load(out / name / s["dir"]) for s in document["stages"]]
     last = len(stages) - 1
@@ -191,6 +198,7 @@ def morph_case(name: str, source_dir: Path, target_dir: Path, out: Path, args, t
         "pairs": document["correspondences"]["pairs"],
         "lumigraph_build_s": build_s,
         "timings": document["timings"],
+        "volume": document.get("volume"),
         "fallback_views": len(document["fallback_views"]),
         **stage_figures(document),
         "topology": [topology(s.proxy) for s in stages],
@@ -320,7 +328,14 @@ def speed_case(args, root: Path) -> dict:
     source = from_capture(source_dir, proxy="ground-truth")
     target = from_capture(target_dir, proxy="ground-truth")
     build_s = time.perf_counter() - tick
-    settings = MorphSettings(stages=args.speed_stages, poisson_depth=10, workers=args.workers, max_pairs=400)
+    settings = MorphSettings(
+        stages=args.speed_stages,
+        poisson_depth=10,
+        workers=args.workers,
+        max_pairs=400,
+        geometry=args.geometry,
+        volume_cells=args.volume_cells,
+    )
     tick = time.perf_counter()
     document = run_morph(source, target, "auto", root / "speed" / "morph", settings)
     morph_s = time.perf_counter() - tick
@@ -352,6 +367,8 @@ def main() -> None:
     parser.add_argument("--sweep", default="0:360:30")
     parser.add_argument("--stages", type=int, default=15)
     parser.add_argument("--poisson-depth", type=int, default=8)
+    parser.add_argument("--geometry", default="views", choices=("views", "volume"), help="each stage's mesh")
+    parser.add_argument("--volume-cells", type=int, default=256)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--speed-views", type=int, default=110)
     parser.add_argument("--speed-size", type=parse_size, default=(1170, 1762))

@@ -38,6 +38,7 @@ from pipeline.lumigraph import Lumigraph
 from rig import __version__
 from rig.errors import ConfigError, StorageError
 from rig.geometry.camera import CameraModel
+from rig.geometry.mesh import TriangleMesh
 
 Progress = Callable[[str, int, int], None]  # (phase, done, total)
 MAX_STAGES = 1000
@@ -45,6 +46,10 @@ MAX_POISSON_DEPTH = 14
 MAX_PAIRS = 100_000
 RESUME_DIR = ".resume"
 REGISTER_MODES = ("auto", "always", "none")
+# a stage's geometry: the paper's reconstruction from its views' 2D-morphed depth (pipeline.reconstruct), or the
+# blend of the two proxies' signed distances (one 3D object; pipeline.morph_volume)
+GEOMETRIES = ("views", "volume")
+MIN_VOLUME_CELLS, MAX_VOLUME_CELLS = 32, 1024
 
 
 @dataclass(frozen=True)
@@ -52,7 +57,10 @@ class MorphSettings:
     """stages: M ≥ 2, equally spaced in α from 0 to 1. poisson_depth: the octree depth of screened Poisson (one for
     all stages). max_pairs: the cap on automatic correspondences. scheduler/workers: see `pipeline.executor`.
     register: "auto" carries the target into the source's frame when their proxies are not in one frame (two
-    lumigraphs reconstructed independently), "always" does so in any case, "none" never (`pipeline.register`)."""
+    lumigraphs reconstructed independently), "always" does so in any case, "none" never (`pipeline.register`).
+    geometry: each stage's mesh is reconstructed from the stage's 2D-morphed depth images by screened Poisson at
+    poisson_depth ("views", the paper's path), or is the zero set of the blended signed distances of the two
+    proxies ("volume", `pipeline.morph_volume`, on a grid of volume_cells along its longest side)."""
 
     stages: int = 15
     poisson_depth: int = 8
@@ -61,6 +69,8 @@ class MorphSettings:
     workers: int | None = None
     seed: int = 0
     register: str = "auto"
+    geometry: str = "views"
+    volume_cells: int = 256
     extra: dict[str, Any] = field(default_factory=dict)
 
     def check(self) -> None:
@@ -76,6 +86,13 @@ class MorphSettings:
             raise ConfigError(f"--max-pairs {self.max_pairs}: a morph uses 3..{MAX_PAIRS} automatic pairs")
         if self.register not in REGISTER_MODES:
             raise ConfigError(f"--register {self.register!r}: choose one of {', '.join(REGISTER_MODES)}")
+        if self.geometry not in GEOMETRIES:
+            raise ConfigError(f"--geometry {self.geometry!r}: choose one of {', '.join(GEOMETRIES)}")
+        if not MIN_VOLUME_CELLS <= self.volume_cells <= MAX_VOLUME_CELLS:
+            raise ConfigError(
+                f"--volume-cells {self.volume_cells}: the grid has {MIN_VOLUME_CELLS}..{MAX_VOLUME_CELLS} cells along "
+                "its longest side (memory grows with the cube: 256 takes about 70 MB a field)"
+            )
 
     def alphas(self) -> list[float]:
         if not 2 <= self.stages <= MAX_STAGES:
@@ -206,12 +223,15 @@ class _StageTask:
     cameras: list[CameraModel]
     poisson_depth: int
     automatic: bool = False  # the correspondences were found automatically (what an empty stage's error says)
+    volume: str | None = None  # geometry "volume": the directory of the two proxies' signed distances
 
 
 def _reconstruct_stage_task(task: _StageTask) -> dict[str, Any]:
     from pipeline.reconstruct import reconstruct_views
     from pipeline.reconstruct_settings import ReconstructSettings
 
+    if task.volume is not None:
+        return _volume_stage_task(task)
     started = time.perf_counter()
     stage = Path(task.directory)
     content = json.loads((stage / "cameras.json").read_text())
@@ -247,6 +267,45 @@ def _reconstruct_stage_task(task: _StageTask) -> dict[str, Any]:
     }
 
 
+def _volume_stage_task(task: _StageTask) -> dict[str, Any]:
+    """A stage's mesh as the zero set of the blended signed distances (`pipeline.morph_volume`), coloured from the
+    stage's 2D-morphed views (the nearest of their unprojected pixels, as `pipeline.reconstruct` colours)."""
+    from pipeline.mesh_metrics import topology
+    from pipeline.morph_volume import blended_field, load_fields, surface
+    from pipeline.reconstruct import _transfer_colours
+    from pipeline.reconstruct_settings import ReconstructSettings
+    from pipeline.stage_points import point_cloud_views
+
+    started = time.perf_counter()
+    grid, source_distance, target_distance = load_fields(task.volume)
+    mesh = surface(blended_field(source_distance, target_distance, task.alpha), grid)
+    surface_s = time.perf_counter() - started
+    stage = Path(task.directory)
+    scale = float(json.loads((stage / "cameras.json").read_text())["depth_scale_m"])
+    images, depths = [], []
+    for name in task.names:
+        images.append(lumigraph_io.read_png(stage / "views" / f"{name}.png", cv2.IMREAD_COLOR))
+        raw = lumigraph_io.read_png(stage / "depth" / f"{name}.png", cv2.IMREAD_UNCHANGED)
+        depths.append(raw.astype(np.float32) * np.float32(scale))
+    cloud = point_cloud_views(task.cameras, images, depths, None, ReconstructSettings.for_morph(task.poisson_depth))
+    if len(cloud.points):
+        colours = _transfer_colours(mesh.vertices, cloud.points, cloud.colours.astype(np.float64), 4)
+        mesh = TriangleMesh(mesh.vertices, mesh.faces, (colours / 255.0).astype(np.float32))
+    lumigraph_io.write_mesh(stage, mesh)
+    shape = topology(mesh)
+    return {
+        "index": task.index,
+        "alpha": task.alpha,
+        "geometry": "volume",
+        "vertices": shape["vertices"],
+        "faces": len(mesh.faces),
+        "points_raw": int(cloud.stats.get("points_raw", 0)),
+        "surface_s": round(surface_s, 3),
+        "total_s": round(time.perf_counter() - started, 3),
+        **{key: shape[key] for key in ("watertight", "euler", "genus", "components")},
+    }
+
+
 def morph_identity(settings: MorphSettings, correspondences: Any, inputs: dict[str, Any] | None) -> dict[str, Any]:
     """What a morph is made from, for its resume journal: the settings that shape the result, the correspondences'
     source (auto, or the file with its sha256) and the caller's `inputs` (timings, keys ending in _s, left out)."""
@@ -260,6 +319,8 @@ def morph_identity(settings: MorphSettings, correspondences: Any, inputs: dict[s
             "max_pairs": settings.max_pairs,
             "seed": settings.seed,
             "register": settings.register,
+            "geometry": settings.geometry,
+            "volume_cells": settings.volume_cells,
             "extra": settings.extra,
         },
         "correspondences": {"source": where, "sha256": digest},
@@ -381,9 +442,26 @@ def run_morph(
     timings["save_per_view_stage_ms"] = 1e3 * sum(v["save_s"] for v in views) / (len(tasks) * len(alphas))
     fallbacks = {v["view"]: v["info"].get("fallback") for v in views if v["info"].get("fallback")}
 
+    volume, volume_info = None, None
+    if settings.geometry == "volume":
+        from pipeline.morph_volume import save_fields
+
+        tick = time.perf_counter()
+        report("distance fields", 0, 1)
+        volume = out / RESUME_DIR / "volume"
+        volume_info = save_fields(source.proxy, target.proxy, settings.volume_cells, volume)
+        report("distance fields", 1, 1)
+        timings["volume_fields_s"] = time.perf_counter() - tick
     stage_tasks = [
         _StageTask(
-            k, alpha, str(stage_dirs[k]), source.names, source.cameras, settings.poisson_depth, str(given) == "auto"
+            k,
+            alpha,
+            str(stage_dirs[k]),
+            source.names,
+            source.cameras,
+            settings.poisson_depth,
+            str(given) == "auto",
+            None if volume is None else str(volume),
         )
         for k, alpha in enumerate(alphas)
     ]
@@ -428,8 +506,11 @@ def run_morph(
             "max_pairs": settings.max_pairs,
             "scheduler": settings.scheduler,
             "register": settings.register,
+            "geometry": settings.geometry,
+            "volume_cells": settings.volume_cells if settings.geometry == "volume" else None,
         },
         "registration": registration,
+        "volume": volume_info,
         "fallback_views": fallbacks,
         "timings": timings,
     }

@@ -55,11 +55,31 @@ def morph(
     proxy: ProxyOption = "auto",
     scale: ScaleOption = 1.0,
     poisson_depth: Annotated[
-        int, typer.Option("--poisson-depth", metavar="N", help="Screened Poisson octree depth.")
+        int,
+        typer.Option(
+            "--poisson-depth", metavar="N", help="--geometry views: the screened Poisson octree depth of each stage."
+        ),
     ] = 8,
     max_pairs: Annotated[
         int, typer.Option("--max-pairs", metavar="N", help="At most this many automatic pairs.")
     ] = 400,
+    geometry: Annotated[
+        str,
+        typer.Option(
+            "--geometry",
+            metavar="views|volume",
+            help=(
+                "Each stage's mesh: screened Poisson of the stage's 2D-morphed depth images (views, the paper's "
+                "path; its independently morphed views can disagree into spurious handles), or the zero set of the "
+                "two proxies' blended signed distances, one 3D object for every view (volume; closed proxies, or "
+                "open ones like the sim's chair; not yet for proxies from photos, docs/morph.md)."
+            ),
+        ),
+    ] = "views",
+    volume_cells: Annotated[
+        int,
+        typer.Option("--volume-cells", metavar="N", help="--geometry volume: grid cells along the longest side."),
+    ] = 256,
     register: Annotated[
         str,
         typer.Option(
@@ -81,7 +101,8 @@ def morph(
     as_json: JsonOption = False,
 ) -> None:
     """Morph one lumigraph into another (3D shape and texture, seed 001): per view 2D morphs of colour and depth,
-    then a screened Poisson mesh per stage; every stage is a complete lumigraph."""
+    then each stage's mesh (screened Poisson of its views, or with --geometry volume the blend of the two proxies'
+    signed distances); every stage is a complete lumigraph."""
 
     def body() -> None:
         from pipeline.lumigraph_jobs import LumigraphSource, morph_paths
@@ -95,6 +116,8 @@ def morph(
             scheduler=scheduler,
             workers=workers,
             register=register,
+            geometry=geometry,
+            volume_cells=volume_cells,
         )
         opening = LumigraphSource(calibration, proxy, scale)
         result = morph_paths(source, target, correspondences, out, settings, opening, phase_progress(), resume)

@@ -188,3 +188,56 @@ def test_camera_path_moves_through_the_keys() -> None:
     assert np.allclose(middle.center_rig, expected, atol=1e-9)
     pixel, _ = middle.project(np.zeros((1, 3)))
     assert np.allclose(pixel, [[100, 75]], atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def morphed_volume(morphed) -> dict:
+    root, captures = morphed["root"], morphed["captures"]
+    _, result, _ = rig(
+        "morph",
+        str(captures["sphere"]),
+        str(captures["torus"]),
+        "--correspondences",
+        "auto",
+        "--stages",
+        "5",
+        "--geometry",
+        "volume",
+        "--volume-cells",
+        "96",
+        "--workers",
+        "2",
+        "--out",
+        "morph-volume",
+        cwd=root,
+    )
+    return {"root": root, "result": result, "document": json.loads((root / "morph-volume" / "morph.json").read_text())}
+
+
+def test_a_volume_morph_opens_the_hole_once(morphed_volume, morphed) -> None:
+    """`rig morph --geometry volume`: every stage's mesh is one closed, coloured surface from the blend of the two
+    proxies' signed distances; the sim sphere (radius 0.1) and torus (0.09, 0.035) blend open at
+    α* = 0.1 / 0.155 = 0.645, so stages α = 0, 0.25, 0.5 are genus 0 and α = 0.75, 1 genus 1; the ends are the
+    proxies re-meshed."""
+    root, document = morphed_volume["root"], morphed_volume["document"]
+    assert document["settings"]["geometry"] == "volume" and document["settings"]["volume_cells"] == 96
+    assert document["volume"]["source"] == document["volume"]["target"] == "closed"
+    assert max(document["volume"]["grid_shape"]) >= 96
+    genus = []
+    for stage in document["stages"]:
+        assert stage["geometry"] == "volume"
+        mesh = load(root / "morph-volume" / stage["dir"]).proxy
+        shape = topology(mesh)
+        assert shape["watertight"] and shape["components"] == 1, shape
+        assert shape["genus"] == stage["genus"]
+        import trimesh
+
+        colours = trimesh.load(root / "morph-volume" / stage["dir"] / "mesh.ply", process=False).visual.vertex_colors
+        assert len(colours) == len(mesh.vertices) and np.ptp(colours[:, :3]) > 25  # from the morphed views
+        genus.append(shape["genus"])
+    assert genus == [0, 0, 0, 1, 1]
+    captures = morphed["captures"]
+    first = load(root / "morph-volume" / "stages" / "00").proxy
+    last = load(root / "morph-volume" / "stages" / "04").proxy
+    assert chamfer(first, true_mesh(captures["sphere"]))["relative"] <= 0.01
+    assert chamfer(last, true_mesh(captures["torus"]))["relative"] <= 0.01

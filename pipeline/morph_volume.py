@@ -138,8 +138,8 @@ def _nearest_crossing(crossings: np.ndarray, grid: Grid, axis: int, reach: float
 SHELL_CELLS = 2.0
 BAND_CELLS = 3.0  # near the surface the distance is the exact one to dense samples of it, beyond that the EDT's
 # an open surface's solid: its walls and every cavity that a ball of this share of the surface's bounding-box
-# diagonal cannot enter from outside (the sim chair, diagonal 0.38 m: its legs, 2 cm wide, and the 2 cm under its
-# seat are filled at 0.03, 11 mm; the 13 cm between its legs stays open)
+# diagonal cannot enter from outside (the sim chair, diagonal 0.41 m, ball radius 12 mm: its legs, 2 cm tubes, and
+# its back rest are filled; the wide space under its seat and the 13 cm between its legs stay open)
 FILL_SHARE = 0.03
 
 MAX_BAD_COLUMNS = 0.05  # of the columns that cross the mesh: more that do not close up means an open mesh
@@ -298,9 +298,9 @@ def surface(field: np.ndarray, grid: Grid) -> TriangleMesh:
     ConfigError when the field has no zero crossing."""
     from skimage import measure
 
+    field = _without_specks(np.asarray(field, np.float32))
     if not (field.min() < 0 < field.max()):
         raise ConfigError("the blended distance field has no surface (no sign change on the grid)")
-    field = _without_specks(np.asarray(field, np.float32))
     # a value exactly at the level puts a vertex on a grid point, where marching cubes can leave an edge with one
     # face (measured: 4-32 such edges on two of the sphere -> chair stages): move it off
     field = np.where(field == 0, np.float32(1e-6 * grid.cell), field)

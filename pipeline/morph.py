@@ -226,6 +226,16 @@ class _StageTask:
     volume: str | None = None  # geometry "volume": the directory of the two proxies' signed distances
 
 
+def _read_stage_views(stage: Path, names: list[str]) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """A stage's 2D-morphed views as written: colour images and depth in metres (the stage's depth step)."""
+    scale = np.float32(json.loads((stage / "cameras.json").read_text())["depth_scale_m"])
+    images, depths = [], []
+    for name in names:
+        images.append(lumigraph_io.read_png(stage / "views" / f"{name}.png", cv2.IMREAD_COLOR))
+        depths.append(lumigraph_io.read_png(stage / "depth" / f"{name}.png", cv2.IMREAD_UNCHANGED) * scale)
+    return images, depths
+
+
 def _reconstruct_stage_task(task: _StageTask) -> dict[str, Any]:
     from pipeline.reconstruct import reconstruct_views
     from pipeline.reconstruct_settings import ReconstructSettings
@@ -234,13 +244,7 @@ def _reconstruct_stage_task(task: _StageTask) -> dict[str, Any]:
         return _volume_stage_task(task)
     started = time.perf_counter()
     stage = Path(task.directory)
-    content = json.loads((stage / "cameras.json").read_text())
-    scale = float(content["depth_scale_m"])
-    images, depths = [], []
-    for name in task.names:
-        images.append(lumigraph_io.read_png(stage / "views" / f"{name}.png", cv2.IMREAD_COLOR))
-        raw = lumigraph_io.read_png(stage / "depth" / f"{name}.png", cv2.IMREAD_UNCHANGED)
-        depths.append(raw.astype(np.float32) * np.float32(scale))
+    images, depths = _read_stage_views(stage, task.names)
     read_s = time.perf_counter() - started
     if sum(int(np.count_nonzero(d)) for d in depths) < 100:
         raise ConfigError(
@@ -281,12 +285,7 @@ def _volume_stage_task(task: _StageTask) -> dict[str, Any]:
     mesh = surface(blended_field(source_distance, target_distance, task.alpha), grid)
     surface_s = time.perf_counter() - started
     stage = Path(task.directory)
-    scale = float(json.loads((stage / "cameras.json").read_text())["depth_scale_m"])
-    images, depths = [], []
-    for name in task.names:
-        images.append(lumigraph_io.read_png(stage / "views" / f"{name}.png", cv2.IMREAD_COLOR))
-        raw = lumigraph_io.read_png(stage / "depth" / f"{name}.png", cv2.IMREAD_UNCHANGED)
-        depths.append(raw.astype(np.float32) * np.float32(scale))
+    images, depths = _read_stage_views(stage, task.names)
     cloud = point_cloud_views(task.cameras, images, depths, None, ReconstructSettings.for_morph(task.poisson_depth))
     if len(cloud.points):
         colours = _transfer_colours(mesh.vertices, cloud.points, cloud.colours.astype(np.float64), 4)

@@ -48,6 +48,13 @@ def true_mesh(capture_dir: Path) -> TriangleMesh:
     return TriangleMesh(T_table_scene.apply(np.asarray(loaded.vertices)), np.asarray(loaded.faces))
 
 
+def morph_sphere_into_torus(root: Path, captures: dict, out: str, *options: str) -> dict:
+    """`rig morph` of the sphere capture into the torus capture with automatic pairs on 2 workers: its JSON."""
+    command = ["morph", str(captures["sphere"]), str(captures["torus"]), "--correspondences", "auto"]
+    _, result, _ = rig(*command, *options, "--workers", "2", "--out", out, cwd=root)
+    return result
+
+
 @pytest.fixture(scope="module")
 def morphed(tmp_path_factory) -> dict:
     root = tmp_path_factory.mktemp("morph")
@@ -69,22 +76,7 @@ def morphed(tmp_path_factory) -> dict:
             cwd=root,
         )
         captures[scene] = root / result["capture_dir"]
-    _, result, _ = rig(
-        "morph",
-        str(captures["sphere"]),
-        str(captures["torus"]),
-        "--correspondences",
-        "auto",
-        "--stages",
-        "3",
-        "--poisson-depth",
-        "7",
-        "--workers",
-        "2",
-        "--out",
-        "morph",
-        cwd=root,
-    )
+    result = morph_sphere_into_torus(root, captures, "morph", "--stages", "3", "--poisson-depth", "7")
     return {"root": root, "captures": captures, "result": result}
 
 
@@ -193,23 +185,8 @@ def test_camera_path_moves_through_the_keys() -> None:
 @pytest.fixture(scope="module")
 def morphed_volume(morphed) -> dict:
     root, captures = morphed["root"], morphed["captures"]
-    _, result, _ = rig(
-        "morph",
-        str(captures["sphere"]),
-        str(captures["torus"]),
-        "--correspondences",
-        "auto",
-        "--stages",
-        "5",
-        "--geometry",
-        "volume",
-        "--volume-cells",
-        "96",
-        "--workers",
-        "2",
-        "--out",
-        "morph-volume",
-        cwd=root,
+    result = morph_sphere_into_torus(
+        root, captures, "morph-volume", "--stages", "5", "--geometry", "volume", "--volume-cells", "96"
     )
     return {"root": root, "result": result, "document": json.loads((root / "morph-volume" / "morph.json").read_text())}
 

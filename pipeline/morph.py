@@ -448,7 +448,7 @@ def run_morph(
         tick = time.perf_counter()
         report("distance fields", 0, 1)
         volume = out / RESUME_DIR / "volume"
-        volume_info = save_fields(source.proxy, target.proxy, settings.volume_cells, volume)
+        volume_info = save_fields(source.proxy, target.proxy, settings.volume_cells, volume, source.cameras)
         report("distance fields", 1, 1)
         timings["volume_fields_s"] = time.perf_counter() - tick
     stage_tasks = [

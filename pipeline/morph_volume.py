@@ -1,7 +1,7 @@
 """A morph's stage geometry as one 3D object: the blend of the two proxies' signed distances
-(`rig morph --geometry volume`; docs/morph.md).
+(`rig morph --geometry volume`, the default; docs/morph.md).
 
-The paper's path (`--geometry views`, the default) reconstructs each stage from its views' independently
+The paper's path (`--geometry views`) reconstructs each stage from its views' independently
 2D-morphed depth images (`pipeline.reconstruct`): every view pairs and masks its pixels on its own, so the views
 disagree about the surface by pixels, and the cross-view vote and Poisson turn that disagreement into handles
 (the sphere -> chair's last intermediates, genus 7 and 10 against 8 at its end). Here every stage's surface is
@@ -22,8 +22,9 @@ How the distances are computed: inside/outside from signed ray crossings along t
 entering a face from its outside, −1 leaving, so a union of overlapping closed parts counts inside once), the
 distance by scipy's exact Euclidean distance transform of that occupancy (to the nearest voxel centre of the other
 side, less half a cell), corrected near the surface to the crossings' exact z where a column crosses within a cell.
-A mesh whose columns do not close up is open (the sim's chair: boxes open underneath; a proxy cut out of a scene):
-its solid is its walls and the cavities a ball cannot enter (`_open_solid`).
+A mesh whose columns do not close up is open (the sim's chair: boxes open underneath; a proxy built from photos):
+its solid is what the morph's cameras do not see as free (`_carved_solid`), or without cameras its walls and the
+cavities a ball cannot enter (`_open_solid`).
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ import numpy as np
 from scipy import ndimage
 
 from rig.errors import ConfigError
+from rig.geometry.camera import CameraModel
 from rig.geometry.mesh import TriangleMesh
 
 NEAR_CELLS = 2.0  # the crossings along the grid lines give the distance within this many cells of the surface
@@ -189,16 +191,24 @@ def _from_inside(inside: np.ndarray, cell: float) -> np.ndarray:
     )
 
 
-def signed_distance(mesh: TriangleMesh, grid: Grid) -> tuple[np.ndarray, str]:
-    """((nx, ny, nz) float32 signed distance at the grid's voxel centres, metres, negative inside; "closed" or
-    "open"). A closed mesh's inside is what its signed crossings say (module docstring). An open one (the sim's
-    chair: boxes open underneath; a proxy cut out of a scene) has none, so its solid is made (`_open_solid`): its
-    walls and the cavities too narrow for a ball of FILL_SHARE of its diagonal. ConfigError for a mesh with no
-    faces."""
+def signed_distance(mesh: TriangleMesh, grid: Grid, cameras: list[CameraModel] | None = None) -> tuple[np.ndarray, str]:
+    """((nx, ny, nz) float32 signed distance at the grid's voxel centres, metres, negative inside; "closed",
+    "carved" or "open"). A closed mesh's inside is what its signed crossings say (module docstring). An open one
+    (the sim's chair: boxes open underneath; a proxy from photos, with holes where no photo saw it) has none, so its
+    solid is made: with `cameras`, the space none of them sees as free (`_carved_solid`, "carved"); without, or
+    where that leaves nothing, its walls and the cavities too narrow for a ball of FILL_SHARE of its diagonal
+    (`_open_solid`, "open"). ConfigError for a mesh with no faces."""
     if not len(mesh.faces):
         raise ConfigError("a proxy with no faces has no inside: its signed distance is undefined")
     inside, crossings, _ = _winding(mesh, grid)
     if inside is None or not inside.any():
+        carved = None if not cameras else _carved_solid(mesh, grid, cameras)
+        if carved is not None and carved.sum() >= SPECK_VOXELS:
+            # the occupancy's own distance is a staircase of +-0.5 cell whose diagonal contacts marching cubes
+            # turns into one-voxel tunnels (measured: the photographed bunny's solid genus 13 at 128 cells);
+            # smoothed by a Gaussian of one cell, 0
+            distance = ndimage.gaussian_filter(_from_inside(carved, grid.cell), CARVE_SMOOTH_CELLS)
+            return distance.astype(np.float32), "carved"
         return _from_inside(_open_solid(mesh, grid), grid.cell).astype(np.float32), "open"
     distance = _from_inside(inside, grid.cell)
     # Near the surface, the exact crossings: for a plane at distance r with unit normal n, the crossing along axis
@@ -253,6 +263,80 @@ def _open_solid(mesh: TriangleMesh, grid: Grid) -> np.ndarray:
     centres_fit = ndimage.distance_transform_edt(free) * grid.cell > radius
     reachable = ndimage.distance_transform_edt(~centres_fit) * grid.cell <= radius
     return ~reachable
+
+
+HOLE_SHARE = 0.02  # a hole in a view's silhouette smaller than this share of it is a hole in the proxy, not a gap
+CARVE_SMOOTH_CELLS = 1.0
+# A voxel is free for a camera only when its pixel lies more than CARVE_DILATE_PX outside the silhouette, or the
+# surface there lies more than CARVE_MARGIN_CELLS beyond it: the pixel's depth is that of its centre's ray, and
+# near a view's rim it changes fast across the pixel. Measured on a sphere carved by 12 cameras (64 cells,
+# tests/pipeline/test_morph_volume.py): the carved surface 0.29 cells inside the sphere (median) with neither
+# margin, 0.05 with both.
+CARVE_MARGIN_CELLS = 0.5
+CARVE_DILATE_PX = 1
+CARVE_SLAB = 8  # grid layers (along x) projected at a time: bounds the memory of the carving
+
+
+def _carved_solid(mesh: TriangleMesh, grid: Grid, cameras: list[CameraModel]) -> np.ndarray:
+    """(nx, ny, nz) bool: the solid of an open surface as the views see it: the voxels, within the surface's
+    bounding box (grown by a cell), that some camera sees and none sees as free. A voxel is free for a camera when
+    its pixel's ray misses the surface and the pixel lies outside the silhouette (holes in the silhouette smaller
+    than HOLE_SHARE of it are the proxy's holes, and tell nothing), or when the ray meets the surface's outside
+    beyond the voxel. A ray that first meets a face from behind went through a hole into the inside: it tells
+    nothing either. What no camera sees (the underside of an object photographed from above) stays solid within the
+    box; it is never rendered.
+
+    Why: a proxy built from photos is a shell with holes (the real cube's crop: 64 boundary edges, the
+    photographed bunny's 160) and a wide inside the ball of `_open_solid` reaches through them; its solid was 10 %
+    and 8 % of the box, and the real pair's stages had genus 2, 61, 15, 33, 12. Carved (128 cells, the cube's 13
+    views), both are genus 0 and so is every stage between them (9 stages). Without the back-face rule the rays
+    through the holes hollowed the bunny out (genus 26)."""
+    from skimage.morphology import remove_small_holes
+
+    from rig.geometry.raycast import RayCaster
+
+    vertices = np.asarray(mesh.vertices)
+    low, high = vertices.min(axis=0) - grid.cell, vertices.max(axis=0) + grid.cell
+    axes = grid.axes()
+    chosen = [np.nonzero((axes[k] >= low[k]) & (axes[k] <= high[k]))[0] for k in range(3)]
+    caster = RayCaster(mesh)
+    views = []
+    for camera in cameras:
+        seen = caster.render(camera, camera.T_cam_rig)
+        on = seen.depth > 0
+        silhouette = remove_small_holes(on, max_size=max(int(HOLE_SHARE * on.sum()), 1))
+        silhouette = ndimage.binary_dilation(silhouette, iterations=CARVE_DILATE_PX)
+        rays = camera.pixel_rays().reshape(*on.shape, 3)
+        outside = on & (np.sum(rays * seen.normal, axis=2) < 0)  # the face's outside faces the camera
+        views.append((camera, seen.depth, silhouette, outside))
+    solid = np.zeros(grid.shape, bool)
+    if not all(len(c) for c in chosen):
+        return solid
+    jj, kk = np.meshgrid(chosen[1], chosen[2], indexing="ij")
+    for start in range(0, len(chosen[0]), CARVE_SLAB):
+        layers = chosen[0][start : start + CARVE_SLAB]
+        index = np.stack(
+            [np.repeat(layers, jj.size), np.tile(jj.ravel(), len(layers)), np.tile(kk.ravel(), len(layers))], axis=1
+        )
+        points = index * grid.cell + grid.origin
+        alive = np.ones(len(points), bool)  # no camera has seen it as free yet
+        seen_by = np.zeros(len(points), bool)
+        for camera, depth, silhouette, outside in views:
+            candidates = np.nonzero(alive)[0]
+            if not len(candidates):
+                break
+            pixels, z = camera.project(points[candidates])
+            height, width = depth.shape
+            with np.errstate(invalid="ignore"):
+                u, v = np.floor(pixels[:, 0] + 0.5), np.floor(pixels[:, 1] + 0.5)  # pixel centres at integers
+                inside = (z > 0) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+            u, v, hit = u[inside].astype(np.int64), v[inside].astype(np.int64), candidates[inside]
+            free = ~silhouette[v, u] | (outside[v, u] & (z[inside] < depth[v, u] - CARVE_MARGIN_CELLS * grid.cell))
+            seen_by[hit] = True
+            alive[hit[free]] = False
+        keep = alive & seen_by
+        solid[index[keep, 0], index[keep, 1], index[keep, 2]] = True
+    return solid
 
 
 def blended_field(source_distance: np.ndarray, target_distance: np.ndarray, alpha: float) -> np.ndarray:
@@ -312,10 +396,17 @@ def surface(field: np.ndarray, grid: Grid) -> TriangleMesh:
     return TriangleMesh(vertices.astype(np.float64), faces.astype(np.int32))
 
 
-def save_fields(source: TriangleMesh, target: TriangleMesh, cells: int, directory: str | Path) -> dict[str, Any]:
+def save_fields(
+    source: TriangleMesh,
+    target: TriangleMesh,
+    cells: int,
+    directory: str | Path,
+    cameras: list[CameraModel] | None = None,
+) -> dict[str, Any]:
     """The two proxies' signed distances on one grid around both (`cells` along its longest side), written to
     `directory` (grid.json, source.npy, target.npy) for the stages to blend; returns what morph.json records: the
-    grid's shape and cell, and how each proxy was taken (closed, or open and made solid)."""
+    grid's shape and cell, and how each proxy was taken (closed; open and carved by the `cameras`, the morph's
+    views; or open and made solid without them). `cameras`: in the proxies' frame."""
     if source is None or target is None:
         raise ConfigError("a volume morph needs both lumigraphs' proxies (give --proxy, or --geometry views)")
     directory = Path(directory)
@@ -324,7 +415,7 @@ def save_fields(source: TriangleMesh, target: TriangleMesh, cells: int, director
     kinds = {}
     for name, mesh in (("source", source), ("target", target)):
         try:
-            distance, kinds[name] = signed_distance(mesh, grid)
+            distance, kinds[name] = signed_distance(mesh, grid, cameras)
         except ConfigError as exc:
             raise ConfigError(f"the {name} proxy: {exc}") from None
         np.save(directory / f"{name}.npy", distance)

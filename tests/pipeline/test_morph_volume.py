@@ -118,6 +118,80 @@ def test_an_open_surface_is_made_solid_where_a_ball_cannot_enter() -> None:
     assert np.median(gap) < 2.5 * grid.cell and gap.max() < radius + 2.5 * grid.cell
 
 
+def ring_of_cameras(count: int, distance: float, height: float) -> list:
+    """`count` 160x120 cameras on a circle around the z axis, `height` above the origin, looking at it (z up)."""
+    from rig.geometry.camera import CameraModel
+    from rig.geometry.transforms import look_at
+
+    K = np.array([[220.0, 0, 80], [0, 220.0, 60], [0, 0, 1]])
+    cameras = []
+    for angle in np.linspace(0, 2 * np.pi, count, endpoint=False):
+        eye = np.array([distance * np.cos(angle), distance * np.sin(angle), height])
+        cameras.append(CameraModel((160, 120), K, np.zeros(5), look_at(eye, np.zeros(3), np.array([0, 0, 1.0]))))
+    return cameras
+
+
+def test_a_photographed_shell_with_holes_is_carved_solid_by_its_views() -> None:
+    """A proxy from photos is a shell with holes: here the sphere without its underside (which cameras above never
+    see) and with a hole of 3 cm facing one camera from above. The ball of the open path goes in through the
+    underside and leaves the shell hollow; carved by a ring of 12 cameras, the solid is the ball: its centre and the
+    space just behind the hole (the camera that looks into the hole sees the shell's inner, back faces: no tunnel),
+    one genus-0 surface on the sphere where the cameras see it."""
+    sphere = mesh_of(make_sphere(SPHERE_R))
+    HOLE = SPHERE_R * np.array([np.sqrt(0.5), 0, np.sqrt(0.5)])  # facing the camera at azimuth 0, 45 degrees up
+    centroids = sphere.triangles.mean(axis=1)
+    keep = (centroids[:, 2] > -0.07) & (np.linalg.norm(centroids - HOLE, axis=1) > 0.03)
+    shell = TriangleMesh(sphere.vertices, sphere.faces[keep])
+    assert topology(shell)["watertight"] is False
+    cameras = ring_of_cameras(12, 0.6, 0.25)
+    grid = grid_around([shell], 64)
+
+    hollow, kind = signed_distance(shell, grid)
+    assert kind == "open"
+    assert centre_value(hollow, grid, (0.0, 0.0, 0.0)) > 0  # the failure the carving mends
+
+    distance, kind = signed_distance(shell, grid, cameras)
+    assert kind == "carved"
+    assert centre_value(distance, grid, (0.0, 0.0, 0.0)) < -0.05
+    assert centre_value(distance, grid, 0.8 * HOLE) < 0  # just behind the hole
+    assert centre_value(distance, grid, (0.0, 0.0, 0.106)) > 0  # just above the sphere
+    mesh = surface(distance, grid)
+    shape = topology(mesh)
+    assert shape["watertight"] and shape["genus"] == 0 and shape["components"] == 1, shape
+    radii = np.linalg.norm(mesh.vertices, axis=1)
+    upper = mesh.vertices[:, 2] > 0.02  # seen from the ring
+    error = np.abs(radii[upper] - SPHERE_R) / grid.cell
+    inward = np.median(SPHERE_R - radii[upper]) / grid.cell
+    print(
+        f"carved surface off the sphere, cells: median {np.median(error):.2f} ({inward:.2f} inward), 95 % "
+        f"{np.quantile(error, 0.95):.2f}"
+    )
+    assert np.median(error) < 0.2 and np.quantile(error, 0.95) < 0.5  # without the margins 0.29 and 0.42
+    # the outward normals
+    assert np.mean(np.sum(mesh.face_normals * mesh.triangles.mean(axis=1), axis=1) > 0) > 0.99
+
+
+def test_the_open_chair_carved_by_its_views_blends_from_a_sphere_without_handles() -> None:
+    """The sim chair (boxes open underneath) carved by two rings of 12 cameras, one above it and one at the height
+    of its legs: the legs' and seat's hollows, which the cameras below see into only from behind (the boxes' inner
+    faces), stay solid; the space between the legs and under the seat, which the low ring sees through, is free.
+    Blended from the sphere, every stage is one genus-0 surface."""
+    sphere, chair = mesh_of(make_sphere(SPHERE_R)), mesh_of(make_chair())
+    cameras = ring_of_cameras(12, 0.7, 0.25) + ring_of_cameras(12, 0.7, -0.05)
+    grid = grid_around([sphere, chair], 96)
+    target, kind = signed_distance(chair, grid, cameras)
+    assert kind == "carved"
+    assert centre_value(target, grid, (-0.075, -0.075, -0.09)) < 0  # inside a leg
+    assert centre_value(target, grid, (0.0, 0.0, -0.01)) < 0  # inside the seat's box
+    assert centre_value(target, grid, (0.0, 0.08, 0.08)) < 0  # inside the back rest
+    assert centre_value(target, grid, (0.0, 0.0, -0.09)) > 0  # between the legs
+    assert centre_value(target, grid, (0.0, 0.0, -0.03)) > 0  # under the middle of the seat
+    source = signed_distance(sphere, grid)[0]
+    for alpha in np.linspace(0, 1, 11):
+        shape = topology(surface(blended_field(source, target, float(alpha)), grid))
+        assert shape["watertight"] and shape["components"] == 1 and shape["genus"] == 0, (alpha, shape)
+
+
 @pytest.fixture(scope="module")
 def sphere_torus():
     sphere, torus = mesh_of(make_sphere(SPHERE_R)), mesh_of(make_torus(TORUS_A, TORUS_B))

@@ -367,7 +367,7 @@ def main() -> None:
     parser.add_argument("--sweep", default="0:360:30")
     parser.add_argument("--stages", type=int, default=15)
     parser.add_argument("--poisson-depth", type=int, default=8)
-    parser.add_argument("--geometry", default="views", choices=("views", "volume"), help="each stage's mesh")
+    parser.add_argument("--geometry", default="volume", choices=("views", "volume"), help="each stage's mesh")
     parser.add_argument("--volume-cells", type=int, default=256)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--speed-views", type=int, default=110)

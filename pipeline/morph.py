@@ -58,9 +58,10 @@ class MorphSettings:
     all stages). max_pairs: the cap on automatic correspondences. scheduler/workers: see `pipeline.executor`.
     register: "auto" carries the target into the source's frame when their proxies are not in one frame (two
     lumigraphs reconstructed independently), "always" does so in any case, "none" never (`pipeline.register`).
-    geometry: each stage's mesh is reconstructed from the stage's 2D-morphed depth images by screened Poisson at
-    poisson_depth ("views", the paper's path), or is the zero set of the blended signed distances of the two
-    proxies ("volume", `pipeline.morph_volume`, on a grid of volume_cells along its longest side)."""
+    geometry: each stage's mesh is the zero set of the blended signed distances of the two proxies ("volume", the
+    default, `pipeline.morph_volume`, on a grid of volume_cells along its longest side), or is reconstructed from
+    the stage's 2D-morphed depth images by screened Poisson at poisson_depth ("views", the paper's path, whose
+    independently morphed views disagree into spurious handles; docs/morph.md)."""
 
     stages: int = 15
     poisson_depth: int = 8
@@ -69,7 +70,7 @@ class MorphSettings:
     workers: int | None = None
     seed: int = 0
     register: str = "auto"
-    geometry: str = "views"
+    geometry: str = "volume"
     volume_cells: int = 256
     extra: dict[str, Any] = field(default_factory=dict)
 

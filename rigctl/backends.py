@@ -323,6 +323,8 @@ def processors(config: RigConfig, scheduler: str | None = None, workers: int | N
             stages=request.stages,
             poisson_depth=request.poisson_depth,
             max_pairs=request.max_pairs,
+            geometry=request.geometry,
+            volume_cells=request.volume_cells,
             scheduler=scheduler,
             workers=workers,
         )

@@ -219,6 +219,7 @@ FLOWS = ("dis", "deepflow", "lk", "farneback")  # pipeline.flow.FLOW_METHODS (ch
 SOLVERS = ("linear", "pca", "lm")  # pipeline.match.SOLVERS
 SYNTHESES = ("input", "model")  # pipeline.match.SYNTHESES
 PROXIES = ("auto", "ground-truth", "hull")  # pipeline.lumigraph_jobs.PROXIES without files and COLMAP runs
+GEOMETRIES = ("volume", "views")  # pipeline.morph.GEOMETRIES
 MAX_WORKING_SIDE = 4096  # px, as `rig model build --size`
 CaptureId = Annotated[str, Field(strict=True, pattern=CAPTURE_ID_PATTERN, description="A capture id.")]
 
@@ -290,6 +291,8 @@ class MorphRequest(_Request):
     stages: int = Field(5, strict=True, ge=2, le=60)
     proxy: Literal[PROXIES] = "auto"
     scale: Fraction = 1.0
+    geometry: Literal[GEOMETRIES] = Field("volume", description="Each stage's mesh, as `rig morph --geometry`.")
+    volume_cells: int = Field(256, strict=True, ge=32, le=1024)
     poisson_depth: int = Field(8, strict=True, ge=4, le=12)
     max_pairs: int = Field(400, strict=True, ge=3, le=5000)
     video: bool = Field(True, strict=True, description="Also render the morph video (morph.mp4).")

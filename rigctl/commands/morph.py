@@ -69,13 +69,13 @@ def morph(
             "--geometry",
             metavar="views|volume",
             help=(
-                "Each stage's mesh: screened Poisson of the stage's 2D-morphed depth images (views, the paper's "
-                "path; its independently morphed views can disagree into spurious handles), or the zero set of the "
-                "two proxies' blended signed distances, one 3D object for every view (volume; closed proxies, or "
-                "open ones like the sim's chair; not yet for proxies from photos, docs/morph.md)."
+                "Each stage's mesh: the zero set of the two proxies' blended signed distances, one 3D object for "
+                "every view (volume; an open proxy, such as one built from photos, is made solid by what the views "
+                "see as free), or screened Poisson of the stage's 2D-morphed depth images (views, the paper's "
+                "path; its independently morphed views can disagree into spurious handles; docs/morph.md)."
             ),
         ),
-    ] = "views",
+    ] = "volume",
     volume_cells: Annotated[
         int,
         typer.Option("--volume-cells", metavar="N", help="--geometry volume: grid cells along the longest side."),
@@ -101,8 +101,8 @@ def morph(
     as_json: JsonOption = False,
 ) -> None:
     """Morph one lumigraph into another (3D shape and texture, seed 001): per view 2D morphs of colour and depth,
-    then each stage's mesh (screened Poisson of its views, or with --geometry volume the blend of the two proxies'
-    signed distances); every stage is a complete lumigraph."""
+    then each stage's mesh (the blend of the two proxies' signed distances, or with --geometry views screened Poisson
+    of its views); every stage is a complete lumigraph."""
 
     def body() -> None:
         from pipeline.lumigraph_jobs import LumigraphSource, morph_paths

@@ -190,6 +190,8 @@ def test_shutdown_interrupts_a_running_processing_job(embedded) -> None:
         ({"kind": "match", "model": "m1", "upload": "/etc/passwd"}, ["match.upload", "pattern"]),
         ({"kind": "morph", "source": CAPTURE_ID, "target": CAPTURE_ID, "stages": 1}, ["morph.stages"]),
         ({"kind": "morph", "source": CAPTURE_ID, "target": CAPTURE_ID, "video": 1}, ["morph.video", "boolean"]),
+        ({"kind": "morph", "source": CAPTURE_ID, "target": CAPTURE_ID, "geometry": "mesh"}, ["morph.geometry"]),
+        ({"kind": "morph", "source": CAPTURE_ID, "target": CAPTURE_ID, "volume_cells": 8}, ["morph.volume_cells"]),
         ({"kind": "lumigraph", "capture": CAPTURE_ID, "proxy": "/tmp/mesh.ply"}, ["lumigraph.proxy"]),
         ({"kind": "lumigraph", "capture": CAPTURE_ID, "scale": 0}, ["lumigraph.scale"]),
     ],
@@ -290,7 +292,8 @@ def test_a_lumigraph_and_a_morph_with_its_video_run_on_the_daemon(served: Daemon
             "source": source["capture_id"],
             "target": target["capture_id"],
             "stages": 3,
-            "poisson_depth": 6,
+            "geometry": "volume",
+            "volume_cells": 64,
             "frames": 8,
             "fps": 8,
         }
@@ -307,6 +310,8 @@ def test_a_lumigraph_and_a_morph_with_its_video_run_on_the_daemon(served: Daemon
     assert done[1]["progress"]["fraction"] == 1.0
     shown = client.request("GET", f"/api/results/morphs/job-{morph:06d}")
     assert shown["document"]["stages"] and "morph.mp4" in shown["files"]
+    settings = shown["document"]["settings"]
+    assert settings["geometry"] == "volume" and settings["volume_cells"] == 64  # the request's, not the defaults
     assert sum(f.startswith("stages/02/views/") for f in shown["files"]) == 24
     auth = {"Authorization": f"Bearer {served.token}"}
     status, headers, video = raw(
@@ -349,3 +354,13 @@ def test_a_calibration_solve_runs_on_the_daemon_and_its_report_is_served(tmp_pat
         with sqlite3.connect(daemon.data / "catalog.sqlite") as db:
             rows = db.execute("SELECT calib_id FROM calibrations").fetchall()
         assert rows == [(browse["id"],)]
+
+
+def test_a_morph_request_offers_the_geometries_rig_morph_has() -> None:
+    from capture.daemon.specs import GEOMETRIES
+    from pipeline.morph import GEOMETRIES as MORPH_GEOMETRIES
+    from pipeline.morph import MorphSettings
+
+    assert set(GEOMETRIES) == set(MORPH_GEOMETRIES)
+    request = parse_request({"kind": "morph", "source": CAPTURE_ID, "target": CAPTURE_ID})
+    assert request.geometry == MorphSettings().geometry and request.volume_cells == MorphSettings().volume_cells

@@ -81,6 +81,7 @@ def test_a_stopped_morph_ends_with_one_line_and_no_worker_left(sweeps: tuple[Pat
     marker = uuid.uuid4().hex
     out = root / f"morph-{how}"
     arguments = ["morph", str(sphere), str(torus), "--correspondences", "auto", "--stages", "4", "--out", str(out)]
+    arguments += ["--volume-cells", "96"]  # the default geometry on a coarse grid: the interrupt is what is tested
     process = subprocess.Popen(
         [sys.executable, "-m", "rigctl", *arguments, "--workers", "2", "--json"],
         cwd=root,

@@ -76,7 +76,9 @@ def morphed(tmp_path_factory) -> dict:
             cwd=root,
         )
         captures[scene] = root / result["capture_dir"]
-    result = morph_sphere_into_torus(root, captures, "morph", "--stages", "3", "--poisson-depth", "7")
+    result = morph_sphere_into_torus(
+        root, captures, "morph", "--stages", "3", "--geometry", "views", "--poisson-depth", "7"
+    )
     return {"root": root, "captures": captures, "result": result}
 
 
@@ -185,15 +187,13 @@ def test_camera_path_moves_through_the_keys() -> None:
 @pytest.fixture(scope="module")
 def morphed_volume(morphed) -> dict:
     root, captures = morphed["root"], morphed["captures"]
-    result = morph_sphere_into_torus(
-        root, captures, "morph-volume", "--stages", "5", "--geometry", "volume", "--volume-cells", "96"
-    )
+    result = morph_sphere_into_torus(root, captures, "morph-volume", "--stages", "5", "--volume-cells", "96")
     return {"root": root, "result": result, "document": json.loads((root / "morph-volume" / "morph.json").read_text())}
 
 
 def test_a_volume_morph_opens_the_hole_once(morphed_volume, morphed) -> None:
-    """`rig morph --geometry volume`: every stage's mesh is one closed, coloured surface from the blend of the two
-    proxies' signed distances; the sim sphere (radius 0.1) and torus (0.09, 0.035) blend open at
+    """`rig morph` (its default `--geometry volume`): every stage's mesh is one closed, coloured surface from the
+    blend of the two proxies' signed distances; the sim sphere (radius 0.1) and torus (0.09, 0.035) blend open at
     α* = 0.1 / 0.155 = 0.645, so stages α = 0, 0.25, 0.5 are genus 0 and α = 0.75, 1 genus 1; the ends are the
     proxies re-meshed."""
     root, document = morphed_volume["root"], morphed_volume["document"]

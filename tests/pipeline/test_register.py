@@ -73,8 +73,8 @@ def test_a_morph_of_unregistered_lumigraphs_names_the_cause_and_registers_by_def
 
     moved = transform_lumigraph(chair, MOVE)
     with pytest.raises(ConfigError, match=r"not in one frame.*--register auto"):
-        run_morph(chair, moved, "auto", tmp_path / "none", MorphSettings(stages=2, poisson_depth=6, register="none"))
-    document = run_morph(chair, moved, "auto", tmp_path / "auto", MorphSettings(stages=2, poisson_depth=6, workers=1))
+        run_morph(chair, moved, "auto", tmp_path / "none", MorphSettings(stages=2, volume_cells=96, register="none"))
+    document = run_morph(chair, moved, "auto", tmp_path / "auto", MorphSettings(stages=2, volume_cells=96, workers=1))
     registration = document["registration"]
     assert registration["registered"] and not registration["in_one_frame"]
     assert abs(registration["scale"] * MOVE.scale - 1) < 0.002

@@ -183,7 +183,8 @@ def sweeps(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
 def morph_command(sweeps: tuple[Path, Path, Path], out: Path, *extra: str) -> list[str]:
     _, sphere, torus = sweeps
     arguments = ["morph", str(sphere), str(torus), "--correspondences", "auto", "--stages", "3", "--scale", "0.5"]
-    return [*arguments, "--workers", "2", "--out", str(out), *extra]
+    # the default geometry (volume) on a coarser grid than its default 256: what is resumed, not the grid, is tested
+    return [*arguments, "--volume-cells", "96", "--workers", "2", "--out", str(out), *extra]
 
 
 @pytest.fixture(scope="module")

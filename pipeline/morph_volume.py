@@ -288,8 +288,9 @@ def _carved_solid(mesh: TriangleMesh, grid: Grid, cameras: list[CameraModel]) ->
 
     Why: a proxy built from photos is a shell with holes (the real cube's crop: 64 boundary edges, the
     photographed bunny's 160) and a wide inside the ball of `_open_solid` reaches through them; its solid was 10 %
-    and 8 % of the box, and the real pair's stages had genus 2, 61, 15, 33, 12. Carved (128 cells, the cube's 13
-    views), both are genus 0 and so is every stage between them (9 stages). Without the back-face rule the rays
+    and 8 % of the box, and the real pair's stages had genus 2, 61, 15, 33, 12. Carved (the cube's 13 views), both
+    are genus 0, and so are the blends between them but for a passing handle (21 stages: genus 1 at α = 0.9 at 256
+    cells, at 0.8 and 0.9 at 128; not examined further). Without the back-face rule the rays
     through the holes hollowed the bunny out (genus 26)."""
     from skimage.morphology import remove_small_holes
 

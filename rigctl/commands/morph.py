@@ -67,7 +67,7 @@ def morph(
         str,
         typer.Option(
             "--geometry",
-            metavar="views|volume",
+            metavar="volume|views",
             help=(
                 "Each stage's mesh: the zero set of the two proxies' blended signed distances, one 3D object for "
                 "every view (volume; an open proxy, such as one built from photos, is made solid by what the views "

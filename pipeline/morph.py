@@ -449,7 +449,14 @@ def run_morph(
         tick = time.perf_counter()
         report("distance fields", 0, 1)
         volume = out / RESUME_DIR / "volume"
-        volume_info = save_fields(source.proxy, target.proxy, settings.volume_cells, volume, source.cameras)
+        # an interrupted morph's fields are kept (the carving of an open proxy alone took 33 s for the real cube)
+        record = journal.finished("volume", "fields") if resumed else None
+        if record is not None:
+            volume_info = record["result"]
+        else:
+            volume_info = save_fields(source.proxy, target.proxy, settings.volume_cells, volume, source.cameras)
+            written = [volume / name for name in ("grid.json", "source.npy", "target.npy")]
+            journal.record("volume", "fields", {"result": volume_info}, written)
         report("distance fields", 1, 1)
         timings["volume_fields_s"] = time.perf_counter() - tick
     stage_tasks = [
